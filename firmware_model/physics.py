@@ -1,0 +1,188 @@
+"""Stepwise physics of the distributed piezoelectric stack actuator (eq. 1-4).
+
+The plant is a pure object with no bus: ``step(volts)`` holds the eight channel
+voltages for one sample period (zero-order hold, like the DAC) and returns the
+true displacement at the end of it.
+
+Discretisation: the mechanics x'' + (b/m) x' + (k/m) x = (k/m) * f is linear and
+f is constant over a sample (ZOH input, hysteresis evaluated on the held voltage),
+so the state is propagated with the exact matrix exponential. The result does not
+depend on the period: two steps of ts/2 with the same held input equal one of ts.
+
+Per layer i (8 layers), with n = 6 nominal layers and a_i = 1 while the layer is
+intact and 0 after its breakdown:
+
+    f = d33/n * sum_i a_i * (psi(T) * u_i - h_i(u_i)) + d(t)
+
+so six intact layers at equal voltage give eq. (1) with f_a = 0, and losing one
+removes exactly 1/6 of the output ((1 + f_a/n) with f_a = -1). h_i is the
+Prandtl-Ishlinskii model of eq. (2)-(4) with each layer's own operator memory
+(volt-equivalent, trap 1 in params.py).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+from scipy.linalg import expm
+
+from .params import N_CHANNELS, PlantParams
+
+
+class PsiCurve:
+    """psi(T): PCHIP through the support points, linear outside (trap 8)."""
+
+    def __init__(self, points: tuple[tuple[float, float], ...]):
+        t = np.array([p[0] for p in points], dtype=float)
+        v = np.array([p[1] for p in points], dtype=float)
+        if len(t) < 2:
+            raise ValueError("psi_points: expected at least two (temperature, psi) points")
+        self._lo, self._hi = t[0], t[-1]
+        self._f = PchipInterpolator(t, v, extrapolate=False)
+        self._dlo = float(self._f.derivative()(t[0]))
+        self._dhi = float(self._f.derivative()(t[-1]))
+        self._vlo, self._vhi = float(v[0]), float(v[-1])
+
+    def __call__(self, temp_c: float) -> float:
+        if temp_c < self._lo:
+            return self._vlo + self._dlo * (temp_c - self._lo)
+        if temp_c > self._hi:
+            return self._vhi + self._dhi * (temp_c - self._hi)
+        return float(self._f(temp_c))
+
+
+class PIHysteresisBank:
+    """Prandtl-Ishlinskii operators of eq. (4) for several channels at once.
+
+    state[c, j] is the output of backlash operator j of channel c; it starts at 0
+    (a discharged stack). ``update(u)`` applies eq. (4) and returns h per channel.
+    """
+
+    def __init__(self, weights, thresholds, channels: int):
+        self.w = np.asarray(weights, dtype=float)
+        self.r = np.asarray(thresholds, dtype=float)
+        self.state = np.zeros((channels, len(self.r)))
+
+    def update(self, u: np.ndarray, weight_scale: float = 1.0) -> np.ndarray:
+        uc = u[:, None]
+        s = np.minimum(uc + self.r, self.state)
+        np.maximum(uc - self.r, s, out=self.state)
+        return (self.state @ self.w) * weight_scale
+
+
+def zoh_matrices(k_m: float, b_m: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH of x'' + b_m x' + k_m x = k_m f: returns (Ad, Bd) for [x, x']."""
+    a = np.array([[0.0, 1.0], [-k_m, -b_m]])
+    b = np.array([[0.0], [k_m]])
+    m = np.zeros((3, 3))
+    m[:2, :2] = a * ts
+    m[:2, 2:] = b * ts
+    e = expm(m)
+    return e[:2, :2], e[:2, 2]
+
+
+class DPSAPlant:
+    """Eight-layer DPSA with breakdown, temperature, disturbance and noise.
+
+    Temperature enters through ``temperature_c`` (the actuator body, set by the
+    chamber model every sample). ``rng`` draws the disturbance phases and the
+    sensor noise, so a seed fixes the whole run.
+    """
+
+    def __init__(self, params: PlantParams, ts: float, rng: np.random.Generator):
+        params.validate()
+        self.p = params
+        self.ts = ts
+        self.rng = rng
+        self.psi_curve = PsiCurve(params.psi_points)
+        self.hyst = PIHysteresisBank(params.pi_weights, params.pi_thresholds, N_CHANNELS)
+        self.alive = np.ones(N_CHANNELS)
+        self.state = np.zeros(2)  # x [µm], x' [µm/s]
+        self._ad, self._bd = zoh_matrices(params.k_m, params.b_m, ts)
+        self._gain = params.d33_um_per_v / params.n_nominal
+        self.temperature_c = 22.0
+        self._prev_temp = None
+        self.x_thermal = 0.0
+        self.t = 0.0
+        # d(t): three sines with seeded frequencies (0.5-40 Hz) and phases, bounded by
+        # disturbance_um (sum of amplitudes).
+        self._d_freq = [float(v) for v in rng.uniform(0.5, 40.0, 3)]
+        self._d_phase = [float(v) for v in rng.uniform(0, 2 * np.pi, 3)]
+        self._d_amp = [0.5 * params.disturbance_um, 0.3 * params.disturbance_um, 0.2 * params.disturbance_um]
+        self.noise_um = params.noise_um
+        self.last_force = 0.0
+
+    # -- ground truth -------------------------------------------------------------
+    @property
+    def temperature_c(self) -> float:
+        return self._temp
+
+    @temperature_c.setter
+    def temperature_c(self, value: float) -> None:
+        # psi and the hysteresis scale change only with temperature: cache them
+        self._temp = float(value)
+        self.psi = self.psi_curve(self._temp)
+        cold = 22.0 - self._temp
+        self._hscale = 1.0 + self.p.cold_hysteresis_per_c * cold if cold > 0 else 1.0
+
+    @property
+    def displacement_um(self) -> float:
+        return float(self.state[0] + self.x_thermal)
+
+    def break_layer(self, channel: int) -> None:
+        """Permanent breakdown (thermal crack): the layer stops contributing."""
+        if not 0 <= channel < N_CHANNELS:
+            raise ValueError(f"layer: expected a channel 0..{N_CHANNELS - 1}, got {channel}")
+        self.alive[channel] = 0.0
+
+    def disturbance(self, t: float) -> float:
+        a, f, ph = self._d_amp, self._d_freq, self._d_phase
+        tw = 2 * math.pi * t
+        return (a[0] * math.sin(tw * f[0] + ph[0]) + a[1] * math.sin(tw * f[1] + ph[1])
+                + a[2] * math.sin(tw * f[2] + ph[2]))
+
+    # -- stepping -----------------------------------------------------------------
+    def hysteresis_scale(self) -> float:
+        return self._hscale
+
+    def step(self, volts: np.ndarray) -> float:
+        """Hold ``volts`` (8 channels, clamped to 0-100 V) for one period."""
+        u = np.clip(volts, 0.0, 100.0)
+        h = self.hyst.update(u, self._hscale)
+        f = self._gain * float(self.alive @ (self.psi * u - h)) + self.disturbance(self.t)
+        self.last_force = f
+        s = self.state
+        x0 = self._ad[0, 0] * s[0] + self._ad[0, 1] * s[1] + self._bd[0] * f
+        x1 = self._ad[1, 0] * s[0] + self._ad[1, 1] * s[1] + self._bd[1] * f
+        s[0], s[1] = x0, x1
+        # thermal expansion, driven by the body temperature's rate of change
+        if self._prev_temp is not None:
+            dtemp = self.temperature_c - self._prev_temp
+            self.x_thermal += self.p.expansion_um_per_c * dtemp - self.x_thermal * self.ts / self.p.expansion_tau_s
+        self._prev_temp = self.temperature_c
+        self.t += self.ts
+        return self.displacement_um
+
+    def advance_idle(self, seconds: float, temp_fn, dt: float = 1.0) -> None:
+        """Fast-forward an idle soak: channels at 0 V, mechanics at rest.
+
+        ``temp_fn(dt)`` advances the chamber by dt and returns the body temperature.
+        Only the thermal states move; the mechanical state relaxes to its rest point.
+        """
+        steps = max(1, int(math.ceil(seconds / dt)))
+        dt = seconds / steps
+        self.hyst.update(np.zeros(N_CHANNELS))
+        for _ in range(steps):
+            temp = temp_fn(dt)
+            prev = self.temperature_c if self._prev_temp is None else self._prev_temp
+            self.x_thermal += self.p.expansion_um_per_c * (temp - prev)
+            self.x_thermal *= math.exp(-dt / self.p.expansion_tau_s)
+            self.temperature_c = temp
+            self._prev_temp = temp
+        self.state[:] = 0.0
+        self.t += seconds
+
+    def measure(self) -> float:
+        """Capacitive sensor reading (µm) with seeded white noise."""
+        return self.displacement_um + (self.rng.normal(0.0, self.noise_um) if self.noise_um > 0 else 0.0)

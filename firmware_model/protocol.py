@@ -1,0 +1,200 @@
+"""The CAN FD protocol between bench and node: one DBC file is the contract.
+
+``load_database()`` returns the cantools database of ``dbc/piezo_hil.dbc``.
+``FastCodec`` is compiled *from that database* for the per-period hot path: for
+little-endian integer signals it packs and unpacks with integer shifts instead of
+cantools' general machinery (about 10x faster); the test suite checks it bit for
+bit against cantools on random values, so the DBC stays the single source of truth.
+
+``frame_bits`` / ``bus_load`` compute the bus load of frames actually sent, CAN FD
+with bit-rate switch, stuff bits counted worst case (see ``frame_bits``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+from typing import Iterable
+
+import cantools
+
+DBC_NAME = "piezo_hil.dbc"
+
+# frame ids, from the DBC (checked in tests)
+ID_CONTROL = 0x010
+ID_CMD = 0x100
+ID_SENSOR = 0x101
+ID_STATUS = 0x180
+ID_TEMPS = 0x181
+
+STATE_BOOT, STATE_READY, STATE_RUNNING, STATE_SAFE = 0, 1, 2, 3
+STATE_NAMES = {0: "boot", 1: "ready", 2: "running", 3: "safe"}
+REQ_NONE, REQ_START, REQ_STOP, REQ_RESET = 0, 1, 2, 3
+SAFE_NONE, SAFE_WATCHDOG, SAFE_REQUEST, SAFE_FAULT = 0, 1, 2, 3
+
+CAN_FD_DLCS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+class ProtocolError(ValueError):
+    """A frame does not match the DBC (names the frame and what was expected)."""
+
+
+def dbc_path() -> str:
+    return str(resources.files("firmware_model") / "dbc" / DBC_NAME)
+
+
+@lru_cache(maxsize=1)
+def load_database() -> cantools.database.can.Database:
+    return cantools.database.load_file(dbc_path())
+
+
+@dataclass(frozen=True)
+class _Sig:
+    name: str
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+    is_int: bool
+
+
+class FastCodec:
+    """Encode/decode one DBC message with integer bit operations.
+
+    Only little-endian (Intel) integer signals are supported; the constructor refuses
+    anything else with the message and signal named, so a DBC change cannot silently
+    break the fast path. Physical values are rounded to the raw integer like cantools
+    does, and raw values outside the signal's bit width raise ``ProtocolError``.
+    """
+
+    def __init__(self, message):
+        self.name = message.name
+        self.frame_id = message.frame_id
+        self.length = message.length
+        self.is_fd = message.is_fd
+        sigs = []
+        for s in message.signals:
+            if s.byte_order != "little_endian" or s.is_float or s.is_multiplexer or s.multiplexer_ids:
+                raise ProtocolError(f"{message.name}.{s.name}: FastCodec expects plain little-endian integer signals")
+            is_int = float(s.scale).is_integer() and float(s.offset).is_integer()
+            sigs.append(_Sig(s.name, s.start, s.length, s.is_signed, float(s.scale), float(s.offset), is_int))
+        self.signals = tuple(sigs)
+        self.names = tuple(s.name for s in sigs)
+
+    def encode(self, values: dict) -> bytes:
+        word = 0
+        for s in self.signals:
+            try:
+                phys = values[s.name]
+            except KeyError:
+                raise ProtocolError(f"{self.name}: missing signal '{s.name}'") from None
+            raw = int(phys) if s.is_int and s.scale == 1 and s.offset == 0 else int(round((phys - s.offset) / s.scale))
+            if s.signed:
+                lo, hi = -(1 << (s.length - 1)), (1 << (s.length - 1)) - 1
+            else:
+                lo, hi = 0, (1 << s.length) - 1
+            if raw < lo or raw > hi:
+                raise ProtocolError(f"{self.name}.{s.name}: raw value {raw} outside {lo}..{hi}")
+            word |= (raw & ((1 << s.length) - 1)) << s.start
+        return word.to_bytes(self.length, "little")
+
+    def decode(self, data: bytes) -> dict:
+        if len(data) != self.length:
+            raise ProtocolError(f"{self.name}: expected {self.length} data bytes, got {len(data)}")
+        word = int.from_bytes(data, "little")
+        out = {}
+        for s in self.signals:
+            raw = (word >> s.start) & ((1 << s.length) - 1)
+            if s.signed and raw >> (s.length - 1):
+                raw -= 1 << s.length
+            out[s.name] = raw if (s.scale == 1 and s.offset == 0) else raw * s.scale + s.offset
+        return out
+
+
+@lru_cache(maxsize=None)
+def codec(name: str) -> FastCodec:
+    return FastCodec(load_database().get_message_by_name(name))
+
+
+# -- bus load -------------------------------------------------------------------------
+
+def _crc_bits(n_bytes: int, fd: bool) -> int:
+    if not fd:
+        return 15
+    return 17 if n_bytes <= 16 else 21
+
+
+def frame_bits(n_bytes: int, *, fd: bool = True, brs: bool = True, extended: bool = False) -> tuple[int, int]:
+    """Bits of one data frame as (nominal-rate bits, data-rate bits), worst-case stuffing.
+
+    Classical CAN: SOF+ID+RTR/IDE+r0+DLC+data+CRC are stuffed dynamically, at most one
+    stuff bit per 4 bits after the first (worst case (L-1)//4), followed by CRC delimiter,
+    ACK slot+delimiter, EOF (7) and intermission (3).
+    CAN FD (ISO 11898-1:2015): arbitration SOF+ID(11/29)+RRS+IDE+FDF+res+BRS at the
+    nominal rate, dynamically stuffed; then ESI+DLC+data, dynamically stuffed, then the
+    stuff count (4 bits) and the CRC (17 or 21 bits) with fixed stuff bits (one before
+    the stuff count and one every 4 bits), and the CRC delimiter, all at the data rate
+    when BRS is set; then ACK (2), EOF (7), intermission (3) at the nominal rate.
+    """
+    if fd and n_bytes not in CAN_FD_DLCS:
+        raise ProtocolError(f"CAN FD frame: expected a length in {CAN_FD_DLCS}, got {n_bytes}")
+    if not fd and n_bytes > 8:
+        raise ProtocolError(f"classic CAN frame: expected at most 8 bytes, got {n_bytes}")
+    id_bits = 29 + 2 if extended else 11  # extended: SRR + IDE inside the 29-bit id field
+    if not fd:
+        stuffed = 1 + id_bits + 3 + 4 + 8 * n_bytes + 15
+        return stuffed + (stuffed - 1) // 4 + 1 + 2 + 7 + 3, 0
+    arb = 1 + id_bits + 5  # SOF, id, RRS, IDE, FDF, res, BRS
+    arb += (arb - 1) // 4
+    data = 1 + 4 + 8 * n_bytes  # ESI, DLC, data
+    data += (data - 1) // 4
+    crc = _crc_bits(n_bytes, fd)
+    tail = 4 + crc
+    tail += 1 + math.ceil(tail / 4)  # fixed stuff bits
+    tail += 1  # CRC delimiter
+    after = 2 + 7 + 3
+    if brs:
+        return arb + after, data + tail
+    return arb + data + tail + after, 0
+
+
+def frame_time_s(n_bytes: int, *, nominal_bitrate: float = 1e6, data_bitrate: float = 5e6,
+                 fd: bool = True, brs: bool = True, extended: bool = False) -> float:
+    nom, dat = frame_bits(n_bytes, fd=fd, brs=brs, extended=extended)
+    return nom / nominal_bitrate + dat / data_bitrate
+
+
+def bus_load(frames: Iterable, duration_s: float, *, nominal_bitrate: float = 1e6,
+             data_bitrate: float = 5e6) -> float:
+    """Fraction of ``duration_s`` the bus is busy carrying ``frames``.
+
+    ``frames`` are python-can Messages or (n_bytes, is_fd, brs, extended) tuples.
+    """
+    if duration_s <= 0:
+        raise ValueError(f"duration_s: expected > 0, got {duration_s}")
+    busy = 0.0
+    for f in frames:
+        if isinstance(f, tuple):
+            n, fd, brs, ext = f
+        else:
+            n, fd, brs, ext = len(f.data), f.is_fd, f.bitrate_switch, f.is_extended_id
+        busy += frame_time_s(n, nominal_bitrate=nominal_bitrate, data_bitrate=data_bitrate,
+                             fd=fd, brs=brs and fd, extended=ext)
+    return busy / duration_s
+
+
+def period_load(rate_hz: float = 2500.0, *, nominal_bitrate: float = 1e6, data_bitrate: float = 5e6) -> float:
+    """Bus load of one control period: one BENCH_CMD and one NODE_SENSOR frame, plus the
+    100 ms heartbeat and temperature frames averaged over their period."""
+    db = load_database()
+    per_period = frame_time_s(db.get_message_by_name("BENCH_CMD").length, nominal_bitrate=nominal_bitrate,
+                              data_bitrate=data_bitrate)
+    per_period += frame_time_s(db.get_message_by_name("NODE_SENSOR").length, nominal_bitrate=nominal_bitrate,
+                               data_bitrate=data_bitrate)
+    slow = (frame_time_s(db.get_message_by_name("NODE_STATUS").length, nominal_bitrate=nominal_bitrate,
+                         data_bitrate=data_bitrate)
+            + frame_time_s(db.get_message_by_name("NODE_TEMPS").length, nominal_bitrate=nominal_bitrate,
+                           data_bitrate=data_bitrate)) / (0.1 * rate_hz)
+    return (per_period + slow) * rate_hz
