@@ -1,0 +1,129 @@
+"""Fault-tolerant reallocation (eq. 16) and the complete FDeSMO-based FTC loop (Fig. 5).
+
+Channels (0-based) follow eq. (16): U = u * (s1, 1, 1, 1, 1, 1, 1, s2), so channel 0
+is backup 1, channels 1-6 are the operational layers and channel 7 is backup 2.
+
+Backup logic, eq. (16): s_i = sgn(max(∫ max(r_i - f_hat(t - ts), 0) dt, 0)). The
+integrand is never negative, so s_i latches on the first sample where
+f_hat < r_i and never turns off: r1 = -0.5 for backup 1, r2 = -0.6 for backup 2.
+
+Trap 4 (rounded fault feedback f_ar). Taken literally, f_ar = round(f_hat) = -1 after
+the first breakdown tells the observers' model that only five layers work, although
+backup 1 has just restored six: the model then under-predicts, the estimate cannot
+return to 0 and the second backup fires on the same fault. Decision: f_ar is the
+rounded *accounted* fault, minus the number of layers the logic has declared broken
+(= the number of backups it switched on), and the observers' layer factor is
+(n_on + f_ar) / n with n_on the number of enabled layers. After one fault and one
+backup this is (7 - 1)/6 = 1: f_hat measures only faults not yet answered and returns
+to about 0 once the backup works (the self-recovery of Fig. 8b); the next fault drives
+it down again through r2. A third fault finds no backup: f_hat stays near -1 and the
+loop reports ``unrecovered``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .hysteresis import PIModel
+from .model import ModelDescription
+from .observers import FaultObserver
+
+R1, R2 = -0.5, -0.6
+BACKUPS = (0, 7)
+OPERATIONAL = (1, 2, 3, 4, 5, 6)
+N_CHANNELS = 8
+
+
+class Reallocation:
+    """Eq. (16) backup switching with latched states."""
+
+    def __init__(self, thresholds=(R1, R2)):
+        if not thresholds[0] > thresholds[1] >= -1.0:
+            raise ValueError(f"thresholds: expected r1 > r2 >= -1 (Sec. V), got {thresholds}")
+        self.thresholds = tuple(thresholds)
+        self.integrals = [0.0, 0.0]
+        self.states = [False, False]
+
+    def update(self, f_hat_prev: float, ts: float) -> list[bool]:
+        """Integrate with f_hat of the previous sample; returns (s1, s2)."""
+        for i, r in enumerate(self.thresholds):
+            self.integrals[i] += max(r - f_hat_prev, 0.0) * ts
+            if self.integrals[i] > 0.0:
+                self.states[i] = True
+        return self.states
+
+    @property
+    def n_switched(self) -> int:
+        return sum(self.states)
+
+    def channels(self, u: float, out: np.ndarray) -> np.ndarray:
+        out[:] = u
+        out[BACKUPS[0]] = u if self.states[0] else 0.0
+        out[BACKUPS[1]] = u if self.states[1] else 0.0
+        return out
+
+    def enable_mask(self) -> int:
+        m = sum(1 << c for c in OPERATIONAL)
+        if self.states[0]:
+            m |= 1 << BACKUPS[0]
+        if self.states[1]:
+            m |= 1 << BACKUPS[1]
+        return m
+
+
+@dataclass
+class StepOut:
+    u: float
+    channels: np.ndarray
+    enable: int
+    f_hat: float
+    p_hat: float
+    backups: tuple
+
+
+class FaultTolerantController:
+    """Tracking controller + observer chain + reallocation, stepwise.
+
+    ``observer=None`` runs the tracking controller alone on the six operational
+    layers (no diagnosis, no backups).
+    """
+
+    def __init__(self, tracking, *, model: ModelDescription | None = None, ts: float, observer: str | None = "fdesmo",
+                 thresholds=(R1, R2), p0: float | None = None):
+        self.model = model or ModelDescription()
+        self.tracking = tracking
+        self.ts = ts
+        kw = {} if p0 is None else {"p0": p0}
+        self.observer = FaultObserver(self.model, ts=ts, kind=observer, **kw) if observer else None
+        self.realloc = Reallocation(thresholds)
+        self.pi = PIModel(self.model.pi_weights, self.model.pi_thresholds)
+        self.u_prev = 0.0
+        self.h_prev = 0.0
+        self.n = self.model.n_nominal
+        self._channels = np.zeros(N_CHANNELS)
+        self.f_hat = 0.0
+
+    @property
+    def f_ar(self) -> int:
+        return -self.realloc.n_switched
+
+    @property
+    def n_on(self) -> int:
+        return len(OPERATIONAL) + self.realloc.n_switched
+
+    def step(self, y: float, ref) -> StepOut:
+        """One period: observers on (y, last command), reallocation, tracking command."""
+        p_hat = 0.0
+        if self.observer is not None:
+            factor = (self.n_on + self.f_ar) / self.n
+            f_prev = self.f_hat
+            self.f_hat = self.observer.step(y, self.u_prev, factor, self.h_prev)
+            p_hat = self.observer.p_hat
+            self.realloc.update(f_prev, self.ts)
+        u = self.tracking.step(y, ref)
+        self.tracking.applied(u)
+        self.h_prev = self.pi.step(u)
+        self.u_prev = u
+        ch = self.realloc.channels(u, self._channels)
+        return StepOut(u, ch, self.realloc.enable_mask(), self.f_hat, p_hat, tuple(self.realloc.states))

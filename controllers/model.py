@@ -1,0 +1,143 @@
+"""The model every controller and observer is built from.
+
+Defaults are the paper's: Table I (22 °C, no breakdown), the Prandtl-Ishlinskii
+weights and thresholds, and the nominal transfer function G(s) of eq. (20). A model
+file (TOML, written by ``hil identify``) replaces any of them.
+
+Units: k_m [1/s^2], b_m [1/s], kd33_m [m/(s^2 V)] as in Table I; the controllers
+work on displacement in µm and per-layer voltage in V, so the static gain is
+d33 = kd33_m / k_m * 1e6 µm/V. G(s) maps per-layer volts (all operational layers at
+the same voltage) to µm.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+G_NUM = (1.441e-3, 259.5, -4.365e6, 5.795e10)
+G_DEN = (1.0, 1.851e4, 1.405e8, 7.922e11)
+PI_WEIGHTS = (0.039, -0.055, -0.025, -0.021, -0.020, 0.294, -0.264, -0.008, 0.009)
+PI_THRESHOLDS = (1.4e-4, 6.699, 20.477, 34.741, 45.494, 49.584, 51.794, 74.585, 78.652)
+
+
+class ModelFileError(ValueError):
+    """A model file is unreadable or has a wrong key/value (names the file and key)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelDescription:
+    k_m: float = 1.63e7
+    b_m: float = 6.07e3
+    kd33_m: float = 1.1
+    n_nominal: int = 6
+    pi_weights: tuple[float, ...] = PI_WEIGHTS
+    pi_thresholds: tuple[float, ...] = PI_THRESHOLDS
+    g_num: tuple[float, ...] = G_NUM
+    g_den: tuple[float, ...] = G_DEN
+    u_max: float = 100.0
+    #: psi at temperatures where it was identified (°C -> -); empty for the paper's model.
+    psi: dict = field(default_factory=dict)
+    source: str = "paper Table I and eq. (20)"
+
+    @property
+    def d33_um_per_v(self) -> float:
+        return self.kd33_m / self.k_m * 1e6
+
+    @property
+    def g_dc_gain(self) -> float:
+        return self.g_num[-1] / self.g_den[-1]
+
+    def validate(self, where: str = "model") -> None:
+        if len(self.pi_weights) != len(self.pi_thresholds):
+            raise ModelFileError(f"{where}: pi_weights and pi_thresholds: expected equal lengths, got "
+                                 f"{len(self.pi_weights)} and {len(self.pi_thresholds)}")
+        for name in ("k_m", "b_m", "kd33_m", "u_max"):
+            if not getattr(self, name) > 0:
+                raise ModelFileError(f"{where}: {name}: expected > 0, got {getattr(self, name)}")
+        if len(self.g_den) < 2 or self.g_den[0] == 0:
+            raise ModelFileError(f"{where}: g_den: expected a polynomial with a non-zero leading coefficient")
+        if len(self.g_num) > len(self.g_den):
+            raise ModelFileError(f"{where}: g_num: expected a proper transfer function (degree <= g_den)")
+        if not np.all(np.real(np.roots(self.g_den)) < 0):
+            raise ModelFileError(f"{where}: g_den: expected a stable denominator")
+
+    def to_toml(self) -> str:
+        d = asdict(self)
+        lines = ["# piezo-hil model description (controllers.model.ModelDescription)",
+                 f"source = {_toml(d.pop('source'))}"]
+        psi = d.pop("psi")
+        for k, v in d.items():
+            lines.append(f"{k} = {_toml(v)}")
+        if psi:
+            lines.append("")
+            lines.append("[psi]")
+            for t, v in sorted(psi.items(), key=lambda kv: float(kv[0])):
+                lines.append(f'"{float(t):g}" = {float(v)!r}')
+        return "\n".join(lines) + "\n"
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_toml())
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ModelDescription":
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ModelFileError(f"{path}: no such model file") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ModelFileError(f"{path}: not valid TOML: {e}") from None
+        return cls.from_dict(data, where=str(path))
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "model") -> "ModelDescription":
+        known = {f.name: f for f in fields(cls)}
+        kw = {}
+        for k, v in data.items():
+            if k not in known:
+                raise ModelFileError(f"{where}: unknown key '{k}'; expected one of {sorted(known)}")
+            if k in ("pi_weights", "pi_thresholds", "g_num", "g_den"):
+                if not isinstance(v, list) or not all(isinstance(x, (int, float)) for x in v):
+                    raise ModelFileError(f"{where}: {k}: expected a list of numbers")
+                v = tuple(float(x) for x in v)
+            elif k == "psi":
+                if not isinstance(v, dict):
+                    raise ModelFileError(f"{where}: psi: expected a table of temperature = psi")
+                try:
+                    v = {float(t): float(p) for t, p in v.items()}
+                except ValueError:
+                    raise ModelFileError(f"{where}: psi: expected numeric temperatures and values") from None
+            elif k == "source":
+                v = str(v)
+            elif k == "n_nominal":
+                if not isinstance(v, int):
+                    raise ModelFileError(f"{where}: n_nominal: expected an integer")
+            elif not isinstance(v, (int, float)):
+                raise ModelFileError(f"{where}: {k}: expected a number, got {v!r}")
+            kw[k] = v
+        m = cls(**kw)
+        m.validate(where)
+        return m
+
+    def psi_at(self, temp_c: float) -> float:
+        """psi from the identified schedule (linear in between, 1.0 if none)."""
+        if not self.psi:
+            return 1.0
+        t = np.array(sorted(self.psi))
+        v = np.array([self.psi[k] for k in t])
+        return float(np.interp(temp_c, t, v))
+
+
+def _toml(v) -> str:
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    return repr(float(v))

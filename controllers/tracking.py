@@ -1,0 +1,253 @@
+"""Tracking controllers: integral/PID, MPC (OSQP) and feedforward + feedback.
+
+Every controller is a deterministic stepwise object::
+
+    u = ctrl.step(y, ref)       # y: measured displacement (µm) at sample k
+                                # ref: reference r[k], r[k+1], ..., r[k+p] (µm)
+    ctrl.applied(u_applied)     # optional: the command actually applied (V)
+
+and returns the per-layer voltage u (V, within [u_min, u_max]) shared by the active
+layers (eq. 16). Units: displacement µm, voltage V, time s.
+
+Trap 3 (units of k_i). The paper's k_i = 1000 acts on bench signals: sensor volts in,
+DAC volts out. On this bench the sensor gives 0.7 V/µm and the amplifier x10, so the
+physical gain is 1000 * 0.7 * 10 = 7000 V/(µm s), the default here; ``bench_ki`` does
+the conversion for any other sensor. With 1000 V/(µm s) the 1 Hz RMSE is several times
+the paper's.
+"""
+from __future__ import annotations
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .hysteresis import PIInverse
+from .lti import tf_bilinear, tf_zoh
+from .model import ModelDescription
+
+PAPER_KI_BENCH = 1000.0  # (DAC V) / (sensor V * s), Sec. VI-D
+
+
+def bench_ki(ki_bench: float = PAPER_KI_BENCH, *, sensor_v_per_um: float = 0.7, amplifier_gain: float = 10.0) -> float:
+    """Convert an integral gain on bench signals to V/(µm s)."""
+    return ki_bench * sensor_v_per_um * amplifier_gain
+
+
+DEFAULT_KI = bench_ki()  # 7000 V/(µm s)
+
+
+class PID:
+    """u = kp e + ki ∫e dt + kd de/dt, e = r - y, with output limits and anti-windup.
+
+    Gains: kp [V/µm], ki [V/(µm s)], kd [V s/µm]. Paper (eq. 19): kp = kd = 0,
+    ki = 1000 on bench signals = 7000 V/(µm s) here (trap 3).
+    Anti-windup by conditional integration: the integrator does not move further into
+    a limit the output already sits at. The derivative acts on the measurement (no
+    kick on reference steps).
+    """
+
+    def __init__(self, *, ts: float, kp: float = 0.0, ki: float = DEFAULT_KI, kd: float = 0.0,
+                 u_min: float = 0.0, u_max: float = 100.0, integral0: float = 0.0):
+        if ts <= 0:
+            raise ValueError(f"ts: expected > 0 s, got {ts}")
+        if u_min >= u_max:
+            raise ValueError(f"u_min/u_max: expected u_min < u_max, got {u_min} and {u_max}")
+        self.ts, self.kp, self.ki, self.kd = ts, kp, ki, kd
+        self.u_min, self.u_max = u_min, u_max
+        self.integral = integral0
+        self._y_prev: float | None = None
+        self.saturated = 0
+
+    def step(self, y: float, ref) -> float:
+        r = ref[0] if np.ndim(ref) else ref
+        e = r - y
+        d = 0.0 if self._y_prev is None or self.kd == 0 else -self.kd * (y - self._y_prev) / self.ts
+        self._y_prev = y
+        cand = self.integral + self.ki * e * self.ts
+        u_unsat = self.kp * e + cand + d
+        if (u_unsat > self.u_max and e > 0) or (u_unsat < self.u_min and e < 0):
+            u_unsat = self.kp * e + self.integral + d  # hold the integrator
+        else:
+            self.integral = cand
+        u = min(max(u_unsat, self.u_min), self.u_max)
+        self.saturated += u != u_unsat
+        return u
+
+    def applied(self, u: float) -> None:  # noqa: D401 - interface
+        pass
+
+
+class MPC:
+    """MPC on the nominal G(s) of eq. (20) with integral action, solved with OSQP.
+
+    Model: G(s) discretised by ZOH at ts (trap 7: G, not Table I, as the paper says;
+    its 1.3 kHz resonance and RHP zeros differ from the plant). G's feedthrough
+    1.441e-3 µm/V (2 % of its DC gain) is dropped so that the prediction is causal.
+    The state is estimated by running the model on the applied commands; the output
+    disturbance d = y - C x is taken constant over the horizon (offset-free).
+
+    QP over U = (u_k .. u_{k+m-1}), u held after m:
+        min  sum_{i=1..p} q (y_{k+i} - r_{k+i})^2 + r_du sum (u_{k+i} - u_{k+i-1})^2
+        s.t. u_min - u_I <= u_{k+i} <= u_max - u_I
+    with the integral term u_I = ki ∫e dt added to u_k (ki default 1000 V/(µm s):
+    the integral removes what the model cannot). Units: q [1/µm^2], r_du [1/V^2].
+    Set up once; per step only q and the bounds change (warm started). The solver
+    status is checked every step; on failure the last good command is held and
+    counted in ``failures``.
+    """
+
+    def __init__(self, model: ModelDescription | None = None, *, ts: float, p: int = 10, m: int = 10,
+                 q: float = 1.0, r_du: float = 2e-5, ki: float = 1000.0, u_min: float = 0.0,
+                 u_max: float = 100.0, eps: float = 1e-6, max_iter: int = 200):
+        if not 1 <= m <= p:
+            raise ValueError(f"m: expected 1 <= m <= p = {p}, got {m}")
+        model = model or ModelDescription()
+        self.ts, self.p, self.m = ts, p, m
+        self.u_min, self.u_max, self.ki = u_min, u_max, ki
+        a, b, c, _ = tf_zoh(model.g_num, model.g_den, ts)
+        self.a, self.b, self.c = a, b[:, 0], c[0]
+        n = a.shape[0]
+        # prediction y_{k+i} = c A^i x + sum_j c A^{i-1-j} b u_{k+j}
+        psi = np.zeros((p, n))
+        theta = np.zeros((p, m))
+        apow = np.eye(n)
+        markov = []
+        for i in range(p):
+            markov.append(self.c @ apow @ self.b)
+            apow = apow @ a
+            psi[i] = self.c @ apow
+        for i in range(p):
+            for j in range(m):
+                if j <= i:
+                    if j < m - 1:
+                        theta[i, j] = markov[i - j]
+                    else:  # last move held to the end of the horizon
+                        theta[i, j] = sum(markov[: i - j + 1])
+        self.psi, self.theta = psi, theta
+        s = np.eye(m) - np.eye(m, k=-1)
+        self.hess = 2 * (q * theta.T @ theta + r_du * s.T @ s)
+        self._q_y = 2 * q * theta.T
+        self._q_u = 2 * r_du * s.T[:, 0]
+        self.solver = osqp.OSQP()
+        self.solver.setup(P=sp.triu(sp.csc_matrix(self.hess)).tocsc(), q=np.zeros(m), A=sp.identity(m, format="csc"),
+                          l=np.full(m, u_min), u=np.full(m, u_max), verbose=False, eps_abs=eps, eps_rel=eps,
+                          max_iter=max_iter, polishing=False, warm_starting=True, adaptive_rho=True,
+                          check_termination=5)
+        self.x = np.zeros(n)
+        self.u_prev = 0.0
+        self.integral = 0.0
+        self.failures = 0
+        self.solves = 0
+        self.last_status = "unsolved"
+        self._lo = np.empty(m)
+        self._hi = np.empty(m)
+
+    def qp_terms(self, y: float, ref) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The linear term and the bounds of this step's QP (for tests and benchmarks)."""
+        ref = np.asarray(ref, dtype=float)
+        if ref.shape[0] < self.p + 1:
+            ref = np.concatenate([ref, np.full(self.p + 1 - ref.shape[0], ref[-1])])
+        d = y - self.c @ self.x
+        free = self.psi @ self.x + d
+        qv = self._q_y @ (free - ref[1:self.p + 1]) - self._q_u * self.u_prev
+        lo, hi = self._lo, self._hi
+        lo.fill(self.u_min - self.integral)
+        hi.fill(self.u_max - self.integral)
+        return qv, lo, hi
+
+    def step(self, y: float, ref) -> float:
+        r0 = ref[0] if np.ndim(ref) else ref
+        e = r0 - y
+        if self.ki:
+            cand = self.integral + self.ki * e * self.ts
+            if not ((self.u_prev >= self.u_max and e > 0) or (self.u_prev <= self.u_min and e < 0)):
+                self.integral = cand  # conditional integration (anti-windup)
+        qv, lo, hi = self.qp_terms(y, ref if np.ndim(ref) else [ref])
+        self.solver.update(q=qv, l=lo, u=hi)
+        res = self.solver.solve(raise_error=False)
+        self.solves += 1
+        self.last_status = res.info.status
+        if res.info.status_val in (1, 2) and res.x is not None and np.all(np.isfinite(res.x)):  # solved (inaccurate ok)
+            u = float(res.x[0]) + self.integral
+        else:
+            self.failures += 1
+            u = self.u_prev
+        u = min(max(u, self.u_min), self.u_max)
+        return u
+
+    def applied(self, u: float) -> None:
+        """Advance the internal model with the command actually applied."""
+        self.x = self.a @ self.x + self.b * u
+        self.u_prev = u
+
+
+class FFFB:
+    """Feedforward + feedback (Sec. VI-D 3): approximate inverse of G(s) by NPZ-Ignore,
+    cascaded with the inverse Prandtl-Ishlinskii model, plus integral feedback.
+
+    NPZ-Ignore: G(s) = K N_mp(s) N_nmp(s) / D(s); the right-half-plane zeros N_nmp
+    (8227 ± 11702j rad/s for eq. 20) are replaced by their DC value, so the inverse
+    D(s) / (K N_mp(s) N_nmp(0)) is stable. It is improper by two orders, so it is
+    rolled off by 1/(tau s + 1)^2 (tau = 1/(2 pi f_roll), f_roll = 1 kHz) and
+    discretised with the bilinear map; the reference is read ``preview`` samples ahead
+    to compensate the roll-off and hold delays.
+
+    Decision (static gain): G(s) already contains the mean hysteresis slope (its DC
+    gain 0.0732 µm/V differs from d33 = 0.0675 µm/V), so only its normalised dynamics
+    G(s)/G(0) are inverted; the static map is 1/d33 followed by the PI inverse, which
+    is exact for the model of eq. (1)-(4): u = PI^-1( Gn^-1[r] / d33 ).
+    Feedback: integral, ki in V/(µm s) (default 7000, trap 3).
+    """
+
+    def __init__(self, model: ModelDescription | None = None, *, ts: float, ki: float = DEFAULT_KI,
+                 f_roll_hz: float = 1000.0, preview: int = 1, u_min: float = 0.0, u_max: float = 100.0):
+        model = model or ModelDescription()
+        self.ts, self.ki, self.preview = ts, ki, preview
+        self.u_min, self.u_max = u_min, u_max
+        num = np.asarray(model.g_num, float)
+        den = np.asarray(model.g_den, float)
+        num = np.trim_zeros(num, "f")
+        zeros = np.roots(num)
+        lead = num[0]
+        mp = zeros[np.real(zeros) < 0]
+        nmp = zeros[np.real(zeros) >= 0]
+        n_mp = np.real(np.poly(mp)) * lead
+        dc_nmp = float(np.real(np.prod(-nmp))) if len(nmp) else 1.0
+        n_eff = n_mp * dc_nmp  # NPZ-Ignore numerator
+        dc = num[-1] / den[-1]
+        tau = 1.0 / (2 * np.pi * f_roll_hz)
+        roll = np.polymul([tau, 1.0], [tau, 1.0])
+        inv_num = den * dc  # normalise: Gn = G / G(0)
+        inv_den = np.polymul(n_eff, roll)
+        if len(inv_num) > len(inv_den):
+            raise ValueError("FFFB: the inverse is improper even after the roll-off; raise its order")
+        self.nmp_zeros = nmp
+        self.a, self.b, self.c, self.d = tf_bilinear(inv_num, inv_den, ts)
+        self.x = np.zeros(self.a.shape[0])
+        self.d33 = model.d33_um_per_v
+        self.inverse = PIInverse(model.pi_weights, model.pi_thresholds, u_min=u_min, u_max=u_max)
+        self.integral = 0.0
+        self.u_prev = 0.0
+        self.last_ff = 0.0
+
+    def feedforward(self, r_ahead: float) -> float:
+        v = float(self.c[0] @ self.x + self.d[0, 0] * r_ahead)
+        self.x = self.a @ self.x + self.b[:, 0] * r_ahead
+        return self.inverse.step(v / self.d33)
+
+    def step(self, y: float, ref) -> float:
+        ref = np.atleast_1d(ref)
+        r_ahead = ref[min(self.preview, len(ref) - 1)]
+        uff = self.feedforward(r_ahead)
+        self.last_ff = uff
+        e = ref[0] - y
+        cand = self.integral + self.ki * e * self.ts
+        u = uff + cand
+        if (u > self.u_max and e > 0) or (u < self.u_min and e < 0):
+            u = uff + self.integral
+        else:
+            self.integral = cand
+        return min(max(u, self.u_min), self.u_max)
+
+    def applied(self, u: float) -> None:
+        self.u_prev = u
