@@ -23,10 +23,29 @@ def tf_zoh(num, den, ts: float):
     return ad, bd, c, d
 
 
-def tf_bilinear(num, den, ts: float):
+def _time_scaled(poly, w0: float) -> np.ndarray:
+    p = np.asarray(poly, float)
+    deg = len(p) - 1
+    return p * w0 ** np.arange(deg, -1, -1)
+
+
+def tf_bilinear(num, den, ts: float, w0: float | None = None):
     """Discrete (A, B, C, D) of num(s)/den(s) under the bilinear (Tustin) map; keeps the
-    phase of biproper filters such as model inverses better than ZOH."""
+    phase of biproper filters such as model inverses better than ZOH.
+
+    The polynomials of eq. (20) span 12 decades, so the map is computed in scaled time
+    s = w0 * s' (w0 = 1/ts by default), which leaves the discrete system unchanged but
+    keeps the matrices well conditioned."""
     from scipy.signal import cont2discrete
-    a, b, c, d = tf2ss(np.asarray(num, float), np.asarray(den, float))
-    ad, bd, cd, dd, _ = cont2discrete((a, b, c, d), ts, method="bilinear")
+    w0 = w0 or 1.0 / ts
+    num = np.trim_zeros(np.asarray(num, float), "f")
+    den = np.trim_zeros(np.asarray(den, float), "f")
+    pad = len(den) - len(num)
+    if pad < 0:
+        raise ValueError("tf_bilinear: expected a proper transfer function")
+    num_s = _time_scaled(np.concatenate([np.zeros(pad), num]), w0)
+    den_s = _time_scaled(den, w0)
+    num_s, den_s = num_s / den_s[0], den_s / den_s[0]
+    a, b, c, d = tf2ss(num_s, den_s)
+    ad, bd, cd, dd, _ = cont2discrete((a, b, c, d), ts * w0, method="bilinear")
     return ad, bd, cd, dd

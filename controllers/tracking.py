@@ -133,6 +133,8 @@ class MPC:
                           l=np.full(m, u_min), u=np.full(m, u_max), verbose=False, eps_abs=eps, eps_rel=eps,
                           max_iter=max_iter, polishing=False, warm_starting=True, adaptive_rho=True,
                           check_termination=5)
+        raw = getattr(self.solver, "_solver", None)
+        self._raw = raw if raw is not None and hasattr(raw, "update_data_vec") and hasattr(raw, "solution") else None
         self.x = np.zeros(n)
         self.u_prev = 0.0
         self.integral = 0.0
@@ -163,17 +165,38 @@ class MPC:
             if not ((self.u_prev >= self.u_max and e > 0) or (self.u_prev <= self.u_min and e < 0)):
                 self.integral = cand  # conditional integration (anti-windup)
         qv, lo, hi = self.qp_terms(y, ref if np.ndim(ref) else [ref])
-        self.solver.update(q=qv, l=lo, u=hi)
-        res = self.solver.solve(raise_error=False)
+        status, x0 = self._solve(qv, lo, hi)
         self.solves += 1
-        self.last_status = res.info.status
-        if res.info.status_val in (1, 2) and res.x is not None and np.all(np.isfinite(res.x)):  # solved (inaccurate ok)
-            u = float(res.x[0]) + self.integral
+        self.last_status = status
+        if status in (1, 2) and np.isfinite(x0):  # OSQP_SOLVED or OSQP_SOLVED_INACCURATE
+            u = x0 + self.integral
         else:
             self.failures += 1
             u = self.u_prev
         u = min(max(u, self.u_min), self.u_max)
         return u
+
+    def _solve(self, qv, lo, hi) -> tuple[int, float]:
+        """Update and solve; returns (status_val, first move). Uses the extension object
+        directly when this osqp has one (osqp-python 1.x: saves ~10 µs of result
+        packing per step), else the public API."""
+        raw = self._raw
+        if raw is not None:
+            raw.update_data_vec(q=qv, l=lo, u=hi)
+            raw.solve()
+            return int(raw.info.status_val), float(raw.solution.x[0])
+        self.solver.update(q=qv, l=lo, u=hi)
+        res = self.solver.solve(raise_error=False)
+        return int(res.info.status_val), float(res.x[0]) if res.x is not None else float("nan")
+
+    def solve_qp(self, y: float, ref) -> np.ndarray:
+        """Solve this step's QP without advancing anything (tests, benchmarks)."""
+        qv, lo, hi = self.qp_terms(y, ref)
+        self.solver.update(q=qv, l=lo, u=hi)
+        res = self.solver.solve(raise_error=False)
+        if res.info.status_val not in (1, 2):
+            raise RuntimeError(f"OSQP status {res.info.status}")
+        return np.array(res.x)
 
     def applied(self, u: float) -> None:
         """Advance the internal model with the command actually applied."""

@@ -44,6 +44,8 @@ from .params import N_CHANNELS, NodeConfig
 from .physics import DPSAPlant
 
 CHAMBER_EVERY = 25  # samples between chamber updates (10 ms)
+EXTREMUM_HYSTERESIS_UM = 0.02  # "at the next max/min": peak detector hysteresis (µm)
+EXTREMUM_FILTER_S = 0.001      # and its low-pass time constant
 _ENABLE_BITS = np.array([[(m >> i) & 1 for i in range(N_CHANNELS)] for m in range(256)], dtype=float)
 
 
@@ -64,6 +66,7 @@ class PendingFault:
     channel: int
     mode: str          # "now", "time", "max", "min"
     t_s: float = 0.0   # arm time (mode time: the fault time)
+    extremum: float | None = None
 
 
 @dataclass
@@ -105,7 +108,8 @@ class VirtualNode:
         self.clamped = False
         self.pending_faults: list[PendingFault] = []
         self.truth = GroundTruth()
-        self._x_hist = [0.0, 0.0]
+        self._x_filt = 0.0  # 1 ms low-pass of the true displacement (fault peak detector)
+        self._filt_a = 1.0 - float(np.exp(-el.ts / EXTREMUM_FILTER_S))
         self._dac_scale = el.dac_full_scale_v * el.amplifier_gain / el.dac_max_code
         self._sensor = P.codec("NODE_SENSOR")
         self._cmd = P.codec("BENCH_CMD")
@@ -231,7 +235,7 @@ class VirtualNode:
                 self.plant.temperature_c = self.chamber.step(CHAMBER_EVERY * self.el.ts)
             self._fault_triggers()
             x = self.plant.step(volts)
-            self._x_hist = [self._x_hist[1], x]
+            self._x_filt += (x - self._x_filt) * self._filt_a
             self.sample += 1
             self.send_sensor()
             if self.sample % self.cfg.status_every == 0:
@@ -242,15 +246,20 @@ class VirtualNode:
         if not self.pending_faults:
             return
         t = self.sample * self.el.ts
-        x_prev, x = self._x_hist
+        xf = self._x_filt
         keep = []
         for f in self.pending_faults:
             fire = False
             if f.mode == "now" or (f.mode == "time" and t >= f.t_s - 1e-12):
                 fire = True
-            elif f.mode in ("max", "min") and t >= f.t_s and self.sample >= 2:
-                # the displacement has just passed a local extremum
-                fire = x < x_prev if f.mode == "max" else x > x_prev
+            elif f.mode in ("max", "min") and t >= f.t_s:
+                # peak detector with hysteresis on the low-passed true displacement: fire
+                # once it has come back EXTREMUM_HYSTERESIS_UM from its running extremum
+                # since arming. Closed loops feed sensor noise into the stack (±0.01 µm
+                # sample to sample), which would fire a plain sign-change detector early.
+                sgn = 1.0 if f.mode == "max" else -1.0
+                f.extremum = xf if f.extremum is None else max(f.extremum * sgn, xf * sgn) * sgn
+                fire = sgn * (f.extremum - xf) >= EXTREMUM_HYSTERESIS_UM
             if fire and self.plant.alive[f.channel]:
                 self.plant.break_layer(f.channel)
                 self.truth.faults.append({"layer": f.channel + 1, "channel": f.channel, "t_fault_s": t,

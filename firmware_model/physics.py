@@ -111,6 +111,8 @@ class DPSAPlant:
         self._d_phase = [float(v) for v in rng.uniform(0, 2 * np.pi, 3)]
         self._d_amp = [0.5 * params.disturbance_um, 0.3 * params.disturbance_um, 0.2 * params.disturbance_um]
         self.noise_um = params.noise_um
+        self._noise: list[float] = []
+        self._noise_i = 0
         self.last_force = 0.0
 
     # -- ground truth -------------------------------------------------------------
@@ -184,5 +186,12 @@ class DPSAPlant:
         self.t += seconds
 
     def measure(self) -> float:
-        """Capacitive sensor reading (µm) with seeded white noise."""
-        return self.displacement_um + (self.rng.normal(0.0, self.noise_um) if self.noise_um > 0 else 0.0)
+        """Capacitive sensor reading (µm) with seeded white noise (drawn in blocks)."""
+        if self.noise_um <= 0:
+            return self.displacement_um
+        if self._noise_i >= len(self._noise):
+            self._noise = self.rng.standard_normal(4096).tolist()
+            self._noise_i = 0
+        z = self._noise[self._noise_i]
+        self._noise_i += 1
+        return self.displacement_um + self.noise_um * z

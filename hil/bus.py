@@ -1,0 +1,71 @@
+"""Open a python-can bus from a ``--bus`` spec.
+
+Specs: ``virtual`` (python-can's in-process virtual bus, the default),
+``virtual:NAME``, ``socketcan:vcan0``, or any python-can ``interface:channel``.
+Every bus is opened CAN FD with ``ignore_config=True``, so a bench never picks up
+``~/can.conf`` or CAN_* environment variables by accident.
+"""
+from __future__ import annotations
+
+import uuid
+from dataclasses import dataclass
+
+import can
+
+from .errors import BusOpenError, ConfigError
+
+VCAN_HINT = ("create it with: sudo modprobe vcan && sudo ip link add dev {ch} type vcan && "
+             "sudo ip link set {ch} mtu 72 up   (mtu 72 = CAN FD)")
+
+
+@dataclass(frozen=True)
+class BusSpec:
+    interface: str
+    channel: str
+
+    def __str__(self) -> str:
+        return f"{self.interface}:{self.channel}"
+
+    @property
+    def is_virtual(self) -> bool:
+        return self.interface == "virtual"
+
+
+def parse_bus(spec: str, *, private_virtual: bool = True) -> BusSpec:
+    """``virtual`` gets a private channel name (so parallel runs in one process do not
+    hear each other) unless ``private_virtual`` is False."""
+    if not spec or not isinstance(spec, str):
+        raise ConfigError(f"--bus: expected 'virtual', 'socketcan:vcan0' or 'interface:channel', got {spec!r}")
+    if spec == "virtual":
+        return BusSpec("virtual", f"piezo-hil-{uuid.uuid4().hex[:8]}" if private_virtual else "piezo-hil")
+    if ":" not in spec:
+        interfaces = sorted(can.interfaces.VALID_INTERFACES)
+        raise ConfigError(f"--bus: expected 'interface:channel' (e.g. socketcan:vcan0), got {spec!r}; "
+                          f"known interfaces: {', '.join(interfaces)}")
+    iface, channel = spec.split(":", 1)
+    if iface not in can.interfaces.VALID_INTERFACES:
+        raise ConfigError(f"--bus: unknown python-can interface '{iface}'; expected one of "
+                          f"{', '.join(sorted(can.interfaces.VALID_INTERFACES))}")
+    if not channel:
+        raise ConfigError(f"--bus: expected a channel after '{iface}:'")
+    return BusSpec(iface, channel)
+
+
+def open_bus(spec: BusSpec | str, **kwargs) -> can.BusABC:
+    """Open the bus (CAN FD). Raises BusOpenError naming the interface, the channel and
+    what to install or run."""
+    if isinstance(spec, str):
+        spec = parse_bus(spec)
+    try:
+        return can.Bus(interface=spec.interface, channel=spec.channel, fd=True, ignore_config=True, **kwargs)
+    except ImportError as e:
+        raise BusOpenError(f"cannot open {spec}: the python-can back-end '{spec.interface}' needs a package "
+                           f"that is not installed ({e}); install it with pip") from e
+    except (OSError, can.CanError, ValueError) as e:
+        hint = ""
+        if spec.interface == "socketcan":
+            hint = "; is the interface there and up? " + VCAN_HINT.format(ch=spec.channel)
+            if "Address family not supported" in str(e) or getattr(e, "errno", None) == 97:
+                hint = ("; this kernel has no SocketCAN (AF_CAN). Use --bus virtual, or a machine/VM with "
+                        "the can, can_raw and vcan modules")
+        raise BusOpenError(f"cannot open {spec.interface} channel '{spec.channel}': {e}{hint}") from e

@@ -1,0 +1,54 @@
+"""The ``hil`` command. One module per subcommand under hil/commands, each adding its
+own parser; a subcommand whose optional dependency is missing is disabled alone.
+
+Configuration precedence: command-line arguments > environment (HIL_BUS) > defaults.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import HilError
+
+SUBCOMMANDS = ("run", "node", "view", "campaign", "identify")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hil", description="piezo-hil: HIL bench for fault-tolerant control of "
+                                     "distributed piezoelectric stack actuators")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMANDS:
+        try:
+            mod = importlib.import_module(f"hil.commands.{name}")
+        except ImportError as e:  # a missing optional dependency disables this subcommand only
+            p = sub.add_parser(name, help=f"(unavailable: {e})")
+            p.set_defaults(func=lambda args, e=e, n=name: _unavailable(n, e))
+            continue
+        mod.add_parser(sub)
+    return parser
+
+
+def _unavailable(name: str, e: Exception) -> int:
+    print(f"hil {name}: unavailable here: {e}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except HilError as e:
+        print(f"hil {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"hil {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

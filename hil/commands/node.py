@@ -1,0 +1,81 @@
+"""``hil node``: the virtual node as its own process, on any bus."""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+
+from ..bus import open_bus, parse_bus
+
+
+class NodeHolder:
+    """Owns the bus and the current VirtualNode; ``reset`` builds a fresh one."""
+
+    def __init__(self, bus, *, seed: int, clock: str, temperature_c: float):
+        self.bus = bus
+        self.lock = threading.Lock()
+        self.node = None
+        self.rt = None
+        self.reset(seed=seed, clock=clock, temperature_c=temperature_c)
+
+    def reset(self, *, seed: int = 0, clock: str = "lockstep", temperature_c: float = 22.0) -> None:
+        from firmware_model.node import RealtimeClock, VirtualNode
+        with self.lock:
+            if self.rt is not None:
+                self.rt.stop()
+                self.rt = None
+            self.node = VirtualNode(self.bus, seed=seed, clock=clock, temperature_c=temperature_c)
+            if clock == "realtime":
+                self.rt = RealtimeClock(self.node)
+            self.node.boot()
+            if self.rt is not None:
+                self.rt.start()
+
+    def sim(self):
+        return self.node.sim()
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("node", help="run the virtual node as its own process (for real buses and real time)")
+    p.add_argument("--bus", default=os.environ.get("HIL_BUS", "virtual"),
+                   help="socketcan:vcan0 or any python-can interface:channel (env HIL_BUS)")
+    p.add_argument("--sim", default="127.0.0.1:47800", help="HOST:PORT of the simulation channel (default "
+                                                             "127.0.0.1:47800; loopback only)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--clock", default="lockstep", choices=("lockstep", "realtime"))
+    p.add_argument("--temperature", type=float, default=22.0)
+    p.set_defaults(func=main)
+
+
+def main(args) -> int:
+    from firmware_model.simserver import SimServer
+    spec = parse_bus(args.bus, private_virtual=False)
+    bus = open_bus(spec)
+    holder = NodeHolder(bus, seed=args.seed, clock=args.clock, temperature_c=args.temperature)
+    host, _, port = args.sim.rpartition(":")
+    server = SimServer(host or "127.0.0.1", int(port), holder).start()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    print(f"hil node: on {spec}, simulation channel {host}:{server.server_address[1]}, clock {args.clock}",
+          flush=True)
+    try:
+        while not stop.is_set():
+            msg = bus.recv(0.2)
+            if msg is None:
+                continue
+            with holder.lock:
+                node = holder.node
+            if node.clock == "lockstep":
+                node.handle(msg)
+            else:
+                node.handle(msg)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.shutdown()
+        if holder.rt is not None:
+            holder.rt.stop()
+        bus.shutdown()
+    print("hil node: stopped", file=sys.stderr)
+    return 0

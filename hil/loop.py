@@ -1,0 +1,526 @@
+"""One bench run: closed loop (or open-loop drive) against the node, over CAN only.
+
+Per period (lock-step clock, the default)::
+
+    NODE_SENSOR  ->  decode ADC -> µm  ->  observers + controller  ->  BENCH_CMD
+    (node advances one sample per BENCH_CMD and answers with the next NODE_SENSOR)
+
+With the in-process node the bench gives it CPU time after each command (``pump``);
+nothing but frames passes between them. The ground truth (true faults, psi) comes
+through the simulation channel, for scoring only, after the run.
+
+Real time (``clock="realtime"``): the node samples on its own 2.5 kHz clock; the bench
+answers each NODE_SENSOR as fast as it can. A sample whose command is not back before
+the node's next sample is a deadline miss (the node flags the late frame, the bench
+counts the samples it had to skip); the loop latency (sensor received -> command sent)
+is reported as a distribution.
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import time
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from controllers.ftc import FaultTolerantController
+from controllers.model import ModelDescription
+from controllers.tracking import FFFB, MPC, PID
+from firmware_model import protocol as P
+
+from . import metrics as M
+from .bus import BusSpec, open_bus, parse_bus
+from .calibration import Calibration
+from .errors import BusTimeoutError, ConfigError, HilError, NodeStateError
+from .recorder import BusLog, RerunRecorder, write_json_atomic
+from .references import Profile, drive, reference
+from .simlink import TcpSim
+
+CONTROLLERS = ("pid", "mpc", "fffb", "open-loop")
+OBSERVERS = ("fdesmo", "smo", "none")
+PAPER_FAULTS = ("3@max>1.4", "5@min>3.1")
+CHUNK = 250  # samples per recording chunk (0.1 s)
+
+
+@dataclass
+class FaultSpec:
+    layer: int
+    when: str          # now | time | max | min
+    at_s: float = 0.0
+
+    @classmethod
+    def parse(cls, text: str) -> "FaultSpec":
+        """``L@T`` (layer L at T s), ``L@max>T`` / ``L@min>T`` (next max/min after T)."""
+        layer_s, sep, rest = text.partition("@")
+        err = ConfigError(f"--fault {text!r}: expected LAYER@TIME, LAYER@max>TIME or LAYER@min>TIME "
+                          f"(layer 1-8, time in s), e.g. 3@max>1.4")
+        if not sep or not layer_s.isdigit():
+            raise err
+        layer = int(layer_s)
+        if not 1 <= layer <= 8:
+            raise ConfigError(f"--fault {text!r}: layer: expected 1-8, got {layer}")
+        try:
+            if rest.startswith(("max>", "min>")):
+                return cls(layer, rest[:3], float(rest[4:]))
+            return cls(layer, "time", float(rest))
+        except ValueError:
+            raise err from None
+
+
+def parse_faults(items) -> list[FaultSpec]:
+    out = []
+    for it in items or []:
+        if it == "paper":
+            out += [FaultSpec.parse(s) for s in PAPER_FAULTS]
+        elif it == "none":
+            continue
+        else:
+            out.append(FaultSpec.parse(it))
+    return out
+
+
+@dataclass
+class RunConfig:
+    controller: str = "mpc"
+    observer: str = "fdesmo"
+    temperature_c: float = 23.0
+    reference: str = "paper"
+    drive: str | None = None
+    faults: list = field(default_factory=lambda: ["paper"])
+    seed: int = 0
+    duration_s: float | None = None
+    bus: str = "virtual"
+    clock: str = "lockstep"
+    out: str = "runs/run"
+    node: str = "inprocess"          # inprocess | external
+    sim: str | None = None           # HOST:PORT of an external node's simulation channel
+    model: str | None = None
+    log_format: str = "blf"
+    ki: float | None = None
+    p0: float | None = None
+    progress: bool = True
+    strict_rerun: bool = False
+    node_timeout_s: float = 2.0
+    noise_um: float | None = None
+
+    def validate(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ConfigError(f"--controller: expected one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
+        if self.observer not in OBSERVERS:
+            raise ConfigError(f"--observer: expected one of {', '.join(OBSERVERS)}, got {self.observer!r}")
+        if self.clock not in ("lockstep", "realtime"):
+            raise ConfigError(f"--clock: expected lockstep or realtime, got {self.clock!r}")
+        if self.controller == "open-loop" and not self.drive:
+            raise ConfigError("--controller open-loop needs --drive (sine:F:VLO:VHI, step:T:V0:V1, chirp:..., csv:PATH)")
+        if self.drive and self.controller != "open-loop":
+            raise ConfigError("--drive is for --controller open-loop; closed-loop runs take --reference")
+        if self.log_format not in ("asc", "blf"):
+            raise ConfigError(f"--log-format: expected asc or blf, got {self.log_format!r}")
+        if self.node not in ("inprocess", "external"):
+            raise ConfigError(f"--node: expected inprocess or external, got {self.node!r}")
+        if self.node == "external" and not self.sim:
+            raise ConfigError("--node external needs --sim HOST:PORT (the node's simulation channel)")
+        if self.duration_s is not None and self.duration_s <= 0:
+            raise ConfigError(f"--duration: expected > 0 s, got {self.duration_s}")
+        if not -40.0 <= self.temperature_c <= 150.0:
+            raise ConfigError(f"--temperature: expected -40..150 °C, got {self.temperature_c}")
+        parse_faults(self.faults)
+
+
+def build_controller(cfg: RunConfig, model: ModelDescription, ts: float):
+    kw = {} if cfg.ki is None else {"ki": cfg.ki}
+    if cfg.controller == "pid":
+        tracking = PID(ts=ts, **kw)
+    elif cfg.controller == "mpc":
+        tracking = MPC(model, ts=ts, **kw)
+    elif cfg.controller == "fffb":
+        tracking = FFFB(model, ts=ts, **kw)
+    else:
+        return None
+    obs = None if cfg.observer == "none" else cfg.observer
+    return FaultTolerantController(tracking, model=model, ts=ts, observer=obs, p0=cfg.p0)
+
+
+class Progress:
+    def __init__(self, total: int, label: str, enabled: bool, every_s: float = 0.5):
+        self.total, self.label, self.enabled = total, label, enabled
+        self.t0 = time.perf_counter()
+        self.next = self.t0 + 1.0
+        self.every = every_s
+        self.tty = sys.stderr.isatty()
+
+    def update(self, k: int) -> None:
+        now = time.perf_counter()
+        if not self.enabled or now < self.next:
+            return
+        self.next = now + (self.every if self.tty else 5.0)
+        frac = k / self.total
+        rate = k / (now - self.t0)
+        eta = (self.total - k) / rate if rate > 0 else 0
+        bar = "#" * int(frac * 30)
+        end = "\r" if self.tty else "\n"
+        print(f"{self.label} [{bar:<30}] {100 * frac:5.1f}% {rate:,.0f} steps/s eta {eta:4.1f}s", end=end,
+              file=sys.stderr, flush=True)
+
+    def done(self) -> None:
+        if self.enabled and self.tty and time.perf_counter() > self.t0 + 1.0:
+            print(" " * 79, end="\r", file=sys.stderr)
+
+
+class InProcessNode:
+    """A VirtualNode on its own bus object in this process."""
+
+    def __init__(self, spec: BusSpec, *, seed: int, clock: str, temperature_c: float):
+        from firmware_model.node import RealtimeClock, VirtualNode
+        self.bus = open_bus(spec)
+        self.node = VirtualNode(self.bus, seed=seed, clock=clock, temperature_c=temperature_c)
+        self.sim = self.node.sim()
+        self.rt = RealtimeClock(self.node).start() if clock == "realtime" else None
+        if self.rt is None:
+            self.node.boot()
+        self.pump = self.node.service if clock == "lockstep" else None
+
+    def close(self) -> None:
+        if self.rt is not None:
+            self.rt.stop()
+        self.bus.shutdown()
+
+
+class Run:
+    """Everything of one run; ``execute()`` returns the metrics dict."""
+
+    def __init__(self, cfg: RunConfig):
+        cfg.validate()
+        self.cfg = cfg
+        self.cal = Calibration()
+        self.ts = self.cal.ts
+        self.model = ModelDescription.load(cfg.model) if cfg.model else ModelDescription()
+        self.ctrl = build_controller(cfg, self.model, self.ts)
+        if cfg.controller == "open-loop":
+            self.profile: Profile = drive(cfg.drive, ts=self.ts, duration_s=cfg.duration_s)
+        else:
+            self.profile = reference(cfg.reference, ts=self.ts, duration_s=cfg.duration_s,
+                                     preview=getattr(self.ctrl.tracking, "p", 10) + 1)
+        self.n_steps = int(round(self.profile.duration_s / self.ts))
+        self.faults = parse_faults(cfg.faults)
+        self.out = Path(cfg.out)
+        self.run_id = uuid.uuid4().hex
+        self.status = "created"
+        self.error: str | None = None
+
+    # -- frames ---------------------------------------------------------------------------
+    def _control(self, req: int) -> None:
+        data = P.codec("NODE_CONTROL").encode({"Request": req, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
+                                               "SetpointValid": 0})
+        self._send(can.Message(arbitration_id=P.ID_CONTROL, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                               data=data))
+
+    def _send(self, msg: can.Message) -> None:
+        self.bus.send(msg)
+        msg.timestamp = time.time()
+        self.log(msg)
+        self.tx_frames.append((len(msg.data), True, True, False))
+
+    def _other(self, msg: can.Message, t: float) -> None:
+        """STATUS and TEMPS frames: recorded; a safe state ends the run."""
+        if msg.arbitration_id == P.ID_TEMPS:
+            v = self._temps_codec.decode(bytes(msg.data))
+            self.rec.temperatures(t, v["ChamberTc1"], v["ChamberTc2"], v["InternalTc"])
+            self.temps_seen.append((t, v["ChamberTc1"], v["ChamberTc2"], v["InternalTc"]))
+        elif msg.arbitration_id == P.ID_STATUS:
+            v = self._status_codec.decode(bytes(msg.data))
+            self.last_status = v
+            if v["State"] == P.STATE_SAFE and not self.safe_seen:
+                self.safe_seen = True
+                self.rec.event(t, f"node in SAFE state (reason {v['SafeReason']})", "ERROR")
+
+    def _wait_sensor(self, timeout: float, t: float) -> can.Message:
+        recv = self.bus.recv
+        deadline = None
+        while True:
+            msg = recv(0.0 if self.pump else timeout)
+            if msg is None:
+                if self.pump is not None:
+                    self.pump()
+                    msg = recv(0.0)
+                if msg is None:
+                    now = time.perf_counter()
+                    if deadline is None:
+                        deadline = now + timeout
+                    elif now > deadline:
+                        raise BusTimeoutError(f"no NODE_SENSOR frame (id 0x{P.ID_SENSOR:03x}) from the node within "
+                                              f"{timeout:g} s on {self.spec}; is the node running on this bus?")
+                    continue
+            self.log(msg)
+            self.rx_frames.append((len(msg.data), msg.is_fd, msg.bitrate_switch, msg.is_extended_id))
+            if msg.arbitration_id == P.ID_SENSOR:
+                return msg
+            self._other(msg, t)
+
+    # -- the run ----------------------------------------------------------------------------
+    def execute(self) -> dict:
+        cfg = self.cfg
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.spec = parse_bus(cfg.bus)
+        closed = cfg.controller != "open-loop"
+        has_obs = closed and cfg.observer != "none"
+        peak = self.profile.peak if closed else 8.0
+        t_c = cfg.temperature_c
+        ranges = {"/tracking": (-0.3, 1.15 * peak + 0.2), "/error": (-0.12 * peak, 0.12 * peak),
+                  "/diagnosis/fault": (-1.3, 0.6), "/temperature": (t_c - 3.0, t_c + 3.0),
+                  "/diagnosis/p_hat": (-3e6, 6e6)}
+        self.rec = RerunRecorder(self.out / "run.rrd", run_id=self.run_id, closed_loop=closed, observer=has_obs,
+                                 strict=cfg.strict_rerun, ranges=ranges)
+        self.buslog = BusLog(self.out / f"bus.{cfg.log_format}")
+        self.log = self.buslog
+        self.tx_frames: list = []
+        self.rx_frames: list = []
+        self.temps_seen: list = []
+        self.safe_seen = False
+        self.last_status = None
+        self._temps_codec, self._status_codec = P.codec("NODE_TEMPS"), P.codec("NODE_STATUS")
+        n = self.n_steps
+        self.t = np.arange(n) * self.ts
+        self.y = np.full(n, np.nan)
+        self.u = np.zeros(n)
+        self.volts = np.zeros((n, 8))
+        self.f_hat = np.zeros(n)
+        self.p_hat = np.zeros(n)
+        self.backups = np.zeros((n, 2), bool)
+        self.latency = np.zeros(n)
+        self.k_done = 0
+        self._flushed = 0
+        self.closed, self.has_obs = closed, has_obs
+        self.deadline_misses = 0
+        self.late_frames = 0
+        self.clamped = 0
+        node = None
+        self.bus = None
+        wall0 = time.perf_counter()
+        prev_sigint = signal.getsignal(signal.SIGINT)
+        try:
+            if cfg.node == "inprocess":
+                node = InProcessNode(self.spec, seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c)
+                self.sim, self.pump = node.sim, node.pump
+            else:
+                self.sim = TcpSim(cfg.sim)
+                self.sim.reset(seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c)
+                self.pump = None
+            self.bus = open_bus(self.spec)
+            self.sim.set_temperature(cfg.temperature_c)
+            if cfg.noise_um is not None:
+                self.sim.set_noise(noise_um=cfg.noise_um)
+            for f in self.faults:
+                self.sim.break_layer(f.layer, at_s=f.at_s, when=f.when)
+            self.status = "running"
+            self._loop(closed)
+            self.status = "completed"
+        except KeyboardInterrupt:
+            self.status = "interrupted"
+            self.error = "interrupted by the user (Ctrl-C)"
+        except HilError as e:
+            self.status = "failed"
+            self.error = str(e)
+        except Exception as e:  # record what we have, then re-raise for the CLI
+            self.status = "failed"
+            self.error = f"{type(e).__name__}: {e}"
+            self._finish(node, wall0)
+            raise
+        finally:
+            signal.signal(signal.SIGINT, prev_sigint)
+        return self._finish(node, wall0)
+
+    def _loop(self, closed: bool) -> None:
+        cal, ts = self.cal, self.ts
+        cmd = P.codec("BENCH_CMD")
+        sensor = P.codec("NODE_SENSOR")
+        ctrl = self.ctrl
+        ref = self.profile.values
+        p_len = (getattr(ctrl.tracking, "p", 10) + 1) if ctrl else 0
+        timeout = self.cfg.node_timeout_s
+        rec = self.rec
+        self._control(P.REQ_START)
+        if self.pump:
+            self.pump()
+        msg = self._wait_sensor(timeout, 0.0)
+        v = sensor.decode(bytes(msg.data))
+        sample0 = v["Sample"]
+        counter = 0
+        n = self.n_steps
+        prog = Progress(n, f"hil run {self.cfg.controller}", self.cfg.progress)
+        vals = {"Counter": 0, "Enable": 0, **{f"Dac{i}": 0 for i in range(1, 9)}}
+        dac_names = [f"Dac{i}" for i in range(1, 9)]
+        open_mask = sum(1 << c for c in (1, 2, 3, 4, 5, 6))
+        realtime = self.cfg.clock == "realtime"
+        prev_states = (False, False)
+        k = 0
+        while k < n:
+            t_rx = time.perf_counter()
+            if v["State"] == P.STATE_SAFE:
+                raise NodeStateError(f"node went to SAFE state at t = {k * ts:.4f} s (watchdog or fault); "
+                                     "the run stops, records so far are kept")
+            y = cal.adc_to_um(v["AdcCode"])
+            self.y[k] = y
+            self.late_frames += v["Late"]
+            self.clamped += v["Clamped"]
+            if closed:
+                out = ctrl.step(y, ref[k:k + p_len])
+                chans, enable = out.channels, out.enable
+                self.u[k], self.f_hat[k], self.p_hat[k] = out.u, out.f_hat, out.p_hat
+                self.backups[k] = out.backups
+                if out.backups != prev_states:
+                    for i, (a, b) in enumerate(zip(prev_states, out.backups)):
+                        if b and not a:
+                            rec.event(k * ts, f"backup {i + 1} ON (f̂a = {out.f_hat:.3f})", "WARN")
+                            rec.marker("tracking/fault_detected", k * ts, y)
+                    prev_states = out.backups
+            else:
+                u = float(ref[k])
+                chans = np.where([(open_mask >> c) & 1 for c in range(8)], u, 0.0)
+                enable = open_mask
+                self.u[k] = u
+            self.volts[k] = chans
+            counter = (counter + 1) & 0xFF
+            vals["Counter"] = counter
+            vals["Enable"] = enable
+            for i in range(8):
+                vals[dac_names[i]] = cal.volts_to_code(chans[i])
+            m = can.Message(arbitration_id=P.ID_CMD, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                            data=cmd.encode(vals))
+            self._send(m)
+            self.latency[k] = time.perf_counter() - t_rx
+            k += 1
+            self.k_done = k
+            if k - self._flushed >= CHUNK:
+                self._flush_records(k)
+            prog.update(k)
+            if k >= n:
+                break
+            if self.pump:
+                self.pump()
+            msg = self._wait_sensor(timeout, k * ts)
+            v = sensor.decode(bytes(msg.data))
+            if realtime:
+                # use the newest sample; samples we never answered are deadline misses
+                idx = v["Sample"] - sample0
+                if idx > k:
+                    self.deadline_misses += idx - k
+                    skip = min(idx, n) - k
+                    self.y[k:k + skip] = np.nan
+                    k = min(idx, n)
+                    if k >= n:
+                        break
+        prog.done()
+        self._flush_records(self.k_done)
+        self._control(P.REQ_STOP)
+        if self.pump:
+            self.pump()
+
+    def _flush_records(self, k: int) -> None:
+        """Send samples [flushed, k) to the recording and flush the bus log."""
+        i0 = self._flushed
+        if k <= i0:
+            return
+        sl = slice(i0, k)
+        cols = {"tracking/sensor": self.y[sl]}
+        if self.closed:
+            r = self.profile.values[sl]
+            cols.update({"tracking/reference": r, "error/tracking": r - self.y[sl]})
+            if self.has_obs:
+                cols.update({"diagnosis/fault/f_hat": self.f_hat[sl], "diagnosis/p_hat": self.p_hat[sl],
+                             "backups/backup1": self.backups[sl, 0], "backups/backup2": self.backups[sl, 1]})
+        for i in range(8):
+            cols[f"voltages/ch{i + 1}"] = self.volts[sl, i]
+        self.rec.columns(self.t[sl], cols)
+        self.buslog.flush()
+        self._flushed = k
+
+    def _finish(self, node, wall0: float) -> dict:
+        wall = time.perf_counter() - wall0
+        truth = {"faults": []}
+        try:
+            if getattr(self, "sim", None) is not None:
+                truth = self.sim.truth()
+        except Exception as e:  # scoring without truth is still worth the records
+            self.error = (self.error or "") + f"; ground truth unavailable: {e}"
+        try:
+            metrics = self._metrics(truth, wall)
+        finally:
+            for f in truth.get("faults", []):
+                self.rec.marker("tracking/fault_true", f["t_fault_s"], float(np.nanmax(self.y[:max(self.k_done, 1)]))
+                                if self.k_done else 0.0)
+                self.rec.marker("diagnosis/fault/true", f["t_fault_s"], -1.0)
+                self.rec.event(f["t_fault_s"], f"true breakdown of layer {f['layer']} (ground truth)", "ERROR")
+            try:
+                self._flush_records(self.k_done)
+            except Exception:  # never lose the metrics for a failed flush
+                pass
+            self.rec.close()
+            self.buslog.close()
+            if self.bus is not None:
+                self.bus.shutdown()
+            if node is not None:
+                node.close()
+            elif getattr(self, "sim", None) is not None and hasattr(self.sim, "close"):
+                self.sim.close()
+        write_json_atomic(self.out / "metrics.json", metrics)
+        return metrics
+
+    def _metrics(self, truth: dict, wall: float) -> dict:
+        cfg, k = self.cfg, self.k_done
+        t = self.t[:k]
+        closed = cfg.controller != "open-loop"
+        valid = ~np.isnan(self.y[:k])
+        e = (self.profile.values[:k] - self.y[:k]) if closed else np.zeros(0)
+        tracking = {"rmse_um": None, "maxe_um": None, "segments": []}
+        if closed and k:
+            tracking = M.tracking_metrics(t[valid], e[valid], self.profile.segments, self.profile.peak)
+        thresholds = self.ctrl.realloc.thresholds if self.ctrl else (-0.5, -0.6)
+        if closed and cfg.observer != "none" and k:
+            faults, diag = M.fault_metrics(t[valid], e[valid], self.f_hat[:k][valid], self.backups[:k][valid],
+                                           truth.get("faults", []), thresholds, self.ts)
+        else:
+            faults = [{"layer": f["layer"], "t_fault_s": f["t_fault_s"], "t_detected_s": None, "t_backup_on_s": None,
+                       "backup_layer": None, "convergence_s": None} for f in truth.get("faults", [])]
+            diag = {"false_alarms": 0, "missed": len(faults) if closed and cfg.observer != "none" else None}
+        frames = self.tx_frames + self.rx_frames
+        dur = max(k, 1) * self.ts
+        lat = self.latency[:k] * 1e6
+        sat = int(np.sum((self.u[:k] <= 0.0) | (self.u[:k] >= 100.0))) if closed else 0
+        mpc = self.ctrl.tracking if self.ctrl is not None and isinstance(self.ctrl.tracking, MPC) else None
+        return {
+            "schema": M.SCHEMA,
+            "status": self.status,
+            "error": self.error,
+            "run": {"controller": cfg.controller, "observer": cfg.observer if closed else None,
+                    "temperature_c": cfg.temperature_c, "reference": cfg.reference if closed else None,
+                    "drive": cfg.drive, "seed": cfg.seed, "clock": cfg.clock, "bus": cfg.bus,
+                    "duration_s": k * self.ts, "planned_duration_s": self.profile.duration_s,
+                    "faults_scheduled": [asdict(f) for f in self.faults], "run_id": self.run_id,
+                    "model": self.model.source},
+            "tracking": tracking,
+            "faults": faults,
+            "diagnosis": diag,
+            "saturation": {"samples_at_limit": sat, "fraction": sat / max(k, 1), "clamped_frames": self.clamped},
+            "bus": {"frames": len(frames), "tx_frames": len(self.tx_frames), "rx_frames": len(self.rx_frames),
+                    "load": P.bus_load(frames, dur) if frames else 0.0, "nominal_bitrate": 1_000_000,
+                    "data_bitrate": 5_000_000, "period_load": P.period_load()},
+            "timing": {"steps": k, "wall_s": wall, "steps_per_s": k / wall if wall > 0 else None,
+                       "realtime_factor": (k * self.ts) / wall if wall > 0 else None,
+                       "deadline_misses": self.deadline_misses if cfg.clock == "realtime" else 0,
+                       "late_frames": self.late_frames,
+                       "latency_us": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                                       "max": float(lat.max())} if k else None)},
+            "controller_stats": {"mpc_failures": mpc.failures if mpc else None,
+                                 "mpc_solves": mpc.solves if mpc else None},
+            "truth": {"temperature_c": truth.get("temperature_c"), "psi": truth.get("psi"),
+                      "alive": truth.get("alive"), "bad_frames": truth.get("bad_frames")},
+        }
+
+
+def run(cfg: RunConfig) -> dict:
+    return Run(cfg).execute()

@@ -1,0 +1,177 @@
+"""Records of a run: rerun recording (run.rrd), bus log (bus.asc/.blf), metrics.json.
+
+The rerun recording is written as the run goes: samples are buffered and sent every
+``chunk`` samples with ``send_columns`` on the ``time`` duration timeline (no per-sample
+log calls), and the stream is flushed at every chunk, so a killed run still leaves a
+readable file up to its last chunk. The blueprint opens on the views an engineer
+reads: tracking, error, channel voltages, fault estimate with r1/r2, p-hat, backups,
+temperatures and the fault markers.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import can
+import numpy as np
+
+CHANNEL_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+                  (140, 86, 75), (227, 119, 194), (127, 127, 127)]
+
+
+def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | None = None):
+    """The run's default blueprint. ``ranges`` maps view origin -> (lo, hi) so every
+    plot opens on its data (the viewer's auto-fit does not always catch up)."""
+    import rerun.blueprint as rrb
+    ranges = ranges or {}
+
+    def ts_view(origin, name, contents=None, y_range=None):
+        kw = {}
+        y_range = y_range or ranges.get(origin)
+        if y_range is not None:
+            kw["axis_y"] = rrb.ScalarAxis(range=y_range, zoom_lock=False)
+        return rrb.TimeSeriesView(origin=origin, name=name, contents=contents or f"{origin}/**", **kw)
+
+    left = [ts_view("/tracking", "Reference vs displacement (µm)"), ts_view("/error", "Tracking error (µm)")]
+    if not closed_loop:
+        left = [ts_view("/tracking", "Displacement (µm)")]
+    right = [ts_view("/voltages", "Channel voltages (V)", y_range=(-5.0, 105.0))]
+    if observer:
+        right += [ts_view("/diagnosis/fault", "Fault estimate f̂a with r1, r2"),
+                  ts_view("/backups", "Backup layers ON/OFF", y_range=(-0.1, 1.1)),
+                  ts_view("/diagnosis/p_hat", "Temperature perturbation p̂ (µm/s²)")]
+    right += [ts_view("/temperature", "Temperatures (°C)")]
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Vertical(*left, rrb.TextLogView(origin="/events", name="Events")),
+                       rrb.Vertical(*right), column_shares=[3, 2]),
+        rrb.TimePanel(timeline="time", play_state="following", expanded=False),
+        collapse_panels=True,
+    )
+
+
+class RerunRecorder:
+    """Buffered, batched rerun recording of one run."""
+
+    def __init__(self, path: Path, *, run_id: str, closed_loop: bool, observer: bool, chunk: int = 250,
+                 thresholds=(-0.5, -0.6), strict: bool = False, ranges: dict | None = None):
+        import rerun as rr
+        self.rr = rr
+        self.path = Path(path)
+        self.rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
+        if strict:
+            rr.set_strict_mode(True)
+        self.rec.save(str(self.path), default_blueprint=blueprint(closed_loop, observer, ranges))
+        self.chunk = chunk
+        self.closed_loop, self.observer, self.thresholds = closed_loop, observer, thresholds
+        self._styles()
+        self._temps: list[tuple[float, float, float, float]] = []
+
+    def _styles(self) -> None:
+        rr, rec = self.rr, self.rec
+        style = lambda path, **kw: rec.log(path, rr.SeriesLines(**kw), static=True)  # noqa: E731
+        style("tracking/reference", colors=[(150, 150, 150)], names=["reference"], widths=[2.0])
+        style("tracking/sensor", colors=[(31, 119, 180)], names=["displacement (sensor)"])
+        style("error/tracking", colors=[(214, 39, 40)], names=["r - y"])
+        style("diagnosis/fault/f_hat", colors=[(44, 160, 44)], names=["f̂a"], widths=[2.0])
+        style("diagnosis/fault/r1", colors=[(255, 127, 14)], names=["r1"])
+        style("diagnosis/fault/r2", colors=[(214, 39, 40)], names=["r2"])
+        style("diagnosis/p_hat", colors=[(148, 103, 189)], names=["p̂"])
+        style("backups/backup1", colors=[(255, 127, 14)], names=["backup 1 (ch1)"])
+        style("backups/backup2", colors=[(214, 39, 40)], names=["backup 2 (ch8)"])
+        for i in range(8):
+            style(f"voltages/ch{i + 1}", colors=[CHANNEL_COLORS[i]], names=[f"ch{i + 1}"])
+        for name, color in (("chamber_tc1", (255, 127, 14)), ("chamber_tc2", (214, 39, 40)),
+                            ("internal_tc", (31, 119, 180))):
+            style(f"temperature/{name}", colors=[color], names=[name])
+        for path, color, name in (("tracking/fault_true", (214, 39, 40), "true breakdown"),
+                                  ("tracking/fault_detected", (44, 160, 44), "detected"),
+                                  ("diagnosis/fault/true", (214, 39, 40), "true breakdown")):
+            rec.log(path, rr.SeriesPoints(colors=[color], names=[name], markers=["cross"], marker_sizes=[8.0]),
+                    static=True)
+
+    def columns(self, t: np.ndarray, cols: dict) -> None:
+        """Send one chunk of samples: ``cols`` maps entity path -> array like ``t``."""
+        rr, rec = self.rr, self.rec
+        if len(t) == 0:
+            return
+        idx = [rr.TimeColumn("time", duration=t)]
+        for path, v in cols.items():
+            rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(v, dtype=float)))
+        if self.observer:
+            edges = [rr.TimeColumn("time", duration=[t[0], t[-1]])]
+            for name, r in zip(("r1", "r2"), self.thresholds):
+                rec.send_columns(f"diagnosis/fault/{name}", indexes=edges, columns=rr.Scalars.columns(scalars=[r, r]))
+        self.flush()
+
+    def temperatures(self, t: float, tc1: float, tc2: float, internal: float) -> None:
+        self._temps.append((t, tc1, tc2, internal))
+
+    def event(self, t: float, text: str, level: str = "INFO") -> None:
+        self.rec.set_time("time", duration=t)
+        self.rec.log("events", self.rr.TextLog(text, level=level))
+
+    def marker(self, path: str, t: float, value: float) -> None:
+        self.rec.set_time("time", duration=t)
+        self.rec.log(path, self.rr.Scalars(value))
+
+    def flush(self) -> None:
+        rr, rec = self.rr, self.rec
+        if self._temps:
+            arr = np.asarray(self._temps)
+            idx = [rr.TimeColumn("time", duration=arr[:, 0])]
+            for j, name in enumerate(("chamber_tc1", "chamber_tc2", "internal_tc"), start=1):
+                rec.send_columns(f"temperature/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=arr[:, j]))
+            self._temps.clear()
+        rec.flush(timeout_sec=10.0)
+
+    def close(self) -> None:
+        self.flush()
+        self.rec.disconnect()
+
+
+class BusLog:
+    """The bus traffic in a python-can log format (.asc default, or .blf)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if self.path.suffix == ".blf":
+            self.writer = can.BLFWriter(str(self.path))
+        elif self.path.suffix == ".asc":
+            self.writer = can.ASCWriter(str(self.path))
+        else:
+            raise ValueError(f"bus log: expected a .asc or .blf path, got {self.path}")
+        self.frames = 0
+
+    def __call__(self, msg: can.Message) -> None:
+        self.writer.on_message_received(msg)
+        self.frames += 1
+
+    def flush(self) -> None:
+        f = getattr(self.writer, "file", None)
+        if f is not None and hasattr(f, "flush") and self.path.suffix == ".asc":
+            f.flush()
+
+    def close(self) -> None:
+        self.writer.stop()
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("w") as fh:
+        json.dump(data, fh, indent=2, default=_json_default)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
