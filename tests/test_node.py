@@ -1,0 +1,242 @@
+"""The node's firmware: protocol, clamping, watchdog, bad frames, fault injection."""
+import can
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from firmware_model import protocol as P
+from firmware_model.node import VirtualNode
+
+CMD = P.codec("BENCH_CMD")
+CONTROL = P.codec("NODE_CONTROL")
+SENSOR = P.codec("NODE_SENSOR")
+
+
+def frame(fid, data, fd=True):
+    return can.Message(arbitration_id=fid, is_extended_id=False, is_fd=fd, bitrate_switch=fd, data=data)
+
+
+def control(req, wd=25, setpoint=None):
+    return frame(P.ID_CONTROL, CONTROL.encode({"Request": req, "WatchdogPeriods": wd,
+                                               "ChamberSetpoint": setpoint or 0, "SetpointValid": int(setpoint is not None)}))
+
+
+def cmd(counter, codes, enable=0xFF):
+    return frame(P.ID_CMD, CMD.encode({"Counter": counter & 0xFF, "Enable": enable,
+                                       **{f"Dac{i + 1}": c for i, c in enumerate(codes)}}))
+
+
+def running_node(**kw):
+    node = VirtualNode(None, seed=1, **kw)
+    node.boot()
+    node.handle(control(P.REQ_START))
+    assert node.state == P.STATE_RUNNING
+    return node
+
+
+# -- DBC and codec ---------------------------------------------------------------------
+
+def test_dbc_has_every_message_as_can_fd_with_the_ids_the_code_uses():
+    db = P.load_database()
+    ids = {m.name: m.frame_id for m in db.messages}
+    assert ids == {"NODE_CONTROL": P.ID_CONTROL, "BENCH_CMD": P.ID_CMD, "NODE_SENSOR": P.ID_SENSOR,
+                   "NODE_STATUS": P.ID_STATUS, "NODE_TEMPS": P.ID_TEMPS}
+    assert all(m.is_fd for m in db.messages)
+    assert all(m.length in P.CAN_FD_DLCS for m in db.messages)
+
+
+@pytest.mark.parametrize("name", [m.name for m in P.load_database().messages])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_dbc_round_trip_of_every_message_fast_codec_equals_cantools(name, data):
+    msg = P.load_database().get_message_by_name(name)
+    values = {}
+    for s in msg.signals:
+        lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
+        raw = data.draw(st.integers(lo, hi), label=s.name)
+        values[s.name] = raw * s.scale + s.offset
+    ref = msg.encode(values, scaling=True, strict=False)
+    fast = P.codec(name).encode(values)
+    assert fast == ref
+    back = P.codec(name).decode(fast)
+    cant = msg.decode(ref, decode_choices=False)
+    for k in values:
+        assert back[k] == pytest.approx(cant[k], abs=1e-9)
+
+
+def test_fast_codec_rejects_out_of_range_and_wrong_length():
+    with pytest.raises(P.ProtocolError, match="Dac1"):
+        CMD.encode({"Counter": 0, "Enable": 0, **{f"Dac{i}": 70000 if i == 1 else 0 for i in range(1, 9)}})
+    with pytest.raises(P.ProtocolError, match="expected 20 data bytes"):
+        CMD.decode(bytes(8))
+
+
+def test_bus_load_of_one_period_fits_half_the_bus():
+    # BENCH_CMD 20 B + NODE_SENSOR 12 B per 400 µs at 1 Mbit/s nominal, 5 Mbit/s data, worst-case
+    # stuffing: 33 nominal + 240 data bits and 33 + 155 -> 144.6 µs, plus the 10 Hz frames.
+    assert P.frame_bits(20) == (33, 240)
+    assert P.frame_bits(12) == (33, 155)
+    load = P.period_load()
+    assert 0.35 < load < 0.5
+
+
+def test_classic_frame_worst_case_is_the_textbook_135_bits():
+    # 11-bit id, 8 data bytes: 111 bits + 24 worst-case stuff bits = 135 (incl. 3-bit intermission)
+    assert P.frame_bits(8, fd=False) == (135, 0)
+    with pytest.raises(P.ProtocolError, match="CAN FD frame"):
+        P.frame_bits(13)
+
+
+def test_bus_load_counts_messages():
+    msgs = [frame(P.ID_CMD, bytes(20)) for _ in range(2500)]
+    assert P.bus_load(msgs, 1.0) == pytest.approx(2500 * (33e-6 + 240 / 5e6))
+
+
+# -- state machine, clamping, watchdog ---------------------------------------------------------
+
+def test_boot_ready_running_and_lockstep_advances_one_sample_per_command():
+    node = running_node()
+    s0 = node.sample
+    for k in range(1, 11):
+        node.handle(cmd(k, [30000] * 8))
+    assert node.sample == s0 + 10
+
+
+def test_ready_state_drives_nothing():
+    node = VirtualNode(None, seed=1)
+    node.boot()
+    node.handle(cmd(1, [65535] * 8))
+    assert node.state == P.STATE_READY
+    assert np.all(node.channel_volts() == 0.0)
+    assert node.bad.wrong_state == 1
+
+
+def test_channels_are_clamped_and_disabled_channels_are_zero():
+    node = running_node()
+    node.handle(cmd(1, [65535] * 8, enable=0b01111110))
+    v = node.volts
+    assert v[0] == 0.0 and v[7] == 0.0
+    assert np.allclose(v[1:7], 100.0)
+    node.codes[:] = 10 ** 6  # even a corrupt code register cannot exceed 100 V
+    assert np.all(node.channel_volts() <= 100.0)
+
+
+def test_watchdog_puts_every_channel_to_zero_and_reports_it(bus_pair):
+    a, b = bus_pair
+    node = VirtualNode(b, seed=1, clock="realtime")
+    node.boot()
+    node.handle(control(P.REQ_START, wd=5))
+    node.handle(cmd(1, [40000] * 8))
+    node.tick()
+    assert node.state == P.STATE_RUNNING and node.volts.max() > 0
+    for _ in range(6):  # no command for more than 5 periods
+        node.tick()
+    assert node.state == P.STATE_SAFE
+    assert node.watchdog_trips == 1
+    node.tick()
+    assert np.all(node.volts == 0.0)
+    statuses = [P.codec("NODE_STATUS").decode(bytes(m.data)) for m in iter(lambda: a.recv(0), None)
+                if m.arbitration_id == P.ID_STATUS]
+    assert statuses[-1]["State"] == P.STATE_SAFE and statuses[-1]["SafeReason"] == P.SAFE_WATCHDOG
+    node.handle(control(P.REQ_RESET))
+    assert node.state == P.STATE_READY
+
+
+def test_lockstep_watchdog_counts_invalid_commands():
+    node = running_node()
+    node.handle(control(P.REQ_NONE, wd=3))
+    node.handle(cmd(1, [40000] * 8))
+    for _ in range(4):
+        node.handle(frame(P.ID_CMD, bytes(8)))  # wrong length: not a valid command
+    assert node.state == P.STATE_SAFE
+
+
+def test_every_bad_frame_class_is_counted():
+    node = running_node()
+    node.handle(cmd(1, [100] * 8))
+    node.handle(frame(0x555, bytes(8)))                     # unknown id
+    node.handle(frame(P.ID_CMD, bytes(19)))                 # wrong length
+    node.handle(can.Message(arbitration_id=P.ID_CMD, is_fd=False, is_extended_id=False, data=bytes(8)))  # not FD
+    node.handle(cmd(1, [100] * 8))                          # stale repeat of counter 1
+    node.handle(cmd(5, [100] * 8))                          # jump 1 -> 5 (applied, counted)
+    node.handle(frame(P.ID_CONTROL, CONTROL.encode({"Request": 9, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
+                                                    "SetpointValid": 0})))  # request out of range
+    node.handle(control(P.REQ_NONE, setpoint=200.0))       # setpoint out of range
+    b = node.bad
+    assert (b.unknown_id, b.wrong_length, b.counter, b.out_of_range) == (1, 2, 2, 2)
+    assert node.last_counter == 5
+
+
+frames = st.builds(
+    lambda fid, data, fd, ext, rtr: can.Message(arbitration_id=fid, data=data, is_fd=fd, is_extended_id=ext,
+                                                 is_remote_frame=rtr and not fd, bitrate_switch=fd),
+    fid=st.one_of(st.sampled_from([P.ID_CMD, P.ID_CONTROL, P.ID_SENSOR, P.ID_STATUS]), st.integers(0, 0x7FF)),
+    data=st.one_of(st.binary(min_size=0, max_size=8), st.sampled_from([12, 16, 20, 24, 64]).flatmap(
+        lambda n: st.binary(min_size=n, max_size=n))),
+    fd=st.booleans(), ext=st.booleans(), rtr=st.booleans())
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(frames, min_size=1, max_size=40), st.sampled_from(["lockstep", "realtime"]))
+def test_no_frame_crashes_the_node_or_drives_a_channel_outside_0_100_v(msgs, clock):
+    node = VirtualNode(None, seed=2, clock=clock)
+    node.boot()
+    node.handle(control(P.REQ_START))
+    for m in msgs:
+        node.handle(m)
+        if clock == "realtime":
+            node.tick()
+        assert np.all((node.volts >= 0.0) & (node.volts <= 100.0))
+        assert node.state in (P.STATE_READY, P.STATE_RUNNING, P.STATE_SAFE)
+
+
+# -- fault injection and ground truth --------------------------------------------------------
+
+def test_fault_at_time_and_at_next_maximum():
+    node = running_node()
+    sim = node.sim()
+    sim.break_layer(2, when="time", at_s=0.01)
+    sim.break_layer(4, when="max", at_s=0.0)
+    for k in range(1, 2501):  # 1 s of a 2 Hz sine, 0-100 V
+        code = int(65535 * (1 - np.cos(2 * np.pi * 2 * k / 2500)) / 2)
+        node.handle(cmd(k, [code] * 8, enable=0b01111110))
+    truth = sim.truth()
+    f = {x["layer"]: x["t_fault_s"] for x in truth["faults"]}
+    assert f[2] == pytest.approx(0.01, abs=1 / 2500)
+    # 2 Hz sine: first maximum at 0.25 s (+ the stack's lag); the detector fires within ~20 ms after
+    assert 0.25 < f[4] < 0.28
+    assert truth["alive"] == [1, 0, 1, 0, 1, 1, 1, 1]
+    with pytest.raises(ValueError, match="layer"):
+        sim.break_layer(9)
+
+
+def test_set_temperature_and_fast_forward_soak():
+    node = VirtualNode(None, seed=0)
+    node.boot()
+    sim = node.sim()
+    sim.set_temperature(40.0)
+    assert sim.truth()["psi"] == pytest.approx(1.071, abs=1e-3)
+    node.chamber.set_setpoint(45.0)
+    sim.fast_forward(3600.0)
+    assert node.chamber.internal == pytest.approx(45.0, abs=0.1)
+    node.handle(control(P.REQ_START))
+    with pytest.raises(ValueError, match="running"):
+        sim.fast_forward(1.0)
+
+
+def test_sensor_frame_carries_the_adc_code_of_the_displacement(bus_pair):
+    a, b = bus_pair
+    node = VirtualNode(b, seed=0)
+    node.sim().set_noise(noise_um=0.0, disturbance_um=0.0)
+    node.service()
+    a.send(control(P.REQ_START))
+    node.service()
+    for k in range(1, 2501):
+        a.send(cmd(k, [32768] * 8, enable=0b01111110))
+        node.service()
+    last = [m for m in iter(lambda: a.recv(0), None) if m.arbitration_id == P.ID_SENSOR][-1]
+    v = SENSOR.decode(bytes(last.data))
+    el = node.el
+    assert el.adc_to_um(v["AdcCode"]) == pytest.approx(node.plant.displacement_um, abs=1e-4)
+    assert v["Sample"] == 2500 and v["Counter"] == 2500 & 0xFF
