@@ -86,17 +86,19 @@ class FaultTolerantController:
     """Tracking controller + observer chain + reallocation, stepwise.
 
     ``observer=None`` runs the tracking controller alone on the six operational
-    layers (no diagnosis, no backups).
+    layers (no diagnosis, no backups); ``reallocate=False`` diagnoses without ever
+    switching a backup (to watch an observer on its own).
     """
 
     def __init__(self, tracking, *, model: ModelDescription | None = None, ts: float, observer: str | None = "fdesmo",
-                 thresholds=(R1, R2), p0: float | None = None):
+                 thresholds=(R1, R2), p0: float | None = None, reallocate: bool = True):
         self.model = model or ModelDescription()
         self.tracking = tracking
         self.ts = ts
         kw = {} if p0 is None else {"p0": p0}
         self.observer = FaultObserver(self.model, ts=ts, kind=observer, **kw) if observer else None
         self.realloc = Reallocation(thresholds)
+        self.reallocate = reallocate
         self.pi = PIModel(self.model.pi_weights, self.model.pi_thresholds)
         self.u_prev = 0.0
         self.h_prev = 0.0
@@ -120,7 +122,8 @@ class FaultTolerantController:
             f_prev = self.f_hat
             self.f_hat = self.observer.step(y, self.u_prev, factor, self.h_prev)
             p_hat = self.observer.p_hat
-            self.realloc.update(f_prev, self.ts)
+            if self.reallocate:
+                self.realloc.update(f_prev, self.ts)
         u = self.tracking.step(y, ref)
         self.tracking.applied(u)
         self.h_prev = self.pi.step(u)

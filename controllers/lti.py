@@ -49,3 +49,17 @@ def tf_bilinear(num, den, ts: float, w0: float | None = None):
     a, b, c, d = tf2ss(num_s, den_s)
     ad, bd, cd, dd, _ = cont2discrete((a, b, c, d), ts * w0, method="bilinear")
     return ad, bd, cd, dd
+
+
+def foh(a: np.ndarray, b: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First-order-hold discretisation: the input ramps linearly from u_{k-1} to u_k.
+
+    Returns (Phi, G0, G1) with x_k = Phi x_{k-1} + G0 u_{k-1} + G1 (u_k - u_{k-1}).
+    Exact for inputs that are linear over each period (a sampled smooth signal)."""
+    n, m = a.shape[0], b.shape[1]
+    big = np.zeros((n + 2 * m, n + 2 * m))
+    big[:n, :n] = a * ts
+    big[:n, n:n + m] = b * ts
+    big[n:n + m, n + m:] = np.eye(m)
+    e = expm(big)
+    return e[:n, :n], e[:n, n:n + m], e[:n, n + m:]

@@ -17,9 +17,14 @@ Decisions:
   *continuous* HGO exactly (ZOH): xh' = A_h xh + H y + e3 w with
   A_h = [[-h1, 1, 0], [-h2, 0, 1], [-h3, -k/m, -b/m]] (the -k/m xh2 - b/m xh3 terms of
   g0, eq. 7, belong to the state matrix), H = (h1, h2, h3) = (phi1/tau, phi2/tau^2,
-  phi3/tau^3) = (2200, 8e4, 1e7) from Sec. VI-A, and w = factor kd33/m (u' - h'),
-  with u' and h' the backward differences over one period. A_h's eigenvalues are
-  -2241 and -3015 ± 2671j rad/s.
+  phi3/tau^3) = (2200, 8e4, 1e7) from Sec. VI-A, and w = factor kd33/m (u' - h').
+  The DAC holds u over each period, so u' and h' are impulses at the sample instants:
+  w is applied exactly, as a jump of xh3 by factor kd33/m (Δu - Δh) at the start of
+  the period, before the exact propagation (a backward-difference ramp instead lags
+  by half a period). The measurement y is a sampled smooth signal, so it enters with a
+  first-order hold (linear between samples); a zero-order hold of y would lag by half
+  a period and leave a 2 % error at 20 Hz. A_h's eigenvalues are -2241 and
+  -3015 ± 2671j rad/s.
 * Eq. (10) writes h-dot inside the TPO; dimensionally it must be h (the forcing of
   eq. 5 is B u + H h), so p-hat = xh3 + b/m xh2 + k/m xh1 - factor kd33/m (u - h).
 * FDeSMO: L = diag(2, 1) as printed (eq. 17), C = I. Its A0 = A - L has eigenvalues
@@ -28,17 +33,22 @@ Decisions:
   (Assumption 4), rho = 1000, delta = 0.5 (Sec. VI-A). The state is propagated with
   the exact ZOH of A0 with the injections held over the period; f-hat by eq. (24)
   with forward Euler.
-* Trap 5 (P0). P0 is not given. P0 sets the adaptation speed of f-hat; tuned on this
-  bench so that one breakdown under the 1 Hz reference drives f-hat through r1 = -0.5
-  within about 10 ms while the backup switched on at r1 stops it before r2 = -0.6
-  (one backup per fault). See ``DEFAULT_P0``; tests/test_observers.py checks both.
+* Trap 5 (P0). P0 is not given. It sets the adaptation speed of f-hat (units such
+  that P0^-1 G' P e is in 1/s with e in µm, G in µm/s^2). Swept on this bench over the
+  paper scenario (PID/MPC/FFFB x 19/23/40/60 °C, breakdowns at the 1 Hz maximum and the
+  100 Hz minimum): 3e4 fires both backups on the first fault; 1e5 still does with MPC at
+  23 °C (f-hat overshoots to -0.61); 1.3e5 switches exactly one backup per fault at
+  19, 23 and 40 °C for all three controllers, detection 11 ms after the breakdown at
+  19/23 °C and 90-320 ms at 40 °C; 2e5 starts missing the second fault at 40 °C.
+  ``DEFAULT_P0 = 1.3e5``. At 60 °C the first fault is missed for every P0: that is
+  trap 8 (the sign gate drops p-hat right after the breakdown), shown, not hidden.
 """
 from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
 
-from .lti import zoh
+from .lti import foh, zoh
 from .model import ModelDescription
 
 HGO_PHI = (22.0, 8.0, 10.0)
@@ -47,7 +57,7 @@ SMO_L = np.diag([2.0, 1.0])
 SMO_Q = np.array([[2.0, -3.0], [-3.0, 5.0]])
 SMO_RHO = 1000.0
 SMO_DELTA = 0.5
-DEFAULT_P0 = 1.0e5
+DEFAULT_P0 = 1.3e5
 
 
 class HGO:
@@ -59,18 +69,24 @@ class HGO:
         h1, h2, h3 = phi[0] / tau, phi[1] / tau ** 2, phi[2] / tau ** 3
         self.gains = np.array([h1, h2, h3])
         a = np.array([[-h1, 1.0, 0.0], [-h2, 0.0, 1.0], [-h3, -model.k_m, -model.b_m]])
-        b = np.array([[h1, 0.0], [h2, 0.0], [h3, 1.0]])
+        b = np.array([[h1], [h2], [h3]])
         self.a_h = a
-        self.ad, self.bd = zoh(a, b, ts)
+        self.ad, g0, g1 = foh(a, b, ts)
+        self._g0, self._g1 = g0[:, 0], g1[:, 0]
+        self._y_prev: float | None = None
         self.kd33 = model.kd33_m * 1e6
         self.x = np.zeros(3)
         self._f_prev = 0.0
 
     def step(self, y: float, u: float, factor: float, h: float) -> np.ndarray:
-        f = u - h
-        w = factor * self.kd33 * (f - self._f_prev) / self.ts
+        """y at sample k; u, h: the command held over the period that ended at k."""
+        f = factor * (u - h)
+        x = self.x
+        x[2] += self.kd33 * (f - self._f_prev)   # impulse of g0 at the start of the period
         self._f_prev = f
-        self.x = self.ad @ self.x + self.bd[:, 0] * y + self.bd[:, 1] * w
+        y0 = y if self._y_prev is None else self._y_prev
+        self._y_prev = y
+        self.x = self.ad @ x + self._g0 * y0 + self._g1 * (y - y0)
         return self.x
 
 

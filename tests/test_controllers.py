@@ -1,0 +1,168 @@
+"""Tracking controllers on simple plant models inside the tests (no bus)."""
+import numpy as np
+import pytest
+
+from controllers.hysteresis import PIInverse, PIModel
+from controllers.lti import tf_zoh
+from controllers.model import ModelDescription, ModelFileError
+from controllers.tracking import DEFAULT_KI, FFFB, MPC, PID, bench_ki
+
+TS = 1 / 2500
+G = 0.0675  # µm/V, static plant gain of the six layers
+
+
+def static_loop(ctrl, r):
+    """y[k+1] = G u[k]: a static plant with the one-sample delay of the bench."""
+    y, ys, us = 0.0, [], []
+    for k in range(len(r) - 11):
+        u = ctrl.step(y, r[k:k + 11])
+        ctrl.applied(u)
+        ys.append(y)
+        us.append(u)
+        y = G * u
+    return np.array(ys), np.array(us)
+
+
+def test_paper_ki_in_physical_units():
+    # 1000 (DAC V)/(sensor V s) x 0.7 sensor V/µm x 10 (amplifier) = 7000 V/(µm s)
+    assert bench_ki(1000.0) == pytest.approx(7000.0)
+    assert DEFAULT_KI == pytest.approx(7000.0)
+
+
+def test_integral_loop_steady_state_and_bandwidth():
+    pid = PID(ts=TS)
+    ys, _ = static_loop(pid, np.full(3000, 3.0))
+    assert ys[-1] == pytest.approx(3.0, abs=1e-9)
+    # integral loop on a static gain: first order, bandwidth wc = ki G = 472.5 rad/s (75.2 Hz).
+    wc = DEFAULT_KI * G
+    f = wc / (2 * np.pi)
+    t = np.arange(int(1.0 / TS)) * TS
+    r = 1.0 + np.sin(2 * np.pi * f * t)
+    ys, _ = static_loop(PID(ts=TS), r)
+    amp = (ys[-1250:].max() - ys[-1250:].min()) / 2
+    assert amp == pytest.approx(1 / np.sqrt(2), rel=0.1)
+
+
+def test_pid_limits_and_anti_windup():
+    pid = PID(ts=TS)
+    r = np.concatenate([np.full(1250, 10.0), np.full(1250, 3.0)])  # 10 µm is out of reach (6.75 max)
+    ys, us = static_loop(pid, r)
+    assert us.max() <= 100.0 and us.min() >= 0.0
+    assert pid.integral <= 100.0 + 1e-9                # did not wind up while saturated
+    k = 1250 + int(0.02 / TS)                          # 20 ms after the reference came back in reach
+    assert ys[k] == pytest.approx(3.0, abs=0.05)
+
+
+def g_plant(model):
+    a, b, c, _ = tf_zoh(model.g_num, model.g_den, TS)
+    return a, b[:, 0], c[0]
+
+
+def test_mpc_respects_bounds():
+    mpc = MPC(ts=TS)
+    a, b, c = g_plant(ModelDescription())
+    x = np.zeros(3)
+    t = np.arange(2000) * TS
+    r = 5 + 6 * np.sin(2 * np.pi * 20 * t)            # -1..11 µm: both bounds active
+    us = []
+    for k in range(len(r) - 11):
+        u = mpc.step(float(c @ x), r[k:k + 11])
+        mpc.applied(u)
+        us.append(u)
+        x = a @ x + b * u
+    us = np.array(us)
+    assert us.min() >= 0.0 and us.max() <= 100.0
+    assert np.isclose(us.min(), 0.0) and np.isclose(us.max(), 100.0)  # it did hit both
+    assert mpc.failures == 0
+
+
+def test_mpc_matches_the_unconstrained_closed_form_when_no_bound_is_active():
+    mpc = MPC(ts=TS, ki=0.0, eps=1e-9, max_iter=20000)
+    for _ in range(500):          # the model's state after holding 40 V (2.93 µm)
+        mpc.applied(40.0)
+    ref = np.full(11, 3.0)
+    qv, lo, hi = mpc.qp_terms(2.9, ref)
+    closed = -np.linalg.solve(mpc.hess, qv)
+    assert np.all(closed > lo) and np.all(closed < hi)  # the test is only valid if no bound binds
+    x = mpc.solve_qp(2.9, ref)
+    assert x == pytest.approx(closed, abs=1e-4)
+
+
+def test_mpc_tracks_its_own_model_at_100_hz_with_preview():
+    mpc = MPC(ts=TS)
+    a, b, c = g_plant(ModelDescription())
+    x = np.zeros(3)
+    t = np.arange(3000) * TS
+    r = 3.5 - 2.8 * np.cos(2 * np.pi * 100 * t)
+    err = []
+    for k in range(len(r) - 11):
+        y = float(c @ x)
+        err.append(r[k] - y)
+        u = mpc.step(y, r[k:k + 11])
+        mpc.applied(u)
+        x = a @ x + b * u
+    assert np.sqrt(np.mean(np.square(err[1000:]))) < 0.1  # µm, 3.6 % of the 2.8 µm amplitude
+
+
+def test_mpc_holds_the_last_good_command_when_the_solver_fails():
+    mpc = MPC(ts=TS)
+    u_good = mpc.step(0.0, np.full(11, 2.0))
+    mpc.applied(u_good)
+    mpc.solver.update_settings(max_iter=1, check_termination=1)  # cannot converge now
+    u = mpc.step(0.0, np.full(11, 6.0))
+    assert mpc.failures == 1
+    assert u == pytest.approx(u_good)
+
+
+def test_pi_inverse_cancels_the_pi_model():
+    m = ModelDescription()
+    inv = PIInverse(m.pi_weights, m.pi_thresholds)
+    model = PIModel(m.pi_weights, m.pi_thresholds)
+    rng = np.random.default_rng(3)
+    # random walk of linear inputs inside what 0-100 V can reach on every branch
+    v = np.clip(50 + np.cumsum(rng.normal(0, 2.0, 4000)), 5, 90)
+    err = []
+    for vk in v:
+        u = inv.step(vk)
+        err.append(u - model.step(u) - vk)
+    assert np.max(np.abs(err)) < 1e-6   # V; the fixed point converges to 1e-9 per step
+
+
+def test_fffb_npz_ignore_finds_the_rhp_zeros_and_tracks_the_model_open_loop():
+    m = ModelDescription()
+    ff = FFFB(m, ts=TS, ki=0.0)
+    assert sorted(np.round(ff.nmp_zeros.imag)) == [-11702.0, 11702.0]
+    assert np.allclose(ff.nmp_zeros.real, 8226.86, atol=0.5)
+    # plant = PI model followed by d33 * Gn(s) (with G's feedthrough, held input)
+    pi = PIModel(m.pi_weights, m.pi_thresholds)
+    a, b, c, d = tf_zoh(m.g_num, m.g_den, TS)
+    b, c, d = b[:, 0], c[0], float(d[0, 0])
+    dc = m.g_dc_gain
+    x = np.zeros(3)
+    t = np.arange(5000) * TS
+    r = 3.5 - 2.8 * np.cos(2 * np.pi * 10 * t)
+    err, v = [], 0.0
+    for k in range(len(r) - 11):
+        y = m.d33_um_per_v * (float(c @ x) + d * v) / dc
+        err.append(r[k] - y)
+        u = ff.step(y, r[k:k + 11])
+        v = u - pi.step(u)
+        x = a @ x + b * v
+    assert np.sqrt(np.mean(np.square(err[1000:]))) < 0.05  # µm at 10 Hz without any feedback
+
+
+def test_model_file_round_trip_and_clear_errors(tmp_path):
+    m = ModelDescription(k_m=1.5e7, psi={22.0: 1.0, 40.0: 1.07}, source="test")
+    p = tmp_path / "model.toml"
+    m.save(p)
+    back = ModelDescription.load(p)
+    assert back == m
+    p.write_text("bogus = 1\n" + p.read_text())
+    with pytest.raises(ModelFileError, match="unknown key 'bogus'"):
+        ModelDescription.load(p)
+    p.write_text('k_m = "fast"\n')
+    with pytest.raises(ModelFileError, match="k_m: expected a number"):
+        ModelDescription.load(p)
+    p.write_text('g_num = [1.0]\ng_den = [1.0, -5.0, 6.0]\n')
+    with pytest.raises(ModelFileError, match="stable"):
+        ModelDescription.load(p)

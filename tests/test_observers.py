@@ -1,0 +1,128 @@
+"""Observers and reallocation on the node's physics (no bus)."""
+import numpy as np
+import pytest
+
+from controllers.ftc import FaultTolerantController, Reallocation
+from controllers.model import ModelDescription
+from controllers.observers import HGO, FaultObserver, SlidingModeFaultObserver
+from controllers.hysteresis import PIModel
+from controllers.tracking import PID
+from firmware_model.params import PlantParams
+from firmware_model.physics import DPSAPlant
+from hil.offline import simulate
+from hil.references import paper_profile
+
+TS = 1 / 2500
+OPERATIONAL = np.array([0, 1, 1, 1, 1, 1, 1, 0], float)
+
+
+def sine_ref(f=1.0, seconds=3.0, lo=0.7, hi=6.3):
+    t = np.arange(int(seconds / TS) + 20) * TS
+    return lo + (hi - lo) * (1 - np.cos(2 * np.pi * f * t)) / 2
+
+
+def test_hgo_discretisation_is_stable_and_converges_on_a_known_signal():
+    hgo = HGO(ts=TS)
+    assert np.all(np.real(np.linalg.eigvals(hgo.a_h)) < 0)
+    assert np.all(np.abs(np.linalg.eigvals(hgo.ad)) < 1)
+    # known signal: the noiseless plant under a 20 Hz drive, with a wrong initial estimate
+    plant = DPSAPlant(PlantParams(noise_um=0.0, disturbance_um=0.0), TS, np.random.default_rng(0))
+    pi = PIModel(ModelDescription().pi_weights, ModelDescription().pi_thresholds)
+    hgo.x = np.array([2.0, 500.0, 0.0])
+    u_prev, h_prev = 0.0, 0.0
+    errs = []
+    for k in range(1250):
+        u = 50 + 40 * np.sin(2 * np.pi * 20 * k * TS)
+        x_true, v_true = plant.state
+        xh = hgo.step(plant.displacement_um, u_prev, 1.0, h_prev)
+        errs.append((xh[0] - x_true, xh[1] - v_true, v_true))
+        h_prev, u_prev = pi.step(u), u
+        plant.step(OPERATIONAL * u)
+    e = np.array(errs[250:])              # after 0.1 s
+    assert np.max(np.abs(e[:, 0])) < 3e-3                         # µm: 0.1 % of the 2.7 µm amplitude
+    assert np.max(np.abs(e[:, 1])) < 0.05 * np.max(np.abs(e[:, 2]))  # within 5 % of the velocity amplitude
+
+
+def test_smo_lyapunov_matrix_reproduces_the_papers_p():
+    smo = SlidingModeFaultObserver(ts=TS)
+    assert smo.P[0, 0] == pytest.approx(6.7e3, rel=0.01)
+    assert smo.P[0, 1] == pytest.approx(-8.2e-4, rel=0.01)
+    assert smo.P[1, 1] == pytest.approx(4.1e-4, rel=0.01)
+    # trap 6: A - LC with L = diag(2, 1) has eigenvalues -3036 ± 2663j, not the printed -6800 ± 5980j
+    ev = np.linalg.eigvals(smo.a0)
+    assert sorted(np.round(ev.imag)) == [-2663.0, 2663.0]
+    assert np.allclose(ev.real, -3036.5)
+
+
+def observer_alone(kind, temp, fault_t=None, seconds=2.0):
+    """PID on the six operational layers, observer watching, no reallocation."""
+    ctrl = FaultTolerantController(PID(ts=TS), ts=TS, observer=kind, reallocate=False)
+    faults = [(fault_t, 3)] if fault_t is not None else []
+    return simulate(ctrl, sine_ref(1.0, seconds), temperature_c=temp, faults=faults)
+
+
+def test_fdesmo_estimate_goes_to_about_minus_one_after_losing_a_layer():
+    res = observer_alone("fdesmo", 22.0, fault_t=1.0)
+    before = res.f_hat[(res.t > 0.5) & (res.t < 1.0)]
+    after = res.f_hat[(res.t > 1.3) & (res.t < 1.8)]
+    assert np.max(np.abs(before)) < 0.15
+    assert np.median(after) == pytest.approx(-1.0, abs=0.2)
+
+
+def test_fdesmo_returns_near_zero_once_a_backup_restores_six_layers():
+    ctrl = FaultTolerantController(PID(ts=TS), ts=TS, observer="fdesmo")
+    res = simulate(ctrl, sine_ref(1.0, 2.5), faults=[(1.5, 3)])
+    on = np.flatnonzero(res.backups[:, 0])
+    assert on.size and 1.5 <= res.t[on[0]] < 1.53           # backup 1 within 30 ms
+    assert not res.backups[:, 1].any()                      # one fault, one backup (P0, trap 5)
+    assert res.f_hat[res.t > 1.5].min() < -0.5
+    late = res.f_hat[(res.t > 1.8) & (res.t < 2.5)]
+    assert np.max(np.abs(late)) < 0.3
+
+
+@pytest.mark.parametrize("temp, smo_min", [(40.0, 0.15), (60.0, 0.5)])
+def test_smo_drifts_with_temperature_where_fdesmo_does_not(temp, smo_min):
+    # psi(40 °C) = 1.071, psi(60 °C) = 1.150: without temperature decoupling the SMO reads
+    # the extra output as a positive fault (+0.21 and +0.66 here), so a real breakdown
+    # (-1) no longer crosses r1 = -0.5 (Fig. 6c: "the backup layer fails to activate").
+    smo = observer_alone("smo", temp, seconds=1.5)
+    fde = observer_alone("fdesmo", temp, seconds=1.5)
+    at22 = observer_alone("smo", 22.0, seconds=1.5)
+    m = smo.t > 0.5
+    assert np.median(smo.f_hat[m]) > smo_min
+    assert np.max(np.abs(at22.f_hat[m])) < 0.05
+    assert np.max(np.abs(fde.f_hat[m])) < 0.05
+
+
+def test_reallocation_logic_latches_first_then_second_backup():
+    r = Reallocation()
+    seq = [0.0] * 5 + [-0.55] * 3 + [-0.1] * 10 + [-0.65] * 2 + [0.0] * 5
+    states = [tuple(r.update(f, TS)) for f in seq]
+    assert states[4] == (False, False)
+    assert states[5] == (True, False)       # first sample below r1 = -0.5
+    assert states[17] == (True, False)      # latched while f_hat recovers
+    assert states[18] == (True, True)       # below r2 = -0.6
+    assert states[-1] == (True, True)
+    assert r.enable_mask() == 0xFF
+    ch = r.channels(42.0, np.zeros(8))
+    assert np.all(ch == 42.0)
+    with pytest.raises(ValueError, match="r1 > r2"):
+        Reallocation((-0.6, -0.5))
+
+
+def test_full_loop_first_fault_first_backup_second_fault_second_backup():
+    t = np.arange(int(3.3 / TS)) * TS
+    ref = paper_profile(0.7, 6.29, t)
+    ctrl = FaultTolerantController(PID(ts=TS), ts=TS, observer="fdesmo")
+    res = simulate(ctrl, ref, faults=[(1.5, 2), (2.5, 4)], steps=int(3.0 / TS))
+    on1 = res.t[np.argmax(res.backups[:, 0])]
+    on2 = res.t[np.argmax(res.backups[:, 1])]
+    assert res.backups[:, 0].any() and res.backups[:, 1].any()
+    assert 1.5 <= on1 < 1.55
+    assert 2.5 <= on2 < 2.6
+    assert np.max(np.abs(res.f_hat[res.t > 2.8])) < 0.3
+
+
+def test_observer_kind_is_checked():
+    with pytest.raises(ValueError, match="observer"):
+        FaultObserver(ts=TS, kind="kalman")
