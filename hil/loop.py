@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import signal
 import sys
+import threading
 import time
 import uuid
 from dataclasses import asdict, dataclass, field
@@ -301,7 +302,16 @@ class Run:
         node = None
         self.bus = None
         wall0 = time.perf_counter()
+        self._stop_requested = False
         prev_sigint = signal.getsignal(signal.SIGINT)
+        if threading.current_thread() is threading.main_thread():
+            # Ctrl-C asks the loop to stop at the next period boundary, so no writer is cut
+            # in the middle of a frame; a second Ctrl-C aborts at once.
+            def on_sigint(signum, frame):
+                if self._stop_requested:
+                    raise KeyboardInterrupt
+                self._stop_requested = True
+            signal.signal(signal.SIGINT, on_sigint)
         try:
             if cfg.node == "inprocess":
                 node = InProcessNode(self.spec, seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c)
@@ -317,7 +327,12 @@ class Run:
             for f in self.faults:
                 self.sim.break_layer(f.layer, at_s=f.at_s, when=f.when)
             self.status = "running"
+            # a run killed outright (kill -9, power loss) still leaves a metrics.json saying so
+            write_json_atomic(self.out / "metrics.json", {"schema": M.SCHEMA, "status": "running",
+                                                          "run": {**asdict(cfg), "run_id": self.run_id}})
             self._loop(closed)
+            if self._stop_requested:
+                raise KeyboardInterrupt
             self.status = "completed"
         except KeyboardInterrupt:
             self.status = "interrupted"
@@ -331,7 +346,8 @@ class Run:
             self._finish(node, wall0)
             raise
         finally:
-            signal.signal(signal.SIGINT, prev_sigint)
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGINT, prev_sigint)
         return self._finish(node, wall0)
 
     def _loop(self, closed: bool) -> None:
@@ -395,6 +411,8 @@ class Run:
             self.latency[k] = time.perf_counter() - t_rx
             k += 1
             self.k_done = k
+            if self._stop_requested:
+                break
             if k - self._flushed >= CHUNK:
                 self._flush_records(k)
             prog.update(k)

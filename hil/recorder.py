@@ -144,6 +144,10 @@ class BusLog:
         self.frames = 0
 
     def __call__(self, msg: can.Message) -> None:
+        # BLF stores channels as numbers and python-can derives them from the channel
+        # name's digits: a virtual bus named 'piezo-hil-1a2b70041' would overflow the
+        # 16-bit field. The log holds one bus, logged as the writer's default channel.
+        msg.channel = None
         self.writer.on_message_received(msg)
         self.frames += 1
 

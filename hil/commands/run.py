@@ -4,7 +4,6 @@ from __future__ import annotations
 import os
 import sys
 
-from ..errors import ConfigError
 from ..loop import CONTROLLERS, OBSERVERS, RunConfig, run
 
 
@@ -53,8 +52,12 @@ def main(args) -> int:
                     ki=args.ki, progress=not args.quiet, noise_um=args.noise)
     m = run(cfg)
     print(summary(m, args.out))
-    if m["status"] != "completed":
-        raise ConfigError(m["error"] or m["status"]) if m["status"] == "failed" else KeyboardInterrupt()
+    if m["status"] == "failed":
+        print(f"hil run: error: {m['error']} (records so far are in {args.out})", file=sys.stderr)
+        return 1
+    if m["status"] == "interrupted":
+        print(f"hil run: interrupted; records up to the stop are in {args.out}", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -1,0 +1,54 @@
+"""Read a run's records back: run.rrd through rerun's own reader, the bus log through
+python-can's LogReader decoded with the shipped DBC. Used by tests and ``hil identify``."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import numpy as np
+
+from firmware_model import protocol as P
+
+
+def rrd_series(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """entity path -> (time s, value) of every scalar series in a recording, sorted by time.
+
+    Reads with ``rerun.chunk.RrdReader``; works on files without a footer (a killed run)."""
+    from rerun.chunk import RrdReader
+    parts: dict[str, list] = {}
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        if chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        names = rb.schema.names
+        col = next((n for n in names if n.endswith("Scalars:scalars")), None)
+        if col is None or "time" not in names:
+            continue
+        t = np.asarray(rb.column("time").cast("int64").to_numpy(zero_copy_only=False), dtype=float) * 1e-9
+        vals = rb.column(col).to_pylist()
+        v = np.array([x[0] if x else np.nan for x in vals], dtype=float)
+        parts.setdefault(str(chunk.entity_path), []).append((t, v))
+    out = {}
+    for k, lst in parts.items():
+        t = np.concatenate([a for a, _ in lst])
+        v = np.concatenate([b for _, b in lst])
+        o = np.argsort(t, kind="stable")
+        out[k] = (t[o], v[o])
+    return out
+
+
+def bus_frames(path: str | Path, names=("NODE_SENSOR", "BENCH_CMD")) -> dict[str, list[dict]]:
+    """Decode a .blf/.asc bus log with the DBC: message name -> list of signal dicts
+    (each with ``_t`` the log timestamp)."""
+    db = P.load_database()
+    wanted = {db.get_message_by_name(n).frame_id: n for n in names}
+    out: dict[str, list[dict]] = {n: [] for n in names}
+    for msg in can.LogReader(str(path)):
+        name = wanted.get(msg.arbitration_id)
+        if name is None or msg.is_error_frame:
+            continue
+        d = P.codec(name).decode(bytes(msg.data))
+        d["_t"] = msg.timestamp
+        d["_rx"] = msg.is_rx
+        out[name].append(d)
+    return out

@@ -1,0 +1,228 @@
+"""The bench end to end over python-can's virtual bus, and its records read back."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+from firmware_model import protocol as P
+from hil.bus import open_bus, parse_bus
+from hil.cli import main as cli_main
+from hil.errors import BusOpenError, ConfigError
+from hil.loop import RunConfig, run
+from hil.readback import bus_frames, rrd_series
+
+SCHEMA_KEYS = {
+    "run": {"controller", "observer", "temperature_c", "reference", "seed", "clock", "bus", "duration_s"},
+    "tracking": {"rmse_um", "maxe_um", "segments"},
+    "diagnosis": {"false_alarms", "missed"},
+    "bus": {"frames", "load", "nominal_bitrate", "data_bitrate"},
+    "timing": {"steps", "wall_s", "deadline_misses"},
+}
+FAULT_KEYS = {"layer", "t_fault_s", "t_detected_s", "t_backup_on_s", "backup_layer", "convergence_s"}
+SEGMENT_KEYS = {"name", "t0_s", "t1_s", "rmse_um", "maxe_um"}
+
+
+def check_schema(m):
+    assert m["schema"] == 1
+    for block, keys in SCHEMA_KEYS.items():
+        assert keys <= set(m[block]), f"{block} lacks {keys - set(m[block])}"
+    for s in m["tracking"]["segments"]:
+        assert SEGMENT_KEYS <= set(s)
+    for f in m["faults"]:
+        assert FAULT_KEYS <= set(f)
+
+
+@pytest.fixture(scope="module")
+def paper_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    m = run(RunConfig(out=str(out), progress=False, strict_rerun=True))   # defaults: MPC, FDeSMO, 23 °C
+    return out, m
+
+
+def test_paper_scenario_tracks_and_handles_both_faults(paper_run):
+    out, m = paper_run
+    assert m["status"] == "completed", m["error"]
+    check_schema(m)
+    seg = {s["name"]: s for s in m["tracking"]["segments"]}
+    # bounds for MPC at 23 °C on the 10-90 % profile (measured 0.035 / 0.02 / 0.06-0.11 µm)
+    assert seg["1Hz"]["rmse_um"] < 0.06
+    assert seg["50Hz"]["rmse_um"] < 0.08
+    assert seg["100Hz"]["rmse_um"] < 0.20
+    faults = m["faults"]
+    assert [f["layer"] for f in faults] == [3, 5]
+    assert [f["backup_layer"] for f in faults] == [1, 8]          # first backup first, second second
+    assert 1.5 <= faults[0]["t_fault_s"] < 1.53                    # at the 1 Hz maximum (1.5 s)
+    assert 3.1 <= faults[1]["t_fault_s"] < 3.11                    # at a 100 Hz minimum
+    for f in faults:
+        assert 0 < f["t_detected_s"] - f["t_fault_s"] < 0.05
+        assert f["t_backup_on_s"] >= f["t_detected_s"]
+        assert f["convergence_s"] is not None and f["convergence_s"] < 0.05
+    assert m["diagnosis"] == {"false_alarms": 0, "missed": 0, "unrecovered": 0}
+    assert 0.3 < m["bus"]["load"] < 0.5
+    assert m["timing"]["steps"] == 8025
+    assert m["controller_stats"]["mpc_failures"] == 0
+
+
+def test_rrd_reads_back_with_rerun_and_matches_the_metrics(paper_run):
+    out, m = paper_run
+    series = rrd_series(out / "run.rrd")
+    for key in ("/tracking/sensor", "/tracking/reference", "/error/tracking", "/diagnosis/fault/f_hat",
+                "/diagnosis/p_hat", "/backups/backup1", "/backups/backup2", "/temperature/internal_tc",
+                *(f"/voltages/ch{i}" for i in range(1, 9))):
+        assert key in series, key
+    t, e = series["/error/tracking"]
+    assert len(t) == 8025 and t[-1] == pytest.approx(3.2096)
+    scored = (t >= 1.0)
+    assert np.sqrt(np.mean(e[scored] ** 2)) == pytest.approx(m["tracking"]["rmse_um"], rel=1e-6)
+    t1, b1 = series["/backups/backup1"]
+    assert t1[np.argmax(b1 > 0.5)] == pytest.approx(m["faults"][0]["t_backup_on_s"])
+    assert np.all(series["/voltages/ch2"][1] <= 100.0)
+    assert series["/temperature/internal_tc"][1].mean() == pytest.approx(23.0, abs=0.2)
+    assert "/tracking/fault_true" in series and len(series["/tracking/fault_true"][0]) == 2
+    rerun = os.path.join(os.path.dirname(sys.executable), "rerun")
+    r = subprocess.run([rerun, "rrd", "verify", str(out / "run.rrd")], capture_output=True, text=True,
+                       env={**os.environ, "CI": "1"})
+    assert r.returncode == 0, r.stderr
+
+
+def test_bus_log_reads_back_with_python_can_and_decodes_with_the_dbc(paper_run):
+    out, m = paper_run
+    frames = bus_frames(out / "bus.blf")
+    cmds, sensors = frames["BENCH_CMD"], frames["NODE_SENSOR"]
+    assert len(cmds) == 8025 and len(sensors) == 8025
+    assert [c["Counter"] for c in cmds[:300]] == [(k + 1) & 0xFF for k in range(300)]
+    assert all(c["Enable"] & 0b01111110 == 0b01111110 for c in cmds)       # operational always on
+    assert cmds[-1]["Enable"] == 0xFF                                       # both backups at the end
+    assert sensors[1]["Sample"] == 1 and sensors[-1]["Sample"] == 8024
+    total = sum(1 for _ in can.LogReader(str(out / "bus.blf")))
+    assert total == m["bus"]["frames"]
+
+
+@pytest.mark.parametrize("controller", ["pid", "fffb"])
+def test_other_controllers_complete_the_scenario(tmp_path, controller):
+    m = run(RunConfig(controller=controller, out=str(tmp_path), progress=False))
+    assert m["status"] == "completed"
+    assert m["diagnosis"]["missed"] == 0 and m["diagnosis"]["false_alarms"] == 0
+    seg = {s["name"]: s for s in m["tracking"]["segments"]}
+    assert seg["1Hz"]["rmse_um"] < 0.06
+
+
+def test_sixty_degrees_shows_the_sign_gate_limit(tmp_path):
+    # trap 8: psi(60 °C) = 1.15 > 1.08 -> the FDeSMO misses the breakdown at the 1 Hz maximum;
+    # the bench must report it, not hide it
+    m = run(RunConfig(temperature_c=60.0, out=str(tmp_path), progress=False))
+    assert m["status"] == "completed"
+    assert m["faults"][0]["t_backup_on_s"] is None or m["faults"][0]["t_backup_on_s"] > 2.0
+    assert m["diagnosis"]["missed"] + m["diagnosis"]["false_alarms"] >= 1
+
+
+def test_open_loop_drive_records_without_scoring(tmp_path):
+    m = run(RunConfig(controller="open-loop", drive="sine:10:0:100", duration_s=0.3, faults=[], out=str(tmp_path),
+                      progress=False))
+    assert m["status"] == "completed"
+    assert m["tracking"]["rmse_um"] is None
+    s = rrd_series(tmp_path / "run.rrd")
+    y = s["/tracking/sensor"][1]
+    assert 6.5 < y.max() < 7.3     # 0-100 V: the 7 µm stroke
+
+
+def test_bad_arguments_get_clear_errors(tmp_path):
+    with pytest.raises(ConfigError, match="--controller"):
+        run(RunConfig(controller="lqr", out=str(tmp_path)))
+    with pytest.raises(ConfigError, match="LAYER@TIME"):
+        run(RunConfig(faults=["three@1"], out=str(tmp_path)))
+    with pytest.raises(ConfigError, match="layer: expected 1-8"):
+        run(RunConfig(faults=["9@1.0"], out=str(tmp_path)))
+    with pytest.raises(ConfigError, match="freq_hz"):
+        run(RunConfig(reference="sine:x:1:2", out=str(tmp_path)))
+    with pytest.raises(ConfigError, match="0-100 V"):
+        run(RunConfig(controller="open-loop", drive="sine:1:0:150", out=str(tmp_path)))
+    with pytest.raises(ConfigError, match="unknown python-can interface 'nosuchbus'"):
+        parse_bus("nosuchbus:can0")
+
+
+def test_bus_open_error_names_interface_channel_and_fix():
+    with pytest.raises(BusOpenError) as e:
+        open_bus("socketcan:vcan7")
+    msg = str(e.value)
+    assert "socketcan" in msg and "vcan7" in msg
+    assert ("ip link add" in msg) or ("no SocketCAN" in msg)
+
+
+def test_cli_run_prints_a_summary_and_writes_records(tmp_path, capsys):
+    rc = cli_main(["run", "--out", str(tmp_path / "r"), "--controller", "pid", "--duration", "1.2", "--quiet",
+                   "--fault", "none", "--log-format", "asc"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "RMSE µm" in text and "1Hz" in text and "load" in text
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    check_schema(m)
+    assert m["faults"] == []
+    frames = bus_frames(tmp_path / "r" / "bus.asc")
+    assert len(frames["BENCH_CMD"]) == 3000
+    rc = cli_main(["run", "--out", str(tmp_path / "x"), "--bus", "socketcan:vcan9", "--quiet"])
+    assert rc == 1
+
+
+def _spawn_run(out, *extra):
+    env = {**os.environ, "CI": "1"}
+    return subprocess.Popen([sys.executable, "-m", "hil", "run", "--out", str(out), "--quiet", *extra],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _wait_for_records(out, proc, min_bytes=300_000, timeout=120):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        rrd = out / "run.rrd"
+        if rrd.exists() and rrd.stat().st_size > min_bytes and (out / "metrics.json").exists():
+            return
+        try:  # wait a little for the subprocess; it must still be running
+            proc.wait(timeout=0.05)
+            raise AssertionError(f"run ended early: {proc.stderr.read().decode()}")
+        except subprocess.TimeoutExpired:
+            pass
+    raise AssertionError("run produced no records in time")
+
+
+def test_killed_run_leaves_readable_records(tmp_path):
+    proc = _spawn_run(tmp_path, "--reference", "sine:1:1:6", "--duration", "60", "--fault", "none")
+    _wait_for_records(tmp_path, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    proc.stdout.close()
+    proc.stderr.close()
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["status"] == "running"                      # it never finished, and says so
+    s = rrd_series(tmp_path / "run.rrd")                 # footerless file: still readable
+    t, y = s["/tracking/sensor"]
+    assert len(t) >= 250 and np.all(np.diff(t) > 0)
+    assert np.all(np.isfinite(y))
+    frames = bus_frames(tmp_path / "bus.blf")           # all containers written before the kill
+    assert len(frames["BENCH_CMD"]) >= 250
+    assert [c["Counter"] for c in frames["BENCH_CMD"][:100]] == [(k + 1) & 0xFF for k in range(100)]
+
+
+def test_ctrl_c_closes_the_records_cleanly(tmp_path):
+    proc = _spawn_run(tmp_path, "--reference", "sine:1:1:6", "--duration", "60", "--fault", "none")
+    _wait_for_records(tmp_path, proc)
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=60)
+    proc.stdout.close()
+    proc.stderr.close()
+    assert rc == 130
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["status"] == "interrupted"
+    assert 0 < m["timing"]["steps"] < 150000
+    assert m["tracking"]["rmse_um"] is not None
+    frames = bus_frames(tmp_path / "bus.blf")
+    assert len(frames["BENCH_CMD"]) == m["timing"]["steps"]  # the bus log is complete up to the stop
+    rerun = os.path.join(os.path.dirname(sys.executable), "rerun")
+    r = subprocess.run([rerun, "rrd", "verify", str(tmp_path / "run.rrd")], capture_output=True, text=True,
+                       env={**os.environ, "CI": "1"})
+    assert r.returncode == 0, r.stderr
