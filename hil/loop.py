@@ -330,7 +330,9 @@ class Run:
             # a run killed outright (kill -9, power loss) still leaves a metrics.json saying so
             write_json_atomic(self.out / "metrics.json", {"schema": M.SCHEMA, "status": "running",
                                                           "run": {**asdict(cfg), "run_id": self.run_id}})
+            t_loop = time.perf_counter()
             self._loop(closed)
+            self.loop_s = time.perf_counter() - t_loop
             if self._stop_requested:
                 raise KeyboardInterrupt
             self.status = "completed"
@@ -527,8 +529,9 @@ class Run:
             "bus": {"frames": len(frames), "tx_frames": len(self.tx_frames), "rx_frames": len(self.rx_frames),
                     "load": P.bus_load(frames, dur) if frames else 0.0, "nominal_bitrate": 1_000_000,
                     "data_bitrate": 5_000_000, "period_load": P.period_load()},
-            "timing": {"steps": k, "wall_s": wall, "steps_per_s": k / wall if wall > 0 else None,
-                       "realtime_factor": (k * self.ts) / wall if wall > 0 else None,
+            "timing": {"steps": k, "wall_s": wall, "loop_s": getattr(self, "loop_s", None),
+                       "steps_per_s": k / self.loop_s if getattr(self, "loop_s", 0) else None,
+                       "realtime_factor": (k * self.ts) / self.loop_s if getattr(self, "loop_s", 0) else None,
                        "deadline_misses": self.deadline_misses if cfg.clock == "realtime" else 0,
                        "late_frames": self.late_frames,
                        "latency_us": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),

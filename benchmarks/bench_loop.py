@@ -1,0 +1,55 @@
+"""Lock-step steps per second of the whole bench loop (node, codec, python-can virtual
+bus, recording and bus log in the loop) next to the same computation called directly
+(hil.offline.simulate: physics + controller, no bus), measured in the same run.
+
+    .venv/bin/python benchmarks/bench_loop.py [--duration 2.0]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _util import table  # noqa: E402
+
+from hil.loop import RunConfig, build_controller, run  # noqa: E402
+from hil.offline import simulate  # noqa: E402
+from hil.references import reference  # noqa: E402
+from controllers.model import ModelDescription  # noqa: E402
+
+TS = 1 / 2500
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--repeats", type=int, default=2)
+    args = ap.parse_args()
+    rows = []
+    for ctrl in ("pid", "mpc", "fffb"):
+        best_bus, best_direct = 0.0, 0.0
+        for _ in range(args.repeats):
+            with tempfile.TemporaryDirectory() as d:
+                m = run(RunConfig(controller=ctrl, duration_s=args.duration, out=d, progress=False))
+            loop_s = m["timing"]["loop_s"]
+            best_bus = max(best_bus, m["timing"]["steps"] / loop_s)
+            cfg = RunConfig(controller=ctrl)
+            c = build_controller(cfg, ModelDescription(), TS)
+            ref = reference("paper", ts=TS, duration_s=args.duration, preview=12).values
+            t0 = time.perf_counter()
+            res = simulate(c, ref, faults=[(1.5, 2)])
+            best_direct = max(best_direct, len(res.t) / (time.perf_counter() - t0))
+        rows.append((ctrl, f"{best_bus:,.0f}", f"{best_bus * TS:.2f}x", f"{best_direct:,.0f}",
+                     f"{best_direct * TS:.2f}x", f"{best_bus / best_direct:.2f}"))
+    print(table(rows, ["controller", "bus loop steps/s", "vs real time", "direct steps/s", "vs real time",
+                       "bus/direct"]))
+    print("\nbus loop = hil run lock-step on python-can's virtual bus with the in-process node, rerun recording "
+          "and BLF log (loop time, set-up excluded); direct = the same physics and controller without bus, "
+          "codec, firmware or records.")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,65 @@
+"""Node cost per step (physics alone, and with frame decode/encode) and bus load per period.
+
+    .venv/bin/python benchmarks/bench_node.py
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _util import best_per_call, table  # noqa: E402
+
+from firmware_model import protocol as P  # noqa: E402
+from firmware_model.node import VirtualNode  # noqa: E402
+from firmware_model.params import PlantParams  # noqa: E402
+from firmware_model.physics import DPSAPlant  # noqa: E402
+
+
+def main() -> None:
+    ts = 1 / 2500
+    plant = DPSAPlant(PlantParams(), ts, np.random.default_rng(0))
+    volts = np.array([0, 50, 50, 50, 50, 50, 50, 0], float)
+    t_phys = best_per_call(lambda: (plant.step(volts), plant.measure()), 20000)
+
+    node = VirtualNode(None, seed=0)  # no bus: handle() + the sensor encode, no transport
+    node.boot()
+    ctrl = P.codec("NODE_CONTROL").encode({"Request": 1, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
+                                           "SetpointValid": 0})
+    node.handle(can.Message(arbitration_id=P.ID_CONTROL, is_fd=True, is_extended_id=False, data=ctrl))
+    cmd = P.codec("BENCH_CMD")
+    sensor = P.codec("NODE_SENSOR")
+    state = {"k": 0}
+
+    def node_step():
+        state["k"] += 1
+        data = cmd.encode({"Counter": state["k"] & 0xFF, "Enable": 0x7E, **{f"Dac{i}": 32768 for i in range(1, 9)}})
+        node.handle(can.Message(arbitration_id=P.ID_CMD, is_fd=True, is_extended_id=False, data=data))
+        sensor.encode(node._sensor_values)
+
+    t_node = best_per_call(node_step, 20000)
+    db = P.load_database()
+    m = db.get_message_by_name("BENCH_CMD")
+    vals = {"Counter": 1, "Enable": 0x7E, **{f"Dac{i}": 32768 for i in range(1, 9)}}
+    t_cantools = best_per_call(lambda: m.decode(m.encode(vals)), 20000)
+    t_fast = best_per_call(lambda: cmd.decode(cmd.encode(vals)), 20000)
+    period = ts
+    rows = [("physics step + sensor sample", f"{t_phys * 1e6:.1f} µs", f"{t_phys / period:.1%}"),
+            ("node step: decode CMD, firmware, physics, encode SENSOR", f"{t_node * 1e6:.1f} µs",
+             f"{t_node / period:.1%}"),
+            ("BENCH_CMD encode+decode, cantools", f"{t_cantools * 1e6:.1f} µs", f"{t_cantools / period:.1%}"),
+            ("BENCH_CMD encode+decode, FastCodec", f"{t_fast * 1e6:.1f} µs", f"{t_fast / period:.1%}")]
+    print(table(rows, ["node cost per step", "time", "of a 400 µs period"]))
+    print(f"\nFastCodec / cantools: {t_fast / t_cantools:.2f} (same run)")
+    bits = {n: P.frame_bits(db.get_message_by_name(n).length) for n in ("BENCH_CMD", "NODE_SENSOR")}
+    print(f"\nbus load per period at 2.5 kHz, 1 Mbit/s nominal / 5 Mbit/s data, worst-case stuffing: "
+          f"{P.period_load():.1%}")
+    for n, (nom, dat) in bits.items():
+        print(f"  {n}: {nom} nominal + {dat} data bits = {nom / 1e6 * 1e6 + dat / 5e6 * 1e6:.1f} µs")
+
+
+if __name__ == "__main__":
+    main()

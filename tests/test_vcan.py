@@ -1,0 +1,98 @@
+"""The same bench over real SocketCAN (vcan0): node and bench as separate processes.
+
+Marked ``vcan``: skipped with a reason where no vcan0 exists; CI runs them inside
+../shared/vcan-vm/vcan-vm.sh, whose guest kernel has vcan (and runs Python ~15x slower,
+so the scenarios here are short)."""
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import can
+import pytest
+
+from firmware_model import protocol as P
+from firmware_model.node import VirtualNode
+from hil.bus import open_bus
+from hil.loop import RunConfig, run
+from hil.readback import bus_frames, rrd_series
+
+pytestmark = pytest.mark.vcan
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def node_process():
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "node", "--bus", "socketcan:vcan0", "--sim",
+                             f"127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "CI": "1"})
+    line = proc.stdout.readline()          # "hil node: on socketcan:vcan0, ..." once it listens
+    assert "hil node: on socketcan:vcan0" in line, proc.stderr.read()
+    yield f"127.0.0.1:{port}"
+    proc.terminate()
+    proc.wait(timeout=30)
+    proc.stdout.close()
+    proc.stderr.close()
+
+
+def test_node_answers_over_socketcan_back_to_back():
+    bench, nbus = open_bus("socketcan:vcan0"), open_bus("socketcan:vcan0")
+    try:
+        node = VirtualNode(nbus, seed=0)
+        node.service()
+        ctrl = P.codec("NODE_CONTROL").encode({"Request": P.REQ_START, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
+                                               "SetpointValid": 0})
+        bench.send(can.Message(arbitration_id=P.ID_CONTROL, is_fd=True, bitrate_switch=True, is_extended_id=False,
+                               data=ctrl))
+        node.service(timeout=2.0)
+        cmd = P.codec("BENCH_CMD")
+        sensors = []
+        for k in range(1, 51):
+            bench.send(can.Message(arbitration_id=P.ID_CMD, is_fd=True, bitrate_switch=True, is_extended_id=False,
+                                   data=cmd.encode({"Counter": k, "Enable": 0x7E,
+                                                    **{f"Dac{i}": 30000 for i in range(1, 9)}})))
+            node.service(timeout=2.0)
+        while (m := bench.recv(0.5)) is not None:
+            if m.arbitration_id == P.ID_SENSOR:
+                assert m.is_fd and len(m.data) == 12
+                sensors.append(P.codec("NODE_SENSOR").decode(bytes(m.data)))
+        assert [s["Sample"] for s in sensors] == list(range(51))   # sample 0 + one per command
+        assert node.bad.as_dict() == {"unknown_id": 0, "wrong_length": 0, "counter": 0, "out_of_range": 0,
+                                      "wrong_state": 0}
+    finally:
+        bench.shutdown()
+        nbus.shutdown()
+
+
+def test_lockstep_run_against_a_separate_node_process(node_process, tmp_path):
+    m = run(RunConfig(bus="socketcan:vcan0", node="external", sim=node_process, controller="pid",
+                      reference="sine:5:1:6", duration_s=0.6, faults=["3@max>0.3"], out=str(tmp_path),
+                      progress=False, node_timeout_s=20.0))
+    assert m["status"] == "completed", m["error"]
+    assert m["run"]["bus"] == "socketcan:vcan0"
+    assert m["timing"]["steps"] == 1500
+    f = m["faults"][0]
+    assert f["layer"] == 3 and f["backup_layer"] == 1
+    assert 0 < f["t_detected_s"] - f["t_fault_s"] < 0.05
+    assert m["diagnosis"]["false_alarms"] == 0
+    assert m["tracking"]["segments"][0]["rmse_um"] < 0.2
+    frames = bus_frames(tmp_path / "bus.blf")
+    assert len(frames["BENCH_CMD"]) == 1500 and len(frames["NODE_SENSOR"]) == 1500
+    assert "/tracking/sensor" in rrd_series(tmp_path / "run.rrd")
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["faults"][0]["t_fault_s"] == pytest.approx(f["t_fault_s"])
+
+
+def test_in_process_node_on_socketcan(tmp_path):
+    m = run(RunConfig(bus="socketcan:vcan0", controller="mpc", reference="step:0.05:1:4", duration_s=0.2,
+                      faults=[], out=str(tmp_path), progress=False, node_timeout_s=20.0))
+    assert m["status"] == "completed", m["error"]
+    assert m["tracking"]["segments"][1]["maxe_um"] is not None
+    assert abs(m["tracking"]["segments"][1]["rmse_um"]) < 1.0
