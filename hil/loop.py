@@ -107,6 +107,10 @@ class RunConfig:
     strict_rerun: bool = False
     node_timeout_s: float = 2.0
     noise_um: float | None = None
+    #: Node watchdog, in periods. Default 25 (10 ms) on the lock-step clock; 250 (100 ms)
+    #: on the real-time clock, where an in-process node shares the interpreter with the
+    #: bench and Python's scheduling jitter alone reaches several ms (p99 3.5 ms here).
+    watchdog_periods: int | None = None
 
     def validate(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -125,6 +129,8 @@ class RunConfig:
             raise ConfigError(f"--node: expected inprocess or external, got {self.node!r}")
         if self.node == "external" and not self.sim:
             raise ConfigError("--node external needs --sim HOST:PORT (the node's simulation channel)")
+        if self.watchdog_periods is not None and not 1 <= self.watchdog_periods <= 255:
+            raise ConfigError(f"--watchdog: expected 1-255 periods, got {self.watchdog_periods}")
         if self.duration_s is not None and self.duration_s <= 0:
             raise ConfigError(f"--duration: expected > 0 s, got {self.duration_s}")
         if not -40.0 <= self.temperature_c <= 150.0:
@@ -215,7 +221,8 @@ class Run:
 
     # -- frames ---------------------------------------------------------------------------
     def _control(self, req: int) -> None:
-        data = P.codec("NODE_CONTROL").encode({"Request": req, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
+        wd = self.cfg.watchdog_periods or (250 if self.cfg.clock == "realtime" else 25)
+        data = P.codec("NODE_CONTROL").encode({"Request": req, "WatchdogPeriods": wd, "ChamberSetpoint": 0,
                                                "SetpointValid": 0})
         self._send(can.Message(arbitration_id=P.ID_CONTROL, is_extended_id=False, is_fd=True, bitrate_switch=True,
                                data=data))
@@ -261,6 +268,20 @@ class Run:
             if msg.arbitration_id == P.ID_SENSOR:
                 return msg
             self._other(msg, t)
+
+    def _newest_sensor(self, msg: can.Message, t: float) -> can.Message:
+        """Real time: drain what is queued and act on the newest sample (older ones are
+        deadline misses, counted by the caller from the sample numbers)."""
+        while True:
+            nxt = self.bus.recv(0.0)
+            if nxt is None:
+                return msg
+            self.log(nxt)
+            self.rx_frames.append((len(nxt.data), nxt.is_fd, nxt.bitrate_switch, nxt.is_extended_id))
+            if nxt.arbitration_id == P.ID_SENSOR:
+                msg = nxt
+            else:
+                self._other(nxt, t)
 
     # -- the run ----------------------------------------------------------------------------
     def execute(self) -> dict:
@@ -423,6 +444,8 @@ class Run:
             if self.pump:
                 self.pump()
             msg = self._wait_sensor(timeout, k * ts)
+            if realtime:
+                msg = self._newest_sensor(msg, k * ts)
             v = sensor.decode(bytes(msg.data))
             if realtime:
                 # use the newest sample; samples we never answered are deadline misses
@@ -510,7 +533,8 @@ class Run:
         frames = self.tx_frames + self.rx_frames
         dur = max(k, 1) * self.ts
         lat = self.latency[:k] * 1e6
-        sat = int(np.sum((self.u[:k] <= 0.0) | (self.u[:k] >= 100.0))) if closed else 0
+        u_done = self.u[:k][valid]  # samples the bench answered (real time skips some)
+        sat = int(np.sum((u_done <= 0.0) | (u_done >= 100.0))) if closed else 0
         mpc = self.ctrl.tracking if self.ctrl is not None and isinstance(self.ctrl.tracking, MPC) else None
         return {
             "schema": M.SCHEMA,
@@ -525,7 +549,8 @@ class Run:
             "tracking": tracking,
             "faults": faults,
             "diagnosis": diag,
-            "saturation": {"samples_at_limit": sat, "fraction": sat / max(k, 1), "clamped_frames": self.clamped},
+            "saturation": {"samples_at_limit": sat, "fraction": sat / max(int(valid.sum()), 1),
+                           "clamped_frames": self.clamped},
             "bus": {"frames": len(frames), "tx_frames": len(self.tx_frames), "rx_frames": len(self.rx_frames),
                     "load": P.bus_load(frames, dur) if frames else 0.0, "nominal_bitrate": 1_000_000,
                     "data_bitrate": 5_000_000, "period_load": P.period_load()},

@@ -226,3 +226,17 @@ def test_ctrl_c_closes_the_records_cleanly(tmp_path):
     r = subprocess.run([rerun, "rrd", "verify", str(tmp_path / "run.rrd")], capture_output=True, text=True,
                        env={**os.environ, "CI": "1"})
     assert r.returncode == 0, r.stderr
+
+
+def test_realtime_clock_accounts_for_every_sample(tmp_path):
+    # no assertion on speed: only that every sample is either answered or counted as missed
+    m = run(RunConfig(clock="realtime", controller="pid", reference="sine:5:1:6", duration_s=0.2, faults=[],
+                      out=str(tmp_path), progress=False))
+    assert m["status"] == "completed", m["error"]
+    ti = m["timing"]
+    assert ti["steps"] == 500
+    answered = len(bus_frames(tmp_path / "bus.blf")["BENCH_CMD"])
+    assert answered + ti["deadline_misses"] == 500
+    lat = ti["latency_us"]
+    assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert m["run"]["clock"] == "realtime"

@@ -37,6 +37,8 @@ def add_parser(sub) -> None:
     p.add_argument("--ki", type=float, default=None, help="integral gain, V/(µm s) (default 7000 = paper's 1000 "
                                                           "on bench signals)")
     p.add_argument("--noise", type=float, default=None, help="sensor noise, µm RMS (node default 0.003)")
+    p.add_argument("--watchdog", type=int, default=None, metavar="PERIODS",
+                   help="node watchdog in periods (default 25 lock-step, 250 real time)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=main)
 
@@ -49,7 +51,8 @@ def main(args) -> int:
                     reference=args.reference, drive=args.drive, faults=faults, seed=args.seed,
                     duration_s=args.duration, bus=args.bus, clock="realtime" if args.realtime else "lockstep",
                     out=args.out, node=args.node, sim=args.sim, model=args.model, log_format=args.log_format,
-                    ki=args.ki, progress=not args.quiet, noise_um=args.noise)
+                    ki=args.ki, progress=not args.quiet, noise_um=args.noise,
+                    watchdog_periods=args.watchdog)
     m = run(cfg)
     print(summary(m, args.out))
     if m["status"] == "failed":
