@@ -212,11 +212,10 @@ def test_ctrl_c_closes_the_records_cleanly(tmp_path):
     proc = _spawn_run(tmp_path, "--reference", "sine:1:1:6", "--duration", "60", "--fault", "none")
     _wait_for_records(tmp_path, proc)
     proc.send_signal(signal.SIGINT)
-    rc = proc.wait(timeout=60)
-    proc.stdout.close()
-    proc.stderr.close()
-    assert rc == 130
+    out, err = proc.communicate(timeout=60)
     m = json.loads((tmp_path / "metrics.json").read_text())
+    assert proc.returncode == 130, (proc.returncode, out.decode()[-2000:], err.decode()[-2000:], m.get("status"),
+                                    m.get("timing"))
     assert m["status"] == "interrupted"
     assert 0 < m["timing"]["steps"] < 150000
     assert m["tracking"]["rmse_um"] is not None
