@@ -17,6 +17,8 @@ the paper's.
 """
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -25,6 +27,7 @@ from .hysteresis import PIInverse
 from .lti import tf_bilinear, tf_zoh
 from .model import ModelDescription
 
+OSQP_SIGINT = 10  # osqp.SolverStatus.OSQP_SIGINT
 PAPER_KI_BENCH = 1000.0  # (DAC V) / (sensor V * s), Sec. VI-D
 
 
@@ -93,7 +96,9 @@ class MPC:
     the integral removes what the model cannot). Units: q [1/µm^2], r_du [1/V^2].
     Set up once; per step only q and the bounds change (warm started). The solver
     status is checked every step; on failure the last good command is held and
-    counted in ``failures``.
+    counted in ``failures``. OSQP catches SIGINT during a solve; an interrupted solve
+    re-raises it, so Ctrl-C reaches the bench (found by the Ctrl-C test: the signal was
+    silently eaten whenever it landed inside a solve).
     """
 
     def __init__(self, model: ModelDescription | None = None, *, ts: float, p: int = 10, m: int = 10,
@@ -168,6 +173,10 @@ class MPC:
         status, x0 = self._solve(qv, lo, hi)
         self.solves += 1
         self.last_status = status
+        if status == OSQP_SIGINT:
+            # OSQP listens for SIGINT during a solve and swallows it ("Solver interrupted"):
+            # hand the Ctrl-C back to Python so the caller's handler sees it.
+            signal.raise_signal(signal.SIGINT)
         if status in (1, 2) and np.isfinite(x0):  # OSQP_SOLVED or OSQP_SOLVED_INACCURATE
             u = x0 + self.integral
         else:

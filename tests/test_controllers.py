@@ -166,3 +166,20 @@ def test_model_file_round_trip_and_clear_errors(tmp_path):
     p.write_text('g_num = [1.0]\ng_den = [1.0, -5.0, 6.0]\n')
     with pytest.raises(ModelFileError, match="stable"):
         ModelDescription.load(p)
+
+
+def test_mpc_hands_a_swallowed_ctrl_c_back_to_python(monkeypatch):
+    # OSQP catches SIGINT inside a solve and returns OSQP_SIGINT; the MPC must re-raise it
+    import signal
+    seen = []
+    prev = signal.signal(signal.SIGINT, lambda *a: seen.append(a[0]))
+    try:
+        mpc = MPC(ts=TS)
+        u0 = mpc.step(0.0, np.full(11, 2.0))
+        mpc.applied(u0)
+        monkeypatch.setattr(mpc, "_solve", lambda q, lo, hi: (10, float("nan")))
+        u = mpc.step(0.0, np.full(11, 3.0))
+    finally:
+        signal.signal(signal.SIGINT, prev)
+    assert seen == [signal.SIGINT]
+    assert u == pytest.approx(u0) and mpc.failures == 1
