@@ -111,6 +111,9 @@ class RunConfig:
     #: on the real-time clock, where an in-process node shares the interpreter with the
     #: bench and Python's scheduling jitter alone reaches several ms (p99 3.5 ms here).
     watchdog_periods: int | None = None
+    #: Overrides of the in-process node's plant parameters (firmware_model.params.PlantParams
+    #: field -> value), e.g. to generate sweeps of a non-default actuator for identification.
+    plant: dict | None = None
 
     def validate(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -181,10 +184,19 @@ class Progress:
 class InProcessNode:
     """A VirtualNode on its own bus object in this process."""
 
-    def __init__(self, spec: BusSpec, *, seed: int, clock: str, temperature_c: float):
+    def __init__(self, spec: BusSpec, *, seed: int, clock: str, temperature_c: float, plant: dict | None = None):
         from firmware_model.node import RealtimeClock, VirtualNode
+        from firmware_model.params import NodeConfig, PlantParams
+        config = None
+        if plant:
+            known = set(PlantParams.__dataclass_fields__)
+            bad = sorted(set(plant) - known)
+            if bad:
+                raise ConfigError(f"plant: unknown parameter(s) {bad}; expected some of {sorted(known)}")
+            config = NodeConfig(plant=PlantParams(**{k: tuple(v) if isinstance(v, list) else v
+                                                     for k, v in plant.items()}))
         self.bus = open_bus(spec)
-        self.node = VirtualNode(self.bus, seed=seed, clock=clock, temperature_c=temperature_c)
+        self.node = VirtualNode(self.bus, config=config, seed=seed, clock=clock, temperature_c=temperature_c)
         self.sim = self.node.sim()
         self.rt = RealtimeClock(self.node).start() if clock == "realtime" else None
         if self.rt is None:
@@ -335,7 +347,8 @@ class Run:
             signal.signal(signal.SIGINT, on_sigint)
         try:
             if cfg.node == "inprocess":
-                node = InProcessNode(self.spec, seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c)
+                node = InProcessNode(self.spec, seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c,
+                                     plant=cfg.plant)
                 self.sim, self.pump = node.sim, node.pump
             else:
                 self.sim = TcpSim(cfg.sim)

@@ -1,0 +1,512 @@
+"""Campaigns: steps and condition matrices from a TOML file, run case by case.
+
+File format (every key is checked; unknown keys are rejected with file, step and key)::
+
+    [campaign]
+    name = "paper"                 # required
+    description = "..."
+    seed = 0                       # base seed (Monte Carlo draws)
+
+    [defaults]                     # optional: defaults for every case of kind run
+    reference = "paper"
+
+    [[steps]]
+    name = "tracking"              # required, unique; case ids start with it
+    kind = "run"                   # run | characterize | soak | identify | montecarlo
+    temperatures = [19, 23, 40, 60]
+    controllers = ["pid", "mpc", "fffb"]
+    observers = ["fdesmo", "smo"]
+    faults = { none = [], paper = ["3@max>1.4", "5@min>3.1"] }
+    seeds = [0]
+
+Kinds:
+
+* ``run``: closed loop, the product temperatures x controllers x observers x fault
+  cases x seeds; optional reference, duration_s, model (a model file, or the name of
+  an ``identify`` step of this campaign), ki, noise_um.
+* ``characterize``: open loop, temperatures x drives x seeds (drives as ``--drive``).
+* ``soak``: a chamber soak to each temperature through the heater's setpoint, the
+  idle soak fast-forwarded on the lock-step clock; records the settling time.
+* ``identify``: ``from`` = a characterize step; identifies a model from its bus logs,
+  writes ``DIR/<name>/model.toml``.
+* ``montecarlo``: ``cases`` random breakdowns (time in ``fault_time_s`` = [lo, hi],
+  layer from ``layers``, temperature in ``temperature_c`` = [lo, hi]), for each of the
+  ``observers``, drawn from the campaign seed: the same file gives the same cases.
+
+Running: every case writes its own folder ``DIR/cases/<case id>/``; each finished case
+(completed or failed, with its error) is appended to ``DIR/results.jsonl`` as one line
+written with a single ``write`` on an O_APPEND file and fsync'ed. A campaign stopped at
+any point resumes with the same command: cases already in results.jsonl are skipped,
+a torn last line (power loss mid-write) is ignored and its case runs again. Steps run
+in file order; the cases of a step run in parallel (``jobs``) on local processes or on a
+Dask cluster. Results do not depend on the executor: every case is seeded.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import sys
+import time
+import tomllib
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from itertools import product
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError, HilError
+from .loop import CONTROLLERS, OBSERVERS, PAPER_FAULTS, RunConfig, parse_faults
+
+KINDS = ("run", "characterize", "soak", "identify", "montecarlo")
+COMMON = {"name", "kind", "description"}
+KEYS = {
+    "run": COMMON | {"temperatures", "controllers", "observers", "faults", "seeds", "reference", "duration_s",
+                     "model", "ki", "noise_um"},
+    "characterize": COMMON | {"temperatures", "drives", "seeds", "duration_s", "plant"},
+    "soak": COMMON | {"temperatures", "start_c", "tolerance_c", "max_hours"},
+    "identify": COMMON | {"from", "thresholds"},
+    "montecarlo": COMMON | {"cases", "observers", "controller", "temperature_c", "fault_time_s", "layers",
+                            "reference", "duration_s", "when"},
+}
+CAMPAIGN_KEYS = {"name", "description", "seed"}
+DEFAULT_KEYS = {"reference", "duration_s", "ki", "noise_um", "seeds"}
+
+
+@dataclass
+class Case:
+    id: str
+    step: str
+    kind: str
+    params: dict
+    needs: str | None = None     # identify step whose model this case uses
+
+
+@dataclass
+class Campaign:
+    path: Path
+    name: str
+    description: str
+    seed: int
+    steps: list = field(default_factory=list)     # (name, kind, [Case])
+
+    @property
+    def cases(self) -> list[Case]:
+        return [c for _, _, cases in self.steps for c in cases]
+
+
+def _slug(s) -> str:
+    return re.sub(r"[^A-Za-z0-9_.+-]+", "_", str(s))
+
+
+def _err(path, where, msg) -> ConfigError:
+    return ConfigError(f"{path}: {where}: {msg}")
+
+
+def _list(path, where, step, key, kind=float, allowed=None, default=None):
+    v = step.get(key, default)
+    if v is None:
+        raise _err(path, where, f"missing key '{key}'")
+    if not isinstance(v, list) or not v:
+        raise _err(path, where, f"{key}: expected a non-empty list, got {v!r}")
+    out = []
+    for x in v:
+        if kind is float and (isinstance(x, bool) or not isinstance(x, (int, float))):
+            raise _err(path, where, f"{key}: expected numbers, got {x!r}")
+        if kind is int and (isinstance(x, bool) or not isinstance(x, int)):
+            raise _err(path, where, f"{key}: expected integers, got {x!r}")
+        if kind is str and not isinstance(x, str):
+            raise _err(path, where, f"{key}: expected strings, got {x!r}")
+        if allowed and x not in allowed:
+            raise _err(path, where, f"{key}: expected values in {list(allowed)}, got {x!r}")
+        out.append(kind(x))
+    return out
+
+
+def _range(path, where, step, key, default):
+    v = step.get(key, default)
+    if (not isinstance(v, list) or len(v) != 2 or not all(isinstance(x, (int, float)) for x in v)
+            or v[0] > v[1]):
+        raise _err(path, where, f"{key}: expected [low, high], got {v!r}")
+    return float(v[0]), float(v[1])
+
+
+def load(path: str | Path) -> Campaign:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such campaign file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    for k in data:
+        if k not in ("campaign", "defaults", "steps"):
+            raise _err(path, "top level", f"unknown table '{k}'; expected campaign, defaults, steps")
+    head = data.get("campaign")
+    if not isinstance(head, dict) or "name" not in head:
+        raise _err(path, "[campaign]", "expected a [campaign] table with a name")
+    for k in head:
+        if k not in CAMPAIGN_KEYS:
+            raise _err(path, "[campaign]", f"unknown key '{k}'; expected one of {sorted(CAMPAIGN_KEYS)}")
+    defaults = data.get("defaults", {})
+    for k in defaults:
+        if k not in DEFAULT_KEYS:
+            raise _err(path, "[defaults]", f"unknown key '{k}'; expected one of {sorted(DEFAULT_KEYS)}")
+    steps = data.get("steps")
+    if not isinstance(steps, list) or not steps:
+        raise _err(path, "steps", "expected at least one [[steps]] table")
+    camp = Campaign(path, str(head["name"]), str(head.get("description", "")), int(head.get("seed", 0)))
+    names: dict[str, str] = {}
+    for i, st in enumerate(steps):
+        name = st.get("name")
+        where = f"steps[{i}]" + (f" ('{name}')" if name else "")
+        if not isinstance(name, str) or not name:
+            raise _err(path, where, "missing key 'name'")
+        if name in names:
+            raise _err(path, where, f"name '{name}' is used twice")
+        kind = st.get("kind")
+        if kind not in KINDS:
+            raise _err(path, where, f"kind: expected one of {list(KINDS)}, got {kind!r}")
+        for k in st:
+            if k not in KEYS[kind]:
+                raise _err(path, where, f"unknown key '{k}' for kind '{kind}'; expected one of {sorted(KEYS[kind])}")
+        cases = _expand(path, where, name, kind, st, defaults, names, camp.seed)
+        names[name] = kind
+        camp.steps.append((name, kind, cases))
+    return camp
+
+
+def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
+    cases = []
+    if kind == "run":
+        temps = _list(path, where, st, "temperatures")
+        ctrls = _list(path, where, st, "controllers", str, [c for c in CONTROLLERS if c != "open-loop"])
+        obss = _list(path, where, st, "observers", str, OBSERVERS, default=["fdesmo"])
+        seeds = _list(path, where, st, "seeds", int, default=defaults.get("seeds", [0]))
+        faults = st.get("faults", {"none": []})
+        if not isinstance(faults, dict) or not faults:
+            raise _err(path, where, "faults: expected a table of named fault cases, e.g. { none = [], paper = "
+                                    f"{list(PAPER_FAULTS)} }}")
+        for fname, specs in faults.items():
+            if not isinstance(specs, list):
+                raise _err(path, where, f"faults.{fname}: expected a list of fault specs")
+            try:
+                parse_faults(specs)
+            except ConfigError as e:
+                raise _err(path, where, f"faults.{fname}: {e}") from None
+        model = st.get("model")
+        needs = None
+        if model is not None:
+            if model in names:
+                if names[model] != "identify":
+                    raise _err(path, where, f"model: step '{model}' is a {names[model]} step, expected identify")
+                needs = model
+            elif not Path(model).is_file():
+                raise _err(path, where, f"model: expected a model file or the name of an earlier identify step, "
+                                        f"got {model!r}")
+        base = {k: st.get(k, defaults.get(k)) for k in ("reference", "duration_s", "ki", "noise_um")}
+        base["reference"] = base["reference"] or "paper"
+        for t, c, o, (fname, specs), s in product(temps, ctrls, obss, faults.items(), seeds):
+            params = {"controller": c, "observer": o, "temperature_c": t, "faults": list(specs), "seed": s,
+                      **{k: v for k, v in base.items() if v is not None}}
+            if model is not None and needs is None:
+                params["model"] = str(model)
+            cid = f"{name}/{c}-{o}-{t:g}C-{_slug(fname)}-s{s}"
+            cases.append(Case(cid, name, kind, {**params, "fault_case": fname}, needs))
+    elif kind == "characterize":
+        temps = _list(path, where, st, "temperatures")
+        drives = _list(path, where, st, "drives", str)
+        seeds = _list(path, where, st, "seeds", int, default=[0])
+        for t, d, s in product(temps, drives, seeds):
+            params = {"controller": "open-loop", "drive": d, "temperature_c": t, "faults": [], "seed": s}
+            if "duration_s" in st:
+                params["duration_s"] = float(st["duration_s"])
+            if "plant" in st:
+                if not isinstance(st["plant"], dict):
+                    raise _err(path, where, "plant: expected a table of node plant parameters")
+                params["plant"] = dict(st["plant"])
+            cases.append(Case(f"{name}/{_slug(d)}-{t:g}C-s{s}", name, kind, params))
+    elif kind == "soak":
+        temps = _list(path, where, st, "temperatures")
+        for t in temps:
+            cases.append(Case(f"{name}/{t:g}C", name, kind, {"temperature_c": t,
+                                                            "start_c": float(st.get("start_c", 22.0)),
+                                                            "tolerance_c": float(st.get("tolerance_c", 0.2)),
+                                                            "max_hours": float(st.get("max_hours", 6.0))}))
+    elif kind == "identify":
+        src = st.get("from")
+        if src not in names or names[src] != "characterize":
+            raise _err(path, where, f"from: expected the name of an earlier characterize step, got {src!r}")
+        cases.append(Case(f"{name}/model", name, kind, {"from": src, "thresholds": st.get("thresholds", "eq3")}))
+    elif kind == "montecarlo":
+        n = st.get("cases")
+        if not isinstance(n, int) or n < 1:
+            raise _err(path, where, f"cases: expected a positive integer, got {n!r}")
+        obss = _list(path, where, st, "observers", str, ("fdesmo", "smo"), default=["fdesmo", "smo"])
+        ctrl = st.get("controller", "mpc")
+        if ctrl not in CONTROLLERS or ctrl == "open-loop":
+            raise _err(path, where, f"controller: expected pid, mpc or fffb, got {ctrl!r}")
+        t_lo, t_hi = _range(path, where, st, "temperature_c", [19.0, 60.0])
+        f_lo, f_hi = _range(path, where, st, "fault_time_s", [1.2, 3.0])
+        layers = _list(path, where, st, "layers", int, range(2, 8), default=[2, 3, 4, 5, 6, 7])
+        when = st.get("when", "time")
+        if when not in ("time", "max", "min"):
+            raise _err(path, where, f"when: expected time, max or min, got {when!r}")
+        rng = np.random.default_rng([seed0, 7919])
+        ref = st.get("reference", defaults.get("reference", "paper"))
+        dur = st.get("duration_s", defaults.get("duration_s"))
+        for i in range(n):
+            temp = round(float(rng.uniform(t_lo, t_hi)), 1)
+            tf = round(float(rng.uniform(f_lo, f_hi)), 4)
+            layer = int(rng.choice(layers))
+            seed = int(rng.integers(0, 2 ** 31))
+            spec = f"{layer}@{tf}" if when == "time" else f"{layer}@{when}>{tf}"
+            for o in obss:
+                params = {"controller": ctrl, "observer": o, "temperature_c": temp, "faults": [spec], "seed": seed,
+                          "reference": ref, "fault_case": f"mc{i:03d}"}
+                if dur is not None:
+                    params["duration_s"] = float(dur)
+                cases.append(Case(f"{name}/{i:03d}-{o}-{temp:g}C-L{layer}-t{tf:g}", name, kind, params))
+    # validate every run-like case now, so a bad reference fails before hours of work
+    for c in cases:
+        if kind in ("run", "characterize", "montecarlo"):
+            try:
+                _run_config(c.params, Path("/nonexistent")).validate()
+                from .references import drive, reference
+                if kind == "characterize":
+                    drive(c.params["drive"], ts=4e-4, duration_s=c.params.get("duration_s"))
+                else:
+                    reference(c.params.get("reference", "paper"), ts=4e-4, duration_s=c.params.get("duration_s"))
+            except ConfigError as e:
+                raise _err(path, where, f"case {c.id}: {e}") from None
+    return cases
+
+
+def _run_config(params: dict, out: Path, model: str | None = None) -> RunConfig:
+    p = {k: v for k, v in params.items() if k != "fault_case"}
+    if model is not None:
+        p["model"] = model
+    return RunConfig(out=str(out), progress=False, **p)
+
+
+# -- executing cases ------------------------------------------------------------------------
+
+def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
+    """Run one case in this process; never raises (a failure is a result)."""
+    t0 = time.time()
+    out = Path(out_dir)
+    res = {"id": case["id"], "step": case["step"], "kind": case["kind"], "params": case["params"],
+           "dir": str(out), "status": "failed", "error": None, "metrics": None}
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if case["kind"] in ("run", "characterize", "montecarlo"):
+            from .loop import run
+            m = run(_run_config(case["params"], out, model))
+            res["metrics"] = m
+            res["status"] = "completed" if m["status"] == "completed" else "failed"
+            res["error"] = m.get("error")
+        elif case["kind"] == "soak":
+            res["metrics"] = soak(**case["params"])
+            res["status"] = "completed"
+        elif case["kind"] == "identify":
+            from .identify import identify_logs
+            logs = case["params"]["logs"]
+            model_path = out / "model.toml"
+            report = identify_logs(logs, out=model_path, thresholds=case["params"].get("thresholds", "eq3"))
+            res["metrics"] = report
+            res["model"] = str(model_path)
+            res["status"] = "completed"
+    except Exception as e:  # a failing case is a result, the campaign goes on
+        res["error"] = f"{type(e).__name__}: {e}"
+        res["traceback"] = traceback.format_exc(limit=6)
+    res["wall_s"] = time.time() - t0
+    return res
+
+
+def soak(temperature_c: float, start_c: float, tolerance_c: float, max_hours: float) -> dict:
+    """Heater setpoint to ``temperature_c`` from a chamber at ``start_c``; the lock-step
+    node fast-forwards the idle soak in 10 s steps until the internal thermocouple is
+    within ``tolerance_c`` (through the simulation port: the chamber is not on the bus)."""
+    from firmware_model.node import VirtualNode
+    node = VirtualNode(None, seed=0, temperature_c=start_c)
+    node.boot()
+    node.chamber.set_setpoint(temperature_c)
+    sim = node.sim()
+    t, trace = 0.0, []
+    while t < max_hours * 3600:
+        sim.fast_forward(10.0)
+        t += 10.0
+        trace.append((t, node.chamber.air, node.chamber.internal))
+        if abs(node.chamber.internal - temperature_c) <= tolerance_c:
+            break
+    settled = abs(node.chamber.internal - temperature_c) <= tolerance_c
+    return {"temperature_c": temperature_c, "start_c": start_c, "settled": settled, "soak_s": t,
+            "internal_c": node.chamber.internal, "trace": trace[:: max(1, len(trace) // 200)]}
+
+
+class Results:
+    """results.jsonl: one JSON line per finished case, appended atomically."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.done: dict[str, dict] = {}
+        if path.exists():
+            raw = path.read_bytes()
+            lines = raw.split(b"\n")
+            good = 0
+            for i, line in enumerate(lines):
+                if not line.strip():
+                    continue
+                try:
+                    r = json.loads(line)
+                except json.JSONDecodeError:
+                    if i == len(lines) - 1 or all(not x.strip() for x in lines[i + 1:]):
+                        break  # torn last line: drop it, its case runs again
+                    raise ConfigError(f"{path}:{i + 1}: corrupt line in the middle of the results") from None
+                self.done[r["id"]] = r
+                good = sum(len(x) + 1 for x in lines[:i + 1])
+            if good < len(raw):
+                with path.open("r+b") as fh:   # cut the torn tail so the next append starts clean
+                    fh.truncate(good)
+
+    def append(self, res: dict) -> None:
+        line = (json.dumps(res, default=_json_default) + "\n").encode()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, line)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        self.done[res["id"]] = res
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+class _Progress:
+    def __init__(self, total: int, skipped: int, enabled: bool):
+        self.total, self.done, self.enabled = total, skipped, enabled
+        self.t0 = time.time()
+        self.failed = 0
+
+    def case(self, res: dict) -> None:
+        self.done += 1
+        self.failed += res["status"] != "completed"
+        if not self.enabled:
+            return
+        m = res.get("metrics") or {}
+        tr = m.get("tracking") or {}
+        extra = f"RMSE {tr['rmse_um']:.3f} µm" if tr.get("rmse_um") is not None else ""
+        diag = m.get("diagnosis") or {}
+        if diag.get("missed") is not None and res["kind"] in ("run", "montecarlo"):
+            extra += f", missed {diag['missed']}, false alarms {diag.get('false_alarms')}"
+        if res["status"] != "completed":
+            extra = f"FAILED: {res['error']}"
+        el = time.time() - self.t0
+        print(f"[{self.done}/{self.total}] {res['id']}  {res['wall_s']:.1f}s  {extra}  (elapsed {el:.0f}s)",
+              file=sys.stderr, flush=True)
+
+
+def make_executor(jobs: int, executor: str | None):
+    """A concurrent.futures-like executor: local processes, or a Dask cluster."""
+    if executor:
+        if not executor.startswith("dask://"):
+            raise ConfigError(f"--executor: expected dask://HOST:PORT, got {executor!r}")
+        try:
+            from distributed import Client
+        except ImportError:
+            raise HilError("--executor dask://: needs the 'distributed' package (pip install -e '.[dask]')") from None
+        addr = "tcp://" + executor[len("dask://"):]
+        try:
+            client = Client(addr, timeout=10)
+        except OSError as e:
+            raise HilError(f"cannot reach the Dask scheduler at {addr}: {e}") from e
+        return client.get_executor(pure=False), client.close
+    if jobs <= 1:
+        return None, lambda: None
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"))
+    return pool, lambda: pool.shutdown(wait=True, cancel_futures=True)
+
+
+def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: str | None = None,
+                 progress: bool = True, retry_failed: bool = False) -> dict:
+    camp = load(path)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "campaign.toml").write_text(Path(path).read_text())
+    results = Results(out / "results.jsonl")
+    todo_all = [c for c in camp.cases if c.id not in results.done
+                or (retry_failed and results.done[c.id]["status"] != "completed")]
+    prog = _Progress(len(camp.cases), len(camp.cases) - len(todo_all), progress)
+    if progress:
+        print(f"campaign {camp.name}: {len(camp.cases)} cases, {len(camp.cases) - len(todo_all)} already done"
+              f"{', jobs ' + str(jobs) if not executor else ', ' + executor}", file=sys.stderr, flush=True)
+    pool, close = make_executor(jobs, executor)
+    try:
+        for name, kind, cases in camp.steps:
+            todo = [c for c in cases if c in todo_all]
+            if not todo:
+                continue
+            payloads = []
+            for c in todo:
+                d = {"id": c.id, "step": c.step, "kind": c.kind, "params": dict(c.params)}
+                model = None
+                if c.needs:
+                    model = _identified_model(results, camp, c.needs)
+                    if model is None:
+                        res = {"id": c.id, "step": c.step, "kind": c.kind, "params": c.params, "status": "failed",
+                               "error": f"model step '{c.needs}' has no model (it failed)", "metrics": None,
+                               "wall_s": 0.0, "dir": str(out / "cases" / c.id)}
+                        results.append(res)
+                        prog.case(res)
+                        continue
+                if kind == "identify":
+                    d["params"]["logs"] = _logs_of(results, camp, c.params["from"])
+                payloads.append((d, str(out / "cases" / c.id), model))
+            if pool is None:
+                for p in payloads:
+                    res = run_case(*p)
+                    results.append(res)
+                    prog.case(res)
+            else:
+                futs = [pool.submit(run_case, *p) for p in payloads]
+                for f in as_completed(futs):
+                    res = f.result()
+                    results.append(res)
+                    prog.case(res)
+    finally:
+        close()
+    from .report import write_report
+    summary = write_report(out, camp, results.done)
+    if progress:
+        failed = sum(1 for c in camp.cases if results.done.get(c.id, {}).get("status") != "completed")
+        print(f"campaign {camp.name}: {len(camp.cases) - failed} completed, {failed} failed; "
+              f"report: {out / 'report.md'}", file=sys.stderr, flush=True)
+    return summary
+
+
+def _identified_model(results: Results, camp: Campaign, step: str) -> str | None:
+    for c in camp.cases:
+        if c.step == step:
+            r = results.done.get(c.id)
+            if r and r["status"] == "completed":
+                return r.get("model")
+    return None
+
+
+def _logs_of(results: Results, camp: Campaign, step: str) -> list[str]:
+    logs = []
+    for c in camp.cases:
+        if c.step == step:
+            r = results.done.get(c.id)
+            if r and r["status"] == "completed":
+                logs.append(str(Path(r["dir"]) / "bus.blf"))
+    return logs

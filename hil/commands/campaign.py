@@ -1,0 +1,41 @@
+"""``hil campaign run FILE --out DIR``: a whole campaign, resumable."""
+from __future__ import annotations
+
+import sys
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("campaign", help="run a campaign file (resumable); writes results.jsonl and report.md")
+    csub = p.add_subparsers(dest="campaign_command", metavar="ACTION")
+    r = csub.add_parser("run", help="run (or resume) a campaign")
+    r.add_argument("file", help="campaign TOML file, e.g. campaigns/paper.toml")
+    r.add_argument("--out", required=True, help="campaign folder (resume: the same folder)")
+    r.add_argument("--jobs", type=int, default=1, help="parallel cases on local processes (default 1)")
+    r.add_argument("--executor", default=None, help="dask://HOST:PORT to run the cases on a Dask cluster")
+    r.add_argument("--retry-failed", action="store_true", help="run failed cases again")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=main)
+    c = csub.add_parser("check", help="validate a campaign file and list its cases")
+    c.add_argument("file")
+    c.set_defaults(func=check)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def main(args) -> int:
+    from ..campaign import run_campaign
+    if args.jobs < 1:
+        print("hil campaign: --jobs: expected >= 1", file=sys.stderr)
+        return 2
+    run_campaign(args.file, args.out, jobs=args.jobs, executor=args.executor, progress=not args.quiet,
+                 retry_failed=args.retry_failed)
+    print(f"report: {args.out}/report.md   tables: {args.out}/tables.json   results: {args.out}/results.jsonl")
+    return 0
+
+
+def check(args) -> int:
+    from ..campaign import load
+    camp = load(args.file)
+    print(f"campaign {camp.name}: {len(camp.cases)} cases")
+    for name, kind, cases in camp.steps:
+        print(f"  {name} ({kind}): {len(cases)} cases")
+    return 0

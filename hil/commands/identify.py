@@ -1,0 +1,32 @@
+"""``hil identify LOG... --out model.toml``: a model from recorded open-loop sweeps."""
+from __future__ import annotations
+
+import json
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("identify", help="identify the DPSA model from open-loop sweeps (bus logs or run.rrd)")
+    p.add_argument("logs", nargs="+", help="bus.blf / bus.asc / run.rrd of open-loop runs")
+    p.add_argument("--out", required=True, help="model file to write (TOML)")
+    p.add_argument("--thresholds", default="eq3", choices=("eq3", "table"),
+                   help="PI thresholds: eq. (3) (default) or Table I's")
+    p.add_argument("--json", action="store_true", help="print the full report as JSON")
+    p.set_defaults(func=main)
+
+
+def main(args) -> int:
+    from ..identify import identify_logs
+    rep = identify_logs(args.logs, out=args.out, thresholds=args.thresholds)
+    if args.json:
+        print(json.dumps(rep, indent=1))
+        return 0
+    print(f"identified: k/m = {rep['k_m']:.4g} 1/s^2, b/m = {rep['b_m']:.4g} 1/s  "
+          f"({rep['natural_frequency_hz']:.0f} Hz, damping {rep['damping']:.3f}), d33 = {rep['d33_um_per_v']:.5f} µm/V, "
+          f"stroke {rep['stroke_um']:.3f} µm")
+    print("psi: " + ", ".join(f"{float(t):g} °C -> {v:.4f}" for t, v in rep["psi"].items()))
+    print(f"  {'log':<50} {'T °C':>6} {'RMSE µm':>9} {'MAXE µm':>9} {'% stroke':>9}")
+    for f in rep["fits"]:
+        print(f"  {f['log'][-50:]:<50} {f['temperature_c']:6.1f} {f['rmse_um']:9.4f} {f['maxe_um']:9.4f} "
+              f"{f['rmse_pct_stroke']:9.2f}")
+    print(f"model written to {args.out}")
+    return 0

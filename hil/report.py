@@ -1,0 +1,234 @@
+"""Campaign report: DIR/report.md, the same tables in DIR/tables.json, and PNG plots.
+
+Tables built from the cases' metrics, analogues of the paper's:
+
+* Table II (fault estimation, SMO vs FDeSMO): per temperature and observer, the
+  detection delay of each breakdown (ms), missed faults, false alarms.
+* Table III (tracking without breakdown): per temperature and controller, RMSE and
+  MAXE (µm) in the 1 Hz and 100 Hz segments (fault case ``none``).
+* Table IV (convergence after reallocation): per temperature and controller, the
+  convergence time (ms) after the backup switched on, for the 1 Hz and the 100 Hz fault.
+* Monte Carlo: per observer, detection rate, false alarms, and the detection-delay
+  distribution (p50, p90, max).
+
+Plots (matplotlib, headless Agg backend): tracking RMSE per controller and temperature;
+f-hat around each breakdown for SMO vs FDeSMO; the detection-delay distribution.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _f(v, fmt="{:.3f}"):
+    return "—" if v is None else fmt.format(v)
+
+
+def _seg(m, name, key):
+    for s in (m.get("tracking") or {}).get("segments", []):
+        if s["name"] == name:
+            return s.get(key)
+    return None
+
+
+def _md(headers, rows) -> str:
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def tables(cases: list[dict]) -> dict:
+    runs = [c for c in cases if c["status"] == "completed" and c["kind"] == "run" and c.get("metrics")]
+    t3, t4, t2 = [], [], []
+    temps = sorted({c["params"]["temperature_c"] for c in runs})
+    ctrls = [x for x in ("pid", "mpc", "fffb") if any(c["params"]["controller"] == x for c in runs)]
+    for t in temps:
+        for ctrl in ctrls:
+            base = [c for c in runs if c["params"]["temperature_c"] == t and c["params"]["controller"] == ctrl
+                    and c["params"].get("fault_case") == "none" and c["params"]["observer"] == "fdesmo"]
+            if base:
+                m = base[0]["metrics"]
+                t3.append({"temperature_c": t, "controller": ctrl,
+                           "rmse_1hz_um": _seg(m, "1Hz", "rmse_um"), "maxe_1hz_um": _seg(m, "1Hz", "maxe_um"),
+                           "rmse_100hz_um": _seg(m, "100Hz", "rmse_um"), "maxe_100hz_um": _seg(m, "100Hz", "maxe_um")})
+            fl = [c for c in runs if c["params"]["temperature_c"] == t and c["params"]["controller"] == ctrl
+                  and c["params"].get("fault_case") != "none" and c["params"]["observer"] == "fdesmo"]
+            if fl:
+                f = fl[0]["metrics"]["faults"]
+                conv = [x.get("convergence_s") for x in f] + [None, None]
+                t4.append({"temperature_c": t, "controller": ctrl, "fault_case": fl[0]["params"]["fault_case"],
+                           "convergence_1hz_s": conv[0], "convergence_100hz_s": conv[1]})
+    for t in temps:
+        for obs in ("smo", "fdesmo"):
+            fl = [c for c in runs if c["params"]["temperature_c"] == t and c["params"]["observer"] == obs
+                  and c["params"].get("fault_case") != "none"]
+            if not fl:
+                continue
+            delays = [[x.get("detection_delay_s") for x in c["metrics"]["faults"]] for c in fl]
+            d1 = [d[0] for d in delays if len(d) > 0 and d[0] is not None]
+            d2 = [d[1] for d in delays if len(d) > 1 and d[1] is not None]
+            t2.append({"temperature_c": t, "observer": obs, "cases": len(fl),
+                       "delay_fault1_ms": 1e3 * float(np.median(d1)) if d1 else None,
+                       "delay_fault2_ms": 1e3 * float(np.median(d2)) if d2 else None,
+                       "missed": sum(c["metrics"]["diagnosis"]["missed"] for c in fl),
+                       "false_alarms": sum(c["metrics"]["diagnosis"]["false_alarms"] for c in fl)})
+    mc = []
+    mcs = [c for c in cases if c["status"] == "completed" and c["kind"] == "montecarlo" and c.get("metrics")]
+    for obs in ("fdesmo", "smo"):
+        sel = [c for c in mcs if c["params"]["observer"] == obs]
+        if not sel:
+            continue
+        faults = [f for c in sel for f in c["metrics"]["faults"]]
+        delays = np.array([f["detection_delay_s"] for f in faults if f.get("detection_delay_s") is not None])
+        mc.append({"observer": obs, "cases": len(sel), "faults": len(faults),
+                   "detected": int(len(delays)), "detection_rate": len(delays) / max(len(faults), 1),
+                   "false_alarms": sum(c["metrics"]["diagnosis"]["false_alarms"] for c in sel),
+                   "delay_p50_ms": 1e3 * float(np.percentile(delays, 50)) if len(delays) else None,
+                   "delay_p90_ms": 1e3 * float(np.percentile(delays, 90)) if len(delays) else None,
+                   "delay_max_ms": 1e3 * float(delays.max()) if len(delays) else None,
+                   "delays_ms": (1e3 * delays).round(2).tolist()})
+    ident = [c for c in cases if c["status"] == "completed" and c["kind"] == "identify"]
+    soaks = [c["metrics"] for c in cases if c["status"] == "completed" and c["kind"] == "soak"]
+    return {"table2_fault_estimation": t2, "table3_tracking": t3, "table4_convergence": t4, "montecarlo": mc,
+            "identification": [{k: v for k, v in c["metrics"].items()} for c in ident],
+            "soak": [{k: v for k, v in s.items() if k != "trace"} for s in soaks]}
+
+
+def write_report(out: Path, camp, done: dict) -> dict:
+    cases = [done[c.id] for c in camp.cases if c.id in done]
+    tab = tables(cases)
+    (out / "tables.json").write_text(json.dumps(tab, indent=1))
+    plots = _plots(out, cases, tab)
+    failed = [c for c in cases if c["status"] != "completed"]
+    lines = [f"# Campaign report: {camp.name}", "", camp.description, "",
+             f"{len(cases)} of {len(camp.cases)} cases finished, {len(failed)} failed. Machine-readable: "
+             "`tables.json`, every case: `results.jsonl`, `cases/<id>/`.", ""]
+    if tab["table3_tracking"]:
+        lines += ["## Tracking without breakdown (analogue of Table III)", "",
+                  _md(["T (°C)", "controller", "RMSE 1 Hz (µm)", "MAXE 1 Hz (µm)", "RMSE 100 Hz (µm)",
+                       "MAXE 100 Hz (µm)"],
+                      [(r["temperature_c"], r["controller"], _f(r["rmse_1hz_um"]), _f(r["maxe_1hz_um"]),
+                        _f(r["rmse_100hz_um"]), _f(r["maxe_100hz_um"])) for r in tab["table3_tracking"]]), ""]
+    if tab["table4_convergence"]:
+        lines += ["## Convergence after reallocation (analogue of Table IV)", "",
+                  _md(["T (°C)", "controller", "1 Hz fault (ms)", "100 Hz fault (ms)"],
+                      [(r["temperature_c"], r["controller"], _f(_ms(r["convergence_1hz_s"]), "{:.1f}"),
+                        _f(_ms(r["convergence_100hz_s"]), "{:.1f}")) for r in tab["table4_convergence"]]),
+                  "", "— : no backup switched on for that fault (missed), so no convergence time.", ""]
+    if tab["table2_fault_estimation"]:
+        lines += ["## Fault detection, SMO vs FDeSMO (analogue of Table II)", "",
+                  _md(["T (°C)", "observer", "cases", "delay fault 1 (ms)", "delay fault 2 (ms)", "missed",
+                       "false alarms"],
+                      [(r["temperature_c"], r["observer"], r["cases"], _f(r["delay_fault1_ms"], "{:.1f}"),
+                        _f(r["delay_fault2_ms"], "{:.1f}"), r["missed"], r["false_alarms"])
+                       for r in tab["table2_fault_estimation"]]), ""]
+    if tab["montecarlo"]:
+        lines += ["## Monte Carlo breakdowns", "",
+                  _md(["observer", "faults", "detected", "rate", "false alarms", "delay p50 (ms)", "p90 (ms)",
+                       "max (ms)"],
+                      [(r["observer"], r["faults"], r["detected"], f"{100 * r['detection_rate']:.0f} %",
+                        r["false_alarms"], _f(r["delay_p50_ms"], "{:.1f}"), _f(r["delay_p90_ms"], "{:.1f}"),
+                        _f(r["delay_max_ms"], "{:.1f}")) for r in tab["montecarlo"]]), ""]
+    for ident in tab["identification"]:
+        lines += ["## Identified model", "",
+                  f"k/m = {ident['k_m']:.4g} 1/s², b/m = {ident['b_m']:.4g} 1/s "
+                  f"({ident['natural_frequency_hz']:.0f} Hz, damping {ident['damping']:.3f}), "
+                  f"d33 = {ident['d33_um_per_v']:.5f} µm/V, stroke {ident['stroke_um']:.3f} µm; psi: "
+                  + ", ".join(f"{float(t):g} °C → {v:.4f}" for t, v in ident["psi"].items()), "",
+                  _md(["log", "T (°C)", "RMSE (µm)", "MAXE (µm)", "RMSE (% stroke)"],
+                      [(Path(f["log"]).parent.name, f"{f['temperature_c']:.1f}", _f(f["rmse_um"], "{:.4f}"),
+                        _f(f["maxe_um"], "{:.4f}"), _f(f["rmse_pct_stroke"], "{:.2f}")) for f in ident["fits"]]),
+                  ""]
+    if tab["soak"]:
+        lines += ["## Soaks", "", _md(["to (°C)", "from (°C)", "settled", "soak time (min)"],
+                                      [(s["temperature_c"], s["start_c"], s["settled"], f"{s['soak_s'] / 60:.1f}")
+                                       for s in tab["soak"]]), ""]
+    for title, name in plots:
+        lines += [f"## {title}", "", f"![{title}]({name})", ""]
+    if failed:
+        lines += ["## Failed cases", "", _md(["case", "error"], [(c["id"], c["error"]) for c in failed]), ""]
+    (out / "report.md").write_text("\n".join(lines))
+    return tab
+
+
+def _ms(v):
+    return None if v is None else 1e3 * v
+
+
+def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    made = []
+    t3 = tab["table3_tracking"]
+    if t3:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        temps = sorted({r["temperature_c"] for r in t3})
+        ctrls = sorted({r["controller"] for r in t3})
+        for ax, key, title in ((axes[0], "rmse_1hz_um", "1 Hz"), (axes[1], "rmse_100hz_um", "100 Hz")):
+            w = 0.8 / len(ctrls)
+            for i, c in enumerate(ctrls):
+                vals = [next((r[key] for r in t3 if r["controller"] == c and r["temperature_c"] == t), np.nan)
+                        for t in temps]
+                ax.bar(np.arange(len(temps)) + i * w, vals, w, label=c)
+            ax.set_xticks(np.arange(len(temps)) + 0.4 - w / 2, [f"{t:g} °C" for t in temps])
+            ax.set_title(f"tracking RMSE, {title}")
+            ax.set_ylabel("µm")
+        axes[0].legend()
+        fig.tight_layout()
+        fig.savefig(out / "tracking_rmse.png", dpi=110)
+        plt.close(fig)
+        made.append(("Tracking error per controller and temperature", "tracking_rmse.png"))
+    pairs = [c for c in cases if c["status"] == "completed" and c["kind"] == "run"
+             and c["params"].get("fault_case") != "none" and c.get("metrics") and c["metrics"]["faults"]]
+    temps = sorted({c["params"]["temperature_c"] for c in pairs})
+    if pairs and any(c["params"]["observer"] == "smo" for c in pairs):
+        from .readback import rrd_series
+        ctrl = "mpc" if any(c["params"]["controller"] == "mpc" for c in pairs) else pairs[0]["params"]["controller"]
+        fig, axes = plt.subplots(len(temps), 2, figsize=(10, 2.2 * len(temps)), squeeze=False, sharey=True)
+        for i, t in enumerate(temps):
+            for obs, style in (("smo", "tab:orange"), ("fdesmo", "tab:green")):
+                sel = [c for c in pairs if c["params"]["temperature_c"] == t and c["params"]["observer"] == obs
+                       and c["params"]["controller"] == ctrl]
+                if not sel:
+                    continue
+                c = sel[0]
+                try:
+                    tt, fh = rrd_series(Path(c["dir"]) / "run.rrd")["/diagnosis/fault/f_hat"]
+                except Exception:
+                    continue
+                for j, f in enumerate(c["metrics"]["faults"][:2]):
+                    m = (tt >= f["t_fault_s"] - 0.02) & (tt <= f["t_fault_s"] + 0.12)
+                    axes[i, j].plot(1e3 * (tt[m] - f["t_fault_s"]), fh[m], color=style, label=obs)
+                    axes[i, j].set_title(f"{t:g} °C, fault {j + 1} (layer {f['layer']})", fontsize=9)
+            for j in range(2):
+                axes[i, j].axhline(-0.5, color="grey", lw=0.7, ls="--")
+                axes[i, j].axhline(-0.6, color="grey", lw=0.7, ls=":")
+                axes[i, j].axvline(0, color="red", lw=0.7)
+        axes[0, 0].legend(fontsize=8)
+        axes[-1, 0].set_xlabel("ms after the breakdown")
+        axes[-1, 1].set_xlabel("ms after the breakdown")
+        fig.suptitle(f"fault estimate around each breakdown ({ctrl}); dashed r1, dotted r2", fontsize=10)
+        fig.tight_layout()
+        fig.savefig(out / "fault_estimate.png", dpi=110)
+        plt.close(fig)
+        made.append(("Fault estimate around each breakdown, SMO vs FDeSMO", "fault_estimate.png"))
+    if tab["montecarlo"]:
+        fig, ax = plt.subplots(figsize=(6, 3.4))
+        for r in tab["montecarlo"]:
+            if r["delays_ms"]:
+                ax.hist(r["delays_ms"], bins=20, alpha=0.6,
+                        label=f"{r['observer']} ({r['detected']}/{r['faults']} detected)")
+        ax.set_xlabel("detection delay (ms)")
+        ax.set_ylabel("faults")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / "detection_delay.png", dpi=110)
+        plt.close(fig)
+        made.append(("Detection delay distribution (Monte Carlo)", "detection_delay.png"))
+    return made

@@ -1,0 +1,181 @@
+"""Campaigns: validation, resume after interruption, failures recorded, executors agree."""
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from hil.campaign import Results, load, run_campaign
+from hil.errors import ConfigError
+
+SMALL = """
+[campaign]
+name = "small"
+description = "two short closed-loop cases and one that fails"
+
+[[steps]]
+name = "runs"
+kind = "run"
+temperatures = [23, 40]
+controllers = ["pid"]
+observers = ["fdesmo"]
+faults = { one = ["3@0.3"] }
+reference = "sine:5:1:6"
+duration_s = 0.5
+"""
+
+
+def write(tmp_path, text, name="c.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def comparable(res):
+    """A case's metrics without what depends on the machine (wall times, run ids, paths)."""
+    m = dict(res["metrics"])
+    m.pop("timing")
+    m["run"] = {k: v for k, v in m["run"].items() if k != "run_id"}
+    return res["id"], res["status"], json.dumps(m, sort_keys=True)
+
+
+@pytest.mark.parametrize("bad, match", [
+    ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="run"\ntemperatures=[23]\ncontrollers=["pid"]\nspeed=3\n',
+     r"steps\[0\] \('a'\): unknown key 'speed' for kind 'run'"),
+    ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="run"\ntemperatures=[23]\ncontrollers=["lqr"]\n',
+     r"controllers: expected values in"),
+    ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="run"\ntemperatures=["hot"]\ncontrollers=["pid"]\n',
+     r"temperatures: expected numbers"),
+    ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="dance"\n', r"kind: expected one of"),
+    ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="identify"\nfrom="nothing"\n',
+     r"from: expected the name of an earlier characterize step"),
+    ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="run"\ntemperatures=[23]\ncontrollers=["pid"]\n'
+     'faults={ f = ["9@1"] }\n', r"faults.f: .*layer: expected 1-8"),
+    ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="run"\ntemperatures=[23]\ncontrollers=["pid"]\n'
+     'reference="sine:0:1:2"\n', r"case a/pid-fdesmo-23C-none-s0: .*freq_hz: expected > 0"),
+    ('[campaign]\nname="x"\ncolour="red"\n[[steps]]\nname="a"\nkind="soak"\ntemperatures=[23]\n',
+     r"\[campaign\]: unknown key 'colour'"),
+    ('[campaign\nname=', r"not valid TOML"),
+])
+def test_bad_campaign_files_name_the_file_step_and_key(tmp_path, bad, match):
+    p = write(tmp_path, bad)
+    with pytest.raises(ConfigError, match=match) as e:
+        load(p)
+    assert str(p) in str(e.value)
+
+
+def test_shipped_campaigns_are_valid():
+    root = os.path.join(os.path.dirname(__file__), "..", "campaigns")
+    counts = {f: len(load(os.path.join(root, f)).cases) for f in sorted(os.listdir(root)) if f.endswith(".toml")}
+    assert counts["paper.toml"] == 4 + 24 + 4
+    assert counts["montecarlo.toml"] == 120
+    assert set(counts) >= {"paper.toml", "characterize.toml", "identify.toml", "montecarlo.toml"}
+
+
+def test_montecarlo_cases_are_drawn_from_the_campaign_seed(tmp_path):
+    text = ('[campaign]\nname="mc"\nseed=5\n[[steps]]\nname="mc"\nkind="montecarlo"\ncases=6\n'
+            'observers=["fdesmo"]\n')
+    a = [c.params for c in load(write(tmp_path, text, "a.toml")).cases]
+    b = [c.params for c in load(write(tmp_path, text, "b.toml")).cases]
+    c = [c.params for c in load(write(tmp_path, text.replace("seed=5", "seed=6"), "c.toml")).cases]
+    assert a == b and a != c
+    assert all(19 <= p["temperature_c"] <= 60 and 2 <= int(p["faults"][0].split("@")[0]) <= 7 for p in a)
+
+
+def test_campaign_runs_records_and_resumes_without_rerunning(tmp_path):
+    camp = write(tmp_path, SMALL)
+    out = tmp_path / "out"
+    run_campaign(camp, out, progress=False)
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 2
+    first = [json.loads(x) for x in lines]
+    assert all(r["status"] == "completed" for r in first)
+    assert (out / "report.md").exists() and (out / "tables.json").exists()
+    assert all((out / "cases" / r["id"] / "metrics.json").exists() for r in first)
+    run_campaign(camp, out, progress=False)   # resume: nothing left to do
+    assert (out / "results.jsonl").read_text().splitlines() == lines
+
+
+def test_torn_last_line_is_dropped_and_its_case_reruns(tmp_path):
+    camp = write(tmp_path, SMALL)
+    out = tmp_path / "out"
+    run_campaign(camp, out, progress=False)
+    path = out / "results.jsonl"
+    lines = path.read_text().splitlines()
+    path.write_text(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])   # power loss mid-write
+    r = Results(path)
+    assert len(r.done) == 1
+    run_campaign(camp, out, progress=False)
+    again = [json.loads(x) for x in path.read_text().splitlines()]
+    assert len(again) == 2 and {x["id"] for x in again} == {json.loads(lines[1])["id"], json.loads(lines[0])["id"]}
+
+
+def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path):
+    text = SMALL.replace('temperatures = [23, 40]', 'temperatures = [23]') + """
+[[steps]]
+name = "broken"
+kind = "run"
+temperatures = [23]
+controllers = ["mpc"]
+model = "MODEL"
+duration_s = 0.3
+reference = "sine:5:1:6"
+"""
+    bad_model = tmp_path / "bad.toml"
+    bad_model.write_text("k_m = 1e7\n")
+    camp = write(tmp_path, text.replace("MODEL", str(bad_model)))
+    bad_model.write_text("k_m = -5\n")                 # valid when loaded, broken when the case runs
+    out = tmp_path / "out"
+    run_campaign(camp, out, progress=False)
+    res = {json.loads(x)["id"]: json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()}
+    assert res["runs/pid-fdesmo-23C-one-s0"]["status"] == "completed"
+    broken = res["broken/mpc-fdesmo-23C-none-s0"]
+    assert broken["status"] == "failed" and "k_m: expected > 0" in broken["error"]
+    assert "broken/mpc-fdesmo-23C-none-s0" in (out / "report.md").read_text()
+
+
+def test_results_do_not_depend_on_the_executor(tmp_path):
+    camp = write(tmp_path, SMALL)
+    run_campaign(camp, tmp_path / "serial", progress=False)
+    run_campaign(camp, tmp_path / "jobs2", jobs=2, progress=False)
+    load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
+                             .splitlines())
+    assert load_("serial") == load_("jobs2")
+
+
+def test_dask_executor_on_a_local_cluster_gives_the_same_results(tmp_path):
+    distributed = pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
+    camp = write(tmp_path, SMALL)
+    run_campaign(camp, tmp_path / "serial", progress=False)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        addr = cluster.scheduler_address.replace("tcp://", "dask://")
+        run_campaign(camp, tmp_path / "dask", executor=addr, progress=False)
+    load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
+                             .splitlines())
+    assert load_("serial") == load_("dask")
+
+
+def test_killed_campaign_resumes_with_the_same_command_and_loses_nothing(tmp_path):
+    camp = write(tmp_path, SMALL.replace("temperatures = [23, 40]", "temperatures = [19, 23, 40, 60]"))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "hil", "campaign", "run", str(camp), "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "CI": "1"})
+    res = out / "results.jsonl"
+    while proc.poll() is None and not (res.exists() and res.read_text().count("\n") >= 1):
+        try:
+            proc.wait(timeout=0.05)
+        except subprocess.TimeoutExpired:
+            pass
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    proc.stderr.close()
+    done_before = {json.loads(x)["id"] for x in res.read_text().splitlines() if x.strip()}
+    assert 1 <= len(done_before) < 4
+    r = subprocess.run(cmd, capture_output=True, env={**os.environ, "CI": "1"}, timeout=300)
+    assert r.returncode == 0, r.stderr.decode()
+    rows = [json.loads(x) for x in res.read_text().splitlines()]
+    assert len(rows) == 4 and len({x["id"] for x in rows}) == 4      # every case once, none lost
+    assert done_before <= {x["id"] for x in rows}
