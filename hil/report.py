@@ -17,6 +17,7 @@ f-hat around each breakdown for SMO vs FDeSMO; the detection-delay distribution.
 from __future__ import annotations
 
 import json
+from itertools import product
 from pathlib import Path
 
 import numpy as np
@@ -44,21 +45,23 @@ def tables(cases: list[dict]) -> dict:
     t3, t4, t2 = [], [], []
     temps = sorted({c["params"]["temperature_c"] for c in runs})
     ctrls = [x for x in ("pid", "mpc", "fffb") if any(c["params"]["controller"] == x for c in runs)]
-    for t in temps:
-        for ctrl in ctrls:
-            base = [c for c in runs if c["params"]["temperature_c"] == t and c["params"]["controller"] == ctrl
+    steps = list(dict.fromkeys(c["step"] for c in runs))
+    for step, t, ctrl in product(steps, temps, ctrls):
+        mine = [c for c in runs if c["step"] == step]
+        if mine:
+            base = [c for c in mine if c["params"]["temperature_c"] == t and c["params"]["controller"] == ctrl
                     and c["params"].get("fault_case") == "none" and c["params"]["observer"] == "fdesmo"]
             if base:
                 m = base[0]["metrics"]
-                t3.append({"temperature_c": t, "controller": ctrl,
+                t3.append({"step": step, "temperature_c": t, "controller": ctrl,
                            "rmse_1hz_um": _seg(m, "1Hz", "rmse_um"), "maxe_1hz_um": _seg(m, "1Hz", "maxe_um"),
                            "rmse_100hz_um": _seg(m, "100Hz", "rmse_um"), "maxe_100hz_um": _seg(m, "100Hz", "maxe_um")})
-            fl = [c for c in runs if c["params"]["temperature_c"] == t and c["params"]["controller"] == ctrl
+            fl = [c for c in mine if c["params"]["temperature_c"] == t and c["params"]["controller"] == ctrl
                   and c["params"].get("fault_case") != "none" and c["params"]["observer"] == "fdesmo"]
             if fl:
                 f = fl[0]["metrics"]["faults"]
                 conv = [x.get("convergence_s") for x in f] + [None, None]
-                t4.append({"temperature_c": t, "controller": ctrl, "fault_case": fl[0]["params"]["fault_case"],
+                t4.append({"step": step, "temperature_c": t, "controller": ctrl, "fault_case": fl[0]["params"]["fault_case"],
                            "convergence_1hz_s": conv[0], "convergence_100hz_s": conv[1]})
     for t in temps:
         for obs in ("smo", "fdesmo"):
@@ -107,14 +110,14 @@ def write_report(out: Path, camp, done: dict) -> dict:
              "`tables.json`, every case: `results.jsonl`, `cases/<id>/`.", ""]
     if tab["table3_tracking"]:
         lines += ["## Tracking without breakdown (analogue of Table III)", "",
-                  _md(["T (°C)", "controller", "RMSE 1 Hz (µm)", "MAXE 1 Hz (µm)", "RMSE 100 Hz (µm)",
+                  _md(["step", "T (°C)", "controller", "RMSE 1 Hz (µm)", "MAXE 1 Hz (µm)", "RMSE 100 Hz (µm)",
                        "MAXE 100 Hz (µm)"],
-                      [(r["temperature_c"], r["controller"], _f(r["rmse_1hz_um"]), _f(r["maxe_1hz_um"]),
+                      [(r["step"], r["temperature_c"], r["controller"], _f(r["rmse_1hz_um"]), _f(r["maxe_1hz_um"]),
                         _f(r["rmse_100hz_um"]), _f(r["maxe_100hz_um"])) for r in tab["table3_tracking"]]), ""]
     if tab["table4_convergence"]:
         lines += ["## Convergence after reallocation (analogue of Table IV)", "",
-                  _md(["T (°C)", "controller", "1 Hz fault (ms)", "100 Hz fault (ms)"],
-                      [(r["temperature_c"], r["controller"], _f(_ms(r["convergence_1hz_s"]), "{:.1f}"),
+                  _md(["step", "T (°C)", "controller", "1 Hz fault (ms)", "100 Hz fault (ms)"],
+                      [(r["step"], r["temperature_c"], r["controller"], _f(_ms(r["convergence_1hz_s"]), "{:.1f}"),
                         _f(_ms(r["convergence_100hz_s"]), "{:.1f}")) for r in tab["table4_convergence"]]),
                   "", "— : no backup switched on for that fault (missed), so no convergence time.", ""]
     if tab["table2_fault_estimation"]:
@@ -167,6 +170,7 @@ def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
     made = []
     t3 = tab["table3_tracking"]
     if t3:
+        t3 = [r for r in t3 if r["step"] == t3[0]["step"]]  # the first closed-loop step
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
         temps = sorted({r["temperature_c"] for r in t3})
         ctrls = sorted({r["controller"] for r in t3})

@@ -179,3 +179,31 @@ def test_killed_campaign_resumes_with_the_same_command_and_loses_nothing(tmp_pat
     rows = [json.loads(x) for x in res.read_text().splitlines()]
     assert len(rows) == 4 and len({x["id"] for x in rows}) == 4      # every case once, none lost
     assert done_before <= {x["id"] for x in rows}
+
+
+def test_report_builds_the_paper_tables_and_plots(tmp_path):
+    text = """
+[campaign]
+name = "mini-paper"
+[[steps]]
+name = "tracking"
+kind = "run"
+temperatures = [23]
+controllers = ["pid", "mpc"]
+observers = ["fdesmo", "smo"]
+faults = { none = [], paper = ["3@max>1.4", "5@min>3.1"] }
+"""
+    out = tmp_path / "out"
+    tab = run_campaign(write(tmp_path, text), out, jobs=2, progress=False)
+    t3 = {(r["controller"]): r for r in tab["table3_tracking"]}
+    assert set(t3) == {"pid", "mpc"}
+    assert t3["mpc"]["rmse_100hz_um"] < t3["pid"]["rmse_100hz_um"]         # MPC's preview pays at 100 Hz
+    t2 = {r["observer"]: r for r in tab["table2_fault_estimation"]}
+    assert set(t2) == {"smo", "fdesmo"} and t2["fdesmo"]["missed"] == 0
+    assert t2["fdesmo"]["delay_fault1_ms"] is not None
+    assert {r["controller"] for r in tab["table4_convergence"]} == {"pid", "mpc"}
+    text_md = (out / "report.md").read_text()
+    assert "Table III" in text_md and "Table II" in text_md and "Table IV" in text_md
+    assert (out / "tracking_rmse.png").stat().st_size > 10_000
+    assert (out / "fault_estimate.png").stat().st_size > 10_000
+    assert json.loads((out / "tables.json").read_text()) == json.loads(json.dumps(tab))
