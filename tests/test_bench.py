@@ -57,8 +57,8 @@ def test_paper_scenario_tracks_and_handles_both_faults(paper_run):
     faults = m["faults"]
     assert [f["layer"] for f in faults] == [3, 5]
     assert [f["backup_layer"] for f in faults] == [1, 8]          # first backup first, second second
-    assert 1.5 <= faults[0]["t_fault_s"] < 1.53                    # at the 1 Hz maximum (1.5 s)
-    assert 3.1 <= faults[1]["t_fault_s"] < 3.11                    # at a 100 Hz minimum
+    assert faults[0]["t_fault_s"] >= 1.5 and faults[0]["t_fault_s"] < 1.53   # at the 1 Hz maximum (1.5 s)
+    assert faults[1]["t_fault_s"] >= 3.1 and faults[1]["t_fault_s"] < 3.11   # at a 100 Hz minimum
     for f in faults:
         assert 0 < f["t_detected_s"] - f["t_fault_s"] < 0.05
         assert f["t_backup_on_s"] >= f["t_detected_s"]

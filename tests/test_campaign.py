@@ -173,7 +173,7 @@ def test_killed_campaign_resumes_with_the_same_command_and_loses_nothing(tmp_pat
     proc.wait(timeout=30)
     proc.stderr.close()
     done_before = {json.loads(x)["id"] for x in res.read_text().splitlines() if x.strip()}
-    assert 1 <= len(done_before) < 4
+    assert len(done_before) in (1, 2, 3)
     r = subprocess.run(cmd, capture_output=True, env={**os.environ, "CI": "1"}, timeout=300)
     assert r.returncode == 0, r.stderr.decode()
     rows = [json.loads(x) for x in res.read_text().splitlines()]

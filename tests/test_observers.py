@@ -73,7 +73,7 @@ def test_fdesmo_returns_near_zero_once_a_backup_restores_six_layers():
     ctrl = FaultTolerantController(PID(ts=TS), ts=TS, observer="fdesmo")
     res = simulate(ctrl, sine_ref(1.0, 2.5), faults=[(1.5, 3)])
     on = np.flatnonzero(res.backups[:, 0])
-    assert on.size and 1.5 <= res.t[on[0]] < 1.53           # backup 1 within 30 ms
+    assert on.size and res.t[on[0]] >= 1.5 and res.t[on[0]] < 1.53   # backup 1 within 30 ms
     assert not res.backups[:, 1].any()                      # one fault, one backup (P0, trap 5)
     assert res.f_hat[res.t > 1.5].min() < -0.5
     late = res.f_hat[(res.t > 1.8) & (res.t < 2.5)]
@@ -118,8 +118,8 @@ def test_full_loop_first_fault_first_backup_second_fault_second_backup():
     on1 = res.t[np.argmax(res.backups[:, 0])]
     on2 = res.t[np.argmax(res.backups[:, 1])]
     assert res.backups[:, 0].any() and res.backups[:, 1].any()
-    assert 1.5 <= on1 < 1.55
-    assert 2.5 <= on2 < 2.6
+    assert on1 >= 1.5 and on1 < 1.55
+    assert on2 >= 2.5 and on2 < 2.6
     assert np.max(np.abs(res.f_hat[res.t > 2.8])) < 0.3
 
 
