@@ -355,6 +355,7 @@ class SimPort:
             self.node.chamber.soak_at(temp_c)
             self.node.plant.temperature_c = temp_c
             self.node.plant._prev_temp = temp_c
+            self.node.plant.x_thermal = 0.0  # sensor zeroed after the soak
 
     def fast_forward(self, seconds: float) -> None:
         """Lock-step only: advance an idle soak (channels off) by ``seconds``."""

@@ -57,10 +57,14 @@ class PlantParams:
     #: Below 22 °C the loop broadens (Sec. II-C): the PI weights are scaled by
     #: 1 + cold_hysteresis_per_c * (22 - T). 0.08/°C makes the 19 °C loop 24 % wider.
     cold_hysteresis_per_c: float = 0.08
-    #: Thermal expansion: dx_th/dt = alpha * dT/dt - x_th / tau. alpha = 2.4 µm/°C
-    #: gives 0.04 µm/s at 1 °C/min (Sec. II-C); the sensor mount follows with tau.
+    #: Thermal expansion: dx_th/dt = alpha * dT_body/dt. alpha = 2.4 µm/°C gives the
+    #: constant 0.04 µm/s the paper measures while heating at 1 °C/min (Sec. II-C, Fig. 3f).
+    #: Decision: 22 -> 60 °C would be 91 µm, beyond any capacitive sensor's range, so the
+    #: sensor is zeroed (x_th = 0) after every soak and fast-forward, as an operator zeroes
+    #: it before a measurement; within a run, expansion accumulates. expansion_tau_s adds
+    #: an optional relaxation of the mount (inf = none, the default).
     expansion_um_per_c: float = 2.4
-    expansion_tau_s: float = 30.0
+    expansion_tau_s: float = float("inf")
     #: Bounded unmodelled disturbance d(t), in µm of equivalent static output.
     disturbance_um: float = 0.005
     #: Sensor noise, µm RMS (white, Gaussian, seeded).

@@ -170,7 +170,8 @@ class DPSAPlant:
         """Fast-forward an idle soak: channels at 0 V, mechanics at rest.
 
         ``temp_fn(dt)`` advances the chamber by dt and returns the body temperature.
-        Only the thermal states move; the mechanical state relaxes to its rest point.
+        Only the thermal states move; the mechanical state relaxes to its rest point and the
+        sensor is zeroed at the end (see PlantParams.expansion_um_per_c).
         """
         steps = max(1, int(math.ceil(seconds / dt)))
         dt = seconds / steps
@@ -178,11 +179,10 @@ class DPSAPlant:
         for _ in range(steps):
             temp = temp_fn(dt)
             prev = self.temperature_c if self._prev_temp is None else self._prev_temp
-            self.x_thermal += self.p.expansion_um_per_c * (temp - prev)
-            self.x_thermal *= math.exp(-dt / self.p.expansion_tau_s)
             self.temperature_c = temp
             self._prev_temp = temp
         self.state[:] = 0.0
+        self.x_thermal = 0.0  # the sensor is zeroed after a soak (params.expansion_um_per_c)
         self.t += seconds
 
     def measure(self) -> float:

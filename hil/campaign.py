@@ -66,7 +66,7 @@ COMMON = {"name", "kind", "description"}
 KEYS = {
     "run": COMMON | {"temperatures", "controllers", "observers", "faults", "seeds", "reference", "duration_s",
                      "model", "ki", "noise_um"},
-    "characterize": COMMON | {"temperatures", "drives", "seeds", "duration_s", "plant"},
+    "characterize": COMMON | {"temperatures", "drives", "seeds", "duration_s", "plant", "setpoint_c", "warmup_s"},
     "soak": COMMON | {"temperatures", "start_c", "tolerance_c", "max_hours"},
     "identify": COMMON | {"from", "thresholds"},
     "montecarlo": COMMON | {"cases", "observers", "controller", "temperature_c", "fault_time_s", "layers",
@@ -224,6 +224,11 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
             params = {"controller": "open-loop", "drive": d, "temperature_c": t, "faults": [], "seed": s}
             if "duration_s" in st:
                 params["duration_s"] = float(st["duration_s"])
+            for key in ("setpoint_c", "warmup_s"):
+                if key in st:
+                    if isinstance(st[key], bool) or not isinstance(st[key], (int, float)):
+                        raise _err(path, where, f"{key}: expected a number, got {st[key]!r}")
+                    params[key] = float(st[key])
             if "plant" in st:
                 if not isinstance(st["plant"], dict):
                     raise _err(path, where, "plant: expected a table of node plant parameters")

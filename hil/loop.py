@@ -114,6 +114,11 @@ class RunConfig:
     #: Overrides of the in-process node's plant parameters (firmware_model.params.PlantParams
     #: field -> value), e.g. to generate sweeps of a non-default actuator for identification.
     plant: dict | None = None
+    #: Heater setpoint sent over the board protocol (NODE_CONTROL) before the run, and an
+    #: idle warm-up fast-forwarded on the lock-step clock first (thermal-expansion tests,
+    #: Sec. II-C: heat at 1 °C/min, then measure the drift while heating goes on).
+    setpoint_c: float | None = None
+    warmup_s: float = 0.0
 
     def validate(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -132,6 +137,10 @@ class RunConfig:
             raise ConfigError(f"--node: expected inprocess or external, got {self.node!r}")
         if self.node == "external" and not self.sim:
             raise ConfigError("--node external needs --sim HOST:PORT (the node's simulation channel)")
+        if self.setpoint_c is not None and not 0.0 <= self.setpoint_c <= 150.0:
+            raise ConfigError(f"--setpoint: expected 0-150 °C, got {self.setpoint_c}")
+        if self.warmup_s < 0 or (self.warmup_s > 0 and self.clock != "lockstep"):
+            raise ConfigError(f"--warmup: expected >= 0 s on the lock-step clock, got {self.warmup_s}")
         if self.watchdog_periods is not None and not 1 <= self.watchdog_periods <= 255:
             raise ConfigError(f"--watchdog: expected 1-255 periods, got {self.watchdog_periods}")
         if self.duration_s is not None and self.duration_s <= 0:
@@ -232,10 +241,11 @@ class Run:
         self.error: str | None = None
 
     # -- frames ---------------------------------------------------------------------------
-    def _control(self, req: int) -> None:
+    def _control(self, req: int, setpoint_c: float | None = None) -> None:
         wd = self.cfg.watchdog_periods or (250 if self.cfg.clock == "realtime" else 25)
-        data = P.codec("NODE_CONTROL").encode({"Request": req, "WatchdogPeriods": wd, "ChamberSetpoint": 0,
-                                               "SetpointValid": 0})
+        data = P.codec("NODE_CONTROL").encode({"Request": req, "WatchdogPeriods": wd,
+                                               "ChamberSetpoint": setpoint_c or 0.0,
+                                               "SetpointValid": int(setpoint_c is not None)})
         self._send(can.Message(arbitration_id=P.ID_CONTROL, is_extended_id=False, is_fd=True, bitrate_switch=True,
                                data=data))
 
@@ -360,6 +370,12 @@ class Run:
                 self.sim.set_noise(noise_um=cfg.noise_um)
             for f in self.faults:
                 self.sim.break_layer(f.layer, at_s=f.at_s, when=f.when)
+            if cfg.setpoint_c is not None:
+                self._control(P.REQ_NONE, cfg.setpoint_c)   # the heater setpoint, over the bus
+                if self.pump:
+                    self.pump()
+            if cfg.warmup_s:
+                self.sim.fast_forward(cfg.warmup_s)
             self.status = "running"
             # a run killed outright (kill -9, power loss) still leaves a metrics.json saying so
             write_json_atomic(self.out / "metrics.json", {"schema": M.SCHEMA, "status": "running",
@@ -407,6 +423,7 @@ class Run:
         vals = {"Counter": 0, "Enable": 0, **{f"Dac{i}": 0 for i in range(1, 9)}}
         dac_names = [f"Dac{i}" for i in range(1, 9)]
         open_mask = sum(1 << c for c in (1, 2, 3, 4, 5, 6))
+        open_on = np.array([(open_mask >> c) & 1 for c in range(8)], dtype=bool)
         realtime = self.cfg.clock == "realtime"
         prev_states = (False, False)
         k = 0
@@ -432,7 +449,7 @@ class Run:
                     prev_states = out.backups
             else:
                 u = float(ref[k])
-                chans = np.where([(open_mask >> c) & 1 for c in range(8)], u, 0.0)
+                chans = np.where(open_on, u, 0.0)
                 enable = open_mask
                 self.u[k] = u
             self.volts[k] = chans
@@ -526,6 +543,15 @@ class Run:
         write_json_atomic(self.out / "metrics.json", metrics)
         return metrics
 
+    def _drift(self, k: int, valid: np.ndarray) -> dict:
+        """Open loop: displacement drift (µm/s, least-squares slope) and the internal
+        thermocouple's rise over the run (thermal expansion while heating)."""
+        temps = np.array(self.temps_seen) if self.temps_seen else np.zeros((0, 4))
+        return {"um_per_s": _drift_fit(self.t[:k][valid], self.y[:k][valid]),
+                "internal_tc_rise_c": float(temps[-1, 3] - temps[0, 3]) if len(temps) > 1 else None,
+                "internal_tc_rate_c_per_min": (60 * _drift_fit(temps[:, 0], temps[:, 3]) if len(temps) > 10
+                                               else None)}
+
     def _metrics(self, truth: dict, wall: float) -> dict:
         cfg, k = self.cfg, self.k_done
         t = self.t[:k]
@@ -562,6 +588,7 @@ class Run:
             "tracking": tracking,
             "faults": faults,
             "diagnosis": diag,
+            "drift": self._drift(k, valid) if not closed else None,
             "saturation": {"samples_at_limit": sat, "fraction": sat / max(int(valid.sum()), 1),
                            "clamped_frames": self.clamped},
             "bus": {"frames": len(frames), "tx_frames": len(self.tx_frames), "rx_frames": len(self.rx_frames),
@@ -579,6 +606,10 @@ class Run:
             "truth": {"temperature_c": truth.get("temperature_c"), "psi": truth.get("psi"),
                       "alive": truth.get("alive"), "bad_frames": truth.get("bad_frames")},
         }
+
+
+def _drift_fit(t: np.ndarray, y: np.ndarray) -> float | None:
+    return float(np.polyfit(t, y, 1)[0]) if len(t) > 10 else None
 
 
 def run(cfg: RunConfig) -> dict:

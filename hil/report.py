@@ -92,11 +92,15 @@ def tables(cases: list[dict]) -> dict:
                    "delay_p90_ms": 1e3 * float(np.percentile(delays, 90)) if len(delays) else None,
                    "delay_max_ms": 1e3 * float(delays.max()) if len(delays) else None,
                    "delays_ms": (1e3 * delays).round(2).tolist()})
+    expansion = [{"case": c["id"], "temperature_c": c["params"]["temperature_c"],
+                  "setpoint_c": c["params"].get("setpoint_c"), **(c["metrics"].get("drift") or {})}
+                 for c in cases if c["status"] == "completed" and c["kind"] == "characterize"
+                 and c["params"].get("setpoint_c") is not None and c.get("metrics")]
     ident = [c for c in cases if c["status"] == "completed" and c["kind"] == "identify"]
     soaks = [c["metrics"] for c in cases if c["status"] == "completed" and c["kind"] == "soak"]
     return {"table2_fault_estimation": t2, "table3_tracking": t3, "table4_convergence": t4, "montecarlo": mc,
             "identification": [{k: v for k, v in c["metrics"].items()} for c in ident],
-            "soak": [{k: v for k, v in s.items() if k != "trace"} for s in soaks]}
+            "soak": [{k: v for k, v in s.items() if k != "trace"} for s in soaks], "expansion": expansion}
 
 
 def write_report(out: Path, camp, done: dict) -> dict:
@@ -144,6 +148,12 @@ def write_report(out: Path, camp, done: dict) -> dict:
                       [(Path(f["log"]).parent.name, f"{f['temperature_c']:.1f}", _f(f["rmse_um"], "{:.4f}"),
                         _f(f["maxe_um"], "{:.4f}"), _f(f["rmse_pct_stroke"], "{:.2f}")) for f in ident["fits"]]),
                   ""]
+    if tab["expansion"]:
+        lines += ["## Thermal expansion while heating (Sec. II-C, Fig. 3f)", "",
+                  _md(["case", "setpoint (°C)", "drift (µm/s)", "internal TC (°C/min)"],
+                      [(r["case"], r["setpoint_c"], _f(r.get("um_per_s"), "{:.4f}"),
+                        _f(r.get("internal_tc_rate_c_per_min"), "{:.2f}")) for r in tab["expansion"]]),
+                  "", "The paper measures about 0.04 µm/s while heating at 1 °C/min.", ""]
     if tab["soak"]:
         lines += ["## Soaks", "", _md(["to (°C)", "from (°C)", "settled", "soak time (min)"],
                                       [(s["temperature_c"], s["start_c"], s["settled"], f"{s['soak_s'] / 60:.1f}")

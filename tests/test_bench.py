@@ -239,3 +239,16 @@ def test_realtime_clock_accounts_for_every_sample(tmp_path):
     lat = ti["latency_us"]
     assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
     assert m["run"]["clock"] == "realtime"
+
+
+def test_heating_run_measures_the_papers_thermal_expansion(tmp_path):
+    # Sec. II-C: heating at 1 °C/min expands the stack by about 0.04 µm/s. The setpoint goes over
+    # the board protocol; the 15 min warm-up is fast-forwarded; then 10 s at 0 V while heating goes on.
+    m = run(RunConfig(controller="open-loop", drive="step:0:0:0", setpoint_c=60.0, warmup_s=900.0, duration_s=10.0,
+                      faults=[], out=str(tmp_path), progress=False, temperature_c=22.0))
+    assert m["status"] == "completed"
+    assert m["drift"]["um_per_s"] == pytest.approx(0.04, rel=0.1)
+    # 100 readings with 0.05 °C noise over 10 s: slope sigma ~0.1 °C/min
+    assert m["drift"]["internal_tc_rate_c_per_min"] == pytest.approx(1.0, abs=0.35)
+    with pytest.raises(ConfigError, match="--warmup"):
+        run(RunConfig(controller="open-loop", drive="step:0:0:0", warmup_s=10.0, clock="realtime", out=str(tmp_path)))

@@ -70,6 +70,7 @@ def test_shipped_campaigns_are_valid():
     root = os.path.join(os.path.dirname(__file__), "..", "campaigns")
     counts = {f: len(load(os.path.join(root, f)).cases) for f in sorted(os.listdir(root)) if f.endswith(".toml")}
     assert counts["paper.toml"] == 4 + 24 + 4
+    assert counts["characterize.toml"] == 2 + 8 + 1 + 1
     assert counts["montecarlo.toml"] == 120
     assert set(counts) >= {"paper.toml", "characterize.toml", "identify.toml", "montecarlo.toml"}
 

@@ -148,7 +148,7 @@ def test_thermal_expansion_rate_at_one_degree_per_minute():
         plant.temperature_c = 22.0 + (k + 1) * TS / 60.0
         x = plant.step(np.zeros(8))
     rate = (x - x0) / 20.0
-    assert rate == pytest.approx(0.04, rel=0.3)   # the mount relaxes with tau = 30 s
+    assert rate == pytest.approx(0.04, rel=0.01)  # constant while heating (Fig. 3f)
 
 
 def test_disturbance_bounded_and_noise_seeded():

@@ -66,10 +66,7 @@ def main(args) -> int:
                 continue
             with holder.lock:
                 node = holder.node
-            if node.clock == "lockstep":
-                node.handle(msg)
-            else:
-                node.handle(msg)
+            node.handle(msg)  # lock-step: advances one sample and answers; real time: queued for its clock
     except KeyboardInterrupt:
         pass
     finally:

@@ -37,6 +37,8 @@ def add_parser(sub) -> None:
     p.add_argument("--ki", type=float, default=None, help="integral gain, V/(µm s) (default 7000 = paper's 1000 "
                                                           "on bench signals)")
     p.add_argument("--noise", type=float, default=None, help="sensor noise, µm RMS (node default 0.003)")
+    p.add_argument("--setpoint", type=float, default=None, help="heater setpoint, °C, sent before the run")
+    p.add_argument("--warmup", type=float, default=0.0, help="idle warm-up to fast-forward first, s (lock-step)")
     p.add_argument("--watchdog", type=int, default=None, metavar="PERIODS",
                    help="node watchdog in periods (default 25 lock-step, 250 real time)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -52,7 +54,7 @@ def main(args) -> int:
                     duration_s=args.duration, bus=args.bus, clock="realtime" if args.realtime else "lockstep",
                     out=args.out, node=args.node, sim=args.sim, model=args.model, log_format=args.log_format,
                     ki=args.ki, progress=not args.quiet, noise_um=args.noise,
-                    watchdog_periods=args.watchdog)
+                    watchdog_periods=args.watchdog, setpoint_c=args.setpoint, warmup_s=args.warmup)
     m = run(cfg)
     print(summary(m, args.out))
     if m["status"] == "failed":
@@ -86,6 +88,10 @@ def summary(m: dict, out: str) -> str:
             lines.append(f"  layer {f['layer']:<2} {f['t_fault_s']:8.4f} {_f(f['t_detected_s'], '{:.4f}'):>9} "
                          f"{_f(None if d is None else 1e3 * d, '{:.1f}'):>9} {_f(f['backup_layer'], '{}'):>7} "
                          f"{_f(None if c is None else 1e3 * c, '{:.1f}'):>8}")
+    dr = m.get("drift")
+    if dr and dr.get("um_per_s") is not None:
+        lines.append(f"  drift: {dr['um_per_s']:.4f} µm/s, internal thermocouple "
+                     f"{_f(dr['internal_tc_rate_c_per_min'], '{:.2f}')} °C/min")
     d = m["diagnosis"]
     ti = m["timing"]
     lines.append(f"  diagnosis: false alarms {d.get('false_alarms')}, missed {d.get('missed')}; saturation "
