@@ -167,8 +167,10 @@ class VirtualNode:
             self.bad.wrong_state += 1
         if changed:
             self.send_status()
-            if self.state == P.STATE_RUNNING:
-                self.send_sensor()  # sample 0 of the run: the bench's first measurement
+            if self.state == P.STATE_RUNNING and self.clock == "lockstep":
+                # lock-step: sample 0 of the run, the bench's first measurement. In real time
+                # the next tick brings it (an extra frame here would repeat a sample number).
+                self.send_sensor()
 
     def _on_cmd(self, msg: can.Message) -> None:
         valid = self._check_len(msg, self._cmd)

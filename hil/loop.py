@@ -416,6 +416,10 @@ class Run:
             self.pump()
         msg = self._wait_sensor(timeout, 0.0)
         v = sensor.decode(bytes(msg.data))
+        while v["State"] != P.STATE_RUNNING:   # frames the node sent before it started
+            if v["State"] == P.STATE_SAFE:
+                break
+            v = sensor.decode(bytes(self._wait_sensor(timeout, 0.0).data))
         sample0 = v["Sample"]
         counter = 0
         n = self.n_steps
@@ -480,8 +484,12 @@ class Run:
             if realtime:
                 # use the newest sample; samples we never answered are deadline misses
                 idx = v["Sample"] - sample0
+                while idx < k:  # an older sample than the one due: wait for a newer one
+                    msg = self._newest_sensor(self._wait_sensor(timeout, k * ts), k * ts)
+                    v = sensor.decode(bytes(msg.data))
+                    idx = v["Sample"] - sample0
                 if idx > k:
-                    self.deadline_misses += idx - k
+                    self.deadline_misses += min(idx, n) - k
                     skip = min(idx, n) - k
                     self.y[k:k + skip] = np.nan
                     k = min(idx, n)
