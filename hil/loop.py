@@ -493,6 +493,7 @@ class Run:
                     skip = min(idx, n) - k
                     self.y[k:k + skip] = np.nan
                     k = min(idx, n)
+                    self.k_done = k  # skipped samples are part of the run (their y is NaN)
                     if k >= n:
                         break
         prog.done()

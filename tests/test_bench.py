@@ -234,8 +234,10 @@ def test_realtime_clock_accounts_for_every_sample(tmp_path):
     assert m["status"] == "completed", m["error"]
     ti = m["timing"]
     assert ti["steps"] == 500
-    answered = len(bus_frames(tmp_path / "bus.blf")["BENCH_CMD"])
-    assert answered + ti["deadline_misses"] == 500
+    frames = bus_frames(tmp_path / "bus.blf")
+    answered = len(frames["BENCH_CMD"])
+    samples = [(f["Sample"], f["State"]) for f in frames["NODE_SENSOR"]]
+    assert answered + ti["deadline_misses"] == 500, (answered, ti, samples[:8], samples[-8:])
     lat = ti["latency_us"]
     assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
     assert m["run"]["clock"] == "realtime"
