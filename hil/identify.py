@@ -194,16 +194,11 @@ def _regressors(sw: Sweep, thresholds: np.ndarray) -> np.ndarray:
     return np.column_stack([sw.u, h])
 
 
-def _fit_linear(phi_f: np.ndarray, y: np.ndarray, bounded: bool):
+def _fit_linear(phi_f: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Least squares of y on the filtered regressors plus a constant offset."""
     a = np.column_stack([phi_f, np.ones(len(y))])
-    if not bounded:
-        theta, *_ = np.linalg.lstsq(a, y, rcond=None)
-        return theta
-    n = phi_f.shape[1]
-    lo = np.full(n + 1, -np.inf)
-    hi = np.full(n + 1, np.inf)
-    lo[0] = 0.0
-    return lsq_linear(a, y, bounds=(lo, hi)).x
+    theta, *_ = np.linalg.lstsq(a, y, rcond=None)
+    return theta
 
 
 def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100.0) -> tuple[ModelDescription, dict]:
@@ -223,7 +218,7 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
     ts = ref[0].ts
     regs = [_regressors(sw, thr) for sw in ref]
 
-    def residual(p, bounded=False, want_theta=False):
+    def residual(p, want_theta=False):
         k_m, b_m = np.exp(p)
         num, den = _filter_coeffs(k_m, b_m, ts)
         blocks, ys, offsets = [], [], []
@@ -232,7 +227,7 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
             ys.append(sw.y)
         phi = np.vstack(blocks)
         y = np.concatenate(ys)
-        theta = _fit_linear(phi, y, bounded)
+        theta = _fit_linear(phi, y)
         res = phi @ theta[:-1] + theta[-1] - y
         return (res, theta) if want_theta else res
 

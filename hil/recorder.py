@@ -1,9 +1,9 @@
 """Records of a run: rerun recording (run.rrd), bus log (bus.asc/.blf), metrics.json.
 
-The rerun recording is written as the run goes: samples are buffered and sent every
-``chunk`` samples with ``send_columns`` on the ``time`` duration timeline (no per-sample
-log calls), and the stream is flushed at every chunk, so a killed run still leaves a
-readable file up to its last chunk. The blueprint opens on the views an engineer
+The rerun recording is written as the run goes: samples are sent in 0.1 s chunks
+(hil.loop.CHUNK samples) with ``send_columns`` on the ``time`` duration timeline (no
+per-sample log calls), and the stream is flushed after every chunk, so a killed run
+still leaves a readable file up to its last chunk. The blueprint opens on the views an engineer
 reads: tracking, error, channel voltages, fault estimate with r1/r2, p-hat, backups,
 temperatures and the fault markers.
 """
@@ -53,7 +53,7 @@ def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | No
 class RerunRecorder:
     """Buffered, batched rerun recording of one run."""
 
-    def __init__(self, path: Path, *, run_id: str, closed_loop: bool, observer: bool, chunk: int = 250,
+    def __init__(self, path: Path, *, run_id: str, closed_loop: bool, observer: bool,
                  thresholds=(-0.5, -0.6), strict: bool = False, ranges: dict | None = None):
         import rerun as rr
         self.rr = rr
@@ -62,7 +62,6 @@ class RerunRecorder:
         if strict:
             rr.set_strict_mode(True)
         self.rec.save(str(self.path), default_blueprint=blueprint(closed_loop, observer, ranges))
-        self.chunk = chunk
         self.closed_loop, self.observer, self.thresholds = closed_loop, observer, thresholds
         self._styles()
         self._temps: list[tuple[float, float, float, float]] = []
