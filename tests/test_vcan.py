@@ -96,3 +96,15 @@ def test_in_process_node_on_socketcan(tmp_path):
     assert m["status"] == "completed", m["error"]
     assert m["tracking"]["segments"][1]["maxe_um"] is not None
     assert abs(m["tracking"]["segments"][1]["rmse_um"]) < 1.0
+
+
+def test_realtime_run_against_a_separate_node_process(node_process, tmp_path):
+    # the real-time path over SocketCAN: the node samples on its own clock in its own process.
+    # No timing is asserted (the VM runs Python ~15x slower): every sample must be answered or
+    # counted as a deadline miss, and the run must end cleanly.
+    m = run(RunConfig(bus="socketcan:vcan0", node="external", sim=node_process, clock="realtime", controller="pid",
+                      reference="sine:5:1:6", duration_s=0.2, faults=[], out=str(tmp_path), progress=False,
+                      node_timeout_s=20.0, watchdog_periods=255))
+    assert m["status"] == "completed", m["error"]   # watchdog 255 periods: 100 ms of slack
+    answered = len(bus_frames(tmp_path / "bus.blf")["BENCH_CMD"])
+    assert answered + m["timing"]["deadline_misses"] == m["timing"]["steps"] == 500

@@ -61,12 +61,14 @@ def main(args) -> int:
           flush=True)
     try:
         while not stop.is_set():
-            msg = bus.recv(0.2)
-            if msg is None:
-                continue
             with holder.lock:
-                node = holder.node
-            node.handle(msg)  # lock-step: advances one sample and answers; real time: queued for its clock
+                node, rt = holder.node, holder.rt
+            if rt is not None:      # real time: the node's own threads read the bus and tick
+                stop.wait(0.2)
+                continue
+            msg = bus.recv(0.2)
+            if msg is not None:
+                node.handle(msg)    # lock-step: advances one sample and answers
     except KeyboardInterrupt:
         pass
     finally:
