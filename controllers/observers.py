@@ -73,20 +73,27 @@ class HGO:
         self.a_h = a
         self.ad, g0, g1 = foh(a, b, ts)
         self._g0, self._g1 = g0[:, 0], g1[:, 0]
+        self._ad = self.ad.tolist()            # plain floats for the per-step products
+        self._g0l, self._g1l = self._g0.tolist(), self._g1.tolist()
         self._y_prev: float | None = None
         self.kd33 = model.kd33_m * 1e6
-        self.x = np.zeros(3)
+        self.x = [0.0, 0.0, 0.0]
         self._f_prev = 0.0
 
-    def step(self, y: float, u: float, factor: float, h: float) -> np.ndarray:
-        """y at sample k; u, h: the command held over the period that ended at k."""
+    def step(self, y: float, u: float, factor: float, h: float):
+        """y at sample k; u, h: the command held over the period that ended at k.
+        Returns (x, x', x'') as a list of floats."""
         f = factor * (u - h)
-        x = self.x
-        x[2] += self.kd33 * (f - self._f_prev)   # impulse of g0 at the start of the period
+        x0, x1, x2 = self.x
+        x2 += self.kd33 * (f - self._f_prev)   # impulse of g0 at the start of the period
         self._f_prev = f
         y0 = y if self._y_prev is None else self._y_prev
         self._y_prev = y
-        self.x = self.ad @ x + self._g0 * y0 + self._g1 * (y - y0)
+        dy = y - y0
+        a, g0, g1 = self._ad, self._g0l, self._g1l
+        self.x = [a[0][0] * x0 + a[0][1] * x1 + a[0][2] * x2 + g0[0] * y0 + g1[0] * dy,
+                  a[1][0] * x0 + a[1][1] * x1 + a[1][2] * x2 + g0[1] * y0 + g1[1] * dy,
+                  a[2][0] * x0 + a[2][1] * x1 + a[2][2] * x2 + g0[2] * y0 + g1[2] * dy]
         return self.x
 
 
@@ -98,7 +105,7 @@ class TPO:
         self.k_m, self.b_m, self.kd33 = model.k_m, model.b_m, model.kd33_m * 1e6
         self.p = 0.0
 
-    def step(self, xh: np.ndarray, u: float, factor: float, h: float) -> float:
+    def step(self, xh, u: float, factor: float, h: float) -> float:
         self.p = float(xh[2] + self.b_m * xh[1] + self.k_m * xh[0] - factor * self.kd33 * (u - h))
         return self.p
 
@@ -126,23 +133,33 @@ class SlidingModeFaultObserver:
         self.phi, self.gam = zoh(self.a0, np.eye(2), ts)
         self.kd33 = model.kd33_m * 1e6
         self.n = model.n_nominal
-        self.x = np.zeros(2)
+        self._F0, self._F1 = (float(v) for v in self.F)
+        self._P10, self._P11 = float(self.P[1, 0]), float(self.P[1, 1])
+        self._L, self._phi, self._gam = self.L.tolist(), self.phi.tolist(), self.gam.tolist()
+        self.x = (0.0, 0.0)
         self.f_hat = 0.0
         self.v = 0.0
-        self.e = np.zeros(2)
+        self.e = (0.0, 0.0)
 
-    def step(self, xh12: np.ndarray, p_hat: float, u: float, factor: float, h: float) -> float:
-        e = self.x - xh12
-        self.e = e
-        fe = float(self.F @ e)
-        self.v = -self.rho * fe / (abs(fe) + self.delta) if fe != 0.0 else 0.0
+    def step(self, xh12, p_hat: float, u: float, factor: float, h: float) -> float:
+        xa, xb = self.x
+        m0, m1 = xh12[0], xh12[1]
+        e0, e1 = xa - m0, xb - m1
+        self.e = (e0, e1)
+        fe = self._F0 * e0 + self._F1 * e1
+        v = -self.rho * fe / (abs(fe) + self.delta) if fe != 0.0 else 0.0
+        self.v = v
         g2 = self.kd33 * (u - h) / self.n
         # eq. (24): f_hat' = -P0^-1 G' P e, G = (0, g2)
-        self.f_hat += self.ts * (-(g2 / self.p0) * float(self.P[1] @ e))
-        t_sgn = (np.sign(p_hat) + 1.0) / 2.0 if self.decouple else 0.0
+        self.f_hat += self.ts * (-(g2 / self.p0) * (self._P10 * e0 + self._P11 * e1))
+        t_sgn = (1.0 if p_hat > 0 else (0.5 if p_hat == 0 else 0.0)) if self.decouple else 0.0
         force = factor * self.kd33 * (u - h) + g2 * self.f_hat + t_sgn * p_hat
-        inj = self.L @ xh12 + np.array([self.v, force + self.v])
-        self.x = self.phi @ self.x + self.gam @ inj
+        (l00, l01), (l10, l11) = self._L
+        i0 = l00 * m0 + l01 * m1 + v
+        i1 = l10 * m0 + l11 * m1 + force + v
+        (p00, p01), (p10, p11) = self._phi
+        (q00, q01), (q10, q11) = self._gam
+        self.x = (p00 * xa + p01 * xb + q00 * i0 + q01 * i1, p10 * xa + p11 * xb + q10 * i0 + q11 * i1)
         return self.f_hat
 
 
@@ -170,4 +187,4 @@ class FaultObserver:
     def step(self, y: float, u: float, factor: float, h: float) -> float:
         xh = self.hgo.step(y, u, factor, h)
         p = self.tpo.step(xh, u, factor, h)
-        return self.smo.step(xh[:2], p, u, factor, h)
+        return self.smo.step(xh, p, u, factor, h)

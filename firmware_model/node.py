@@ -111,6 +111,9 @@ class VirtualNode:
         self._x_filt = 0.0  # 1 ms low-pass of the true displacement (fault peak detector)
         self._filt_a = 1.0 - float(np.exp(-el.ts / EXTREMUM_FILTER_S))
         self._dac_scale = el.dac_full_scale_v * el.amplifier_gain / el.dac_max_code
+        self._scale_by_mask = _ENABLE_BITS * self._dac_scale  # enable mask -> per-channel V/code
+        if not P.codec("BENCH_CMD").has_struct or P.codec("BENCH_CMD").names[:2] != ("Counter", "Enable"):
+            raise P.ProtocolError("BENCH_CMD: expected whole-byte Counter, Enable, Dac1..Dac8 in the DBC")
         self._sensor = P.codec("NODE_SENSOR")
         self._cmd = P.codec("BENCH_CMD")
         self._control = P.codec("NODE_CONTROL")
@@ -175,8 +178,8 @@ class VirtualNode:
     def _on_cmd(self, msg: can.Message) -> None:
         valid = self._check_len(msg, self._cmd)
         if valid:
-            v = self._cmd.decode(bytes(msg.data))
-            c = v["Counter"]
+            v = self._cmd.unpack(bytes(msg.data))   # (Counter, Enable, Dac1..Dac8), DBC order
+            c = v[0]
             if self.last_counter is not None and c != (self.last_counter + 1) & 0xFF:
                 self.bad.counter += 1
                 if c == self.last_counter:
@@ -184,10 +187,8 @@ class VirtualNode:
             if valid and self.state == P.STATE_RUNNING:
                 self.last_counter = c
                 self.cmd_counter = c
-                self.enable = v["Enable"]
-                codes = self.codes
-                for i in range(N_CHANNELS):
-                    codes[i] = v[f"Dac{i + 1}"]
+                self.enable = v[1]
+                self.codes[:] = v[2:2 + N_CHANNELS]
                 self.since_valid = 0
                 self.cmd_fresh = True
             elif valid:
@@ -208,10 +209,12 @@ class VirtualNode:
             self.volts[:] = 0.0
             self.clamped = False
             return self.volts
-        raw = self.codes * self._dac_scale
-        v = raw * _ENABLE_BITS[self.enable]
-        self.clamped = bool(np.any(v > self.el.channel_max_v) or np.any(v < 0))
-        np.clip(v, 0.0, self.el.channel_max_v, out=self.volts)
+        v = self.codes * self._scale_by_mask[self.enable]   # DAC x amplifier x enable, one product
+        vmax = v.max()
+        self.clamped = bool(vmax > self.el.channel_max_v or v.min() < 0.0)
+        if self.clamped:
+            np.clip(v, 0.0, self.el.channel_max_v, out=v)
+        self.volts[:] = v
         return self.volts
 
     def tick(self) -> None:

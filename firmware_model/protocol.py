@@ -67,6 +67,10 @@ class FastCodec:
     anything else with the message and signal named, so a DBC change cannot silently
     break the fast path. Physical values are rounded to the raw integer like cantools
     does, and raw values outside the signal's bit width raise ``ProtocolError``.
+
+    Messages whose signals are all whole bytes (8/16/32 bits, byte aligned, scale 1,
+    offset 0) also get a ``struct`` layout: ``pack(*values)`` / ``unpack(data)`` work on
+    tuples in signal order, the cheapest form for the per-period frames.
     """
 
     def __init__(self, message):
@@ -82,22 +86,58 @@ class FastCodec:
             sigs.append(_Sig(s.name, s.start, s.length, s.is_signed, float(s.scale), float(s.offset), is_int))
         self.signals = tuple(sigs)
         self.names = tuple(s.name for s in sigs)
+        # (name, start, mask, signed bit or 0, lo, hi, scale, offset, plain) per signal
+        self._plan = tuple(
+            (s.name, s.start, (1 << s.length) - 1, (1 << (s.length - 1)) if s.signed else 0,
+             -(1 << (s.length - 1)) if s.signed else 0,
+             (1 << (s.length - 1)) - 1 if s.signed else (1 << s.length) - 1,
+             s.scale, s.offset, s.scale == 1 and s.offset == 0) for s in sigs)
+        self._struct = self._struct_layout()
+
+    def _struct_layout(self):
+        import struct
+        codes = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h", (32, False): "I",
+                 (32, True): "i"}
+        fmt, pos = "<", 0
+        for s in sorted(self.signals, key=lambda s: s.start):
+            if s.start % 8 or (s.length, s.signed) not in codes or not (s.scale == 1 and s.offset == 0):
+                return None
+            if s.start < 8 * pos:
+                return None
+            fmt += "x" * (s.start // 8 - pos) + codes[(s.length, s.signed)]
+            pos = s.start // 8 + s.length // 8
+        if [s.start for s in self.signals] != sorted(s.start for s in self.signals):
+            return None  # tuples follow signal order; keep it simple: DBC order = byte order
+        fmt += "x" * (self.length - pos)
+        return struct.Struct(fmt)
+
+    @property
+    def has_struct(self) -> bool:
+        return self._struct is not None
+
+    def pack(self, *values) -> bytes:
+        """Struct path: values in signal order (raw integers)."""
+        try:
+            return self._struct.pack(*values)
+        except Exception as e:  # struct.error: out of range or wrong count
+            raise ProtocolError(f"{self.name}: cannot pack {values}: {e}") from None
+
+    def unpack(self, data: bytes) -> tuple:
+        if len(data) != self.length:
+            raise ProtocolError(f"{self.name}: expected {self.length} data bytes, got {len(data)}")
+        return self._struct.unpack(data)
 
     def encode(self, values: dict) -> bytes:
         word = 0
-        for s in self.signals:
+        for name, start, mask, _sbit, lo, hi, scale, offset, plain in self._plan:
             try:
-                phys = values[s.name]
+                phys = values[name]
             except KeyError:
-                raise ProtocolError(f"{self.name}: missing signal '{s.name}'") from None
-            raw = int(phys) if s.is_int and s.scale == 1 and s.offset == 0 else int(round((phys - s.offset) / s.scale))
-            if s.signed:
-                lo, hi = -(1 << (s.length - 1)), (1 << (s.length - 1)) - 1
-            else:
-                lo, hi = 0, (1 << s.length) - 1
+                raise ProtocolError(f"{self.name}: missing signal '{name}'") from None
+            raw = int(phys) if plain else int(round((phys - offset) / scale))
             if raw < lo or raw > hi:
-                raise ProtocolError(f"{self.name}.{s.name}: raw value {raw} outside {lo}..{hi}")
-            word |= (raw & ((1 << s.length) - 1)) << s.start
+                raise ProtocolError(f"{self.name}.{name}: raw value {raw} outside {lo}..{hi}")
+            word |= (raw & mask) << start
         return word.to_bytes(self.length, "little")
 
     def decode(self, data: bytes) -> dict:
@@ -105,11 +145,11 @@ class FastCodec:
             raise ProtocolError(f"{self.name}: expected {self.length} data bytes, got {len(data)}")
         word = int.from_bytes(data, "little")
         out = {}
-        for s in self.signals:
-            raw = (word >> s.start) & ((1 << s.length) - 1)
-            if s.signed and raw >> (s.length - 1):
-                raw -= 1 << s.length
-            out[s.name] = raw if (s.scale == 1 and s.offset == 0) else raw * s.scale + s.offset
+        for name, start, mask, sbit, _lo, _hi, scale, offset, plain in self._plan:
+            raw = (word >> start) & mask
+            if sbit and raw & sbit:
+                raw -= mask + 1
+            out[name] = raw if plain else raw * scale + offset
         return out
 
 

@@ -424,8 +424,7 @@ class Run:
         counter = 0
         n = self.n_steps
         prog = Progress(n, f"hil run {self.cfg.controller}", self.cfg.progress)
-        vals = {"Counter": 0, "Enable": 0, **{f"Dac{i}": 0 for i in range(1, 9)}}
-        dac_names = [f"Dac{i}" for i in range(1, 9)]
+        code_per_v = cal.volts_to_code(100.0) / 100.0  # the calibration's DAC code per channel volt
         open_mask = sum(1 << c for c in (1, 2, 3, 4, 5, 6))
         open_on = np.array([(open_mask >> c) & 1 for c in range(8)], dtype=bool)
         realtime = self.cfg.clock == "realtime"
@@ -458,12 +457,9 @@ class Run:
                 self.u[k] = u
             self.volts[k] = chans
             counter = (counter + 1) & 0xFF
-            vals["Counter"] = counter
-            vals["Enable"] = enable
-            for i in range(8):
-                vals[dac_names[i]] = cal.volts_to_code(chans[i])
+            codes = (np.clip(chans, 0.0, 100.0) * code_per_v + 0.5).astype(np.int64).tolist()
             m = can.Message(arbitration_id=P.ID_CMD, is_extended_id=False, is_fd=True, bitrate_switch=True,
-                            data=cmd.encode(vals))
+                            data=cmd.pack(counter, enable, *codes))
             self._send(m)
             self.latency[k] = time.perf_counter() - t_rx
             k += 1

@@ -63,6 +63,10 @@ def test_dbc_round_trip_of_every_message_fast_codec_equals_cantools(name, data):
     cant = msg.decode(ref, decode_choices=False)
     for k in values:
         assert back[k] == pytest.approx(cant[k], abs=1e-9)
+    c = P.codec(name)
+    if c.has_struct:   # the tuple path of whole-byte messages agrees with cantools too
+        assert c.pack(*(int(values[n]) for n in c.names)) == ref
+        assert c.unpack(ref) == tuple(int(cant[n]) for n in c.names)
 
 
 def test_fast_codec_rejects_out_of_range_and_wrong_length():
