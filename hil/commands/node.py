@@ -62,13 +62,15 @@ def main(args) -> int:
     try:
         while not stop.is_set():
             with holder.lock:
-                node, rt = holder.node, holder.rt
-            if rt is not None:      # real time: the node's own threads read the bus and tick
+                realtime = holder.rt is not None
+            if realtime:            # real time: the node's own threads read the bus and tick
                 stop.wait(0.2)
                 continue
             msg = bus.recv(0.2)
-            if msg is not None:
-                node.handle(msg)    # lock-step: advances one sample and answers
+            if msg is None:
+                continue
+            with holder.lock:       # the node *now*: a reset may have replaced it during recv
+                holder.node.handle(msg)   # lock-step: advances one sample and answers
     except KeyboardInterrupt:
         pass
     finally:
