@@ -178,7 +178,6 @@ class DPSAPlant:
         self.hyst.update(np.zeros(N_CHANNELS))
         for _ in range(steps):
             temp = temp_fn(dt)
-            prev = self.temperature_c if self._prev_temp is None else self._prev_temp
             self.temperature_c = temp
             self._prev_temp = temp
         self.state[:] = 0.0

@@ -221,8 +221,8 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
     def residual(p, want_theta=False):
         k_m, b_m = np.exp(p)
         num, den = _filter_coeffs(k_m, b_m, ts)
-        blocks, ys, offsets = [], [], []
-        for i, (sw, r) in enumerate(zip(ref, regs)):
+        blocks, ys = [], []
+        for sw, r in zip(ref, regs):
             blocks.append(lfilter(num, den, r, axis=0))
             ys.append(sw.y)
         phi = np.vstack(blocks)
