@@ -10,7 +10,6 @@ import can
 import numpy as np
 import pytest
 
-from firmware_model import protocol as P
 from hil.bus import open_bus, parse_bus
 from hil.cli import main as cli_main
 from hil.errors import BusOpenError, ConfigError
