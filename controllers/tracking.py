@@ -99,11 +99,20 @@ class MPC:
     counted in ``failures``. OSQP catches SIGINT during a solve; an interrupted solve
     re-raises it, so Ctrl-C reaches the bench (found by the Ctrl-C test: the signal was
     silently eaten whenever it landed inside a solve).
+
+    Decision (exact shortcut, ``exact_shortcut=True``, the default): the QP is strictly
+    convex (H > 0) with box constraints only, so when the unconstrained minimiser
+    U* = -H^-1 q lies inside the box it *is* the QP's solution. U* is linear in
+    (x, y, r_{k+1..k+p}, u_{k-1}); one precomputed matrix-vector product gives it
+    (about 2 µs). OSQP is called only when U* leaves the box, i.e. when a bound is
+    active, and its status is checked as before. The command equals OSQP's to
+    OSQP's tolerance (tested); ``exact_shortcut=False`` solves every step with OSQP.
+    ``solves`` counts OSQP solves, ``exact`` the steps the closed form settled.
     """
 
     def __init__(self, model: ModelDescription | None = None, *, ts: float, p: int = 10, m: int = 10,
                  q: float = 1.0, r_du: float = 2e-5, ki: float = 1000.0, u_min: float = 0.0,
-                 u_max: float = 100.0, eps: float = 1e-6, max_iter: int = 200):
+                 u_max: float = 100.0, eps: float = 1e-6, max_iter: int = 200, exact_shortcut: bool = True):
         if not 1 <= m <= p:
             raise ValueError(f"m: expected 1 <= m <= p = {p}, got {m}")
         model = model or ModelDescription()
@@ -140,11 +149,21 @@ class MPC:
                           check_termination=5)
         raw = getattr(self.solver, "_solver", None)
         self._raw = raw if raw is not None and hasattr(raw, "update_data_vec") and hasattr(raw, "solution") else None
+        # U* = G w with w = (x, y, r_{k+1..k+p}, u_{k-1}): from q = Qy (psi x + (y - c x) 1 - r) - qu u_{k-1}
+        hinv = np.linalg.inv(self.hess)
+        ones = np.ones(p)
+        self._gain = np.hstack([-hinv @ self._q_y @ (psi - np.outer(ones, self.c)),
+                                (-hinv @ self._q_y @ ones)[:, None],
+                                hinv @ self._q_y,
+                                (hinv @ self._q_u)[:, None]])
+        self._w = np.zeros(n + p + 2)
+        self.exact_shortcut = exact_shortcut
         self.x = np.zeros(n)
         self.u_prev = 0.0
         self.integral = 0.0
         self.failures = 0
         self.solves = 0
+        self.exact = 0
         self.last_status = "unsolved"
         self._lo = np.empty(m)
         self._hi = np.empty(m)
@@ -169,6 +188,12 @@ class MPC:
             cand = self.integral + self.ki * e * self.ts
             if not ((self.u_prev >= self.u_max and e > 0) or (self.u_prev <= self.u_min and e < 0)):
                 self.integral = cand  # conditional integration (anti-windup)
+        if self.exact_shortcut:
+            z0 = self._unconstrained(y, ref)
+            if z0 is not None:
+                self.exact += 1
+                self.last_status = 1
+                return min(max(z0 + self.integral, self.u_min), self.u_max)
         qv, lo, hi = self.qp_terms(y, ref if np.ndim(ref) else [ref])
         status, x0 = self._solve(qv, lo, hi)
         self.solves += 1
@@ -184,6 +209,25 @@ class MPC:
             u = self.u_prev
         u = min(max(u, self.u_min), self.u_max)
         return u
+
+    def _unconstrained(self, y: float, ref) -> float | None:
+        """First move of the unconstrained minimiser if it satisfies every bound, else None."""
+        n, p = self.x.shape[0], self.p
+        w = self._w
+        w[:n] = self.x
+        w[n] = y
+        r = ref[1:p + 1] if np.ndim(ref) else ()
+        if len(r) == p:
+            w[n + 1:n + 1 + p] = r
+        else:  # short preview at the end of a profile: hold its last value, as qp_terms does
+            last = r[-1] if len(r) else (ref[0] if np.ndim(ref) else ref)
+            w[n + 1:n + 1 + p] = last
+            w[n + 1:n + 1 + len(r)] = r
+        w[-1] = self.u_prev
+        z = self._gain @ w
+        if z.min() < self.u_min - self.integral or z.max() > self.u_max - self.integral:
+            return None
+        return float(z[0])
 
     def _solve(self, qv, lo, hi) -> tuple[int, float]:
         """Update and solve; returns (status_val, first move). Uses the extension object

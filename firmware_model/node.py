@@ -277,8 +277,7 @@ class VirtualNode:
     def _send(self, codec: P.FastCodec, values: dict) -> None:
         if self.bus is None:
             return
-        msg = can.Message(arbitration_id=codec.frame_id, is_extended_id=False, is_fd=True, bitrate_switch=True,
-                          data=codec.encode(values))
+        msg = P.fd_frame(codec.frame_id, codec.encode(values))
         try:
             self.bus.send(msg)
             self.sent += 1

@@ -17,6 +17,7 @@ from functools import lru_cache
 from importlib import resources
 from typing import Iterable
 
+import can
 import cantools
 
 DBC_NAME = "piezo_hil.dbc"
@@ -34,6 +35,43 @@ REQ_NONE, REQ_START, REQ_STOP, REQ_RESET = 0, 1, 2, 3
 SAFE_NONE, SAFE_WATCHDOG, SAFE_REQUEST, SAFE_FAULT = 0, 1, 2, 3
 
 CAN_FD_DLCS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+class Frame(can.Message):
+    """A ``can.Message`` whose deep copy is a plain slot copy.
+
+    python-can's virtual bus deep-copies every frame for every receiver. The stock
+    ``Message.__deepcopy__`` goes through ``copy.deepcopy`` of the data and the full
+    constructor (about 5 µs here, a tenth of a lock-step period's budget); this copy
+    gives an equal, independent message (its own ``bytearray``) in about 1 µs.
+    Everything else is ``can.Message``: any python-can bus, reader or writer takes it.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo) -> "Frame":
+        new = _new_frame(Frame)
+        new.timestamp = self.timestamp
+        new.arbitration_id = self.arbitration_id
+        new.is_extended_id = self.is_extended_id
+        new.is_remote_frame = self.is_remote_frame
+        new.is_error_frame = self.is_error_frame
+        new.channel = self.channel  # str, int or None: immutable
+        new.dlc = self.dlc
+        new.data = bytearray(self.data)
+        new.is_fd = self.is_fd
+        new.is_rx = self.is_rx
+        new.bitrate_switch = self.bitrate_switch
+        new.error_state_indicator = self.error_state_indicator
+        return new
+
+
+_new_frame = object.__new__
+
+
+def fd_frame(frame_id: int, data: bytes) -> Frame:
+    """A CAN FD frame with bit-rate switch and an 11-bit id, as every frame of the DBC."""
+    return Frame(arbitration_id=frame_id, is_extended_id=False, is_fd=True, bitrate_switch=True, data=data)
 
 
 class ProtocolError(ValueError):

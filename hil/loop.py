@@ -246,8 +246,7 @@ class Run:
         data = P.codec("NODE_CONTROL").encode({"Request": req, "WatchdogPeriods": wd,
                                                "ChamberSetpoint": setpoint_c or 0.0,
                                                "SetpointValid": int(setpoint_c is not None)})
-        self._send(can.Message(arbitration_id=P.ID_CONTROL, is_extended_id=False, is_fd=True, bitrate_switch=True,
-                               data=data))
+        self._send(P.fd_frame(P.ID_CONTROL, data))
 
     def _send(self, msg: can.Message) -> None:
         self.bus.send(msg)
@@ -458,8 +457,7 @@ class Run:
             self.volts[k] = chans
             counter = (counter + 1) & 0xFF
             codes = (np.clip(chans, 0.0, 100.0) * code_per_v + 0.5).astype(np.int64).tolist()
-            m = can.Message(arbitration_id=P.ID_CMD, is_extended_id=False, is_fd=True, bitrate_switch=True,
-                            data=cmd.pack(counter, enable, *codes))
+            m = P.fd_frame(P.ID_CMD, cmd.pack(counter, enable, *codes))
             self._send(m)
             self.latency[k] = time.perf_counter() - t_rx
             k += 1
@@ -607,7 +605,8 @@ class Run:
                        "latency_us": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                        "max": float(lat.max())} if k else None)},
             "controller_stats": {"mpc_failures": mpc.failures if mpc else None,
-                                 "mpc_solves": mpc.solves if mpc else None},
+                                 "mpc_solves": mpc.solves if mpc else None,
+                                 "mpc_exact": mpc.exact if mpc else None},
             "truth": {"temperature_c": truth.get("temperature_c"), "psi": truth.get("psi"),
                       "alive": truth.get("alive"), "bad_frames": truth.get("bad_frames")},
         }

@@ -88,6 +88,42 @@ def test_mpc_matches_the_unconstrained_closed_form_when_no_bound_is_active():
     assert x == pytest.approx(closed, abs=1e-4)
 
 
+def test_mpc_exact_shortcut_gives_osqps_commands_and_leaves_active_bounds_to_osqp():
+    # the same closed loop twice: closed form where no bound binds, OSQP otherwise, vs
+    # OSQP on every step; the reference reaches both bounds, so both paths are taken
+    m = ModelDescription()
+    a, b, c = g_plant(m)
+    t = np.arange(1500) * TS
+    r = 5 + 6 * np.sin(2 * np.pi * 20 * t)
+    runs = {}
+    for shortcut in (True, False):
+        mpc = MPC(ts=TS, eps=1e-9, max_iter=20000, exact_shortcut=shortcut)
+        x = np.zeros(3)
+        us = []
+        for k in range(len(r) - 11):
+            u = mpc.step(float(c @ x), r[k:k + 11])
+            mpc.applied(u)
+            us.append(u)
+            x = a @ x + b * u
+        runs[shortcut] = (np.array(us), mpc)
+    (u_fast, fast), (u_osqp, osqp_only) = runs[True], runs[False]
+    assert fast.exact > 0 and fast.solves > 0                 # both paths were used
+    assert osqp_only.exact == 0 and osqp_only.solves == len(u_osqp)
+    assert np.max(np.abs(u_fast - u_osqp)) < 1e-3             # V, over the whole run
+    # the run hit both bounds (where OSQP had to answer)
+    assert u_fast.min() == pytest.approx(0.0, abs=1e-6) and u_fast.max() == pytest.approx(100.0, abs=1e-6)
+
+
+def test_mpc_shortcut_pads_a_short_preview_like_the_qp():
+    mpc = MPC(ts=TS, ki=0.0, eps=1e-9, max_iter=20000)
+    for _ in range(500):
+        mpc.applied(40.0)
+    ref = np.array([3.0, 3.0, 3.05])          # the profile's last samples: 2 of 10 ahead
+    closed = mpc._unconstrained(2.9, ref)
+    assert closed is not None
+    assert closed == pytest.approx(mpc.solve_qp(2.9, ref)[0], abs=1e-4)
+
+
 def test_mpc_tracks_its_own_model_at_100_hz_with_preview():
     mpc = MPC(ts=TS)
     a, b, c = g_plant(ModelDescription())
@@ -105,7 +141,7 @@ def test_mpc_tracks_its_own_model_at_100_hz_with_preview():
 
 
 def test_mpc_holds_the_last_good_command_when_the_solver_fails():
-    mpc = MPC(ts=TS)
+    mpc = MPC(ts=TS, exact_shortcut=False)   # OSQP on every step
     u_good = mpc.step(0.0, np.full(11, 2.0))
     mpc.applied(u_good)
     mpc.solver.update_settings(max_iter=1, check_termination=1)  # cannot converge now
@@ -174,7 +210,7 @@ def test_mpc_hands_a_swallowed_ctrl_c_back_to_python(monkeypatch):
     seen = []
     prev = signal.signal(signal.SIGINT, lambda *a: seen.append(a[0]))
     try:
-        mpc = MPC(ts=TS)
+        mpc = MPC(ts=TS, exact_shortcut=False)
         u0 = mpc.step(0.0, np.full(11, 2.0))
         mpc.applied(u0)
         monkeypatch.setattr(mpc, "_solve", lambda q, lo, hi: (10, float("nan")))
