@@ -33,6 +33,7 @@ R1, R2 = -0.5, -0.6
 BACKUPS = (0, 7)
 OPERATIONAL = (1, 2, 3, 4, 5, 6)
 N_CHANNELS = 8
+_OPERATIONAL_MASK = sum(1 << c for c in OPERATIONAL)
 
 
 class Reallocation:
@@ -64,7 +65,7 @@ class Reallocation:
         return out
 
     def enable_mask(self) -> int:
-        m = sum(1 << c for c in OPERATIONAL)
+        m = _OPERATIONAL_MASK
         if self.states[0]:
             m |= 1 << BACKUPS[0]
         if self.states[1]:

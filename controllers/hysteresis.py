@@ -18,14 +18,17 @@ class PIModel:
         self.w = np.asarray(weights, dtype=float)
         self.r = np.asarray(thresholds, dtype=float)
         self.state = np.zeros_like(self.r)
+        self._lo, self._hi = np.zeros_like(self.r), np.zeros_like(self.r)
 
     def peek(self, u: float) -> float:
         """h(u) from the current memory, without committing."""
         return float(np.maximum(u - self.r, np.minimum(u + self.r, self.state)) @ self.w)
 
     def step(self, u: float) -> float:
-        np.maximum(u - self.r, np.minimum(u + self.r, self.state), out=self.state)
-        return float(self.state @ self.w)
+        st = self.state   # eq. (4) in place, without temporaries
+        np.minimum(np.add(self.r, u, out=self._hi), st, out=st)
+        np.maximum(np.subtract(u, self.r, out=self._lo), st, out=st)
+        return float(st @ self.w)
 
     def reset(self) -> None:
         self.state[:] = 0.0

@@ -224,10 +224,10 @@ class MPC:
             w[n + 1:n + 1 + p] = last
             w[n + 1:n + 1 + len(r)] = r
         w[-1] = self.u_prev
-        z = self._gain @ w
-        if z.min() < self.u_min - self.integral or z.max() > self.u_max - self.integral:
+        z = (self._gain @ w).tolist()   # 10 floats: Python's min/max beat numpy's here
+        if min(z) < self.u_min - self.integral or max(z) > self.u_max - self.integral:
             return None
-        return float(z[0])
+        return z[0]
 
     def _solve(self, qv, lo, hi) -> tuple[int, float]:
         """Update and solve; returns (status_val, first move). Uses the extension object
@@ -253,7 +253,9 @@ class MPC:
 
     def applied(self, u: float) -> None:
         """Advance the internal model with the command actually applied."""
-        self.x = self.a @ self.x + self.b * u
+        x = self.a @ self.x
+        x += self.b * u
+        self.x = x
         self.u_prev = u
 
 

@@ -115,6 +115,11 @@ class VirtualNode:
         if not P.codec("BENCH_CMD").has_struct or P.codec("BENCH_CMD").names[:2] != ("Counter", "Enable"):
             raise P.ProtocolError("BENCH_CMD: expected whole-byte Counter, Enable, Dac1..Dac8 in the DBC")
         self._sensor = P.codec("NODE_SENSOR")
+        if self._sensor.names != ("Counter", "State", "Clamped", "Late", "AdcCode", "Sample"):
+            raise P.ProtocolError(f"NODE_SENSOR: expected signals Counter, State, Clamped, Late, AdcCode, Sample "
+                                  f"in the DBC, got {self._sensor.names}")
+        self._code_limit = el.channel_max_v / self._dac_scale  # codes above this clamp
+        self._over = False   # the last command asked for more than channel_max_v somewhere
         self._cmd = P.codec("BENCH_CMD")
         self._control = P.codec("NODE_CONTROL")
         self._status = P.codec("NODE_STATUS")
@@ -178,7 +183,7 @@ class VirtualNode:
     def _on_cmd(self, msg: can.Message) -> None:
         valid = self._check_len(msg, self._cmd)
         if valid:
-            v = self._cmd.unpack(bytes(msg.data))   # (Counter, Enable, Dac1..Dac8), DBC order
+            v = self._cmd.unpack(msg.data)   # (Counter, Enable, Dac1..Dac8), DBC order
             c = v[0]
             if self.last_counter is not None and c != (self.last_counter + 1) & 0xFF:
                 self.bad.counter += 1
@@ -188,7 +193,9 @@ class VirtualNode:
                 self.last_counter = c
                 self.cmd_counter = c
                 self.enable = v[1]
-                self.codes[:] = v[2:2 + N_CHANNELS]
+                codes = v[2:2 + N_CHANNELS]
+                self.codes[:] = codes
+                self._over = max(codes) > self._code_limit
                 self.since_valid = 0
                 self.cmd_fresh = True
             elif valid:
@@ -201,6 +208,7 @@ class VirtualNode:
     # -- sampling -----------------------------------------------------------------
     def _to_zero(self) -> None:
         self.codes[:] = 0
+        self._over = False
         self.enable = 0
 
     def channel_volts(self) -> np.ndarray:
@@ -209,13 +217,15 @@ class VirtualNode:
             self.volts[:] = 0.0
             self.clamped = False
             return self.volts
-        v = self.codes * self._scale_by_mask[self.enable]   # DAC x amplifier x enable, one product
-        vmax = v.max()
-        self.clamped = bool(vmax > self.el.channel_max_v or v.min() < 0.0)
-        if self.clamped:
-            np.clip(v, 0.0, self.el.channel_max_v, out=v)
-        self.volts[:] = v
-        return self.volts
+        # DAC x amplifier x enable, one product; then the clamp, always (even a corrupt
+        # code register cannot drive a channel outside 0..channel_max_v)
+        v = np.multiply(self.codes, self._scale_by_mask[self.enable], out=self.volts)
+        # the flag reports whether an enabled channel was asked for more than the clamp
+        # (codes are unsigned, so only the top can clamp); checked only when a code was over
+        self.clamped = self._over and bool(v.max() > self.el.channel_max_v)
+        np.minimum(v, self.el.channel_max_v, out=v)
+        np.maximum(v, 0.0, out=v)
+        return v
 
     def tick(self) -> None:
         """One sample period: watchdog, hold the channel voltages, sample the sensor."""
@@ -285,11 +295,16 @@ class VirtualNode:
             pass  # a full queue must not crash the node; the bench sees the missing sample
 
     def send_sensor(self) -> None:
+        if self.bus is None:
+            return
         y = self.plant.measure()
-        self._sensor_values = {"Counter": self.cmd_counter, "State": self.state, "Clamped": int(self.clamped),
-                               "Late": int(self.late), "AdcCode": self.el.um_to_adc(y),
-                               "Sample": self.sample & 0xFFFFFFFF}
-        self._send(self._sensor, self._sensor_values)
+        data = self._sensor.pack(self.cmd_counter, self.state, int(self.clamped), int(self.late),
+                                 self.el.um_to_adc(y), self.sample & 0xFFFFFFFF)
+        try:
+            self.bus.send(P.fd_frame(P.ID_SENSOR, data))
+            self.sent += 1
+        except can.CanError:
+            pass  # a full queue must not crash the node; the bench sees the missing sample
 
     def send_status(self) -> None:
         cap = 0xFFFF

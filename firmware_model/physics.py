@@ -100,6 +100,13 @@ class DPSAPlant:
         self.alive = np.ones(N_CHANNELS)
         self.state = np.zeros(2)  # x [µm], x' [µm/s]
         self._ad, self._bd = zoh_matrices(params.k_m, params.b_m, ts)
+        (self._a00, self._a01), (self._a10, self._a11) = self._ad.tolist()
+        self._b0, self._b1 = self._bd.tolist()
+        # per-step work buffers: clamped volts, operator bounds u -/+ r, alive x weights
+        self._u = np.zeros(N_CHANNELS)
+        self._lo = np.zeros((N_CHANNELS, len(self.hyst.r)))
+        self._hi = np.zeros_like(self._lo)
+        self._aw = np.outer(self.alive, self.hyst.w)
         self._gain = params.d33_um_per_v / params.n_nominal
         self.temperature_c = 22.0
         self._prev_temp = None
@@ -137,6 +144,7 @@ class DPSAPlant:
         if not 0 <= channel < N_CHANNELS:
             raise ValueError(f"layer: expected a channel 0..{N_CHANNELS - 1}, got {channel}")
         self.alive[channel] = 0.0
+        self._aw = np.outer(self.alive, self.hyst.w)
 
     def disturbance(self, t: float) -> float:
         a, f, ph = self._d_amp, self._d_freq, self._d_phase
@@ -149,22 +157,33 @@ class DPSAPlant:
         return self._hscale
 
     def step(self, volts: np.ndarray) -> float:
-        """Hold ``volts`` (8 channels, clamped to 0-100 V) for one period."""
-        u = np.clip(volts, 0.0, 100.0)
-        h = self.hyst.update(u, self._hscale)
-        f = self._gain * float(self.alive @ (self.psi * u - h)) + self.disturbance(self.t)
+        """Hold ``volts`` (8 channels, clamped to 0-100 V) for one period.
+
+        The same arithmetic as ``PIHysteresisBank.update`` and eq. (1), fused to save
+        numpy calls (this runs every period): the operators are updated in place, and
+        sum_i a_i (psi u_i - s h_i) = psi (a . u) - s sum_ij a_i w_j state_ij.
+        """
+        u = np.minimum(volts, 100.0, out=self._u)
+        np.maximum(u, 0.0, out=u)
+        uc = u.reshape(-1, 1)
+        st = self.hyst.state
+        np.minimum(np.add(uc, self.hyst.r, out=self._hi), st, out=st)        # eq. (4)
+        np.maximum(np.subtract(uc, self.hyst.r, out=self._lo), st, out=st)
+        f = self._gain * (self.psi * float(self.alive @ u) - self._hscale * float(np.vdot(self._aw, st))) \
+            + self.disturbance(self.t)
         self.last_force = f
         s = self.state
-        x0 = self._ad[0, 0] * s[0] + self._ad[0, 1] * s[1] + self._bd[0] * f
-        x1 = self._ad[1, 0] * s[0] + self._ad[1, 1] * s[1] + self._bd[1] * f
-        s[0], s[1] = x0, x1
+        s0, s1 = s.tolist()
+        x0 = self._a00 * s0 + self._a01 * s1 + self._b0 * f
+        s[0], s[1] = x0, self._a10 * s0 + self._a11 * s1 + self._b1 * f
         # thermal expansion, driven by the body temperature's rate of change
-        if self._prev_temp is not None:
-            dtemp = self.temperature_c - self._prev_temp
+        temp = self._temp
+        if self._prev_temp is not None and (temp != self._prev_temp or self.x_thermal):
+            dtemp = temp - self._prev_temp
             self.x_thermal += self.p.expansion_um_per_c * dtemp - self.x_thermal * self.ts / self.p.expansion_tau_s
-        self._prev_temp = self.temperature_c
+        self._prev_temp = temp
         self.t += self.ts
-        return self.displacement_um
+        return x0 + self.x_thermal
 
     def advance_idle(self, seconds: float, temp_fn, dt: float = 1.0) -> None:
         """Fast-forward an idle soak: channels at 0 V, mechanics at rest.

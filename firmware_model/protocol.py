@@ -106,9 +106,12 @@ class FastCodec:
     break the fast path. Physical values are rounded to the raw integer like cantools
     does, and raw values outside the signal's bit width raise ``ProtocolError``.
 
-    Messages whose signals are all whole bytes (8/16/32 bits, byte aligned, scale 1,
-    offset 0) also get a ``struct`` layout: ``pack(*values)`` / ``unpack(data)`` work on
-    tuples in signal order, the cheapest form for the per-period frames.
+    ``pack(*raw)`` / ``unpack(data)`` work on tuples of raw integers in signal order,
+    the cheapest form for the per-period frames. Messages whose signals are all whole
+    bytes (8/16/32 bits, byte aligned, scale 1, offset 0) use a ``struct`` layout; the
+    others a function generated from the DBC's signal plan when the codec is built
+    (straight-line shifts and masks, range checks included), so no per-signal loop
+    runs per frame.
     """
 
     def __init__(self, message):
@@ -131,6 +134,30 @@ class FastCodec:
              (1 << (s.length - 1)) - 1 if s.signed else (1 << s.length) - 1,
              s.scale, s.offset, s.scale == 1 and s.offset == 0) for s in sigs)
         self._struct = self._struct_layout()
+        if self._struct is not None:
+            self._pack, self._unpack = self._struct.pack, self._struct.unpack
+        else:
+            self._pack, self._unpack = self._generated()
+
+    def _generated(self):
+        """pack/unpack for bit-packed messages, generated from the signal plan."""
+        args = [f"v{i}" for i in range(len(self._plan))]
+        checks = " and ".join(f"{lo} <= {a} <= {hi}" for a, (_n, _s, _m, _sb, lo, hi, *_r) in zip(args, self._plan))
+        word = " | ".join(f"(({a} & {m}) << {st})" for a, (_n, st, m, *_r) in zip(args, self._plan))
+        fields = []
+        for _n, st, m, sbit, *_r in self._plan:
+            f = f"((w >> {st}) & {m})"
+            fields.append(f"({f} - (({f} & {sbit}) << 1))" if sbit else f)
+        src = (f"def pack({', '.join(args)}):\n"
+               f"    if not ({checks}):\n"
+               f"        raise ValueError('a raw value is outside its signal range')\n"
+               f"    return ({word}).to_bytes({self.length}, 'little')\n"
+               f"def unpack(data):\n"
+               f"    w = int.from_bytes(data, 'little')\n"
+               f"    return ({', '.join(fields)},)\n")
+        ns: dict = {}
+        exec(compile(src, f"<FastCodec {self.name}>", "exec"), ns)
+        return ns["pack"], ns["unpack"]
 
     def _struct_layout(self):
         import struct
@@ -154,16 +181,25 @@ class FastCodec:
         return self._struct is not None
 
     def pack(self, *values) -> bytes:
-        """Struct path: values in signal order (raw integers)."""
+        """Raw integers in signal order -> data bytes."""
         try:
-            return self._struct.pack(*values)
-        except Exception as e:  # struct.error: out of range or wrong count
+            return self._pack(*values)
+        except Exception as e:  # struct.error / ValueError / TypeError: range, type or count
+            if len(values) != len(self._plan):
+                raise ProtocolError(f"{self.name}: expected {len(self._plan)} values {self.names}, "
+                                    f"got {len(values)}") from None
+            for v, (name, _st, _m, _sb, lo, hi, *_r) in zip(values, self._plan):
+                if not isinstance(v, int):
+                    raise ProtocolError(f"{self.name}.{name}: expected a raw integer, got {v!r}") from None
+                if not lo <= v <= hi:
+                    raise ProtocolError(f"{self.name}.{name}: raw value {v} outside {lo}..{hi}") from None
             raise ProtocolError(f"{self.name}: cannot pack {values}: {e}") from None
 
     def unpack(self, data: bytes) -> tuple:
+        """Data bytes -> raw integers in signal order."""
         if len(data) != self.length:
             raise ProtocolError(f"{self.name}: expected {self.length} data bytes, got {len(data)}")
-        return self._struct.unpack(data)
+        return self._unpack(data)
 
     def encode(self, values: dict) -> bytes:
         word = 0

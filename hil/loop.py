@@ -44,7 +44,7 @@ from .simlink import TcpSim
 CONTROLLERS = ("pid", "mpc", "fffb", "open-loop")
 OBSERVERS = ("fdesmo", "smo", "none")
 PAPER_FAULTS = ("3@max>1.4", "5@min>3.1")
-CHUNK = 250  # samples per recording chunk (0.1 s)
+CHUNK = 1250  # samples per recording chunk (0.5 s; rerun's send_columns costs ~150 µs a call)
 
 
 @dataclass
@@ -413,75 +413,88 @@ class Run:
         self._control(P.REQ_START)
         if self.pump:
             self.pump()
+        # NODE_SENSOR as a tuple in DBC order: (Counter, State, Clamped, Late, AdcCode, Sample)
+        if sensor.names != ("Counter", "State", "Clamped", "Late", "AdcCode", "Sample"):
+            raise ConfigError(f"NODE_SENSOR: unexpected signals {sensor.names} in the DBC")
+        unpack = sensor.unpack
         msg = self._wait_sensor(timeout, 0.0)
-        v = sensor.decode(bytes(msg.data))
-        while v["State"] != P.STATE_RUNNING:   # frames the node sent before it started
-            if v["State"] == P.STATE_SAFE:
+        v = unpack(msg.data)
+        while v[1] != P.STATE_RUNNING:   # frames the node sent before it started
+            if v[1] == P.STATE_SAFE:
                 break
-            v = sensor.decode(bytes(self._wait_sensor(timeout, 0.0).data))
-        sample0 = v["Sample"]
+            v = unpack(self._wait_sensor(timeout, 0.0).data)
+        sample0 = v[5]
         counter = 0
         n = self.n_steps
         prog = Progress(n, f"hil run {self.cfg.controller}", self.cfg.progress)
         code_per_v = cal.volts_to_code(100.0) / 100.0  # the calibration's DAC code per channel volt
+        um_per_code = cal.adc_full_scale_v / cal.sensor_v_per_um / ((1 << cal.adc_bits) - 1)  # = cal.adc_to_um
+        um_zero = cal.sensor_zero_um
         open_mask = sum(1 << c for c in (1, 2, 3, 4, 5, 6))
         open_on = np.array([(open_mask >> c) & 1 for c in range(8)], dtype=bool)
         realtime = self.cfg.clock == "realtime"
         prev_states = (False, False)
+        y_arr, u_arr, f_arr, p_arr = self.y, self.u, self.f_hat, self.p_hat
+        volts, backups, latency = self.volts, self.backups, self.latency
+        ctrl_step = ctrl.step if closed else None
+        pack, send, pump, perf = cmd.pack, self._send, self.pump, time.perf_counter
         k = 0
         while k < n:
-            t_rx = time.perf_counter()
-            if v["State"] == P.STATE_SAFE:
+            t_rx = perf()
+            if v[1] == P.STATE_SAFE:
                 raise NodeStateError(f"node went to SAFE state at t = {k * ts:.4f} s (watchdog or fault); "
                                      "the run stops, records so far are kept")
-            y = cal.adc_to_um(v["AdcCode"])
-            self.y[k] = y
-            self.late_frames += v["Late"]
-            self.clamped += v["Clamped"]
+            y = v[4] * um_per_code + um_zero
+            y_arr[k] = y
+            self.late_frames += v[3]
+            self.clamped += v[2]
             if closed:
-                out = ctrl.step(y, ref[k:k + p_len])
+                out = ctrl_step(y, ref[k:k + p_len])
                 chans, enable = out.channels, out.enable
-                self.u[k], self.f_hat[k], self.p_hat[k] = out.u, out.f_hat, out.p_hat
-                self.backups[k] = out.backups
-                if out.backups != prev_states:
-                    for i, (a, b) in enumerate(zip(prev_states, out.backups)):
+                u_arr[k], f_arr[k], p_arr[k] = out.u, out.f_hat, out.p_hat
+                states = out.backups
+                if states[0] or states[1]:
+                    backups[k] = states
+                if states != prev_states:
+                    for i, (a, b) in enumerate(zip(prev_states, states)):
                         if b and not a:
                             rec.event(k * ts, f"backup {i + 1} ON (f̂a = {out.f_hat:.3f})", "WARN")
                             rec.marker("tracking/fault_detected", k * ts, y)
-                    prev_states = out.backups
+                    prev_states = states
             else:
                 u = float(ref[k])
                 chans = np.where(open_on, u, 0.0)
                 enable = open_mask
-                self.u[k] = u
-            self.volts[k] = chans
+                u_arr[k] = u
+            volts[k] = chans
             counter = (counter + 1) & 0xFF
-            codes = (np.clip(chans, 0.0, 100.0) * code_per_v + 0.5).astype(np.int64).tolist()
-            m = P.fd_frame(P.ID_CMD, cmd.pack(counter, enable, *codes))
-            self._send(m)
-            self.latency[k] = time.perf_counter() - t_rx
+            # channel volts -> DAC codes, clamped to 0-100 V (plain floats: 8 values)
+            codes = [int((c if c < 100.0 else 100.0) * code_per_v + 0.5) if c > 0.0 else 0 for c in chans.tolist()]
+            send(P.fd_frame(P.ID_CMD, pack(counter, enable, *codes)))
+            latency[k] = perf() - t_rx
             k += 1
             self.k_done = k
             if self._stop_requested:
                 break
             if k - self._flushed >= CHUNK:
                 self._flush_records(k)
-            prog.update(k)
+            if not k & 0xFF:
+                prog.update(k)
             if k >= n:
                 break
-            if self.pump:
-                self.pump()
+            if pump:
+                pump()
             msg = self._wait_sensor(timeout, k * ts)
             if realtime:
                 msg = self._newest_sensor(msg, k * ts)
-            v = sensor.decode(bytes(msg.data))
+            v = unpack(msg.data)
             if realtime:
                 # use the newest sample; samples we never answered are deadline misses
-                idx = v["Sample"] - sample0
+                idx = v[5] - sample0
                 while idx < k:  # an older sample than the one due: wait for a newer one
                     msg = self._newest_sensor(self._wait_sensor(timeout, k * ts), k * ts)
-                    v = sensor.decode(bytes(msg.data))
-                    idx = v["Sample"] - sample0
+                    v = unpack(msg.data)
+                    idx = v[5] - sample0
                 if idx > k:
                     self.deadline_misses += min(idx, n) - k
                     skip = min(idx, n) - k

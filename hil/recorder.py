@@ -1,9 +1,11 @@
 """Records of a run: rerun recording (run.rrd), bus log (bus.asc/.blf), metrics.json.
 
-The rerun recording is written as the run goes: samples are sent in 0.1 s chunks
+The rerun recording is written as the run goes: samples are sent in 0.5 s chunks
 (hil.loop.CHUNK samples) with ``send_columns`` on the ``time`` duration timeline (no
-per-sample log calls), and the stream is flushed after every chunk, so a killed run
-still leaves a readable file up to its last chunk. The blueprint opens on the views an engineer
+per-sample log calls); rerun writes them from its own thread, and the stream is
+flushed to disk at least once a second of wall time (``FLUSH_EVERY_S``), so a killed
+run still leaves a readable file up to about its last second. A flush waits for
+rerun's writer; flushing every chunk cost ~2 µs per sample. The blueprint opens on the views an engineer
 reads: tracking, error, channel voltages, fault estimate with r1/r2, p-hat, backups,
 temperatures and the fault markers.
 """
@@ -11,10 +13,14 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import can
 import numpy as np
+
+FLUSH_EVERY_S = 1.0  # wall seconds between flushes of the rerun stream to disk
+BLF_COMPRESSION = 1  # zlib level of the BLF containers: 1.6 µs a frame vs 2.6 at the default 6
 
 CHANNEL_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
                   (140, 86, 75), (227, 119, 194), (127, 127, 127)]
@@ -65,6 +71,7 @@ class RerunRecorder:
         self.closed_loop, self.observer, self.thresholds = closed_loop, observer, thresholds
         self._styles()
         self._temps: list[tuple[float, float, float, float]] = []
+        self._flushed_at = time.monotonic()
 
     def _styles(self) -> None:
         rr, rec = self.rr, self.rec
@@ -101,7 +108,7 @@ class RerunRecorder:
             edges = [rr.TimeColumn("time", duration=[t[0], t[-1]])]
             for name, r in zip(("r1", "r2"), self.thresholds):
                 rec.send_columns(f"diagnosis/fault/{name}", indexes=edges, columns=rr.Scalars.columns(scalars=[r, r]))
-        self.flush()
+        self.flush(force=False)
 
     def temperatures(self, t: float, tc1: float, tc2: float, internal: float) -> None:
         self._temps.append((t, tc1, tc2, internal))
@@ -114,7 +121,9 @@ class RerunRecorder:
         self.rec.set_time("time", duration=t)
         self.rec.log(path, self.rr.Scalars(value))
 
-    def flush(self) -> None:
+    def flush(self, force: bool = True) -> None:
+        """Send buffered temperatures; write the stream to disk (always if ``force``,
+        else only when FLUSH_EVERY_S of wall time have passed since the last write)."""
         rr, rec = self.rr, self.rec
         if self._temps:
             arr = np.asarray(self._temps)
@@ -122,7 +131,10 @@ class RerunRecorder:
             for j, name in enumerate(("chamber_tc1", "chamber_tc2", "internal_tc"), start=1):
                 rec.send_columns(f"temperature/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=arr[:, j]))
             self._temps.clear()
-        rec.flush(timeout_sec=10.0)
+        now = time.monotonic()
+        if force or now - self._flushed_at >= FLUSH_EVERY_S:
+            rec.flush(timeout_sec=10.0)
+            self._flushed_at = now
 
     def close(self) -> None:
         self.flush()
@@ -135,7 +147,7 @@ class BusLog:
     def __init__(self, path: Path):
         self.path = Path(path)
         if self.path.suffix == ".blf":
-            self.writer = can.BLFWriter(str(self.path))
+            self.writer = can.BLFWriter(str(self.path), compression_level=BLF_COMPRESSION)
         elif self.path.suffix == ".asc":
             self.writer = can.ASCWriter(str(self.path))
         else:

@@ -64,9 +64,10 @@ def test_dbc_round_trip_of_every_message_fast_codec_equals_cantools(name, data):
     for k in values:
         assert back[k] == pytest.approx(cant[k], abs=1e-9)
     c = P.codec(name)
-    if c.has_struct:   # the tuple path of whole-byte messages agrees with cantools too
-        assert c.pack(*(int(values[n]) for n in c.names)) == ref
-        assert c.unpack(ref) == tuple(int(cant[n]) for n in c.names)
+    # the tuple path (struct or generated) agrees with cantools too, on raw values
+    raws = tuple(int(round((values[s.name] - s.offset) / s.scale)) for s in msg.signals)
+    assert c.pack(*raws) == ref
+    assert c.unpack(ref) == raws
 
 
 def test_fast_codec_rejects_out_of_range_and_wrong_length():
@@ -74,6 +75,15 @@ def test_fast_codec_rejects_out_of_range_and_wrong_length():
         CMD.encode({"Counter": 0, "Enable": 0, **{f"Dac{i}": 70000 if i == 1 else 0 for i in range(1, 9)}})
     with pytest.raises(P.ProtocolError, match="expected 20 data bytes"):
         CMD.decode(bytes(8))
+    assert not SENSOR.has_struct   # bit-packed: the generated tuple path
+    with pytest.raises(P.ProtocolError, match=r"NODE_SENSOR\.State: raw value 16 outside 0\.\.15"):
+        SENSOR.pack(0, 16, 0, 0, 0, 0)
+    with pytest.raises(P.ProtocolError, match=r"BENCH_CMD\.Dac3: raw value -1 outside 0\.\.65535"):
+        CMD.pack(0, 3, 0, 0, -1, 0, 0, 0, 0, 0)
+    with pytest.raises(P.ProtocolError, match=r"NODE_SENSOR\.AdcCode: expected a raw integer"):
+        SENSOR.pack(0, 1, 0, 0, 1.5, 0)
+    with pytest.raises(P.ProtocolError, match="expected 6 values"):
+        SENSOR.pack(0, 1)
 
 
 def test_bus_load_of_one_period_fits_half_the_bus():
