@@ -2,6 +2,10 @@
 bus, recording and bus log in the loop) next to the same computation called directly
 (hil.offline.simulate: physics + controller, no bus), measured in the same run.
 
+A last row measures the transport floor: only the two frames of a period (BENCH_CMD
+out, NODE_SENSOR back) through python-can's virtual bus and into the BLF log, with no
+node firmware, physics, controller or recording. No loop on this bus can beat it.
+
     .venv/bin/python benchmarks/bench_loop.py [--duration 2.0]
 """
 from __future__ import annotations
@@ -15,12 +19,43 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _util import table  # noqa: E402
 
+import can  # noqa: E402
+
+from firmware_model import protocol as P  # noqa: E402
 from hil.loop import RunConfig, build_controller, run  # noqa: E402
+from hil.recorder import BusLog  # noqa: E402
 from hil.offline import simulate  # noqa: E402
 from hil.references import reference  # noqa: E402
 from controllers.model import ModelDescription  # noqa: E402
 
 TS = 1 / 2500
+
+
+def transport_floor(steps: int, repeats: int) -> float:
+    """Periods per second of the bare frame exchange plus its BLF log."""
+    cmd, sensor = P.codec("BENCH_CMD"), P.codec("NODE_SENSOR")
+    bench = can.Bus(interface="virtual", channel="bench-floor")
+    node = can.Bus(interface="virtual", channel="bench-floor")
+    best = 0.0
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            log = BusLog(Path(d) / "bus.blf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                for k in range(steps):
+                    m = P.fd_frame(P.ID_CMD, cmd.pack(k & 0xFF, 0x7E, *([30000] * 8)))
+                    bench.send(m)
+                    m.timestamp = time.time()
+                    log(m)
+                    node.recv(0.0)
+                    node.send(P.fd_frame(P.ID_SENSOR, sensor.pack(k & 0xFF, 2, 0, 0, 100000, k)))
+                    log(bench.recv(0.0))
+                best = max(best, steps / (time.perf_counter() - t0))
+            log.close()
+    finally:
+        bench.shutdown()
+        node.shutdown()
+    return best
 
 
 def main() -> None:
@@ -44,11 +79,14 @@ def main() -> None:
             best_direct = max(best_direct, len(res.t) / (time.perf_counter() - t0))
         rows.append((ctrl, f"{best_bus:,.0f}", f"{best_bus * TS:.2f}x", f"{best_direct:,.0f}",
                      f"{best_direct * TS:.2f}x", f"{best_bus / best_direct:.2f}"))
+    floor = transport_floor(int(args.duration * 2500), args.repeats + 1)
+    rows.append(("(transport floor)", f"{floor:,.0f}", f"{floor * TS:.2f}x", "", "", ""))
     print(table(rows, ["controller", "bus loop steps/s", "vs real time", "direct steps/s", "vs real time",
                        "bus/direct"]))
     print("\nbus loop = hil run lock-step on python-can's virtual bus with the in-process node, rerun recording "
           "and BLF log (loop time, set-up excluded); direct = the same physics and controller without bus, "
-          "codec, firmware or records.")
+          "codec, firmware or records; transport floor = the period's two frames through the virtual bus "
+          "and the BLF log, nothing else.")
 
 
 if __name__ == "__main__":

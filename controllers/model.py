@@ -54,6 +54,9 @@ class ModelDescription:
         if len(self.pi_weights) != len(self.pi_thresholds):
             raise ModelFileError(f"{where}: pi_weights and pi_thresholds: expected equal lengths, got "
                                  f"{len(self.pi_weights)} and {len(self.pi_thresholds)}")
+        if any(not r >= 0 for r in self.pi_thresholds):
+            raise ModelFileError(f"{where}: pi_thresholds: expected every threshold >= 0 (eq. 4), "
+                                 f"got {list(self.pi_thresholds)}")
         for name in ("k_m", "b_m", "kd33_m", "u_max"):
             if not getattr(self, name) > 0:
                 raise ModelFileError(f"{where}: {name}: expected > 0, got {getattr(self, name)}")
