@@ -58,25 +58,44 @@ def transport_floor(steps: int, repeats: int) -> float:
     return best
 
 
+def direct(ctrl: str, duration: float) -> float:
+    """Steps per second of the same physics (and controller) without bus, codec,
+    firmware or records; open-loop: the plant alone under the same 10 Hz drive."""
+    if ctrl == "open-loop":
+        from firmware_model.params import PlantParams
+        from firmware_model.physics import DPSAPlant
+        import numpy as np
+        plant = DPSAPlant(PlantParams(), TS, np.random.default_rng(0))
+        n = int(duration / TS)
+        v = 50 - 40 * np.cos(2 * np.pi * 10 * np.arange(n) * TS)
+        on = np.array([0, 1, 1, 1, 1, 1, 1, 0], bool)
+        t0 = time.perf_counter()
+        for k in range(n):
+            plant.step(np.where(on, v[k], 0.0))
+            plant.measure()
+        return n / (time.perf_counter() - t0)
+    c = build_controller(RunConfig(controller=ctrl), ModelDescription(), TS)
+    ref = reference("paper", ts=TS, duration_s=duration, preview=12).values
+    t0 = time.perf_counter()
+    res = simulate(c, ref, faults=[(1.5, 2)])
+    return len(res.t) / (time.perf_counter() - t0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args()
     rows = []
-    for ctrl in ("pid", "mpc", "fffb"):
+    for ctrl in ("pid", "mpc", "fffb", "open-loop"):
         best_bus, best_direct = 0.0, 0.0
         for _ in range(args.repeats):
+            kw = {"drive": "sine:10:10:90"} if ctrl == "open-loop" else {}
             with tempfile.TemporaryDirectory() as d:
-                m = run(RunConfig(controller=ctrl, duration_s=args.duration, out=d, progress=False))
+                m = run(RunConfig(controller=ctrl, duration_s=args.duration, out=d, progress=False, **kw))
             loop_s = m["timing"]["loop_s"]
             best_bus = max(best_bus, m["timing"]["steps"] / loop_s)
-            cfg = RunConfig(controller=ctrl)
-            c = build_controller(cfg, ModelDescription(), TS)
-            ref = reference("paper", ts=TS, duration_s=args.duration, preview=12).values
-            t0 = time.perf_counter()
-            res = simulate(c, ref, faults=[(1.5, 2)])
-            best_direct = max(best_direct, len(res.t) / (time.perf_counter() - t0))
+            best_direct = max(best_direct, direct(ctrl, args.duration))
         rows.append((ctrl, f"{best_bus:,.0f}", f"{best_bus * TS:.2f}x", f"{best_direct:,.0f}",
                      f"{best_direct * TS:.2f}x", f"{best_bus / best_direct:.2f}"))
     floor = transport_floor(int(args.duration * 2500), args.repeats + 1)
@@ -85,7 +104,8 @@ def main() -> None:
                        "bus/direct"]))
     print("\nbus loop = hil run lock-step on python-can's virtual bus with the in-process node, rerun recording "
           "and BLF log (loop time, set-up excluded); direct = the same physics and controller without bus, "
-          "codec, firmware or records; transport floor = the period's two frames through the virtual bus "
+          "codec, firmware or records; open-loop = the loop with no controller (a 10 Hz drive), so its bus "
+          "loop figure bounds what any controller can reach; transport floor = the period's two frames through the virtual bus "
           "and the BLF log, nothing else.")
 
 

@@ -120,6 +120,7 @@ class VirtualNode:
                                   f"in the DBC, got {self._sensor.names}")
         self._code_limit = el.channel_max_v / self._dac_scale  # codes above this clamp
         self._over = False   # the last command asked for more than channel_max_v somewhere
+        self._row_mask, self._row = 0, self._scale_by_mask[0]
         self._cmd = P.codec("BENCH_CMD")
         self._control = P.codec("NODE_CONTROL")
         self._status = P.codec("NODE_STATUS")
@@ -219,7 +220,9 @@ class VirtualNode:
             return self.volts
         # DAC x amplifier x enable, one product; then the clamp, always (even a corrupt
         # code register cannot drive a channel outside 0..channel_max_v)
-        v = np.multiply(self.codes, self._scale_by_mask[self.enable], out=self.volts)
+        if self.enable != self._row_mask:   # the per-channel V/code row of this enable mask
+            self._row_mask, self._row = self.enable, self._scale_by_mask[self.enable]
+        v = np.multiply(self.codes, self._row, out=self.volts)
         # the flag reports whether an enabled channel was asked for more than the clamp
         # (codes are unsigned, so only the top can clamp); checked only when a code was over
         self.clamped = self._over and bool(v.max() > self.el.channel_max_v)
@@ -330,16 +333,28 @@ class VirtualNode:
                 self.send_status()
                 self.send_temps()
 
-    def service(self, timeout: float = 0.0) -> int:
-        """Handle every frame waiting on the bus (lock-step pump). Returns the count."""
-        self.boot()
+    def service(self, timeout: float = 0.0, *, until_cmd: bool = False) -> int:
+        """Handle the frames waiting on the bus (lock-step pump). Returns the count.
+
+        ``until_cmd``: return right after a BENCH_CMD (the frame that advances the
+        lock-step clock), leaving later frames queued for the next call. The bench
+        pumps once per command, so nothing waits longer, and the empty poll that ends
+        the drain (1.5 µs on the virtual bus) is saved on every period."""
+        if self.state == P.STATE_BOOT:
+            self.boot()
         n = 0
         msg = self.bus.recv(timeout)
         while msg is not None:
             self.handle(msg)
             n += 1
+            if until_cmd and msg.arbitration_id == P.ID_CMD:
+                break
             msg = self.bus.recv(0.0)
         return n
+
+    def pump(self) -> int:
+        """The in-process lock-step pump: ``service(until_cmd=True)``."""
+        return self.service(until_cmd=True)
 
     def sim(self) -> "SimPort":
         return SimPort(self)

@@ -21,6 +21,7 @@ Prandtl-Ishlinskii model of eq. (2)-(4) with each layer's own operator memory
 """
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -43,13 +44,20 @@ class PsiCurve:
         self._dlo = float(self._f.derivative()(t[0]))
         self._dhi = float(self._f.derivative()(t[-1]))
         self._vlo, self._vhi = float(v[0]), float(v[-1])
+        # the PCHIP's cubic pieces as plain floats: the chamber sets the temperature every
+        # 10 ms, and scipy's evaluation costs ~20 µs a call against ~1 µs for this
+        self._breaks = t.tolist()
+        self._coef = self._f.c.T.tolist()   # per interval: c0 dt^3 + c1 dt^2 + c2 dt + c3
 
     def __call__(self, temp_c: float) -> float:
         if temp_c < self._lo:
             return self._vlo + self._dlo * (temp_c - self._lo)
         if temp_c > self._hi:
             return self._vhi + self._dhi * (temp_c - self._hi)
-        return float(self._f(temp_c))
+        i = min(bisect.bisect_right(self._breaks, temp_c) - 1, len(self._coef) - 1)
+        c0, c1, c2, c3 = self._coef[i]
+        dt = temp_c - self._breaks[i]
+        return ((c0 * dt + c1) * dt + c2) * dt + c3
 
 
 class PIHysteresisBank:

@@ -210,7 +210,8 @@ class InProcessNode:
         self.rt = RealtimeClock(self.node).start() if clock == "realtime" else None
         if self.rt is None:
             self.node.boot()
-        self.pump = self.node.service if clock == "lockstep" else None
+        self.pump = self.node.pump if clock == "lockstep" else None      # once per command
+        self.drain = self.node.service if clock == "lockstep" else None  # everything queued
 
     def close(self) -> None:
         if self.rt is not None:
@@ -358,11 +359,11 @@ class Run:
             if cfg.node == "inprocess":
                 node = InProcessNode(self.spec, seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c,
                                      plant=cfg.plant)
-                self.sim, self.pump = node.sim, node.pump
+                self.sim, self.pump, self.drain = node.sim, node.pump, node.drain
             else:
                 self.sim = TcpSim(cfg.sim)
                 self.sim.reset(seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c)
-                self.pump = None
+                self.pump = self.drain = None
             self.bus = open_bus(self.spec)
             self.sim.set_temperature(cfg.temperature_c)
             if cfg.noise_um is not None:
@@ -506,8 +507,8 @@ class Run:
         prog.done()
         self._flush_records(self.k_done)
         self._control(P.REQ_STOP)
-        if self.pump:
-            self.pump()
+        if self.drain:
+            self.drain()
 
     def _flush_records(self, k: int) -> None:
         """Send samples [flushed, k) to the recording and flush the bus log."""

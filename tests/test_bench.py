@@ -198,7 +198,8 @@ def test_killed_run_leaves_readable_records(tmp_path):
     proc.stderr.close()
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["status"] == "running"                      # it never finished, and says so
-    s = rrd_series(tmp_path / "run.rrd")                 # footerless file: still readable
+    with pytest.warns(Warning, match="no footer"):     # never closed, so footerless: still readable
+        s = rrd_series(tmp_path / "run.rrd")
     t, y = s["/tracking/sensor"]
     assert len(t) >= 250 and np.all(np.diff(t) > 0)
     assert np.all(np.isfinite(y))

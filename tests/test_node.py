@@ -254,3 +254,21 @@ def test_sensor_frame_carries_the_adc_code_of_the_displacement(bus_pair):
     el = node.el
     assert el.adc_to_um(v["AdcCode"]) == pytest.approx(node.plant.displacement_um, abs=1e-4)
     assert v["Sample"] == 2500 and v["Counter"] == 2500 & 0xFF
+
+
+def test_lockstep_pump_stops_after_a_command_and_leaves_later_frames_queued(bus_pair):
+    a, b = bus_pair
+    node = VirtualNode(b, seed=0)
+    a.send(control(P.REQ_START))
+    a.send(cmd(1, [1000] * 8))
+    a.send(cmd(2, [1000] * 8))
+    assert node.pump() == 2                 # START, then the first command: one sample
+    assert node.sample == 1 and node.cmd_counter == 1
+    assert node.pump() == 1 and node.sample == 2 and node.cmd_counter == 2
+    a.send(control(P.REQ_STOP))
+    a.send(control(P.REQ_NONE))
+    assert node.pump() == 2                 # no command queued: it drains everything
+    assert node.state == P.STATE_READY
+    sensors = [SENSOR.decode(bytes(m.data)) for m in iter(lambda: a.recv(0), None)
+               if m.arbitration_id == P.ID_SENSOR]
+    assert [s["Sample"] for s in sensors] == [0, 1, 2]   # sample 0 on START, one per command

@@ -115,6 +115,13 @@ def test_psi_default_points_and_minimum_at_22c():
     assert np.all(vals >= 1.0 - 1e-12)
 
 
+def test_psi_float_evaluation_equals_scipys_pchip():
+    psi = PsiCurve(PlantParams().psi_points)
+    temps = np.linspace(19.0, 60.0, 997)   # breakpoints included
+    temps = np.concatenate([temps, [19.0, 22.0, 23.0, 40.0, 60.0]])
+    assert np.max(np.abs([psi(t) - float(psi._f(t)) for t in temps])) < 1e-12
+
+
 def test_psi_scales_the_output():
     outs = {}
     for temp in (22.0, 60.0):
