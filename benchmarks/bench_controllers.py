@@ -14,6 +14,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _util import best_per_call, table  # noqa: E402
 
 from controllers.ftc import FaultTolerantController  # noqa: E402
+from controllers.lti import tf_zoh  # noqa: E402
+from controllers.model import ModelDescription  # noqa: E402
 from controllers.observers import FaultObserver  # noqa: E402
 from controllers.tracking import FFFB, MPC, PID  # noqa: E402
 
@@ -37,13 +39,36 @@ def stepper(obj, ref):
     return step
 
 
+def model_stepper(obj, ref):
+    """Closed loop on the MPC's own model G(s) (ZOH): the loop the MPC is tuned for,
+    where bounds bind only at the reference's extremes."""
+    a, b, c, _ = tf_zoh(ModelDescription().g_num, ModelDescription().g_den, TS)
+    b, c = b[:, 0], c[0]
+    state = {"k": 0, "x": np.zeros(a.shape[0])}
+
+    def step():
+        k = state["k"] % 6000
+        x = state["x"]
+        u = obj.step(float(c @ x), ref[k:k + 11])
+        obj.applied(u)
+        state["x"] = a @ x + b * u
+        state["k"] += 1
+    return step
+
+
 def main() -> None:
     ref = reference()
     rows = []
-    for name, make in (("PID (integral)", lambda: PID(ts=TS)), ("MPC (OSQP)", lambda: MPC(ts=TS)),
+    for name, make in (("PID (integral)", lambda: PID(ts=TS)), ("MPC, first-order stand-in plant (bounds bind often)", lambda: MPC(ts=TS)),
                        ("FFFB", lambda: FFFB(ts=TS))):
         t = best_per_call(stepper(make(), ref), 5000)
         rows.append((name, f"{t * 1e6:.1f} µs"))
+    # the MPC on its own model at 50 Hz: closed form where no bound binds vs OSQP on every step
+    for label, shortcut in (("closed form + OSQP when a bound binds", True), ("OSQP on every step", False)):
+        mpc = MPC(ts=TS, exact_shortcut=shortcut)
+        t = best_per_call(model_stepper(mpc, ref), 5000)
+        share = mpc.solves / max(mpc.solves + mpc.exact, 1)
+        rows.append((f"MPC on G(s), {label}", f"{t * 1e6:.1f} µs ({share:.0%} OSQP)"))
     for kind in ("fdesmo", "smo"):
         obs = FaultObserver(ts=TS, kind=kind)
         st = {"k": 0}
@@ -59,7 +84,7 @@ def main() -> None:
         k = st2["k"] % 6000
         ftc.step(3.0, ref[k:k + 11])
         st2["k"] += 1
-    rows.append(("complete FTC: MPC + FDeSMO + reallocation", f"{best_per_call(ftc_step, 5000) * 1e6:.1f} µs"))
+    rows.append(("complete FTC: MPC + FDeSMO + reallocation (y held at 3 µm)", f"{best_per_call(ftc_step, 5000) * 1e6:.1f} µs"))
     print(table(rows, ["per-step cost", "time"]))
 
     # -- MPC: OSQP update + solve vs daqp on the same QPs ---------------------------------------

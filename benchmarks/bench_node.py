@@ -25,20 +25,25 @@ def main() -> None:
     volts = np.array([0, 50, 50, 50, 50, 50, 50, 0], float)
     t_phys = best_per_call(lambda: (plant.step(volts), plant.measure()), 20000)
 
-    node = VirtualNode(None, seed=0)  # no bus: handle() + the sensor encode, no transport
+    class NullBus:  # takes the node's frames and drops them: firmware + encode, no transport
+        def send(self, msg, timeout=None):
+            pass
+
+    node = VirtualNode(NullBus(), seed=0)
     node.boot()
     ctrl = P.codec("NODE_CONTROL").encode({"Request": 1, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
                                            "SetpointValid": 0})
     node.handle(can.Message(arbitration_id=P.ID_CONTROL, is_fd=True, is_extended_id=False, data=ctrl))
     cmd = P.codec("BENCH_CMD")
     sensor = P.codec("NODE_SENSOR")
+    sensor_vals = {"Counter": 1, "State": 2, "Clamped": 0, "Late": 0, "AdcCode": 100000, "Sample": 12345}
+    sensor_raw = tuple(sensor_vals[n] for n in sensor.names)
     state = {"k": 0}
 
     def node_step():
         state["k"] += 1
-        data = cmd.encode({"Counter": state["k"] & 0xFF, "Enable": 0x7E, **{f"Dac{i}": 32768 for i in range(1, 9)}})
-        node.handle(can.Message(arbitration_id=P.ID_CMD, is_fd=True, is_extended_id=False, data=data))
-        sensor.encode(node._sensor_values)
+        data = cmd.pack(state["k"] & 0xFF, 0x7E, *([32768] * 8))
+        node.handle(P.fd_frame(P.ID_CMD, data))
 
     t_node = best_per_call(node_step, 20000)
     db = P.load_database()
@@ -46,14 +51,21 @@ def main() -> None:
     vals = {"Counter": 1, "Enable": 0x7E, **{f"Dac{i}": 32768 for i in range(1, 9)}}
     t_cantools = best_per_call(lambda: m.decode(m.encode(vals)), 20000)
     t_fast = best_per_call(lambda: cmd.decode(cmd.encode(vals)), 20000)
+    ms = db.get_message_by_name("NODE_SENSOR")
+    t_s_cantools = best_per_call(lambda: ms.decode(ms.encode(sensor_vals)), 20000)
+    t_s_tuple = best_per_call(lambda: sensor.unpack(sensor.pack(*sensor_raw)), 20000)
     period = ts
     rows = [("physics step + sensor sample", f"{t_phys * 1e6:.1f} µs", f"{t_phys / period:.1%}"),
             ("node step: decode CMD, firmware, physics, encode SENSOR", f"{t_node * 1e6:.1f} µs",
              f"{t_node / period:.1%}"),
             ("BENCH_CMD encode+decode, cantools", f"{t_cantools * 1e6:.1f} µs", f"{t_cantools / period:.1%}"),
-            ("BENCH_CMD encode+decode, FastCodec", f"{t_fast * 1e6:.1f} µs", f"{t_fast / period:.1%}")]
+            ("BENCH_CMD encode+decode, FastCodec", f"{t_fast * 1e6:.1f} µs", f"{t_fast / period:.1%}"),
+            ("NODE_SENSOR encode+decode, cantools", f"{t_s_cantools * 1e6:.1f} µs", f"{t_s_cantools / period:.1%}"),
+            ("NODE_SENSOR pack+unpack, generated tuple path", f"{t_s_tuple * 1e6:.1f} µs",
+             f"{t_s_tuple / period:.1%}")]
     print(table(rows, ["node cost per step", "time", "of a 400 µs period"]))
-    print(f"\nFastCodec / cantools: {t_fast / t_cantools:.2f} (same run)")
+    print(f"\nFastCodec / cantools: BENCH_CMD dict path {t_fast / t_cantools:.2f}, NODE_SENSOR tuple path "
+          f"{t_s_tuple / t_s_cantools:.2f} (same run)")
     bits = {n: P.frame_bits(db.get_message_by_name(n).length) for n in ("BENCH_CMD", "NODE_SENSOR")}
     print(f"\nbus load per period at 2.5 kHz, 1 Mbit/s nominal / 5 Mbit/s data, worst-case stuffing: "
           f"{P.period_load():.1%}")
