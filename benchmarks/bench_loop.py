@@ -81,6 +81,25 @@ def direct(ctrl: str, duration: float) -> float:
     return len(res.t) / (time.perf_counter() - t0)
 
 
+def without_physics(duration: float, repeats: int) -> float:
+    """The open-loop bus loop with the plant's step replaced by a constant: what the
+    node firmware, codec, bus, bench loop and records cost on their own (a measurement
+    stand-in, restored afterwards; nothing ships like this)."""
+    from firmware_model import physics
+    original = physics.DPSAPlant.step
+    physics.DPSAPlant.step = lambda self, volts: 1.0
+    best = 0.0
+    try:
+        for _ in range(repeats):
+            with tempfile.TemporaryDirectory() as d:
+                m = run(RunConfig(controller="open-loop", drive="sine:10:10:90", duration_s=duration, out=d,
+                                  progress=False))
+            best = max(best, m["timing"]["steps"] / m["timing"]["loop_s"])
+    finally:
+        physics.DPSAPlant.step = original
+    return best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=2.0)
@@ -98,6 +117,8 @@ def main() -> None:
             best_direct = max(best_direct, direct(ctrl, args.duration))
         rows.append((ctrl, f"{best_bus:,.0f}", f"{best_bus * TS:.2f}x", f"{best_direct:,.0f}",
                      f"{best_direct * TS:.2f}x", f"{best_bus / best_direct:.2f}"))
+    glue = without_physics(args.duration, args.repeats)
+    rows.append(("(no physics, no controller)", f"{glue:,.0f}", f"{glue * TS:.2f}x", "", "", ""))
     floor = transport_floor(int(args.duration * 2500), args.repeats + 1)
     rows.append(("(transport floor)", f"{floor:,.0f}", f"{floor * TS:.2f}x", "", "", ""))
     print(table(rows, ["controller", "bus loop steps/s", "vs real time", "direct steps/s", "vs real time",
@@ -105,7 +126,7 @@ def main() -> None:
     print("\nbus loop = hil run lock-step on python-can's virtual bus with the in-process node, rerun recording "
           "and BLF log (loop time, set-up excluded); direct = the same physics and controller without bus, "
           "codec, firmware or records; open-loop = the loop with no controller (a 10 Hz drive), so its bus "
-          "loop figure bounds what any controller can reach; transport floor = the period's two frames through the virtual bus "
+          "loop figure bounds what any controller can reach; no physics, no controller = the same with the plant's step replaced by a constant (firmware, codec, bus, loop and records alone); transport floor = the period's two frames through the virtual bus "
           "and the BLF log, nothing else.")
 
 
