@@ -107,6 +107,7 @@ class VirtualNode:
         self.late = False
         self.clamped = False
         self.pending_faults: list[PendingFault] = []
+        self._arm_t = float("-inf")   # earliest time a pending fault can fire or must be watched
         self.truth = GroundTruth()
         self._x_filt = 0.0  # 1 ms low-pass of the true displacement (fault peak detector)
         self._filt_a = 1.0 - float(np.exp(-el.ts / EXTREMUM_FILTER_S))
@@ -121,6 +122,8 @@ class VirtualNode:
         self._code_limit = el.channel_max_v / self._dac_scale  # codes above this clamp
         self._over = False   # the last command asked for more than channel_max_v somewhere
         self._row_mask, self._row = 0, self._scale_by_mask[0]
+        self._adc_zero, self._adc_max = el.sensor_zero_um, el.adc_max_code
+        self._adc_vpu, self._adc_fs = el.sensor_v_per_um, el.adc_full_scale_v
         self._cmd = P.codec("BENCH_CMD")
         self._control = P.codec("NODE_CONTROL")
         self._status = P.codec("NODE_STATUS")
@@ -260,10 +263,18 @@ class VirtualNode:
                 self.send_status()
                 self.send_temps()
 
+    def add_fault(self, fault: "PendingFault") -> None:
+        """Queue a fault for ``_fault_triggers`` (the simulation port's way in)."""
+        with self._lock:
+            self.pending_faults.append(fault)
+            self._arm_t = float("-inf")   # look at it on the next sample
+
     def _fault_triggers(self) -> None:
         if not self.pending_faults:
             return
         t = self.sample * self.el.ts
+        if t < self._arm_t:   # no pending fault is armed yet: nothing to watch
+            return
         xf = self._x_filt
         keep = []
         for f in self.pending_faults:
@@ -285,6 +296,7 @@ class VirtualNode:
             elif not fire:
                 keep.append(f)
         self.pending_faults = keep
+        self._arm_t = min((f.t_s for f in keep), default=float("inf")) - 1e-12
 
     # -- frames out -----------------------------------------------------------------
     def _send(self, codec: P.FastCodec, values: dict) -> None:
@@ -297,12 +309,16 @@ class VirtualNode:
         except can.CanError:
             pass  # a full queue must not crash the node; the bench sees the missing sample
 
+    def adc_code(self, um: float) -> int:
+        """The ADC: ``ElectronicsParams.um_to_adc`` with its constants held (tested equal)."""
+        code = int(round((um - self._adc_zero) * self._adc_vpu / self._adc_fs * self._adc_max))
+        return 0 if code < 0 else (self._adc_max if code > self._adc_max else code)
+
     def send_sensor(self) -> None:
         if self.bus is None:
             return
-        y = self.plant.measure()
         data = self._sensor.pack(self.cmd_counter, self.state, int(self.clamped), int(self.late),
-                                 self.el.um_to_adc(y), self.sample & 0xFFFFFFFF)
+                                 self.adc_code(self.plant.measure()), self.sample & 0xFFFFFFFF)
         try:
             self.bus.send(P.fd_frame(P.ID_SENSOR, data))
             self.sent += 1
@@ -376,11 +392,10 @@ class SimPort:
             raise ValueError(f"when: expected 'now', 'time', 'max' or 'min', got {when!r}")
         if when == "time" and at_s is None:
             raise ValueError("at_s: expected a time in seconds for when='time'")
-        with self.node._lock:
-            if when == "now":
-                self.node.pending_faults.append(PendingFault(layer - 1, "now"))
-            else:
-                self.node.pending_faults.append(PendingFault(layer - 1, when, float(at_s or 0.0)))
+        if when == "now":
+            self.node.add_fault(PendingFault(layer - 1, "now"))
+        else:
+            self.node.add_fault(PendingFault(layer - 1, when, float(at_s or 0.0)))
 
     def set_temperature(self, temp_c: float) -> None:
         """The chamber has soaked at temp_c (instant; for a realistic soak use the

@@ -272,3 +272,18 @@ def test_lockstep_pump_stops_after_a_command_and_leaves_later_frames_queued(bus_
     sensors = [SENSOR.decode(bytes(m.data)) for m in iter(lambda: a.recv(0), None)
                if m.arbitration_id == P.ID_SENSOR]
     assert [s["Sample"] for s in sensors] == [0, 1, 2]   # sample 0 on START, one per command
+
+
+def test_fast_frame_and_adc_paths_equal_their_reference_forms():
+    ref = can.Message(arbitration_id=P.ID_CMD, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                      data=bytes(range(20)))
+    fast = P.fd_frame(P.ID_CMD, bytes(range(20)))
+    assert fast.equals(ref, timestamp_delta=None) and isinstance(fast, can.Message)
+    import copy
+    twin = copy.deepcopy(fast)
+    assert twin.equals(fast, timestamp_delta=None) and twin.data is not fast.data
+    twin.data[0] = 99
+    assert fast.data[0] == 0                      # an independent copy
+    node = VirtualNode(None, seed=4)
+    for um in np.concatenate([np.linspace(-2.0, 20.0, 4001), [-1.0, 0.0, 13.285, 1e9, -1e9]]):
+        assert node.adc_code(um) == node.el.um_to_adc(um)
