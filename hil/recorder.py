@@ -49,7 +49,10 @@ def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | No
                   ts_view("/diagnosis/p_hat", "Temperature perturbation p̂ (µm/s²)")]
     right += [ts_view("/temperature", "Temperatures (°C)")]
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(*left, rrb.TextLogView(origin="/events", name="Events")),
+        rrb.Horizontal(rrb.Vertical(*left, rrb.TextLogView(origin="/events", name="Events",
+                                                  # one entity: no path column, room for the text
+                                                  columns=rrb.TextLogColumns(timeline_columns=["time"],
+                                                                             text_log_columns=["loglevel", "body"]))),
                        rrb.Vertical(*right), column_shares=[3, 2]),
         rrb.TimePanel(timeline="time", play_state="following", expanded=False),
         collapse_panels=True,
