@@ -58,19 +58,23 @@ def g_plant(model):
     return a, b[:, 0], c[0]
 
 
-def test_mpc_respects_bounds():
-    mpc = MPC(ts=TS)
+def closed_loop_on_g(mpc, r):
+    """The MPC against its own model G(s); returns the commands."""
     a, b, c = g_plant(ModelDescription())
     x = np.zeros(3)
-    t = np.arange(2000) * TS
-    r = 5 + 6 * np.sin(2 * np.pi * 20 * t)            # -1..11 µm: both bounds active
     us = []
     for k in range(len(r) - 11):
         u = mpc.step(float(c @ x), r[k:k + 11])
         mpc.applied(u)
         us.append(u)
         x = a @ x + b * u
-    us = np.array(us)
+    return np.array(us)
+
+
+def test_mpc_respects_bounds():
+    mpc = MPC(ts=TS)
+    t = np.arange(2000) * TS
+    us = closed_loop_on_g(mpc, 5 + 6 * np.sin(2 * np.pi * 20 * t))   # -1..11 µm: both bounds active
     assert us.min() >= 0.0 and us.max() <= 100.0
     assert np.isclose(us.min(), 0.0) and np.isclose(us.max(), 100.0)  # it did hit both
     assert mpc.failures == 0
@@ -91,21 +95,12 @@ def test_mpc_matches_the_unconstrained_closed_form_when_no_bound_is_active():
 def test_mpc_exact_shortcut_gives_osqps_commands_and_leaves_active_bounds_to_osqp():
     # the same closed loop twice: closed form where no bound binds, OSQP otherwise, vs
     # OSQP on every step; the reference reaches both bounds, so both paths are taken
-    m = ModelDescription()
-    a, b, c = g_plant(m)
     t = np.arange(1500) * TS
     r = 5 + 6 * np.sin(2 * np.pi * 20 * t)
     runs = {}
     for shortcut in (True, False):
         mpc = MPC(ts=TS, eps=1e-9, max_iter=20000, exact_shortcut=shortcut)
-        x = np.zeros(3)
-        us = []
-        for k in range(len(r) - 11):
-            u = mpc.step(float(c @ x), r[k:k + 11])
-            mpc.applied(u)
-            us.append(u)
-            x = a @ x + b * u
-        runs[shortcut] = (np.array(us), mpc)
+        runs[shortcut] = (closed_loop_on_g(mpc, r), mpc)
     (u_fast, fast), (u_osqp, osqp_only) = runs[True], runs[False]
     assert fast.exact > 0 and fast.solves > 0                 # both paths were used
     assert osqp_only.exact == 0 and osqp_only.solves == len(u_osqp)
