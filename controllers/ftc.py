@@ -119,9 +119,7 @@ class FaultTolerantController:
         """One period: observers on (y, last command), reallocation, tracking command."""
         p_hat = 0.0
         if self.observer is not None:
-            switched = self.realloc.n_switched
-            n_on, f_ar = len(OPERATIONAL) + switched, -switched   # = self.n_on, self.f_ar (trap 4)
-            factor = (n_on + f_ar) / self.n
+            factor = (self.n_on + self.f_ar) / self.n
             f_prev = self.f_hat
             self.f_hat = self.observer.step(y, self.u_prev, factor, self.h_prev)
             p_hat = self.observer.p_hat

@@ -113,18 +113,11 @@ class VirtualNode:
         self._filt_a = 1.0 - float(np.exp(-el.ts / EXTREMUM_FILTER_S))
         self._dac_scale = el.dac_full_scale_v * el.amplifier_gain / el.dac_max_code
         self._scale_by_mask = _ENABLE_BITS * self._dac_scale  # enable mask -> per-channel V/code
-        if not P.codec("BENCH_CMD").has_struct or P.codec("BENCH_CMD").names[:2] != ("Counter", "Enable"):
-            raise P.ProtocolError("BENCH_CMD: expected whole-byte Counter, Enable, Dac1..Dac8 in the DBC")
-        self._sensor = P.codec("NODE_SENSOR")
-        if self._sensor.names != ("Counter", "State", "Clamped", "Late", "AdcCode", "Sample"):
-            raise P.ProtocolError(f"NODE_SENSOR: expected signals Counter, State, Clamped, Late, AdcCode, Sample "
-                                  f"in the DBC, got {self._sensor.names}")
+        self._sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
         self._code_limit = el.channel_max_v / self._dac_scale  # codes above this clamp
         self._over = False   # the last command asked for more than channel_max_v somewhere
         self._row_mask, self._row = 0, self._scale_by_mask[0]
-        self._adc_zero, self._adc_max = el.sensor_zero_um, el.adc_max_code
-        self._adc_vpu, self._adc_fs = el.sensor_v_per_um, el.adc_full_scale_v
-        self._cmd = P.codec("BENCH_CMD")
+        self._cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
         self._control = P.codec("NODE_CONTROL")
         self._status = P.codec("NODE_STATUS")
         self._temps = P.codec("NODE_TEMPS")
@@ -309,16 +302,11 @@ class VirtualNode:
         except can.CanError:
             pass  # a full queue must not crash the node; the bench sees the missing sample
 
-    def adc_code(self, um: float) -> int:
-        """The ADC: ``ElectronicsParams.um_to_adc`` with its constants held (tested equal)."""
-        code = int(round((um - self._adc_zero) * self._adc_vpu / self._adc_fs * self._adc_max))
-        return 0 if code < 0 else (self._adc_max if code > self._adc_max else code)
-
     def send_sensor(self) -> None:
         if self.bus is None:
             return
         data = self._sensor.pack(self.cmd_counter, self.state, int(self.clamped), int(self.late),
-                                 self.adc_code(self.plant.measure()), self.sample & 0xFFFFFFFF)
+                                 self.el.um_to_adc(self.plant.measure()), self.sample & 0xFFFFFFFF)
         try:
             self.bus.send(P.fd_frame(P.ID_SENSOR, data))
             self.sent += 1

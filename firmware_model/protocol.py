@@ -50,23 +50,29 @@ class Frame(can.Message):
     __slots__ = ()
 
     def __deepcopy__(self, memo) -> "Frame":
-        new = _new_frame(Frame)
-        new.timestamp = self.timestamp
-        new.arbitration_id = self.arbitration_id
-        new.is_extended_id = self.is_extended_id
-        new.is_remote_frame = self.is_remote_frame
-        new.is_error_frame = self.is_error_frame
-        new.channel = self.channel  # str, int or None: immutable
-        new.dlc = self.dlc
-        new.data = bytearray(self.data)
-        new.is_fd = self.is_fd
-        new.is_rx = self.is_rx
-        new.bitrate_switch = self.bitrate_switch
-        new.error_state_indicator = self.error_state_indicator
-        return new
+        # channel is a str, an int or None: immutable, shared
+        return _frame(self.timestamp, self.arbitration_id, self.is_extended_id, self.is_remote_frame,
+                      self.is_error_frame, self.channel, self.dlc, bytearray(self.data), self.is_fd, self.is_rx,
+                      self.bitrate_switch, self.error_state_indicator)
 
 
-_new_frame = object.__new__
+def _frame(timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel, dlc, data,
+           is_fd, is_rx, bitrate_switch, error_state_indicator) -> Frame:
+    """Every slot of a Frame set directly, without the keyword constructor's work."""
+    new = object.__new__(Frame)
+    new.timestamp = timestamp
+    new.arbitration_id = arbitration_id
+    new.is_extended_id = is_extended_id
+    new.is_remote_frame = is_remote_frame
+    new.is_error_frame = is_error_frame
+    new.channel = channel
+    new.dlc = dlc
+    new.data = data
+    new.is_fd = is_fd
+    new.is_rx = is_rx
+    new.bitrate_switch = bitrate_switch
+    new.error_state_indicator = error_state_indicator
+    return new
 
 
 def fd_frame(frame_id: int, data: bytes) -> Frame:
@@ -75,20 +81,8 @@ def fd_frame(frame_id: int, data: bytes) -> Frame:
     Equal to ``Frame(arbitration_id=frame_id, is_extended_id=False, is_fd=True,
     bitrate_switch=True, data=data)`` (tested), built without the keyword constructor
     (0.6 µs against 1.3 µs; two frames go each way every period)."""
-    new = _new_frame(Frame)
-    new.timestamp = 0.0
-    new.arbitration_id = frame_id
-    new.is_extended_id = False
-    new.is_remote_frame = False
-    new.is_error_frame = False
-    new.channel = None
-    new.data = bytearray(data)
-    new.dlc = len(new.data)
-    new.is_fd = True
-    new.is_rx = True
-    new.bitrate_switch = True
-    new.error_state_indicator = False
-    return new
+    data = bytearray(data)
+    return _frame(0.0, frame_id, False, False, False, None, len(data), data, True, True, True, False)
 
 
 class ProtocolError(ValueError):
@@ -247,6 +241,20 @@ class FastCodec:
 @lru_cache(maxsize=None)
 def codec(name: str) -> FastCodec:
     return FastCodec(load_database().get_message_by_name(name))
+
+
+# the tuple order the per-period code relies on (signal order in the DBC)
+CMD_FIELDS = ("Counter", "Enable", "Dac1", "Dac2", "Dac3", "Dac4", "Dac5", "Dac6", "Dac7", "Dac8")
+SENSOR_FIELDS = ("Counter", "State", "Clamped", "Late", "AdcCode", "Sample")
+
+
+def tuple_codec(name: str, fields: tuple[str, ...]) -> FastCodec:
+    """``codec(name)`` after checking that its pack/unpack tuples are ``fields``, so a
+    DBC edit that reorders signals fails loudly instead of shifting values."""
+    c = codec(name)
+    if c.names != fields:
+        raise ProtocolError(f"{name}: expected the signals {fields} in this order in the DBC, got {c.names}")
+    return c
 
 
 # -- bus load -------------------------------------------------------------------------

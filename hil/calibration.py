@@ -36,5 +36,9 @@ class Calibration:
     def code_to_volts(self, code: int) -> float:
         return code / self._dac_max * self.dac_full_scale_v * self.amplifier_gain
 
+    @property
+    def um_per_code(self) -> float:
+        return self.adc_full_scale_v / self.sensor_v_per_um / ((1 << self.adc_bits) - 1)
+
     def adc_to_um(self, code: int) -> float:
-        return code / ((1 << self.adc_bits) - 1) * self.adc_full_scale_v / self.sensor_v_per_um + self.sensor_zero_um
+        return code * self.um_per_code + self.sensor_zero_um

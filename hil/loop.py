@@ -404,8 +404,8 @@ class Run:
 
     def _loop(self, closed: bool) -> None:
         cal, ts = self.cal, self.ts
-        cmd = P.codec("BENCH_CMD")
-        sensor = P.codec("NODE_SENSOR")
+        cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
+        sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)   # tuples: v[1] State ... v[5] Sample
         ctrl = self.ctrl
         ref = self.profile.values
         p_len = (getattr(ctrl.tracking, "p", 10) + 1) if ctrl else 0
@@ -414,9 +414,6 @@ class Run:
         self._control(P.REQ_START)
         if self.pump:
             self.pump()
-        # NODE_SENSOR as a tuple in DBC order: (Counter, State, Clamped, Late, AdcCode, Sample)
-        if sensor.names != ("Counter", "State", "Clamped", "Late", "AdcCode", "Sample"):
-            raise ConfigError(f"NODE_SENSOR: unexpected signals {sensor.names} in the DBC")
         unpack = sensor.unpack
         msg = self._wait_sensor(timeout, 0.0)
         v = unpack(msg.data)
@@ -429,8 +426,7 @@ class Run:
         n = self.n_steps
         prog = Progress(n, f"hil run {self.cfg.controller}", self.cfg.progress)
         code_per_v = cal.volts_to_code(100.0) / 100.0  # the calibration's DAC code per channel volt
-        um_per_code = cal.adc_full_scale_v / cal.sensor_v_per_um / ((1 << cal.adc_bits) - 1)  # = cal.adc_to_um
-        um_zero = cal.sensor_zero_um
+        um_per_code, um_zero = cal.um_per_code, cal.sensor_zero_um   # y = cal.adc_to_um(code), inlined
         open_mask = sum(1 << c for c in (1, 2, 3, 4, 5, 6))
         open_on = np.array([(open_mask >> c) & 1 for c in range(8)], dtype=bool)
         realtime = self.cfg.clock == "realtime"

@@ -84,6 +84,9 @@ def test_fast_codec_rejects_out_of_range_and_wrong_length():
         SENSOR.pack(0, 1, 0, 0, 1.5, 0)
     with pytest.raises(P.ProtocolError, match="expected 6 values"):
         SENSOR.pack(0, 1)
+    assert P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS) is SENSOR
+    with pytest.raises(P.ProtocolError, match="NODE_SENSOR: expected the signals"):
+        P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS[::-1])   # a reordered DBC is refused
 
 
 def test_bus_load_of_one_period_fits_half_the_bus():
@@ -274,7 +277,7 @@ def test_lockstep_pump_stops_after_a_command_and_leaves_later_frames_queued(bus_
     assert [s["Sample"] for s in sensors] == [0, 1, 2]   # sample 0 on START, one per command
 
 
-def test_fast_frame_and_adc_paths_equal_their_reference_forms():
+def test_fast_frame_paths_equal_their_reference_forms():
     ref = can.Message(arbitration_id=P.ID_CMD, is_extended_id=False, is_fd=True, bitrate_switch=True,
                       data=bytes(range(20)))
     fast = P.fd_frame(P.ID_CMD, bytes(range(20)))
@@ -284,6 +287,3 @@ def test_fast_frame_and_adc_paths_equal_their_reference_forms():
     assert twin.equals(fast, timestamp_delta=None) and twin.data is not fast.data
     twin.data[0] = 99
     assert fast.data[0] == 0                      # an independent copy
-    node = VirtualNode(None, seed=4)
-    for um in np.concatenate([np.linspace(-2.0, 20.0, 4001), [-1.0, 0.0, 13.285, 1e9, -1e9]]):
-        assert node.adc_code(um) == node.el.um_to_adc(um)
