@@ -1,9 +1,60 @@
-"""Small LTI helpers: transfer function to state space and exact ZOH discretisation."""
+"""Small LTI helpers: transfer function to state space, exact ZOH and bilinear
+discretisation.
+
+The state-space realisation and the bilinear map are written here rather than taken
+from scipy.signal: importing scipy.signal costs about 0.5 s (it pulls in scipy.stats),
+a fifth of a whole `hil run` of the paper's scenario, for two textbook formulas. Tests
+check both against scipy.signal.tf2ss and cont2discrete.
+"""
 from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import expm
-from scipy.signal import tf2ss
+
+
+def tf2ss(num, den) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C, D) of the proper transfer function num(s)/den(s) (coefficients in
+    descending powers) in controller canonical form: the first row of A holds the
+    negated denominator coefficients, B = e1, D the direct feedthrough.
+
+    Same realisation as scipy.signal.tf2ss, so either gives the same matrices (a static
+    gain included: one inert state, so that shapes stay 2-D downstream)."""
+    num = np.trim_zeros(np.atleast_1d(np.asarray(num, float)), "f")
+    den = np.trim_zeros(np.atleast_1d(np.asarray(den, float)), "f")
+    if den.size == 0:
+        raise ValueError("tf2ss: the denominator is zero")
+    if num.size > den.size:
+        raise ValueError(f"tf2ss: expected a proper transfer function, got numerator degree {num.size - 1} "
+                         f"> denominator degree {den.size - 1}")
+    if num.size == 0:
+        num = np.zeros(1)
+    num, den = num / den[0], den / den[0]
+    n = den.size - 1
+    num = np.concatenate([np.zeros(den.size - num.size), num])
+    d = np.array([[num[0]]])
+    if n == 0:  # a static gain: one inert state (A = B = C = 0), as scipy gives it
+        return np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), d
+    a = np.zeros((n, n))
+    a[0, :] = -den[1:]
+    a[1:, :-1] = np.eye(n - 1)
+    b = np.zeros((n, 1))
+    b[0, 0] = 1.0
+    c = (num[1:] - num[0] * den[1:]).reshape(1, n)
+    return a, b, c, d
+
+
+def bilinear_ss(a, b, c, d, ts: float):
+    """Bilinear (Tustin) map of a continuous state-space model with period ts:
+    Ad = (I - A ts/2)^-1 (I + A ts/2), Bd = (I - A ts/2)^-1 B ts,
+    Cd = C (I - A ts/2)^-1, Dd = D + C Bd / 2 (the generalised bilinear transform with
+    alpha = 1/2, as scipy.signal.cont2discrete(method="bilinear") computes it)."""
+    n = a.shape[0]
+    ima = np.eye(n) - 0.5 * ts * a
+    ad = np.linalg.solve(ima, np.eye(n) + 0.5 * ts * a)
+    bd = np.linalg.solve(ima, ts * b)
+    cd = np.linalg.solve(ima.T, c.T).T
+    dd = d + 0.5 * (c @ bd)
+    return ad, bd, cd, dd
 
 
 def zoh(a: np.ndarray, b: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -36,7 +87,6 @@ def tf_bilinear(num, den, ts: float, w0: float | None = None):
     The polynomials of eq. (20) span 12 decades, so the map is computed in scaled time
     s = w0 * s' (w0 = 1/ts by default), which leaves the discrete system unchanged but
     keeps the matrices well conditioned."""
-    from scipy.signal import cont2discrete
     w0 = w0 or 1.0 / ts
     num = np.trim_zeros(np.asarray(num, float), "f")
     den = np.trim_zeros(np.asarray(den, float), "f")
@@ -47,8 +97,7 @@ def tf_bilinear(num, den, ts: float, w0: float | None = None):
     den_s = _time_scaled(den, w0)
     num_s, den_s = num_s / den_s[0], den_s / den_s[0]
     a, b, c, d = tf2ss(num_s, den_s)
-    ad, bd, cd, dd, _ = cont2discrete((a, b, c, d), ts * w0, method="bilinear")
-    return ad, bd, cd, dd
+    return bilinear_ss(a, b, c, d, ts * w0)
 
 
 def foh(a: np.ndarray, b: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

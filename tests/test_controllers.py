@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from controllers.hysteresis import PIInverse, PIModel
-from controllers.lti import tf_zoh
+from controllers.lti import bilinear_ss, tf2ss, tf_bilinear, tf_zoh
 from controllers.model import ModelDescription, ModelFileError
 from controllers.tracking import DEFAULT_KI, FFFB, MPC, PID, bench_ki
 
@@ -21,6 +21,54 @@ def static_loop(ctrl, r):
         us.append(u)
         y = G * u
     return np.array(ys), np.array(us)
+
+
+@pytest.mark.parametrize("num,den", [
+    ([9.11], [1.0, 1.2, 2.4, 1.25]),                     # three poles, no zero
+    ([2.0, 3.0, 5.0], [1.0, 4.0, 7.0]),                  # biproper: direct feedthrough
+    ([0.0, 0.0, 1.0, 2.0], [2.0, 6.0, 8.0, 4.0]),        # leading zeros, den not monic
+    ([3.0], [2.0]),                                      # static gain: no states
+])
+@pytest.mark.filterwarnings("ignore::scipy.signal.BadCoefficients")
+def test_lti_helpers_match_scipy_signal(num, den):
+    # Our realisation and bilinear map replace scipy.signal (0.5 s to import); they must
+    # give scipy's matrices, not only the same transfer function.
+    from scipy.signal import cont2discrete
+    from scipy.signal import tf2ss as scipy_tf2ss
+    ours, ref = tf2ss(num, den), scipy_tf2ss(num, den)
+    for m_ours, m_ref in zip(ours, ref):
+        assert m_ours.shape == m_ref.shape
+        np.testing.assert_allclose(m_ours, m_ref, rtol=1e-12, atol=0)
+    if np.any(ours[0]):
+        dt = 1e-3
+        got = bilinear_ss(*ours, dt)
+        want = cont2discrete(ref, dt, method="bilinear")[:4]
+        for m_ours, m_ref in zip(got, want):
+            np.testing.assert_allclose(m_ours, m_ref, rtol=1e-10, atol=1e-14)
+
+
+def test_tf_bilinear_of_the_model_matches_the_scipy_path():
+    # The model's eq. (20) polynomials span 12 decades; tf_bilinear maps them in scaled time.
+    from scipy.signal import cont2discrete
+    from scipy.signal import tf2ss as scipy_tf2ss
+    md = ModelDescription()
+    num, den = np.asarray(md.g_num, float), np.asarray(md.g_den, float)
+    w0 = 1 / TS
+    scale = lambda p: p * w0 ** np.arange(len(p) - 1, -1, -1)
+    num_s = scale(np.concatenate([np.zeros(len(den) - len(num)), num]))
+    den_s = scale(den)
+    want = cont2discrete(scipy_tf2ss(num_s / den_s[0], den_s / den_s[0]), TS * w0, method="bilinear")[:4]
+    for got, ref in zip(tf_bilinear(num, den, TS), want):
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-15)
+
+
+def test_tf2ss_rejects_improper_and_zero_denominators():
+    with pytest.raises(ValueError, match="proper"):
+        tf2ss([1.0, 0.0, 0.0], [1.0, 1.0])
+    with pytest.raises(ValueError, match="denominator"):
+        tf2ss([1.0], [0.0, 0.0])
+    with pytest.raises(ValueError, match="proper"):
+        tf_bilinear([1.0, 0.0, 0.0], [1.0, 1.0], TS)
 
 
 def test_paper_ki_in_physical_units():
