@@ -58,8 +58,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import CONTROLLERS, OBSERVERS, PAPER_FAULTS, RunConfig, parse_faults
 from .errors import ConfigError, HilError
-from .loop import CONTROLLERS, OBSERVERS, PAPER_FAULTS, RunConfig, parse_faults
 
 KINDS = ("run", "characterize", "soak", "identify", "montecarlo")
 COMMON = {"name", "kind", "description"}

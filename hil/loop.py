@@ -22,7 +22,7 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import can
@@ -36,118 +36,20 @@ from firmware_model import protocol as P
 from . import metrics as M
 from .bus import BusSpec, open_bus, parse_bus
 from .calibration import Calibration
+from .config import (  # noqa: F401 (API)
+    CONTROLLERS,
+    OBSERVERS,
+    PAPER_FAULTS,
+    FaultSpec,
+    RunConfig,
+    parse_faults,
+)
 from .errors import BusTimeoutError, ConfigError, HilError, NodeStateError
 from .recorder import BusLog, RerunRecorder, write_json_atomic
 from .references import Profile, drive, reference
 from .simlink import TcpSim
 
-CONTROLLERS = ("pid", "mpc", "fffb", "open-loop")
-OBSERVERS = ("fdesmo", "smo", "none")
-PAPER_FAULTS = ("3@max>1.4", "5@min>3.1")
 CHUNK = 1250  # samples per recording chunk (0.5 s; rerun's send_columns costs ~150 µs a call)
-
-
-@dataclass
-class FaultSpec:
-    layer: int
-    when: str          # now | time | max | min
-    at_s: float = 0.0
-
-    @classmethod
-    def parse(cls, text: str) -> "FaultSpec":
-        """``L@T`` (layer L at T s), ``L@max>T`` / ``L@min>T`` (next max/min after T)."""
-        layer_s, sep, rest = text.partition("@")
-        err = ConfigError(f"--fault {text!r}: expected LAYER@TIME, LAYER@max>TIME or LAYER@min>TIME "
-                          f"(layer 1-8, time in s), e.g. 3@max>1.4")
-        if not sep or not layer_s.isdigit():
-            raise err
-        layer = int(layer_s)
-        if not 1 <= layer <= 8:
-            raise ConfigError(f"--fault {text!r}: layer: expected 1-8, got {layer}")
-        try:
-            if rest.startswith(("max>", "min>")):
-                return cls(layer, rest[:3], float(rest[4:]))
-            return cls(layer, "time", float(rest))
-        except ValueError:
-            raise err from None
-
-
-def parse_faults(items) -> list[FaultSpec]:
-    out = []
-    for it in items or []:
-        if it == "paper":
-            out += [FaultSpec.parse(s) for s in PAPER_FAULTS]
-        elif it == "none":
-            continue
-        else:
-            out.append(FaultSpec.parse(it))
-    return out
-
-
-@dataclass
-class RunConfig:
-    controller: str = "mpc"
-    observer: str = "fdesmo"
-    temperature_c: float = 23.0
-    reference: str = "paper"
-    drive: str | None = None
-    faults: list = field(default_factory=lambda: ["paper"])
-    seed: int = 0
-    duration_s: float | None = None
-    bus: str = "virtual"
-    clock: str = "lockstep"
-    out: str = "runs/run"
-    node: str = "inprocess"          # inprocess | external
-    sim: str | None = None           # HOST:PORT of an external node's simulation channel
-    model: str | None = None
-    log_format: str = "blf"
-    ki: float | None = None
-    p0: float | None = None
-    progress: bool = True
-    strict_rerun: bool = False
-    node_timeout_s: float = 2.0
-    noise_um: float | None = None
-    #: Node watchdog, in periods. Default 25 (10 ms) on the lock-step clock; 250 (100 ms)
-    #: on the real-time clock, where an in-process node shares the interpreter with the
-    #: bench and Python's scheduling jitter alone reaches several ms (p99 3.5 ms here).
-    watchdog_periods: int | None = None
-    #: Overrides of the in-process node's plant parameters (firmware_model.params.PlantParams
-    #: field -> value), e.g. to generate sweeps of a non-default actuator for identification.
-    plant: dict | None = None
-    #: Heater setpoint sent over the board protocol (NODE_CONTROL) before the run, and an
-    #: idle warm-up fast-forwarded on the lock-step clock first (thermal-expansion tests,
-    #: Sec. II-C: heat at 1 °C/min, then measure the drift while heating goes on).
-    setpoint_c: float | None = None
-    warmup_s: float = 0.0
-
-    def validate(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ConfigError(f"--controller: expected one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
-        if self.observer not in OBSERVERS:
-            raise ConfigError(f"--observer: expected one of {', '.join(OBSERVERS)}, got {self.observer!r}")
-        if self.clock not in ("lockstep", "realtime"):
-            raise ConfigError(f"--clock: expected lockstep or realtime, got {self.clock!r}")
-        if self.controller == "open-loop" and not self.drive:
-            raise ConfigError("--controller open-loop needs --drive (sine:F:VLO:VHI, step:T:V0:V1, chirp:..., csv:PATH)")
-        if self.drive and self.controller != "open-loop":
-            raise ConfigError("--drive is for --controller open-loop; closed-loop runs take --reference")
-        if self.log_format not in ("asc", "blf"):
-            raise ConfigError(f"--log-format: expected asc or blf, got {self.log_format!r}")
-        if self.node not in ("inprocess", "external"):
-            raise ConfigError(f"--node: expected inprocess or external, got {self.node!r}")
-        if self.node == "external" and not self.sim:
-            raise ConfigError("--node external needs --sim HOST:PORT (the node's simulation channel)")
-        if self.setpoint_c is not None and not 0.0 <= self.setpoint_c <= 150.0:
-            raise ConfigError(f"--setpoint: expected 0-150 °C, got {self.setpoint_c}")
-        if self.warmup_s < 0 or (self.warmup_s > 0 and self.clock != "lockstep"):
-            raise ConfigError(f"--warmup: expected >= 0 s on the lock-step clock, got {self.warmup_s}")
-        if self.watchdog_periods is not None and not 1 <= self.watchdog_periods <= 255:
-            raise ConfigError(f"--watchdog: expected 1-255 periods, got {self.watchdog_periods}")
-        if self.duration_s is not None and self.duration_s <= 0:
-            raise ConfigError(f"--duration: expected > 0 s, got {self.duration_s}")
-        if not -40.0 <= self.temperature_c <= 150.0:
-            raise ConfigError(f"--temperature: expected -40..150 °C, got {self.temperature_c}")
-        parse_faults(self.faults)
 
 
 def build_controller(cfg: RunConfig, model: ModelDescription, ts: float):

@@ -146,6 +146,36 @@ def test_bad_arguments_get_clear_errors(tmp_path):
         parse_bus("nosuchbus:can0")
 
 
+def test_cli_help_does_not_import_the_engine():
+    # `hil --help` and `hil run --help` build every parser; they must not pay for the
+    # controllers, scipy.signal, the node or rerun (about 1 s together).
+    code = ("import sys; from hil.cli import build_parser; build_parser().parse_args(['run', '--controller', 'pid']);"
+            "print(sorted(m for m in ('rerun', 'scipy.signal', 'osqp', 'controllers.tracking', "
+            "'firmware_model.node') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+    # and the engine itself no longer pulls in scipy.signal
+    r = subprocess.run([sys.executable, "-c", "import sys, hil.loop; print('scipy.signal' in sys.modules)"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip() == "False", r.stderr
+
+
+def test_cli_run_into_a_closed_pipe_keeps_records_and_prints_no_traceback(tmp_path):
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # `hil run | head` after head has gone: every write to stdout fails
+    try:
+        r = subprocess.run([sys.executable, "-m", "hil", "run", "--out", str(tmp_path), "--quiet", "--controller",
+                            "pid", "--reference", "sine:5:1:6", "--duration", "0.05"],
+                           stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert "Traceback" not in r.stderr and "Exception ignored" not in r.stderr, r.stderr
+    assert r.returncode == 141
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["status"] == "completed" and m["timing"]["steps"] == 125
+
+
 def test_bus_open_error_names_interface_channel_and_fix():
     with pytest.raises(BusOpenError) as e:
         open_bus("socketcan:vcan7")

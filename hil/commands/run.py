@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 import sys
 
-from ..loop import CONTROLLERS, OBSERVERS, RunConfig, run
+from ..config import CONTROLLERS, OBSERVERS, RunConfig
 
 
 def add_parser(sub) -> None:
@@ -55,6 +55,7 @@ def main(args) -> int:
                     out=args.out, node=args.node, sim=args.sim, model=args.model, log_format=args.log_format,
                     ki=args.ki, progress=not args.quiet, noise_um=args.noise,
                     watchdog_periods=args.watchdog, setpoint_c=args.setpoint, warmup_s=args.warmup)
+    from ..loop import run  # the controllers, node and rerun: not needed for --help
     m = run(cfg)
     print(summary(m, args.out))
     if m["status"] == "failed":
