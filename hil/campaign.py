@@ -245,7 +245,11 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
         src = st.get("from")
         if src not in names or names[src] != "characterize":
             raise _err(path, where, f"from: expected the name of an earlier characterize step, got {src!r}")
-        cases.append(Case(f"{name}/model", name, kind, {"from": src, "thresholds": st.get("thresholds", "eq3")}))
+        from .identify import THRESHOLD_CHOICES
+        thr = st.get("thresholds", "eq3")
+        if thr not in THRESHOLD_CHOICES:
+            raise _err(path, where, f"thresholds: expected one of {', '.join(THRESHOLD_CHOICES)}, got {thr!r}")
+        cases.append(Case(f"{name}/model", name, kind, {"from": src, "thresholds": thr}))
     elif kind == "montecarlo":
         n = st.get("cases")
         if not isinstance(n, int) or n < 1:

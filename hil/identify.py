@@ -12,8 +12,10 @@ projection: an outer nonlinear least-squares fit of (k/m, b/m) (log-parametrised
 started at Table I), each evaluation solving the inner linear least-squares problem
 exactly, with every regressor filtered through the exact ZOH of L.
 
-* Thresholds: ``eq3`` (j_i = (i - 1)/N * u_max, eq. 3, the default) or ``table``
-  (Table I's).
+* Thresholds: ``eq3`` (j_i = (i - 1)/N * u_max, eq. 3, the default), ``table``
+  (Table I's) or ``refined`` (eq. 3's, then fitted to the data together with the
+  dynamics: the paper's "exact values of thresholds can also be identified by
+  open-loop test"; see _refine_thresholds).
 * Identifiability (decision): an operator with threshold 0 is the identity,
   H_1[u] = u (eq. 3 gives j_1 = 0; Table I has j_1 = 1.4e-4 V). Its weight cannot be
   told apart from d33: d33 (psi u - w_1 u - ...) has one coefficient on u. The
@@ -164,12 +166,41 @@ def _check(sw: Sweep, sat: float) -> None:
 
 
 def backlash_outputs(u: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
-    """H_i[u] of eq. (4) for every sample and operator (memory starts at 0)."""
-    out = np.empty((len(u), len(thresholds)))
-    state = np.zeros(len(thresholds))
-    for k, uk in enumerate(u):
-        np.maximum(uk - thresholds, np.minimum(uk + thresholds, state), out=state)
-        out[k] = state
+    """H_i[u] of eq. (4) for every sample and operator (memory starts at 0).
+
+    Computed per monotone run of u rather than per sample: while u does not fall,
+    min(u_k + r, H_{k-1}) = H_{k-1} (H never leaves [u - r, u + r]), so
+    H_k = max(H_start, u_k - r) over the whole run; while it falls, H_k = min(H_start,
+    u_k + r). A sweep has a few hundred runs against thousands of samples, which makes
+    threshold refinement (hundreds of evaluations) affordable. Equal to the per-sample
+    recursion (tested)."""
+    u = np.asarray(u, float)
+    r = np.asarray(thresholds, float)
+    n = len(u)
+    out = np.empty((n, len(r)))
+    if n == 0:
+        return out
+    out[0] = np.maximum(u[0] - r, np.minimum(u[0] + r, 0.0))
+    if n == 1:
+        return out
+    step = np.sign(np.diff(u))
+    nz = np.flatnonzero(step)
+    if nz.size == 0:   # constant input: the state stays where sample 0 left it
+        out[1:] = out[0]
+        return out
+    # a flat step keeps the direction before it (the first flat steps: the first direction)
+    idx = np.maximum.accumulate(np.where(step != 0, np.arange(n - 1), 0))
+    idx[:nz[0]] = nz[0]
+    direction = step[idx]                                  # direction of the step into sample k + 1
+    starts = np.flatnonzero(np.diff(direction)) + 1        # run boundaries, in step indices
+    bounds = np.concatenate([[0], starts, [n - 1]]) + 1    # run j covers samples bounds[j]..bounds[j+1]-1
+    h = out[0]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if direction[a - 1] > 0:
+            np.maximum(h, u[a:b, None] - r, out=out[a:b])
+        else:
+            np.minimum(h, u[a:b, None] + r, out=out[a:b])
+        h = out[b - 1]
     return out
 
 
@@ -201,44 +232,87 @@ def _fit_linear(phi_f: np.ndarray, y: np.ndarray) -> np.ndarray:
     return theta
 
 
+THRESHOLD_CHOICES = ("eq3", "table", "refined")
+MIN_THRESHOLD_GAP_V = 0.5   # refined thresholds closer than this are collinear operators
+
+
+def _variable_projection(ref: list[Sweep], ts: float):
+    """residual(p, thr) of the sweeps at the reference temperature for log-dynamics p =
+    (log k/m, log b/m) and thresholds thr, the linear parameters solved exactly inside."""
+    def residual(p, thr, want_theta=False):
+        k_m, b_m = np.exp(p)
+        num, den = _filter_coeffs(k_m, b_m, ts)
+        phi = np.vstack([lfilter(num, den, _regressors(sw, thr), axis=0) for sw in ref])
+        y = np.concatenate([sw.y for sw in ref])
+        theta = _fit_linear(phi, y)
+        res = phi @ theta[:-1] + theta[-1] - y
+        return (res, theta) if want_theta else res
+    return residual
+
+
+def _refine_thresholds(residual, p: np.ndarray, thr0: np.ndarray, u_max: float):
+    """Thresholds refined by the open-loop data (the paper: "the exact values of
+    thresholds can also be identified by open-loop test"), with the dynamics refitted
+    alongside and the weights still solved exactly inside.
+
+    Decision: the operator at threshold 0 (the identity, absorbed into d33) stays fixed;
+    the others move within [ZERO_THRESHOLD_V, u_max] (an operator at u_max never acts).
+    The output is piecewise linear in each threshold, so the fit uses finite differences
+    of 0.05 V, wider than the DAC's step. Thresholds that end up closer together than
+    MIN_THRESHOLD_GAP_V describe one operator: the pair is kept (their weights split the
+    same effect) and the report says how many such pairs there are."""
+    live = thr0 >= ZERO_THRESHOLD_V
+    x0 = np.concatenate([p, thr0[live]])
+    lb = np.concatenate([np.log([1e5, 10.0]), np.full(live.sum(), ZERO_THRESHOLD_V)])
+    ub = np.concatenate([np.log([1e9, 1e6]), np.full(live.sum(), u_max)])
+
+    def thr_of(x):
+        thr = thr0.copy()
+        thr[live] = x[2:]
+        return thr
+
+    sol = least_squares(lambda x: residual(x[:2], thr_of(x)), np.clip(x0, lb, ub), bounds=(lb, ub),
+                        diff_step=np.concatenate([[1e-3, 1e-3], 0.05 / np.maximum(x0[2:], 1.0)]),
+                        x_scale=np.concatenate([[1.0, 1.0], np.full(live.sum(), 10.0)]), max_nfev=200)
+    thr = np.sort(thr_of(sol.x))
+    return sol.x[:2], thr, int(np.sum(np.diff(thr[thr >= ZERO_THRESHOLD_V]) < MIN_THRESHOLD_GAP_V))
+
+
 def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100.0) -> tuple[ModelDescription, dict]:
+    """Identify the model; thresholds per ``eq3`` (the default), ``table`` (Table I) or
+    ``refined`` (eq. 3 first, then fitted to the data: see _refine_thresholds)."""
     if not sweeps:
         raise IdentificationError("no sweeps to identify from")
-    if thresholds == "eq3":
+    if thresholds in ("eq3", "refined"):
         thr = np.arange(N_OPERATORS) / N_OPERATORS * u_max
     elif thresholds == "table":
         thr = np.array(PI_THRESHOLDS)
     else:
-        raise ConfigError(f"thresholds: expected 'eq3' or 'table', got {thresholds!r}")
+        raise ConfigError(f"thresholds: expected one of {', '.join(THRESHOLD_CHOICES)}, got {thresholds!r}")
     groups: dict[float, list[Sweep]] = {}
     for sw in sweeps:
         groups.setdefault(round(sw.temperature_c), []).append(sw)
     t_ref = min(groups, key=lambda t: abs(t - 22.0))
     ref = groups[t_ref]
     ts = ref[0].ts
-    regs = [_regressors(sw, thr) for sw in ref]
-
-    def residual(p, want_theta=False):
-        k_m, b_m = np.exp(p)
-        num, den = _filter_coeffs(k_m, b_m, ts)
-        blocks, ys = [], []
-        for sw, r in zip(ref, regs):
-            blocks.append(lfilter(num, den, r, axis=0))
-            ys.append(sw.y)
-        phi = np.vstack(blocks)
-        y = np.concatenate(ys)
-        theta = _fit_linear(phi, y)
-        res = phi @ theta[:-1] + theta[-1] - y
-        return (res, theta) if want_theta else res
+    residual = _variable_projection(ref, ts)
 
     p0 = np.log([1.63e7, 6.07e3])
     lb, ub = np.log([1e5, 10.0]), np.log([1e9, 1e6])
-    sol = least_squares(residual, p0, bounds=(lb, ub), x_scale=1.0, diff_step=1e-3)
+    sol = least_squares(lambda p: residual(p, thr), p0, bounds=(lb, ub), x_scale=1.0, diff_step=1e-3)
     if np.any(np.isclose(sol.x, lb, rtol=1e-3)) or np.any(np.isclose(sol.x, ub, rtol=1e-3)):
         raise IdentificationError("the dynamics are not identifiable from these logs (k/m or b/m ran to its "
                                   "bound); include a step (step:0.05:0:50) or a 50-100 Hz sweep")
+    refinement = None
+    if thresholds == "refined":
+        rms0 = float(np.sqrt(np.mean(residual(sol.x, thr) ** 2)))
+        x, thr, merged = _refine_thresholds(residual, sol.x, thr, u_max)
+        sol.x = x
+        refinement = {"start": "eq3", "rmse_before_um": rms0,
+                      "rmse_after_um": float(np.sqrt(np.mean(residual(x, thr) ** 2))), "merged_pairs": merged}
+    regs = [_regressors(sw, thr) for sw in ref]
     k_m, b_m = (float(v) for v in np.exp(sol.x))
-    _, theta = residual(sol.x, want_theta=True)
+    _, theta = residual(sol.x, thr, want_theta=True)
     live = thr >= ZERO_THRESHOLD_V
     gain, c = float(theta[0]), theta[1:-1]
     weights = np.zeros(len(thr))
@@ -299,7 +373,8 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
     report = {"k_m": k_m, "b_m": b_m, "kd33_m": model.kd33_m, "d33_um_per_v": d33,
               "natural_frequency_hz": float(np.sqrt(k_m) / (2 * np.pi)), "damping": float(b_m / (2 * np.sqrt(k_m))),
               "pi_weights": list(model.pi_weights), "pi_thresholds": list(model.pi_thresholds),
-              "weights_constrained": constrained, "psi": {str(k): v for k, v in psi.items()},
+              "weights_constrained": constrained, "thresholds": thresholds, "threshold_refinement": refinement,
+              "psi": {str(k): v for k, v in psi.items()},
               "reference_temperature_c": float(t_ref), "stroke_um": stroke, "fits": fits}
     return model, report
 

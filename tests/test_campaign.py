@@ -58,6 +58,9 @@ def comparable(res):
     ('[campaign]\nname="x"\ncolour="red"\n[[steps]]\nname="a"\nkind="soak"\ntemperatures=[23]\n',
      r"\[campaign\]: unknown key 'colour'"),
     ('[campaign\nname=', r"not valid TOML"),
+    ('[campaign]\nname="x"\n[[steps]]\nname="c"\nkind="characterize"\ntemperatures=[22]\ndrives=["sine:1:0:100"]\n'
+     '[[steps]]\nname="m"\nkind="identify"\nfrom="c"\nthresholds="best"\n',
+     r"steps\[1\] \('m'\): thresholds: expected one of eq3, table, refined, got 'best'"),
 ])
 def test_bad_campaign_files_name_the_file_step_and_key(tmp_path, bad, match):
     p = write(tmp_path, bad)

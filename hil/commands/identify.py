@@ -8,8 +8,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser("identify", help="identify the DPSA model from open-loop sweeps (bus logs or run.rrd)")
     p.add_argument("logs", nargs="+", help="bus.blf / bus.asc / run.rrd of open-loop runs")
     p.add_argument("--out", required=True, help="model file to write (TOML)")
-    p.add_argument("--thresholds", default="eq3", choices=("eq3", "table"),
-                   help="PI thresholds: eq. (3) (default) or Table I's")
+    p.add_argument("--thresholds", default="eq3", choices=("eq3", "table", "refined"),
+                   help="PI thresholds: eq. (3) (default), Table I's, or refined (eq. 3's, then fitted to the data)")
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
     p.set_defaults(func=main)
 
@@ -23,6 +23,11 @@ def main(args) -> int:
     print(f"identified: k/m = {rep['k_m']:.4g} 1/s^2, b/m = {rep['b_m']:.4g} 1/s  "
           f"({rep['natural_frequency_hz']:.0f} Hz, damping {rep['damping']:.3f}), d33 = {rep['d33_um_per_v']:.5f} µm/V, "
           f"stroke {rep['stroke_um']:.3f} µm")
+    rf = rep.get("threshold_refinement")
+    if rf:
+        print(f"thresholds (refined from eq. 3): {', '.join(f'{r:.2f}' for r in rep['pi_thresholds'])} V; "
+              f"fit RMSE {rf['rmse_before_um']:.4f} -> {rf['rmse_after_um']:.4f} µm"
+              + (f"; {rf['merged_pairs']} pair(s) closer than 0.5 V act as one operator" if rf["merged_pairs"] else ""))
     print("psi: " + ", ".join(f"{float(t):g} °C -> {v:.4f}" for t, v in rep["psi"].items()))
     print(f"  {'log':<50} {'T °C':>6} {'RMSE µm':>9} {'MAXE µm':>9} {'% stroke':>9}")
     for f in rep["fits"]:
