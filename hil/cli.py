@@ -2,15 +2,27 @@
 own parser; a subcommand whose optional dependency is missing is disabled alone.
 
 Configuration precedence: command-line arguments > environment (HIL_BUS) > defaults.
+
+BLAS threads (decision): every matrix here is small (a 2-3 state model, a 10-step MPC,
+least squares of ~10 columns), where a multi-threaded BLAS only spins: with OpenBLAS'
+default of one thread per core, identification takes 5x longer on 2 cores than with
+one thread (benchmarks/bench_identify.py), and the bench loop gains nothing. The
+command therefore asks for one BLAS thread per process, before numpy loads, unless the
+user set a count; ``--jobs N`` then gives N busy processes on N cores, not N x cores
+threads. Code that imports the packages directly keeps its own setting.
 """
 from __future__ import annotations
 
-import argparse
-import importlib
 import os
-import sys
 
-from .errors import HilError
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import sys  # noqa: E402
+
+from .errors import HilError  # noqa: E402
 
 SUBCOMMANDS = ("run", "node", "view", "campaign", "identify")
 

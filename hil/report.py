@@ -144,6 +144,9 @@ def write_report(out: Path, camp, done: dict) -> dict:
                   f"({ident['natural_frequency_hz']:.0f} Hz, damping {ident['damping']:.3f}), "
                   f"d33 = {ident['d33_um_per_v']:.5f} µm/V, stroke {ident['stroke_um']:.3f} µm; psi: "
                   + ", ".join(f"{float(t):g} °C → {v:.4f}" for t, v in ident["psi"].items()), "",
+                  f"PI thresholds ({ident.get('thresholds', 'eq3')}): "
+                  + ", ".join(f"{r:.2f}" for r in ident["pi_thresholds"]) + " V; weights: "
+                  + ", ".join(f"{w:.3f}" for w in ident["pi_weights"]), "",
                   _md(["log", "T (°C)", "RMSE (µm)", "MAXE (µm)", "RMSE (% stroke)"],
                       [(Path(f["log"]).parent.name, f"{f['temperature_c']:.1f}", _f(f["rmse_um"], "{:.4f}"),
                         _f(f["maxe_um"], "{:.4f}"), _f(f["rmse_pct_stroke"], "{:.2f}")) for f in ident["fits"]]),
@@ -179,16 +182,20 @@ def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
         return []
     made = []
     t3 = tab["table3_tracking"]
-    if t3:
-        t3 = [r for r in t3 if r["step"] == t3[0]["step"]]  # the first closed-loop step
+    # the 1 Hz / 100 Hz segments exist only for the paper's reference (None otherwise):
+    # plot the first closed-loop step that has them, and no empty figure
+    with_segments = [r for r in t3 if r.get("rmse_1hz_um") is not None or r.get("rmse_100hz_um") is not None]
+    if with_segments:
+        t3 = [r for r in with_segments if r["step"] == with_segments[0]["step"]]
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
         temps = sorted({r["temperature_c"] for r in t3})
         ctrls = sorted({r["controller"] for r in t3})
         for ax, key, title in ((axes[0], "rmse_1hz_um", "1 Hz"), (axes[1], "rmse_100hz_um", "100 Hz")):
             w = 0.8 / len(ctrls)
             for i, c in enumerate(ctrls):
-                vals = [next((r[key] for r in t3 if r["controller"] == c and r["temperature_c"] == t), np.nan)
+                vals = [next((r[key] for r in t3 if r["controller"] == c and r["temperature_c"] == t), None)
                         for t in temps]
+                vals = [np.nan if v is None else v for v in vals]
                 ax.bar(np.arange(len(temps)) + i * w, vals, w, label=c)
             ax.set_xticks(np.arange(len(temps)) + 0.4 - w / 2, [f"{t:g} °C" for t in temps])
             ax.set_title(f"tracking RMSE, {title}")

@@ -161,6 +161,16 @@ def test_cli_help_does_not_import_the_engine():
     assert r.stdout.strip() == "False", r.stderr
 
 
+def test_cli_asks_for_one_blas_thread_unless_the_user_set_a_count():
+    code = "import os, sys, hil.cli; print(os.environ['OPENBLAS_NUM_THREADS'], 'numpy' in sys.modules)"
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert r.stdout.split() == ["1", "False"], r.stderr   # set before numpy (and its BLAS) loads
+    r = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "3"}, capture_output=True,
+                       text=True, timeout=60)
+    assert r.stdout.split() == ["3", "False"], r.stderr
+
+
 def test_cli_run_into_a_closed_pipe_keeps_records_and_prints_no_traceback(tmp_path):
     read_end, write_end = os.pipe()
     os.close(read_end)  # `hil run | head` after head has gone: every write to stdout fails

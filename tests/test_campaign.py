@@ -102,6 +102,44 @@ def test_campaign_runs_records_and_resumes_without_rerunning(tmp_path):
     assert (out / "results.jsonl").read_text().splitlines() == lines
 
 
+def test_identify_then_control_in_one_campaign_file(tmp_path):
+    # sweeps -> refined model -> an MPC run built on that model, as campaigns/identify.toml does
+    text = """
+[campaign]
+name = "idc"
+[[steps]]
+name = "sweeps"
+kind = "characterize"
+temperatures = [22]
+drives = ["sine:1:0:100", "chirp:1:100:0:100"]
+duration_s = 1.0
+[[steps]]
+name = "model"
+kind = "identify"
+from = "sweeps"
+thresholds = "refined"
+[[steps]]
+name = "on-model"
+kind = "run"
+model = "model"
+temperatures = [23]
+controllers = ["mpc"]
+faults = { none = [] }
+reference = "sine:20:1:6"
+duration_s = 0.4
+"""
+    out = tmp_path / "out"
+    run_campaign(write(tmp_path, text), out, progress=False)
+    res = {r["id"]: r for r in map(json.loads, (out / "results.jsonl").read_text().splitlines())}
+    assert [r["status"] for r in res.values()] == ["completed"] * 4, [r.get("error") for r in res.values()]
+    ident = res["model/model"]["metrics"]
+    assert ident["thresholds"] == "refined" and ident["threshold_refinement"]["rmse_after_um"] < 0.0045
+    run_m = res["on-model/mpc-fdesmo-23C-none-s0"]["metrics"]
+    assert run_m["run"]["model"].endswith("thresholds refined") and run_m["tracking"]["rmse_um"] < 0.05
+    report = (out / "report.md").read_text()
+    assert "## Identified model" in report and "PI thresholds (refined): 0.00, " in report
+
+
 def test_torn_last_line_is_dropped_and_its_case_reruns(tmp_path):
     camp = write(tmp_path, SMALL)
     out = tmp_path / "out"
