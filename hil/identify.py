@@ -390,10 +390,68 @@ def simulate_model(model: ModelDescription, u: np.ndarray, ts: float, psi: float
     return lfilter(num, den, f)
 
 
-def identify_logs(paths, *, out: str | Path | None = None, thresholds: str = "eq3") -> dict:
+MAX_PLOTTED_LOGS = 8
+
+
+def plot_fit(model: ModelDescription, sweeps: list[Sweep], path: str | Path) -> Path:
+    """A picture of the fit (the analogue of the paper's Fig. 4), one row per log (the
+    first MAX_PLOTTED_LOGS): measured and model displacement over time, the model error,
+    and the hysteresis loop (displacement against voltage, less the best straight line,
+    since the loop is only ~2 % of the stroke wide)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    path = Path(path)
+    shown = sweeps[:MAX_PLOTTED_LOGS]
+    fig, axes = plt.subplots(len(shown), 3, figsize=(13, 2.5 * len(shown)), squeeze=False,
+                             gridspec_kw={"width_ratios": [2.2, 2.2, 1.3]})
+    for row, sw in zip(axes, shown):
+        yhat = simulate_model(model, sw.u, sw.ts, psi=model.psi_at(sw.temperature_c))
+        yhat = yhat + float(np.mean(sw.y - yhat))
+        e = sw.y - yhat
+        t = np.arange(1, len(sw.u) + 1) * sw.ts
+        name = Path(sw.path).parent.name or Path(sw.path).name
+        row[0].plot(t, sw.y, color="tab:blue", lw=1.0, label="measured")
+        row[0].plot(t, yhat, color="tab:orange", lw=0.8, ls="--", label="model")
+        row[0].set_title(f"{name}  ({sw.temperature_c:.1f} °C)", fontsize=9, loc="left")
+        row[0].set_ylabel("µm")
+        row[1].plot(t, 1e3 * e, color="tab:red", lw=0.6)
+        row[1].set_title(f"model error: RMSE {np.sqrt(np.mean(e ** 2)):.4f} µm, MAXE {np.max(np.abs(e)):.4f} µm",
+                         fontsize=9, loc="left")
+        row[1].set_ylabel("nm")
+        # the loop is ~2 % of the stroke wide: show it against the best straight line
+        line = np.polyfit(sw.u, sw.y, 1)
+        row[2].plot(sw.u, sw.y - np.polyval(line, sw.u), color="tab:blue", lw=0.8)
+        row[2].plot(sw.u, yhat - np.polyval(line, sw.u), color="tab:orange", lw=0.6, ls="--")
+        row[2].set_title("hysteresis: y − best line in u", fontsize=9, loc="left")
+        row[2].set_ylabel("µm")
+        for ax in row:
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8, loc="upper left")
+    axes[-1][0].set_xlabel("time (s)")
+    axes[-1][1].set_xlabel("time (s)")
+    axes[-1][2].set_xlabel("volts per layer (V)")
+    more = f" (first {MAX_PLOTTED_LOGS} of {len(sweeps)} logs)" if len(sweeps) > len(shown) else ""
+    fig.suptitle(f"identified model against the sweeps{more}: {model.source}", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def identify_logs(paths, *, out: str | Path | None = None, thresholds: str = "eq3",
+                  plot: str | Path | bool | None = None) -> dict:
+    """Identify from log files. ``plot``: where to draw the fit (plot_fit); by default
+    next to the model file (model.toml -> model.png) when ``out`` is given, ``False``
+    for none."""
     sweeps = [load_sweep(p) for p in paths]
     model, report = identify(sweeps, thresholds=thresholds)
     if out is not None:
         model.save(out)
         report["model_file"] = str(out)
+    if plot is None or plot is True:
+        plot = Path(out).with_suffix(".png") if out is not None else None
+    if plot:
+        report["plot"] = str(plot_fit(model, sweeps, plot))
     return report

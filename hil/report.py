@@ -17,6 +17,7 @@ f-hat around each breakdown for SMO vs FDeSMO; the detection-delay distribution.
 from __future__ import annotations
 
 import json
+import os
 from itertools import product
 from pathlib import Path
 
@@ -151,6 +152,8 @@ def write_report(out: Path, camp, done: dict) -> dict:
                       [(Path(f["log"]).parent.name, f"{f['temperature_c']:.1f}", _f(f["rmse_um"], "{:.4f}"),
                         _f(f["maxe_um"], "{:.4f}"), _f(f["rmse_pct_stroke"], "{:.2f}")) for f in ident["fits"]]),
                   ""]
+        if ident.get("plot") and Path(ident["plot"]).exists():
+            lines += [f"![The identified model against the sweeps]({os.path.relpath(ident['plot'], out)})", ""]
     if tab["expansion"]:
         lines += ["## Thermal expansion while heating (Sec. II-C, Fig. 3f)", "",
                   _md(["case", "setpoint (°C)", "drift (µm/s)", "internal TC (°C/min)"],

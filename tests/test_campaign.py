@@ -138,6 +138,8 @@ duration_s = 0.4
     assert run_m["run"]["model"].endswith("thresholds refined") and run_m["tracking"]["rmse_um"] < 0.05
     report = (out / "report.md").read_text()
     assert "## Identified model" in report and "PI thresholds (refined): 0.00, " in report
+    assert "](cases/model/model/model.png)" in report
+    assert (out / "cases/model/model/model.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_torn_last_line_is_dropped_and_its_case_reruns(tmp_path):

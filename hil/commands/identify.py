@@ -10,13 +10,17 @@ def add_parser(sub) -> None:
     p.add_argument("--out", required=True, help="model file to write (TOML)")
     p.add_argument("--thresholds", default="eq3", choices=("eq3", "table", "refined"),
                    help="PI thresholds: eq. (3) (default), Table I's, or refined (eq. 3's, then fitted to the data)")
+    p.add_argument("--plot", default=None, metavar="PNG",
+                   help="picture of the fit (default: next to --out, model.toml -> model.png)")
+    p.add_argument("--no-plot", action="store_true", help="no picture of the fit")
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
     p.set_defaults(func=main)
 
 
 def main(args) -> int:
     from ..identify import identify_logs
-    rep = identify_logs(args.logs, out=args.out, thresholds=args.thresholds)
+    rep = identify_logs(args.logs, out=args.out, thresholds=args.thresholds,
+                        plot=False if args.no_plot else args.plot)
     if args.json:
         print(json.dumps(rep, indent=1))
         return 0
@@ -33,5 +37,5 @@ def main(args) -> int:
     for f in rep["fits"]:
         print(f"  {f['log'][-50:]:<50} {f['temperature_c']:6.1f} {f['rmse_um']:9.4f} {f['maxe_um']:9.4f} "
               f"{f['rmse_pct_stroke']:9.2f}")
-    print(f"model written to {args.out}")
+    print(f"model written to {args.out}" + (f"; fit plotted in {rep['plot']}" if rep.get("plot") else ""))
     return 0
