@@ -29,7 +29,7 @@ import can
 import numpy as np
 
 from controllers.ftc import FaultTolerantController
-from controllers.model import ModelDescription
+from controllers.model import ModelDescription, ModelFileError
 from controllers.tracking import FFFB, MPC, PID
 from firmware_model import protocol as P
 
@@ -129,8 +129,14 @@ class Run:
         self.cfg = cfg
         self.cal = Calibration()
         self.ts = self.cal.ts
-        self.model = ModelDescription.load(cfg.model) if cfg.model else ModelDescription()
-        self.ctrl = build_controller(cfg, self.model, self.ts)
+        try:
+            self.model = ModelDescription.load(cfg.model) if cfg.model else ModelDescription()
+            self.ctrl = build_controller(cfg, self.model, self.ts)
+        except ModelFileError as e:   # controllers know nothing of the CLI: name the option here
+            raise ConfigError(f"--model: {e}") from None
+        except ValueError as e:       # a model that loads but cannot build the controller
+            where = f"--model {cfg.model}" if cfg.model else "the built-in model"
+            raise ConfigError(f"{where}: cannot build the {cfg.controller} controller: {e}") from None
         if cfg.controller == "open-loop":
             self.profile: Profile = drive(cfg.drive, ts=self.ts, duration_s=cfg.duration_s)
         else:

@@ -144,6 +144,24 @@ def test_bad_arguments_get_clear_errors(tmp_path):
         run(RunConfig(controller="open-loop", drive="sine:1:0:150", out=str(tmp_path)))
     with pytest.raises(ConfigError, match="unknown python-can interface 'nosuchbus'"):
         parse_bus("nosuchbus:can0")
+    # model files: the error names the option and the file, and the CLI prints it (no traceback)
+    with pytest.raises(ConfigError, match=r"--model: .*missing.toml: no such model file"):
+        run(RunConfig(model=str(tmp_path / "missing.toml"), out=str(tmp_path)))
+    (tmp_path / "neg.toml").write_text("k_m = -5\n")
+    with pytest.raises(ConfigError, match=r"--model: .*neg.toml: k_m: expected > 0, got -5"):
+        run(RunConfig(model=str(tmp_path / "neg.toml"), out=str(tmp_path)))
+
+
+def test_cli_reports_a_bad_model_file_and_a_run_that_never_started(tmp_path, capsys):
+    assert cli_main(["run", "--model", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "a"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "hil run: error: --model: " in err and "no such model file" in err and "Traceback" not in err
+    # a bus that does not open: the run is recorded as failed, the summary does not pretend it ran
+    assert cli_main(["run", "--bus", "socketcan:nosuchcan9", "--out", str(tmp_path / "b"), "--quiet"]) == 1
+    cap = capsys.readouterr()
+    assert "cannot open socketcan channel 'nosuchcan9'" in cap.err
+    assert "failed" in cap.out and "no samples run" in cap.out and "real time" not in cap.out
+    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["status"] == "failed"
 
 
 def test_cli_help_does_not_import_the_engine():

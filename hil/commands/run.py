@@ -75,6 +75,10 @@ def summary(m: dict, out: str) -> str:
     r = m["run"]
     lines = [f"run {r['run_id'][:8]}  {r['controller']}/{r['observer'] or '-'}  {r['temperature_c']:g} °C  "
              f"{r['clock']} on {r['bus']}  {m['status']}"]
+    ti = m["timing"]
+    if not ti["steps"]:   # stopped before the first sample (bus, node): the error says why
+        lines.append(f"  no samples run; records: {out}/metrics.json")
+        return "\n".join(lines)
     tr = m["tracking"]
     if tr.get("segments"):
         lines.append(f"  {'segment':<10} {'RMSE µm':>9} {'MAXE µm':>9} {'RMSE %':>7}")
@@ -94,7 +98,6 @@ def summary(m: dict, out: str) -> str:
         lines.append(f"  drift: {dr['um_per_s']:.4f} µm/s, internal thermocouple "
                      f"{_f(dr['internal_tc_rate_c_per_min'], '{:.2f}')} °C/min")
     d = m["diagnosis"]
-    ti = m["timing"]
     lines.append(f"  diagnosis: false alarms {d.get('false_alarms')}, missed {d.get('missed')}; saturation "
                  f"{100 * m['saturation']['fraction']:.1f}% of samples")
     lines.append(f"  bus: {m['bus']['frames']} frames, load {100 * m['bus']['load']:.1f}% (1/5 Mbit/s)  timing: "
