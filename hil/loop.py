@@ -144,6 +144,12 @@ class Run:
                                      preview=getattr(self.ctrl.tracking, "p", 10) + 1)
         self.n_steps = int(round(self.profile.duration_s / self.ts))
         self.faults = parse_faults(cfg.faults)
+        for f in self.faults:   # a breakdown the node would never see is a mistake, not a no-op
+            if f.at_s >= self.profile.duration_s:
+                what = f"at {f.at_s:g} s" if f.when == "time" else f"at the next {f.when} after {f.at_s:g} s"
+                raise ConfigError(f"--fault {f.layer}@{'' if f.when == 'time' else f.when + '>'}{f.at_s:g}: {what}, "
+                                  f"not before the run ends ({self.profile.duration_s:g} s); expected a time inside "
+                                  "the run, or a longer --duration")
         self.out = Path(cfg.out)
         self.run_id = uuid.uuid4().hex
         self.status = "created"

@@ -144,12 +144,38 @@ def test_bad_arguments_get_clear_errors(tmp_path):
         run(RunConfig(controller="open-loop", drive="sine:1:0:150", out=str(tmp_path)))
     with pytest.raises(ConfigError, match="unknown python-can interface 'nosuchbus'"):
         parse_bus("nosuchbus:can0")
+    # a breakdown after the run's end would silently never happen
+    with pytest.raises(ConfigError, match=r"--fault 3@5: at 5 s, not before the run ends \(1 s\)"):
+        run(RunConfig(faults=["3@5"], duration_s=1.0, out=str(tmp_path)))
+    with pytest.raises(ConfigError, match=r"--fault 5@min>3.1: at the next min after 3.1 s, not before the run ends"):
+        run(RunConfig(faults=["paper"], duration_s=2.0, out=str(tmp_path)))
     # model files: the error names the option and the file, and the CLI prints it (no traceback)
     with pytest.raises(ConfigError, match=r"--model: .*missing.toml: no such model file"):
         run(RunConfig(model=str(tmp_path / "missing.toml"), out=str(tmp_path)))
     (tmp_path / "neg.toml").write_text("k_m = -5\n")
     with pytest.raises(ConfigError, match=r"--model: .*neg.toml: k_m: expected > 0, got -5"):
         run(RunConfig(model=str(tmp_path / "neg.toml"), out=str(tmp_path)))
+
+
+def test_hil_node_refuses_a_bad_or_taken_simulation_port(capsys):
+    import socket
+    assert cli_main(["node", "--sim", "127.0.0.1:99999"]) == 1
+    assert "--sim: expected HOST:PORT with a port 0-65535" in capsys.readouterr().err
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert cli_main(["node", "--sim", f"127.0.0.1:{port}"]) == 1
+    err = capsys.readouterr().err
+    assert f"--sim 127.0.0.1:{port}: cannot listen for the simulation channel" in err and "another 'hil node'" in err
+
+
+def test_cli_shortened_paper_run_keeps_the_default_faults_inside_it(tmp_path, capsys):
+    assert cli_main(["run", "--duration", "1.2", "--out", str(tmp_path), "--quiet", "--controller", "pid"]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["run"]["faults_scheduled"] == [] and m["faults"] == []      # both paper faults come later
+    assert cli_main(["run", "--fault", "3@1.5", "--duration", "1.2", "--out", str(tmp_path / "b"), "--quiet"]) == 1
+    assert "not before the run ends" in capsys.readouterr().err
 
 
 def test_cli_reports_a_bad_model_file_and_a_run_that_never_started(tmp_path, capsys):

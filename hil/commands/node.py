@@ -7,6 +7,7 @@ import sys
 import threading
 
 from ..bus import open_bus, parse_bus
+from ..errors import ConfigError, HilError
 
 
 class NodeHolder:
@@ -50,11 +51,22 @@ def add_parser(sub) -> None:
 
 def main(args) -> int:
     from firmware_model.simserver import SimServer
+    host, _, port = args.sim.rpartition(":")
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ConfigError(f"--sim: expected HOST:PORT with a port 0-65535 (0: any free port), got {args.sim!r}")
+    host = host or "127.0.0.1"
     spec = parse_bus(args.bus, private_virtual=False)
     bus = open_bus(spec)
-    holder = NodeHolder(bus, seed=args.seed, clock=args.clock, temperature_c=args.temperature)
-    host, _, port = args.sim.rpartition(":")
-    server = SimServer(host or "127.0.0.1", int(port), holder).start()
+    try:
+        holder = NodeHolder(bus, seed=args.seed, clock=args.clock, temperature_c=args.temperature)
+        server = SimServer(host, int(port), holder).start()
+    except OSError as e:     # the port is taken (another hil node?) or the host is not ours
+        bus.shutdown()
+        raise HilError(f"--sim {args.sim}: cannot listen for the simulation channel: {e.strerror or e}; is another "
+                       "'hil node' running? Pick another port (--sim 127.0.0.1:0 takes a free one)") from None
+    except BaseException:
+        bus.shutdown()
+        raise
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     print(f"hil node: on {spec}, simulation channel {host}:{server.server_address[1]}, clock {args.clock}",
