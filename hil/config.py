@@ -59,7 +59,11 @@ class RunConfig:
     temperature_c: float = 23.0
     reference: str = "paper"
     drive: str | None = None
-    faults: list = field(default_factory=lambda: ["paper"])
+    #: Fault specs (FaultSpec.parse, 'paper', 'none'). None, the default: the paper's two
+    #: breakdowns for a closed loop on the paper reference, those that fall inside the
+    #: run (a shortened run keeps the first); nothing otherwise. An explicit spec after
+    #: the run's end is an error (hil.loop).
+    faults: list | None = None
     seed: int = 0
     duration_s: float | None = None
     bus: str = "virtual"
@@ -116,3 +120,11 @@ class RunConfig:
         if not -40.0 <= self.temperature_c <= 150.0:
             raise ConfigError(f"--temperature: expected -40..150 °C, got {self.temperature_c}")
         parse_faults(self.faults)
+
+    def fault_specs(self, duration_s: float) -> tuple[list[str], bool]:
+        """(specs, explicit): the schedule asked for, or the default one (see ``faults``)."""
+        if self.faults is not None:
+            return list(self.faults), True
+        if self.reference != "paper" or self.controller == "open-loop":
+            return [], False
+        return [f for f in PAPER_FAULTS if FaultSpec.parse(f).at_s < duration_s], False

@@ -143,8 +143,9 @@ class Run:
             self.profile = reference(cfg.reference, ts=self.ts, duration_s=cfg.duration_s,
                                      preview=getattr(self.ctrl.tracking, "p", 10) + 1)
         self.n_steps = int(round(self.profile.duration_s / self.ts))
-        self.faults = parse_faults(cfg.faults)
-        for f in self.faults:   # a breakdown the node would never see is a mistake, not a no-op
+        specs, explicit = cfg.fault_specs(self.profile.duration_s)
+        self.faults = parse_faults(specs)
+        for f in self.faults if explicit else ():   # a breakdown the node would never see is a mistake
             if f.at_s >= self.profile.duration_s:
                 what = f"at {f.at_s:g} s" if f.when == "time" else f"at the next {f.when} after {f.at_s:g} s"
                 raise ConfigError(f"--fault {f.layer}@{'' if f.when == 'time' else f.when + '>'}{f.at_s:g}: {what}, "

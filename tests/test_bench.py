@@ -148,7 +148,7 @@ def test_bad_arguments_get_clear_errors(tmp_path):
     with pytest.raises(ConfigError, match=r"--fault 3@5: at 5 s, not before the run ends \(1 s\)"):
         run(RunConfig(faults=["3@5"], duration_s=1.0, out=str(tmp_path)))
     with pytest.raises(ConfigError, match=r"--fault 5@min>3.1: at the next min after 3.1 s, not before the run ends"):
-        run(RunConfig(faults=["paper"], duration_s=2.0, out=str(tmp_path)))
+        run(RunConfig(faults=["paper"], duration_s=2.0, out=str(tmp_path)))   # asked for explicitly
     # model files: the error names the option and the file, and the CLI prints it (no traceback)
     with pytest.raises(ConfigError, match=r"--model: .*missing.toml: no such model file"):
         run(RunConfig(model=str(tmp_path / "missing.toml"), out=str(tmp_path)))
@@ -176,6 +176,10 @@ def test_cli_shortened_paper_run_keeps_the_default_faults_inside_it(tmp_path, ca
     assert m["run"]["faults_scheduled"] == [] and m["faults"] == []      # both paper faults come later
     assert cli_main(["run", "--fault", "3@1.5", "--duration", "1.2", "--out", str(tmp_path / "b"), "--quiet"]) == 1
     assert "not before the run ends" in capsys.readouterr().err
+    # the library's default is the same schedule: a 2 s paper run keeps the first breakdown only
+    m = run(RunConfig(controller="pid", duration_s=2.0, out=str(tmp_path / "c"), progress=False))
+    assert [(f["layer"], f["when"]) for f in m["run"]["faults_scheduled"]] == [(3, "max")]
+    assert [f["layer"] for f in m["faults"]] == [3] and m["faults"][0]["t_detected_s"] is not None
 
 
 def test_cli_reports_a_bad_model_file_and_a_run_that_never_started(tmp_path, capsys):

@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 import sys
 
-from ..config import CONTROLLERS, OBSERVERS, PAPER_FAULTS, FaultSpec, RunConfig
+from ..config import CONTROLLERS, OBSERVERS, RunConfig
 
 
 def add_parser(sub) -> None:
@@ -46,13 +46,7 @@ def add_parser(sub) -> None:
 
 
 def main(args) -> int:
-    faults = args.fault
-    if faults is None:
-        faults = ["paper"] if args.reference == "paper" and args.controller != "open-loop" else []
-        if faults and args.duration is not None:
-            # a shortened paper run keeps the default breakdowns that fall inside it; an
-            # explicit --fault after the end is an error (hil.loop)
-            faults = [f for f in PAPER_FAULTS if FaultSpec.parse(f).at_s < args.duration] or ["none"]
+    faults = args.fault   # None: the default schedule (RunConfig.faults)
     cfg = RunConfig(controller=args.controller, observer=args.observer, temperature_c=args.temperature,
                     reference=args.reference, drive=args.drive, faults=faults, seed=args.seed,
                     duration_s=args.duration, bus=args.bus, clock="realtime" if args.realtime else "lockstep",
