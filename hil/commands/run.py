@@ -99,7 +99,8 @@ def summary(m: dict, out: str) -> str:
     lines.append(f"  diagnosis: false alarms {d.get('false_alarms')}, missed {d.get('missed')}; saturation "
                  f"{100 * m['saturation']['fraction']:.1f}% of samples")
     lines.append(f"  bus: {m['bus']['frames']} frames, load {100 * m['bus']['load']:.1f}% (1/5 Mbit/s)  timing: "
-                 f"{ti['steps']} steps in {ti['wall_s']:.2f} s ({_f(ti['realtime_factor'], '{:.1f}')}x real time), "
+                 f"{ti['steps']} steps, loop {ti['loop_s']:.2f} s ({_f(ti['realtime_factor'], '{:.1f}')}x real time) of "
+                 f"{ti['wall_s']:.2f} s, "
                  f"deadline misses {ti['deadline_misses']}")
     lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/bus.{'blf' if os.path.exists(os.path.join(out, 'bus.blf')) else 'asc'}"
                  f"   view: hil view {out}")
