@@ -6,7 +6,7 @@ command line can build its parser and check a configuration without those import
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from .errors import ConfigError
 

@@ -41,6 +41,8 @@ exactly, with every regressor filtered through the exact ZOH of L.
 """
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -250,7 +252,8 @@ def _variable_projection(ref: list[Sweep], ts: float):
     return residual
 
 
-def _refine_thresholds(residual, p: np.ndarray, thr0: np.ndarray, u_max: float):
+def _refine_thresholds(residual, p: np.ndarray, thr0: np.ndarray, u_max: float,
+                       say: Callable[[str], None] = lambda _msg: None):
     """Thresholds refined by the open-loop data (the paper: "the exact values of
     thresholds can also be identified by open-loop test"), with the dynamics refitted
     alongside and the weights still solved exactly inside.
@@ -271,16 +274,30 @@ def _refine_thresholds(residual, p: np.ndarray, thr0: np.ndarray, u_max: float):
         thr[live] = x[2:]
         return thr
 
-    sol = least_squares(lambda x: residual(x[:2], thr_of(x)), np.clip(x0, lb, ub), bounds=(lb, ub),
+    calls = [0, time.perf_counter() + 1.0]
+
+    def fun(x):
+        r = residual(x[:2], thr_of(x))
+        calls[0] += 1
+        if time.perf_counter() > calls[1]:
+            calls[1] = time.perf_counter() + 1.0
+            say(f"  refining: {calls[0]} evaluations, fit RMSE {np.sqrt(np.mean(r ** 2)):.4f} µm")
+        return r
+
+    sol = least_squares(fun, np.clip(x0, lb, ub), bounds=(lb, ub),
                         diff_step=np.concatenate([[1e-3, 1e-3], 0.05 / np.maximum(x0[2:], 1.0)]),
                         x_scale=np.concatenate([[1.0, 1.0], np.full(live.sum(), 10.0)]), max_nfev=200)
     thr = np.sort(thr_of(sol.x))
     return sol.x[:2], thr, int(np.sum(np.diff(thr[thr >= ZERO_THRESHOLD_V]) < MIN_THRESHOLD_GAP_V))
 
 
-def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100.0) -> tuple[ModelDescription, dict]:
+def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100.0,
+             progress: Callable[[str], None] | None = None) -> tuple[ModelDescription, dict]:
     """Identify the model; thresholds per ``eq3`` (the default), ``table`` (Table I) or
-    ``refined`` (eq. 3 first, then fitted to the data: see _refine_thresholds)."""
+    ``refined`` (eq. 3 first, then fitted to the data: see _refine_thresholds).
+    ``progress`` receives a line at each stage, and about once a second while the
+    refinement runs (it takes seconds on long sweeps)."""
+    say = progress or (lambda _msg: None)
     if not sweeps:
         raise IdentificationError("no sweeps to identify from")
     if thresholds in ("eq3", "refined"):
@@ -296,6 +313,8 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
     ref = groups[t_ref]
     ts = ref[0].ts
     residual = _variable_projection(ref, ts)
+    say(f"fitting the dynamics and weights on {len(ref)} log(s) at {t_ref:g} °C "
+        f"({sum(len(sw.u) for sw in ref):,} samples), thresholds {thresholds}")
 
     p0 = np.log([1.63e7, 6.07e3])
     lb, ub = np.log([1e5, 10.0]), np.log([1e9, 1e6])
@@ -306,10 +325,13 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
     refinement = None
     if thresholds == "refined":
         rms0 = float(np.sqrt(np.mean(residual(sol.x, thr) ** 2)))
-        x, thr, merged = _refine_thresholds(residual, sol.x, thr, u_max)
+        say(f"refining the thresholds from eq. (3)'s (fit RMSE {rms0:.4f} µm)")
+        t0 = time.perf_counter()
+        x, thr, merged = _refine_thresholds(residual, sol.x, thr, u_max, say)
         sol.x = x
         refinement = {"start": "eq3", "rmse_before_um": rms0,
                       "rmse_after_um": float(np.sqrt(np.mean(residual(x, thr) ** 2))), "merged_pairs": merged}
+        say(f"refined in {time.perf_counter() - t0:.1f} s: fit RMSE {refinement['rmse_after_um']:.4f} µm")
     regs = [_regressors(sw, thr) for sw in ref]
     k_m, b_m = (float(v) for v in np.exp(sol.x))
     _, theta = residual(sol.x, thr, want_theta=True)
@@ -441,12 +463,16 @@ def plot_fit(model: ModelDescription, sweeps: list[Sweep], path: str | Path) -> 
 
 
 def identify_logs(paths, *, out: str | Path | None = None, thresholds: str = "eq3",
-                  plot: str | Path | bool | None = None) -> dict:
+                  plot: str | Path | bool | None = None, progress: Callable[[str], None] | None = None) -> dict:
     """Identify from log files. ``plot``: where to draw the fit (plot_fit); by default
     next to the model file (model.toml -> model.png) when ``out`` is given, ``False``
-    for none."""
-    sweeps = [load_sweep(p) for p in paths]
-    model, report = identify(sweeps, thresholds=thresholds)
+    for none. ``progress``: see identify()."""
+    say = progress or (lambda _msg: None)
+    sweeps = []
+    for p in paths:
+        sweeps.append(load_sweep(p))
+        say(f"read {p}: {len(sweeps[-1].u):,} samples at {sweeps[-1].temperature_c:.1f} °C")
+    model, report = identify(sweeps, thresholds=thresholds, progress=progress)
     if out is not None:
         model.save(out)
         report["model_file"] = str(out)

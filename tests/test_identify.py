@@ -158,8 +158,14 @@ def test_cli_identify_writes_a_model_and_prints_the_fit(sweeps, tmp_path, capsys
     assert rc == 0 and not (tmp_path / "n.png").exists() and (tmp_path / "n.toml").exists()
     rc = cli_main(["identify", str(tmp_path / "nothing.blf"), "--out", str(tmp_path / "x.toml")])
     assert rc == 1
+    capsys.readouterr()
     rc = cli_main(["identify", *(str(d / "bus.blf") for d in sweeps[:3]), "--out", str(tmp_path / "r.toml"),
                    "--thresholds", "refined"])
     assert rc == 0
-    out = capsys.readouterr().out
-    assert "thresholds (refined from eq. 3)" in out and "RMSE" in out
+    cap = capsys.readouterr()
+    assert "thresholds (refined from eq. 3)" in cap.out and "RMSE" in cap.out
+    # progress on stderr, stage by stage (refinement takes seconds on long sweeps)
+    assert cap.err.count("hil identify: read ") == 3
+    assert "refining the thresholds from eq. (3)'s" in cap.err and "hil identify: refined in " in cap.err
+    rc = cli_main(["identify", str(sweeps[0] / "bus.blf"), "--out", str(tmp_path / "q.toml"), "--quiet", "--no-plot"])
+    assert rc == 0 and capsys.readouterr().err == ""

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 
 def add_parser(sub) -> None:
@@ -14,13 +15,15 @@ def add_parser(sub) -> None:
                    help="picture of the fit (default: next to --out, model.toml -> model.png)")
     p.add_argument("--no-plot", action="store_true", help="no picture of the fit")
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=main)
 
 
 def main(args) -> int:
     from ..identify import identify_logs
+    progress = None if args.quiet else (lambda msg: print(f"hil identify: {msg}", file=sys.stderr, flush=True))
     rep = identify_logs(args.logs, out=args.out, thresholds=args.thresholds,
-                        plot=False if args.no_plot else args.plot)
+                        plot=False if args.no_plot else args.plot, progress=progress)
     if args.json:
         print(json.dumps(rep, indent=1))
         return 0
