@@ -329,6 +329,10 @@ def test_realtime_clock_accounts_for_every_sample(tmp_path):
     lat = ti["latency_us"]
     assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
     assert m["run"]["clock"] == "realtime"
+    from hil.commands.run import summary
+    text = summary(m, str(tmp_path))
+    assert f"real time: {ti['deadline_misses']} of 500 samples missed" in text
+    assert f"loop latency p50 {lat['p50']:.0f} µs, p99 {lat['p99']:.0f} µs" in text
 
 
 def test_heating_run_measures_the_papers_thermal_expansion(tmp_path):

@@ -102,6 +102,13 @@ def summary(m: dict, out: str) -> str:
                  f"{ti['steps']} steps, loop {ti['loop_s']:.2f} s ({_f(ti['realtime_factor'], '{:.1f}')}x real time) of "
                  f"{ti['wall_s']:.2f} s, "
                  f"deadline misses {ti['deadline_misses']}")
+    lat = ti.get("latency_us") or {}
+    if r["clock"] == "realtime" and lat:
+        # the real-time clock's figures of merit: what the node saw late, and how long the
+        # bench took from a sensor frame to its command (400 µs is the whole period)
+        lines.append(f"  real time: {ti['deadline_misses']} of {ti['steps']} samples missed "
+                     f"({100 * ti['deadline_misses'] / max(ti['steps'], 1):.1f}%), {ti.get('late_frames', 0)} late "
+                     f"frames; loop latency p50 {lat['p50']:.0f} µs, p99 {lat['p99']:.0f} µs, max {lat['max']:.0f} µs")
     lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/bus.{'blf' if os.path.exists(os.path.join(out, 'bus.blf')) else 'asc'}"
                  f"   view: hil view {out}")
     return "\n".join(lines)
