@@ -50,7 +50,7 @@ import numpy as np
 from scipy.optimize import least_squares, lsq_linear
 from scipy.signal import lfilter
 
-from controllers.lti import zoh
+from controllers.lti import tf2ss, zoh
 from controllers.model import PI_THRESHOLDS, ModelDescription
 from firmware_model import protocol as P
 
@@ -419,14 +419,16 @@ def plot_fit(model: ModelDescription, sweeps: list[Sweep], path: str | Path) -> 
     """A picture of the fit (the analogue of the paper's Fig. 4), one row per log (the
     first MAX_PLOTTED_LOGS): measured and model displacement over time, the model error,
     and the hysteresis loop (displacement against voltage, less the best straight line,
-    since the loop is only ~2 % of the stroke wide)."""
+    since the loop is only ~2 % of the stroke wide). A last row sets the identified G(s)
+    against the paper's eq. (20)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     path = Path(path)
     shown = sweeps[:MAX_PLOTTED_LOGS]
-    fig, axes = plt.subplots(len(shown), 3, figsize=(13, 2.5 * len(shown)), squeeze=False,
+    fig, axes = plt.subplots(len(shown) + 1, 3, figsize=(13, 2.5 * (len(shown) + 1)), squeeze=False,
                              gridspec_kw={"width_ratios": [2.2, 2.2, 1.3]})
+    _plot_transfer_functions(axes[-1], model, shown[0].ts)
     for row, sw in zip(axes, shown):
         yhat = simulate_model(model, sw.u, sw.ts, psi=model.psi_at(sw.temperature_c))
         yhat = yhat + float(np.mean(sw.y - yhat))
@@ -450,9 +452,9 @@ def plot_fit(model: ModelDescription, sweeps: list[Sweep], path: str | Path) -> 
         for ax in row:
             ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8, loc="upper left")
-    axes[-1][0].set_xlabel("time (s)")
-    axes[-1][1].set_xlabel("time (s)")
-    axes[-1][2].set_xlabel("volts per layer (V)")
+    axes[-2][0].set_xlabel("time (s)")
+    axes[-2][1].set_xlabel("time (s)")
+    axes[-2][2].set_xlabel("volts per layer (V)")
     more = f" (first {MAX_PLOTTED_LOGS} of {len(sweeps)} logs)" if len(sweeps) > len(shown) else ""
     fig.suptitle(f"identified model against the sweeps{more}: {model.source}", fontsize=9)
     fig.tight_layout()
@@ -460,6 +462,36 @@ def plot_fit(model: ModelDescription, sweeps: list[Sweep], path: str | Path) -> 
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def _plot_transfer_functions(row, model: ModelDescription, ts: float) -> None:
+    """Last row of plot_fit: the identified G(s) against the paper's eq. (20) (trap 7:
+    G(s) and Table I disagree), as magnitude, phase and the response to a 1 V step."""
+    paper = ModelDescription()
+    f = np.logspace(0, np.log10(0.5 / ts), 400)
+    s_ = 2j * np.pi * f
+    t = np.arange(0, 0.006, ts / 10)
+    for md, label, style in ((model, "identified G(s)", dict(color="tab:orange")),
+                             (paper, "paper's eq. (20)", dict(color="tab:gray", ls="--"))):
+        g = np.polyval(md.g_num, s_) / np.polyval(md.g_den, s_)
+        row[0].loglog(f, np.abs(g), label=label, **style)
+        row[1].semilogx(f, np.degrees(np.unwrap(np.angle(g))), **style)
+        a, b, c, d = tf2ss(md.g_num, md.g_den)
+        ad, bd = zoh(a, b, ts / 10)
+        x, y = np.zeros(a.shape[0]), []
+        for _ in t:
+            y.append(float(c[0] @ x + d[0, 0]))
+            x = ad @ x + bd[:, 0]
+        row[2].plot(1e3 * t, y, **style)
+    row[0].set_title("frequency response: magnitude (µm/V)", fontsize=9, loc="left")
+    row[0].set_xlabel("Hz")
+    row[0].legend(fontsize=8, loc="lower left")
+    row[1].set_title("phase (°)", fontsize=9, loc="left")
+    row[1].set_xlabel("Hz")
+    row[2].set_title("response to a 1 V step (µm)", fontsize=9, loc="left")
+    row[2].set_xlabel("ms")
+    for ax in row:
+        ax.grid(alpha=0.3, which="both")
 
 
 def identify_logs(paths, *, out: str | Path | None = None, thresholds: str = "eq3",

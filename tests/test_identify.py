@@ -148,12 +148,13 @@ def test_cli_identify_writes_a_model_and_prints_the_fit(sweeps, tmp_path, capsys
     assert rc == 0
     out = capsys.readouterr().out
     assert "k/m =" in out and "RMSE" in out and "40 °C" in out
-    # the picture of the fit, next to the model file by default: one row per log, 3 panels
+    # the picture of the fit, next to the model file by default: one row per log, 3 panels, and
+    # a last row comparing the identified G(s) with eq. (20)
     import matplotlib.image
     png = tmp_path / "m.png"
     assert f"fit plotted in {png}" in out
     h, w, _ = matplotlib.image.imread(png).shape
-    assert w == 1300 and h == 250 * len(sweeps)
+    assert w == 1300 and h == 250 * (len(sweeps) + 1)      # + the G(s) row
     rc = cli_main(["identify", str(sweeps[0] / "bus.blf"), "--out", str(tmp_path / "n.toml"), "--no-plot"])
     assert rc == 0 and not (tmp_path / "n.png").exists() and (tmp_path / "n.toml").exists()
     rc = cli_main(["identify", str(tmp_path / "nothing.blf"), "--out", str(tmp_path / "x.toml")])
