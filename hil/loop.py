@@ -295,6 +295,7 @@ class Run:
             # a run killed outright (kill -9, power loss) still leaves a metrics.json saying so
             write_json_atomic(self.out / "metrics.json", {"schema": M.SCHEMA, "status": "running",
                                                           "run": {**asdict(cfg), "run_id": self.run_id}})
+            self.rec.event(0.0, self._describe(closed))
             t_loop = time.perf_counter()
             self._loop(closed)
             self.loop_s = time.perf_counter() - t_loop
@@ -440,6 +441,16 @@ class Run:
         self.buslog.flush()
         self._flushed = k
 
+    def _describe(self, closed: bool) -> str:
+        """The first line of the recording's event log: what this run is."""
+        cfg = self.cfg
+        what = (f"{cfg.controller} + {cfg.observer}, reference {cfg.reference}" if closed
+                else f"open-loop drive {cfg.drive}")
+        sched = ", ".join(f"layer {f.layer} at {f.at_s:g} s" if f.when == "time" else
+                          f"layer {f.layer} at the next {f.when} after {f.at_s:g} s" for f in self.faults)
+        return (f"run {self.run_id[:8]}: {what}; {cfg.temperature_c:g} °C, seed {cfg.seed}, "
+                f"{self.profile.duration_s:g} s, {cfg.clock} on {cfg.bus}; breakdowns: {sched or 'none'}")
+
     def _finish(self, node, wall0: float) -> dict:
         wall = time.perf_counter() - wall0
         truth = {"faults": []}
@@ -451,6 +462,9 @@ class Run:
         try:
             metrics = self._metrics(truth, wall)
         finally:
+            level = {"completed": "INFO", "interrupted": "WARN"}.get(self.status, "ERROR")
+            self.rec.event(self.k_done * self.ts, f"run {self.status} after {self.k_done} samples"
+                           + (f": {self.error}" if self.error else ""), level)
             for f in truth.get("faults", []):
                 self.rec.marker("tracking/fault_true", f["t_fault_s"], float(np.nanmax(self.y[:max(self.k_done, 1)]))
                                 if self.k_done else 0.0)

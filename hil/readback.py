@@ -37,6 +37,24 @@ def rrd_series(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def rrd_events(path: str | Path, entity: str = "/events") -> list[tuple[float, str, str]]:
+    """(time s, level, text) of every TextLog entry at ``entity``, sorted by time."""
+    from rerun.chunk import RrdReader
+    out = []
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        if chunk.is_static or str(chunk.entity_path) != entity:
+            continue
+        rb = chunk.to_record_batch()
+        if "time" not in rb.schema.names or "TextLog:text" not in rb.schema.names:
+            continue
+        t = np.asarray(rb.column("time").cast("int64").to_numpy(zero_copy_only=False), dtype=float) * 1e-9
+        texts = [x[0] if x else "" for x in rb.column("TextLog:text").to_pylist()]
+        levels = ([x[0] if x else "" for x in rb.column("TextLog:level").to_pylist()]
+                  if "TextLog:level" in rb.schema.names else [""] * len(texts))
+        out += list(zip(t.tolist(), levels, texts))
+    return sorted(out, key=lambda e: e[0])
+
+
 def bus_frames(path: str | Path, names=("NODE_SENSOR", "BENCH_CMD")) -> dict[str, list[dict]]:
     """Decode a .blf/.asc bus log with the DBC: message name -> list of signal dicts
     (each with ``_t`` the log timestamp)."""

@@ -14,7 +14,7 @@ from hil.bus import open_bus, parse_bus
 from hil.cli import main as cli_main
 from hil.errors import BusOpenError, ConfigError
 from hil.loop import RunConfig, run
-from hil.readback import bus_frames, rrd_series
+from hil.readback import bus_frames, rrd_events, rrd_series
 
 SCHEMA_KEYS = {
     "run": {"controller", "observer", "temperature_c", "reference", "seed", "clock", "bus", "duration_s"},
@@ -84,6 +84,14 @@ def test_rrd_reads_back_with_rerun_and_matches_the_metrics(paper_run):
     assert np.all(series["/voltages/ch2"][1] <= 100.0)
     assert series["/temperature/internal_tc"][1].mean() == pytest.approx(23.0, abs=0.2)
     assert "/tracking/fault_true" in series and len(series["/tracking/fault_true"][0]) == 2
+    # the event log tells the run's story: what it is, each breakdown and backup, how it ended
+    ev = rrd_events(out / "run.rrd")
+    assert ev[0][0] == 0.0 and "mpc + fdesmo, reference paper; 23 °C" in ev[0][2]
+    assert "breakdowns: layer 3 at the next max after 1.4 s, layer 5 at the next min after 3.1 s" in ev[0][2]
+    for f in m["faults"]:
+        assert (pytest.approx(f["t_fault_s"]), "ERROR", f"true breakdown of layer {f['layer']} (ground truth)") in ev
+        assert any(t == pytest.approx(f["t_backup_on_s"]) and lvl == "WARN" and "ON" in txt for t, lvl, txt in ev)
+    assert ev[-1][1:] == ("INFO", "run completed after 8025 samples")
     rerun = os.path.join(os.path.dirname(sys.executable), "rerun")
     r = subprocess.run([rerun, "rrd", "verify", str(out / "run.rrd")], capture_output=True, text=True,
                        env={**os.environ, "CI": "1"})
@@ -309,6 +317,8 @@ def test_ctrl_c_closes_the_records_cleanly(tmp_path):
     assert m["tracking"]["rmse_um"] is not None
     frames = bus_frames(tmp_path / "bus.blf")
     assert len(frames["BENCH_CMD"]) == m["timing"]["steps"]  # the bus log is complete up to the stop
+    last = rrd_events(tmp_path / "run.rrd")[-1]
+    assert last[1] == "WARN" and last[2].startswith("run interrupted after ") and "Ctrl-C" in last[2]
     rerun = os.path.join(os.path.dirname(sys.executable), "rerun")
     r = subprocess.run([rerun, "rrd", "verify", str(tmp_path / "run.rrd")], capture_output=True, text=True,
                        env={**os.environ, "CI": "1"})
