@@ -442,14 +442,13 @@ class Run:
         self._flushed = k
 
     def _describe(self, closed: bool) -> str:
-        """The first line of the recording's event log: what this run is."""
+        """The first line of the recording's event log: what this run is (short: the
+        viewer's event table shows one line per entry)."""
         cfg = self.cfg
-        what = (f"{cfg.controller} + {cfg.observer}, reference {cfg.reference}" if closed
-                else f"open-loop drive {cfg.drive}")
-        sched = ", ".join(f"layer {f.layer} at {f.at_s:g} s" if f.when == "time" else
-                          f"layer {f.layer} at the next {f.when} after {f.at_s:g} s" for f in self.faults)
-        return (f"run {self.run_id[:8]}: {what}; {cfg.temperature_c:g} °C, seed {cfg.seed}, "
-                f"{self.profile.duration_s:g} s, {cfg.clock} on {cfg.bus}; breakdowns: {sched or 'none'}")
+        what = f"{cfg.controller}+{cfg.observer}, {cfg.reference}" if closed else f"open loop, {cfg.drive}"
+        sched = ", ".join(f"{f.layer}@{'' if f.when == 'time' else f.when + '>'}{f.at_s:g}" for f in self.faults)
+        return (f"run {self.run_id[:8]}: {what}, {cfg.temperature_c:g} °C, seed {cfg.seed}, "
+                f"{self.profile.duration_s:g} s, faults {sched or 'none'}, {cfg.clock} on {cfg.bus}")
 
     def _finish(self, node, wall0: float) -> dict:
         wall = time.perf_counter() - wall0

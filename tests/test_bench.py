@@ -86,8 +86,8 @@ def test_rrd_reads_back_with_rerun_and_matches_the_metrics(paper_run):
     assert "/tracking/fault_true" in series and len(series["/tracking/fault_true"][0]) == 2
     # the event log tells the run's story: what it is, each breakdown and backup, how it ended
     ev = rrd_events(out / "run.rrd")
-    assert ev[0][0] == 0.0 and "mpc + fdesmo, reference paper; 23 °C" in ev[0][2]
-    assert "breakdowns: layer 3 at the next max after 1.4 s, layer 5 at the next min after 3.1 s" in ev[0][2]
+    assert ev[0][0] == 0.0 and ev[0][2].startswith(f"run {m['run']['run_id'][:8]}: mpc+fdesmo, paper, 23 °C, seed 0")
+    assert "3.21 s, faults 3@max>1.4, 5@min>3.1, lockstep on virtual" in ev[0][2]
     for f in m["faults"]:
         assert (pytest.approx(f["t_fault_s"]), "ERROR", f"true breakdown of layer {f['layer']} (ground truth)") in ev
         assert any(t == pytest.approx(f["t_backup_on_s"]) and lvl == "WARN" and "ON" in txt for t, lvl, txt in ev)
