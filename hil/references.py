@@ -13,6 +13,7 @@ a whole number of periods of lo + (hi - lo)(1 - cos)/2, so the profile is contin
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -144,18 +145,29 @@ def _read_csv(path: str, spec: str, what: str) -> tuple[np.ndarray, np.ndarray]:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{spec}: no such CSV file '{path}'")
-    t, v = [], []
-    with p.open(newline="") as fh:
-        for i, row in enumerate(csv.reader(fh), start=1):
-            if not row or row[0].strip().startswith("#"):
-                continue
-            try:
-                t.append(float(row[0]))
-                v.append(float(row[1]))
-            except (ValueError, IndexError):
-                if i == 1:
-                    continue  # header
-                raise ConfigError(f"{path}:{i}: expected 't_s,{what}' numbers, got {row!r}") from None
-    if len(t) < 2 or np.any(np.diff(t) <= 0):
-        raise ConfigError(f"{path}: expected at least two rows with increasing t_s")
+    t, v, lines = [], [], []
+    try:
+        text = p.read_text()
+    except UnicodeDecodeError:
+        raise ConfigError(f"{spec}: '{path}' is not a text CSV file (expected 't_s,{what}' rows)") from None
+    for i, row in enumerate(csv.reader(text.splitlines()), start=1):
+        if not row or row[0].strip().startswith("#"):
+            continue
+        try:
+            ti, vi = float(row[0]), float(row[1])
+        except (ValueError, IndexError):
+            if i == 1:
+                continue  # header
+            raise ConfigError(f"{path}:{i}: expected 't_s,{what}' numbers, got {row!r}") from None
+        if not (math.isfinite(ti) and math.isfinite(vi)):
+            raise ConfigError(f"{path}:{i}: expected finite 't_s,{what}' numbers, got {row!r}")
+        t.append(ti)
+        v.append(vi)
+        lines.append(i)
+    if len(t) < 2:
+        raise ConfigError(f"{path}: expected at least two rows of 't_s,{what}', got {len(t)}")
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        j = bad[0] + 1
+        raise ConfigError(f"{path}:{lines[j]}: expected t_s to increase, got {t[j]:g} s after {t[j - 1]:g} s")
     return np.array(t), np.array(v)

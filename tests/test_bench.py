@@ -165,6 +165,42 @@ def test_bad_arguments_get_clear_errors(tmp_path):
         run(RunConfig(model=str(tmp_path / "neg.toml"), out=str(tmp_path)))
 
 
+def test_csv_reference_and_drive_are_followed(tmp_path):
+    # closed loop on a reference from a file (header and comment lines allowed)
+    ref = tmp_path / "ref.csv"
+    ref.write_text("t_s,reference_um\n# a ramp, then a hold\n0,1.0\n0.2,5.0\n0.4,5.0\n")
+    m = run(RunConfig(controller="pid", reference=f"csv:{ref}", out=str(tmp_path / "r"), progress=False))
+    assert m["status"] == "completed" and m["timing"]["steps"] == 1000     # 0.4 s: the file's length
+    series = rrd_series(tmp_path / "r" / "run.rrd")
+    t, r = series["/tracking/reference"]
+    np.testing.assert_allclose(r, np.interp(t, [0, 0.2, 0.4], [1.0, 5.0, 5.0]), atol=1e-9)
+    t, y = series["/tracking/sensor"]
+    assert abs(y[t > 0.35].mean() - 5.0) < 0.01                              # the integral loop gets there
+    # open loop: the file's volts reach the node's operational channels (DAC-rounded)
+    drv = tmp_path / "drive.csv"
+    drv.write_text("0,0\n0.1,80\n0.2,20\n")
+    m = run(RunConfig(controller="open-loop", drive=f"csv:{drv}", out=str(tmp_path / "d"), progress=False))
+    assert m["status"] == "completed" and m["timing"]["steps"] == 500
+    t, v = rrd_series(tmp_path / "d" / "run.rrd")["/voltages/ch2"]
+    np.testing.assert_allclose(v, np.interp(t, [0, 0.1, 0.2], [0, 80, 20]), atol=0.01)
+
+
+@pytest.mark.parametrize("text, match", [
+    ("t_s,um\n0,1\n0.1,abc\n", r"bad.csv:3: expected 't_s,reference_um' numbers, got \['0.1', 'abc'\]"),
+    ("0,1\n0.1,nan\n", r"bad.csv:2: expected finite 't_s,reference_um' numbers"),
+    ("0,1\n0.2,2\n0.1,3\n", r"bad.csv:3: expected t_s to increase, got 0.1 s after 0.2 s"),
+    ("t_s,um\n0,1\n", r"bad.csv: expected at least two rows of 't_s,reference_um', got 1"),
+])
+def test_bad_csv_references_name_the_line_and_what_was_expected(tmp_path, text, match):
+    p = tmp_path / "bad.csv"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        run(RunConfig(reference=f"csv:{p}", out=str(tmp_path / "o")))
+    p.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ConfigError, match="not a text CSV file"):
+        run(RunConfig(reference=f"csv:{p}", out=str(tmp_path / "o")))
+
+
 def test_hil_node_refuses_a_bad_or_taken_simulation_port(capsys):
     import socket
     assert cli_main(["node", "--sim", "127.0.0.1:99999"]) == 1
