@@ -165,6 +165,20 @@ def test_bad_arguments_get_clear_errors(tmp_path):
         run(RunConfig(model=str(tmp_path / "neg.toml"), out=str(tmp_path)))
 
 
+def test_runs_are_deterministic_per_seed_and_noise_is_a_knob(tmp_path):
+    def codes(name, **kw):
+        run(RunConfig(controller="open-loop", drive="sine:5:10:90", duration_s=0.3, out=str(tmp_path / name),
+                      progress=False, **kw))
+        return np.array([f["AdcCode"] for f in bus_frames(tmp_path / name / "bus.blf")["NODE_SENSOR"]])
+    a, b, c = codes("a", seed=1), codes("b", seed=1), codes("c", seed=2)
+    assert np.array_equal(a, b)                    # same seed: the same frames, bit for bit
+    assert not np.array_equal(a, c)                # another seed: other noise and disturbance
+    quiet = codes("q", seed=1, noise_um=0.0)
+    # the sensor's noise shows as sample-to-sample jitter (second differences); 0 µm removes it
+    jitter = lambda x: np.std(np.diff(x[125:].astype(float), 2))   # after the first 50 ms
+    assert jitter(quiet) < 0.5 * jitter(a)
+
+
 def test_csv_reference_and_drive_are_followed(tmp_path):
     # closed loop on a reference from a file (header and comment lines allowed)
     ref = tmp_path / "ref.csv"

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from controllers.ftc import FaultTolerantController, Reallocation
+from controllers.hysteresis import PIModel
 from controllers.model import ModelDescription
 from controllers.observers import HGO, FaultObserver, SlidingModeFaultObserver
-from controllers.hysteresis import PIModel
 from controllers.tracking import PID
 from firmware_model.params import PlantParams
 from firmware_model.physics import DPSAPlant
