@@ -371,7 +371,10 @@ class Run:
                 if states != prev_states:
                     for i, (a, b) in enumerate(zip(prev_states, states)):
                         if b and not a:
-                            rec.event(k * ts, f"backup {i + 1} ON (f̂a = {out.f_hat:.3f})", "WARN")
+                            # eq. (16) switches on the previous sample's f̂a (the one below r_i)
+                            f_prev = f_arr[k - 1] if k else out.f_hat
+                            rec.event(k * ts, f"backup {i + 1} ON: f̂a = {f_prev:.3f} < r{i + 1} = "
+                                              f"{ctrl.realloc.thresholds[i]:g}", "WARN")
                             rec.marker("tracking/fault_detected", k * ts, y)
                     prev_states = states
             else:

@@ -90,7 +90,10 @@ def test_rrd_reads_back_with_rerun_and_matches_the_metrics(paper_run):
     assert "3.21 s, faults 3@max>1.4, 5@min>3.1, lockstep on virtual" in ev[0][2]
     for f in m["faults"]:
         assert (pytest.approx(f["t_fault_s"]), "ERROR", f"true breakdown of layer {f['layer']} (ground truth)") in ev
-        assert any(t == pytest.approx(f["t_backup_on_s"]) and lvl == "WARN" and "ON" in txt for t, lvl, txt in ev)
+        on = [txt for t, lvl, txt in ev if t == pytest.approx(f["t_backup_on_s"]) and lvl == "WARN"]
+        assert len(on) == 1 and on[0].startswith(f"backup {1 if f['backup_layer'] == 1 else 2} ON: f̂a = -")
+        f_at = float(on[0].split("f̂a = ")[1].split(" <")[0])
+        assert f_at < (-0.5 if f["backup_layer"] == 1 else -0.6)    # the value that crossed r1 / r2
     assert ev[-1][1:] == ("INFO", "run completed after 8025 samples")
     rerun = os.path.join(os.path.dirname(sys.executable), "rerun")
     r = subprocess.run([rerun, "rrd", "verify", str(out / "run.rrd")], capture_output=True, text=True,
