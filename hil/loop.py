@@ -234,6 +234,11 @@ class Run:
                   "/diagnosis/p_hat": (-3e6, 6e6)}
         self.rec = RerunRecorder(self.out / "run.rrd", run_id=self.run_id, closed_loop=closed, observer=has_obs,
                                  strict=cfg.strict_rerun, ranges=ranges)
+        # a run folder holds one run: the new run replaces run.rrd and metrics.json, so a bus
+        # log of the other format left by an earlier run would pass for this run's
+        for other in ("blf", "asc"):
+            if other != cfg.log_format:
+                (self.out / f"bus.{other}").unlink(missing_ok=True)
         self.buslog = BusLog(self.out / f"bus.{cfg.log_format}")
         self.log = self.buslog
         self.tx_frames: list = []
@@ -529,6 +534,7 @@ class Run:
                     "duration_s": k * self.ts, "planned_duration_s": self.profile.duration_s,
                     "faults_scheduled": [asdict(f) for f in self.faults], "run_id": self.run_id,
                     "model": self.model.source},
+            "records": {"rrd": "run.rrd", "bus_log": f"bus.{cfg.log_format}", "metrics": "metrics.json"},
             "tracking": tracking,
             "faults": faults,
             "diagnosis": diag,

@@ -304,14 +304,18 @@ def test_bus_open_error_names_interface_channel_and_fix():
 
 
 def test_cli_run_prints_a_summary_and_writes_records(tmp_path, capsys):
+    # a stale bus log of the other format from an earlier run in the same folder
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "bus.blf").write_bytes(b"an earlier run's log")
     rc = cli_main(["run", "--out", str(tmp_path / "r"), "--controller", "pid", "--duration", "1.2", "--quiet",
                    "--fault", "none", "--log-format", "asc"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "RMSE µm" in text and "1Hz" in text and "load" in text
+    assert f"{tmp_path / 'r'}/bus.asc" in text and not (tmp_path / "r" / "bus.blf").exists()
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())
     check_schema(m)
-    assert m["faults"] == []
+    assert m["faults"] == [] and m["records"]["bus_log"] == "bus.asc"
     frames = bus_frames(tmp_path / "r" / "bus.asc")
     assert len(frames["BENCH_CMD"]) == 3000
     rc = cli_main(["run", "--out", str(tmp_path / "x"), "--bus", "socketcan:vcan9", "--quiet"])

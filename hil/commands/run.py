@@ -109,8 +109,8 @@ def summary(m: dict, out: str) -> str:
         lines.append(f"  real time: {ti['deadline_misses']} of {ti['steps']} samples missed "
                      f"({100 * ti['deadline_misses'] / max(ti['steps'], 1):.1f}%), {ti.get('late_frames', 0)} late "
                      f"frames; loop latency p50 {lat['p50']:.0f} µs, p99 {lat['p99']:.0f} µs, max {lat['max']:.0f} µs")
-    lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/bus.{'blf' if os.path.exists(os.path.join(out, 'bus.blf')) else 'asc'}"
-                 f"   view: hil view {out}")
+    log = (m.get("records") or {}).get("bus_log", "bus.blf")
+    lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/{log}   view: hil view {out}")
     return "\n".join(lines)
 
 
