@@ -79,6 +79,12 @@ class Sweep:
 def load_sweep(path: str | Path, cal: Calibration | None = None) -> Sweep:
     cal = cal or Calibration()
     path = Path(path)
+    if path.is_dir():   # a run folder: its bus log (or, failing that, its recording)
+        found = [path / n for n in ("bus.blf", "bus.asc", "run.rrd") if (path / n).is_file()]
+        if not found:
+            raise IdentificationError(f"{path}: a folder without bus.blf, bus.asc or run.rrd; expected a run "
+                                      "folder of 'hil run' or a log file")
+        path = found[0]
     if not path.is_file():
         raise IdentificationError(f"{path}: no such file")
     if path.suffix == ".rrd":

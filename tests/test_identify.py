@@ -101,10 +101,16 @@ def test_backlash_outputs_equal_the_per_sample_recursion(u, thresholds):
     np.testing.assert_array_equal(backlash_outputs(u, r), want)
 
 
-def test_identification_from_recordings_matches_the_bus_logs(sweeps):
+def test_identification_from_recordings_matches_the_bus_logs(sweeps, tmp_path):
     rep = identify_logs([d / "run.rrd" for d in sweeps[:3]], thresholds="table")
     assert rep["k_m"] == pytest.approx(PLANT["k_m"], rel=0.01)
     assert rep["b_m"] == pytest.approx(PLANT["b_m"], rel=0.02)
+    # run folders stand for their bus logs
+    by_folder = identify_logs(sweeps[:3], thresholds="table")
+    by_log = identify_logs([d / "bus.blf" for d in sweeps[:3]], thresholds="table")
+    assert by_folder["k_m"] == by_log["k_m"] and [f["log"] for f in by_folder["fits"]][0].endswith("bus.blf")
+    with pytest.raises(IdentificationError, match="a folder without bus.blf, bus.asc or run.rrd"):
+        identify_logs([tmp_path])
 
 
 def test_controllers_run_on_an_identified_model(sweeps, tmp_path):

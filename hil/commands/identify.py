@@ -7,7 +7,7 @@ import sys
 
 def add_parser(sub) -> None:
     p = sub.add_parser("identify", help="identify the DPSA model from open-loop sweeps (bus logs or run.rrd)")
-    p.add_argument("logs", nargs="+", help="bus.blf / bus.asc / run.rrd of open-loop runs")
+    p.add_argument("logs", nargs="+", help="bus.blf / bus.asc / run.rrd of open-loop runs, or their run folders")
     p.add_argument("--out", required=True, help="model file to write (TOML)")
     p.add_argument("--thresholds", default="eq3", choices=("eq3", "table", "refined"),
                    help="PI thresholds: eq. (3) (default), Table I's, or refined (eq. 3's, then fitted to the data)")
