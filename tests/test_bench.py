@@ -218,6 +218,29 @@ def test_bad_csv_references_name_the_line_and_what_was_expected(tmp_path, text, 
         run(RunConfig(reference=f"csv:{p}", out=str(tmp_path / "o")))
 
 
+def test_hil_view_finds_recordings_and_says_what_to_run_without_a_display(paper_run, tmp_path, monkeypatch,
+                                                                          capsys):
+    out, _ = paper_run
+    assert cli_main(["view", "--print-only", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == f"rerun {out / 'run.rrd'}"
+    for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(var, raising=False)
+    assert cli_main(["view", str(out / "run.rrd")]) == 1
+    err = capsys.readouterr().err
+    assert "no display here" in err and f"Run this where a display is available:\n  rerun {out / 'run.rrd'}" in err
+    # a display, but the viewer fails: its exit code and the same advice
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "rerun").write_text("#!/bin/sh\nexit 3\n")
+    (fake / "rerun").chmod(0o755)
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setenv("PATH", f"{fake}{os.pathsep}{os.environ['PATH']}")
+    assert cli_main(["view", str(out)]) == 3
+    assert "the rerun viewer exited with code 3" in capsys.readouterr().err
+    assert cli_main(["view", str(tmp_path / "nothing.txt")]) == 1
+    assert "expected a .rrd file or a folder with recordings" in capsys.readouterr().err
+
+
 def test_hil_node_refuses_a_bad_or_taken_simulation_port(capsys):
     import socket
     assert cli_main(["node", "--sim", "127.0.0.1:99999"]) == 1

@@ -1,6 +1,7 @@
 """``hil view PATH...``: open run recordings in the rerun viewer."""
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -39,6 +40,12 @@ def main(args) -> int:
     if args.print_only:
         print(printable)
         return 0
+    if sys.platform.startswith("linux") and not any(os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY",
+                                                                                 "WAYLAND_SOCKET")):
+        # no display to open a window on: say so plainly instead of the viewer's own log lines
+        print(f"hil view: no display here (DISPLAY and WAYLAND_DISPLAY are unset), so the viewer cannot open.\n"
+              f"Run this where a display is available:\n  {printable}", file=sys.stderr)
+        return 1
     try:
         proc = subprocess.Popen(cmd)
         rc = proc.wait()
