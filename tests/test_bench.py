@@ -252,6 +252,7 @@ def test_hil_node_refuses_a_bad_or_taken_simulation_port(capsys):
         assert cli_main(["node", "--sim", f"127.0.0.1:{port}"]) == 1
     err = capsys.readouterr().err
     assert f"--sim 127.0.0.1:{port}: cannot listen for the simulation channel" in err and "another 'hil node'" in err
+    assert "virtual bus exists only inside this process" in err    # the default bus is no use to a node of its own
 
 
 def test_cli_shortened_paper_run_keeps_the_default_faults_inside_it(tmp_path, capsys):

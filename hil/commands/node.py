@@ -56,6 +56,10 @@ def main(args) -> int:
         raise ConfigError(f"--sim: expected HOST:PORT with a port 0-65535 (0: any free port), got {args.sim!r}")
     host = host or "127.0.0.1"
     spec = parse_bus(args.bus, private_virtual=False)
+    if spec.is_virtual:
+        print("hil node: note: python-can's virtual bus exists only inside this process, so no bench in another "
+              "process can reach this node; for a node of its own use --bus socketcan:vcan0 (or a real adapter)",
+              file=sys.stderr)
     bus = open_bus(spec)
     try:
         holder = NodeHolder(bus, seed=args.seed, clock=args.clock, temperature_c=args.temperature)
