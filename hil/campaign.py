@@ -450,14 +450,39 @@ def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: 
     camp = load(path)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "campaign.toml").write_text(Path(path).read_text())
+    stored = out / "campaign.toml"
+    if stored.exists() and (out / "results.jsonl").exists():
+        try:
+            before = load(stored).name
+        except ConfigError:
+            before = None
+        if before is not None and before != camp.name:
+            raise ConfigError(f"{out}: holds the results of campaign '{before}', not '{camp.name}' ({path}); "
+                              "expected a fresh --out folder for another campaign")
+    stored.write_text(Path(path).read_text())
     results = Results(out / "results.jsonl")
-    todo_all = [c for c in camp.cases if c.id not in results.done
+    # resuming after an edit of the file: a finished case whose parameters changed is stale
+    stale = [c for c in camp.cases if c.id in results.done and not _same_params(c, results.done[c.id])]
+    todo_all = [c for c in camp.cases if c.id not in results.done or c in stale
                 or (retry_failed and results.done[c.id]["status"] != "completed")]
+    # what depends on a case that runs again runs again too: an identify step on its sweeps,
+    # a run on its identified model (steps come in order, so one pass suffices)
+    rerun_steps = {c.step for c in todo_all}
+    for c in camp.cases:
+        if c in todo_all:
+            continue
+        src = c.params.get("from") if c.kind == "identify" else c.needs
+        if src in rerun_steps:
+            todo_all.append(c)
+            rerun_steps.add(c.step)
+    todo_all.sort(key=camp.cases.index)
     prog = _Progress(len(camp.cases), len(camp.cases) - len(todo_all), progress)
     if progress:
         print(f"campaign {camp.name}: {len(camp.cases)} cases, {len(camp.cases) - len(todo_all)} already done"
               f"{', jobs ' + str(jobs) if not executor else ', ' + executor}", file=sys.stderr, flush=True)
+        if stale:
+            print(f"campaign {camp.name}: {len(stale)} finished case(s) changed in the file since they ran "
+                  f"(e.g. {stale[0].id}); running them again", file=sys.stderr, flush=True)
     pool, close = make_executor(jobs, executor)
     try:
         for name, kind, cases in camp.steps:
@@ -500,6 +525,14 @@ def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: 
         print(f"campaign {camp.name}: {len(camp.cases) - failed} completed, {failed} failed; "
               f"report: {out / 'report.md'}", file=sys.stderr, flush=True)
     return summary
+
+
+def _same_params(case: Case, result: dict) -> bool:
+    """Whether a finished result was run with the case's current parameters (as JSON;
+    the identify step's log list is added at run time and not compared)."""
+    now = json.loads(json.dumps(case.params, default=_json_default))
+    then = {k: v for k, v in (result.get("params") or {}).items() if k != "logs"}
+    return now == then
 
 
 def _identified_model(results: Results, camp: Campaign, step: str) -> str | None:

@@ -137,9 +137,37 @@ duration_s = 0.4
     run_m = res["on-model/mpc-fdesmo-23C-none-s0"]["metrics"]
     assert run_m["run"]["model"].endswith("thresholds refined") and run_m["tracking"]["rmse_um"] < 0.05
     report = (out / "report.md").read_text()
+    # longer sweeps: the sweeps run again, and so do the model built on them and the run on that model
+    write(tmp_path, text.replace("duration_s = 1.0", "duration_s = 1.2"))
+    run_campaign(tmp_path / "c.toml", out, progress=False)
+    again = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert len(again) == 8 and [r["id"] for r in again[4:]] == [r["id"] for r in again[:4]]
+    assert Results(out / "results.jsonl").done["model/model"]["metrics"]["fits"][0]["samples"] == 2999
     assert "## Identified model" in report and "PI thresholds (refined): 0.00, " in report
     assert "](cases/model/model/model.png)" in report
     assert (out / "cases/model/model/model.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_resume_after_an_edit_reruns_changed_cases_and_refuses_another_campaign(tmp_path, capsys):
+    camp = write(tmp_path, SMALL)
+    out = tmp_path / "out"
+    run_campaign(camp, out, progress=False)
+    before = {r["id"]: r for r in map(json.loads, (out / "results.jsonl").read_text().splitlines())}
+    # the engineer lengthens the runs and resumes with the same command: stale results must not stand
+    write(tmp_path, SMALL.replace("duration_s = 0.5", "duration_s = 0.6"))
+    run_campaign(camp, out, progress=True)
+    assert "2 finished case(s) changed in the file since they ran" in capsys.readouterr().err
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 4
+    after = Results(out / "results.jsonl").done
+    assert set(after) == set(before)
+    assert all(after[i]["metrics"]["timing"]["steps"] == 1500 for i in after)      # 0.6 s, not 0.5 s
+    run_campaign(camp, out, progress=False)                                        # now nothing is stale
+    assert len((out / "results.jsonl").read_text().splitlines()) == 4
+    # another campaign into the same folder would mix two campaigns' results
+    other = write(tmp_path, SMALL.replace('name = "small"', 'name = "other"'), "other.toml")
+    with pytest.raises(ConfigError, match=r"holds the results of campaign 'small', not 'other'"):
+        run_campaign(other, out, progress=False)
 
 
 def test_torn_last_line_is_dropped_and_its_case_reruns(tmp_path):
