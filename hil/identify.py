@@ -246,12 +246,24 @@ MIN_THRESHOLD_GAP_V = 0.5   # refined thresholds closer than this are collinear 
 
 def _variable_projection(ref: list[Sweep], ts: float):
     """residual(p, thr) of the sweeps at the reference temperature for log-dynamics p =
-    (log k/m, log b/m) and thresholds thr, the linear parameters solved exactly inside."""
+    (log k/m, log b/m) and thresholds thr, the linear parameters solved exactly inside.
+    The regressors depend on the thresholds only: they are kept for the last thresholds
+    seen (the dynamics fit never changes them; the refinement's steps in k/m and b/m
+    reuse them)."""
+    y = np.concatenate([sw.y for sw in ref])
+    last: dict = {}
+
+    def regressors(thr):
+        key = np.asarray(thr, float).tobytes()
+        if key not in last:
+            last.clear()
+            last[key] = [_regressors(sw, thr) for sw in ref]
+        return last[key]
+
     def residual(p, thr, want_theta=False):
         k_m, b_m = np.exp(p)
         num, den = _filter_coeffs(k_m, b_m, ts)
-        phi = np.vstack([lfilter(num, den, _regressors(sw, thr), axis=0) for sw in ref])
-        y = np.concatenate([sw.y for sw in ref])
+        phi = np.vstack([lfilter(num, den, r, axis=0) for r in regressors(thr)])
         theta = _fit_linear(phi, y)
         res = phi @ theta[:-1] + theta[-1] - y
         return (res, theta) if want_theta else res

@@ -10,24 +10,31 @@ import numpy as np
 from firmware_model import protocol as P
 
 
-def rrd_series(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """entity path -> (time s, value) of every scalar series in a recording, sorted by time.
-
-    Reads with ``rerun.chunk.RrdReader``; works on files without a footer (a killed run)."""
+def _timed_batches(path: str | Path):
+    """(entity path, record batch, time s) of every temporal chunk on the ``time``
+    timeline, read with ``rerun.chunk.RrdReader`` (works on files without a footer,
+    as a killed run leaves them)."""
     from rerun.chunk import RrdReader
-    parts: dict[str, list] = {}
     for chunk in RrdReader(str(path)).stream().to_chunks():
         if chunk.is_static:
             continue
         rb = chunk.to_record_batch()
-        names = rb.schema.names
-        col = next((n for n in names if n.endswith("Scalars:scalars")), None)
-        if col is None or "time" not in names:
+        if "time" not in rb.schema.names:
             continue
         t = np.asarray(rb.column("time").cast("int64").to_numpy(zero_copy_only=False), dtype=float) * 1e-9
+        yield str(chunk.entity_path), rb, t
+
+
+def rrd_series(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """entity path -> (time s, value) of every scalar series in a recording, sorted by time."""
+    parts: dict[str, list] = {}
+    for entity, rb, t in _timed_batches(path):
+        col = next((n for n in rb.schema.names if n.endswith("Scalars:scalars")), None)
+        if col is None:
+            continue
         vals = rb.column(col).to_pylist()
         v = np.array([x[0] if x else np.nan for x in vals], dtype=float)
-        parts.setdefault(str(chunk.entity_path), []).append((t, v))
+        parts.setdefault(entity, []).append((t, v))
     out = {}
     for k, lst in parts.items():
         t = np.concatenate([a for a, _ in lst])
@@ -39,15 +46,10 @@ def rrd_series(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 def rrd_events(path: str | Path, entity: str = "/events") -> list[tuple[float, str, str]]:
     """(time s, level, text) of every TextLog entry at ``entity``, sorted by time."""
-    from rerun.chunk import RrdReader
     out = []
-    for chunk in RrdReader(str(path)).stream().to_chunks():
-        if chunk.is_static or str(chunk.entity_path) != entity:
+    for path_, rb, t in _timed_batches(path):
+        if path_ != entity or "TextLog:text" not in rb.schema.names:
             continue
-        rb = chunk.to_record_batch()
-        if "time" not in rb.schema.names or "TextLog:text" not in rb.schema.names:
-            continue
-        t = np.asarray(rb.column("time").cast("int64").to_numpy(zero_copy_only=False), dtype=float) * 1e-9
         texts = [x[0] if x else "" for x in rb.column("TextLog:text").to_pylist()]
         levels = ([x[0] if x else "" for x in rb.column("TextLog:level").to_pylist()]
                   if "TextLog:level" in rb.schema.names else [""] * len(texts))

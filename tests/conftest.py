@@ -1,13 +1,10 @@
 import os
+import socket
+import threading
 
-# one BLAS thread, as the `hil` command sets it (hil/cli.py), before anything loads numpy
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import pytest
 
-import socket  # noqa: E402
-import threading  # noqa: E402
-
-import pytest  # noqa: E402
+import hil.cli  # noqa: F401  (asks for one BLAS thread, as the `hil` command does; nothing above loads numpy)
 
 os.environ.setdefault("CI", "1")            # rerun: no analytics in tests
 os.environ["RERUN_STRICT"] = "1"            # rerun API misuse raises in tests
