@@ -56,7 +56,7 @@ class Reallocation:
 
     @property
     def n_switched(self) -> int:
-        return sum(self.states)
+        return self.states[0] + self.states[1]
 
     def channels(self, u: float, out: np.ndarray) -> np.ndarray:
         out[:] = u
@@ -118,16 +118,20 @@ class FaultTolerantController:
     def step(self, y: float, ref) -> StepOut:
         """One period: observers on (y, last command), reallocation, tracking command."""
         p_hat = 0.0
+        realloc = self.realloc
         if self.observer is not None:
-            factor = (self.n_on + self.f_ar) / self.n
+            switched = realloc.n_switched
+            factor = ((len(OPERATIONAL) + switched) - switched) / self.n   # (n_on + f_ar) / n, trap 4
             f_prev = self.f_hat
             self.f_hat = self.observer.step(y, self.u_prev, factor, self.h_prev)
-            p_hat = self.observer.p_hat
+            p_hat = self.observer.tpo.p
             if self.reallocate:
-                self.realloc.update(f_prev, self.ts)
-        u = self.tracking.step(y, ref)
-        self.tracking.applied(u)
+                realloc.update(f_prev, self.ts)
+        tracking = self.tracking
+        u = tracking.step(y, ref)
+        tracking.applied(u)
         self.h_prev = self.pi.step(u)
         self.u_prev = u
-        ch = self.realloc.channels(u, self._channels)
-        return StepOut(u, ch, self.realloc.enable_mask(), self.f_hat, p_hat, tuple(self.realloc.states))
+        states = realloc.states
+        return StepOut(u, realloc.channels(u, self._channels), realloc.enable_mask(), self.f_hat, p_hat,
+                       (states[0], states[1]))

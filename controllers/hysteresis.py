@@ -11,38 +11,57 @@ solve it to 1e-9 V without the one-sample delay of the textbook structure.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+
+@njit("float64(float64[::1], float64[::1], float64[::1], float64, boolean)", cache=True, nogil=True)
+def _pi_apply(state, r, w, u, commit):  # pragma: no cover - compiled
+    """h(u) = sum_j w_j max(u - r_j, min(u + r_j, s_j)) (eq. 4); the new memory is written
+    to ``state`` only if ``commit``."""
+    out = 0.0
+    for j in range(state.shape[0]):
+        s = state[j]
+        if s > u + r[j]:
+            s = u + r[j]
+        elif s < u - r[j]:
+            s = u - r[j]
+        if commit:
+            state[j] = s
+        out += w[j] * s
+    return out
+
+
+@njit("float64(float64[::1], float64[::1], float64[::1], float64, float64, float64, float64, int64, float64)", cache=True, nogil=True)
+def _pi_invert(state, r, w, v, u, u_min, u_max, iterations, tol):  # pragma: no cover - compiled
+    """The fixed point u = clamp(v + h(u)) from u (see PIInverse), then commit h(u)."""
+    for _ in range(iterations):
+        un = min(max(v + _pi_apply(state, r, w, u, False), u_min), u_max)
+        if abs(un - u) < tol:
+            u = un
+            break
+        u = un
+    _pi_apply(state, r, w, u, True)
+    return u
 
 
 class PIModel:
     """h(u) = sum_j w_j F_rj[u] with the backlash operators of eq. (4).
 
-    Scalar input, nine operators: plain Python floats (0.9 µs a step here, against
-    2.3 µs for the same arithmetic in numpy, whose per-call cost dominates at this size).
-    ``state`` is the operators' memory as a list of floats."""
+    Scalar input, nine operators, stepped every period: a compiled loop (``_pi_apply``;
+    numpy's per-call cost dominates at this size, and plain Python took 0.9 µs).
+    ``state`` is the operators' memory (float array)."""
 
     def __init__(self, weights, thresholds):
-        self.w = np.asarray(weights, dtype=float)
-        self.r = np.asarray(thresholds, dtype=float)
+        self.w = np.ascontiguousarray(weights, dtype=float)
+        self.r = np.ascontiguousarray(thresholds, dtype=float)
         if self.w.shape != self.r.shape:
             raise ValueError(f"pi_weights/pi_thresholds: expected equal lengths, got {self.w.size} and {self.r.size}")
         if np.any(~(self.r >= 0)):
             raise ValueError(f"pi_thresholds: expected every threshold >= 0 (eq. 4), got {self.r.tolist()}")
-        self._rw = tuple(zip(self.r.tolist(), self.w.tolist()))
-        self.state = [0.0] * len(self._rw)
+        self.state = np.zeros(self.r.size)
 
     def _apply(self, u: float, commit: bool) -> float:
-        out = 0.0
-        new = []
-        for s, (r, w) in zip(self.state, self._rw):
-            if s > u + r:        # eq. (4): max(u - r, min(u + r, s))
-                s = u + r
-            elif s < u - r:
-                s = u - r
-            new.append(s)
-            out += w * s
-        if commit:
-            self.state = new
-        return out
+        return _pi_apply(self.state, self.r, self.w, float(u), commit)
 
     def peek(self, u: float) -> float:
         """h(u) from the current memory, without committing."""
@@ -52,7 +71,7 @@ class PIModel:
         return self._apply(u, True)
 
     def reset(self) -> None:
-        self.state = [0.0] * len(self._rw)
+        self.state[:] = 0.0
 
     def max_slope(self) -> float:
         """Largest |dh/du| over all branches: the largest |partial sum| of weights."""
@@ -74,13 +93,6 @@ class PIInverse:
 
     def step(self, v: float) -> float:
         """u with u - h(u) = v (clamped to [u_min, u_max]); commits the memory."""
-        u = self.u
-        for _ in range(self.iterations):
-            un = min(max(v + self.model.peek(u), self.u_min), self.u_max)
-            if abs(un - u) < self.tol:
-                u = un
-                break
-            u = un
-        self.model.step(u)
-        self.u = u
-        return u
+        m = self.model
+        self.u = _pi_invert(m.state, m.r, m.w, float(v), self.u, self.u_min, self.u_max, self.iterations, self.tol)
+        return self.u

@@ -46,6 +46,7 @@ Decisions:
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from scipy.linalg import solve_continuous_lyapunov
 
 from .lti import foh, zoh
@@ -59,6 +60,62 @@ SMO_RHO = 1000.0
 SMO_DELTA = 0.5
 DEFAULT_P0 = 1.3e5
 
+# Compiled steps (numba): the observers run every period, and at this size the
+# interpreter's per-operation cost was most of their time. Each kernel is the exact
+# arithmetic the docstrings below describe, on the objects' state vectors.
+# HGO state: x0, x1, x2, f_prev, y_prev, has_y_prev
+# SMO state: xa, xb, f_hat, v, e0, e1;  SMO constants: see SlidingModeFaultObserver
+_SMO_F0, _SMO_F1, _SMO_P10, _SMO_P11, _SMO_RHO, _SMO_DELTA, _SMO_KD33, _SMO_N, _SMO_TS, _SMO_P0, _SMO_DEC = range(11)
+_SMO_L, _SMO_PHI, _SMO_GAM = 11, 15, 19   # 2x2 each, row-major
+
+
+@njit("void(float64[::1], float64[:, ::1], float64[::1], float64[::1], float64, float64, float64, float64, float64)", cache=True, nogil=True)
+def _hgo_step(s, ad, g0, g1, kd33, y, u, factor, h):  # pragma: no cover - compiled
+    f = factor * (u - h)
+    x0, x1, x2 = s[0], s[1], s[2]
+    x2 += kd33 * (f - s[3])   # impulse of g0 at the start of the period
+    s[3] = f
+    y0 = s[4] if s[5] != 0.0 else y
+    s[4] = y
+    s[5] = 1.0
+    dy = y - y0
+    n0 = ad[0, 0] * x0 + ad[0, 1] * x1 + ad[0, 2] * x2 + g0[0] * y0 + g1[0] * dy
+    n1 = ad[1, 0] * x0 + ad[1, 1] * x1 + ad[1, 2] * x2 + g0[1] * y0 + g1[1] * dy
+    n2 = ad[2, 0] * x0 + ad[2, 1] * x1 + ad[2, 2] * x2 + g0[2] * y0 + g1[2] * dy
+    s[0], s[1], s[2] = n0, n1, n2
+
+
+@njit("float64(float64[::1], float64[::1], float64, float64, float64, float64, float64, float64)", cache=True, nogil=True)
+def _smo_step(s, c, m0, m1, p_hat, u, factor, h):  # pragma: no cover - compiled
+    xa, xb = s[0], s[1]
+    e0, e1 = xa - m0, xb - m1
+    s[4], s[5] = e0, e1
+    fe = c[_SMO_F0] * e0 + c[_SMO_F1] * e1
+    v = -c[_SMO_RHO] * fe / (abs(fe) + c[_SMO_DELTA]) if fe != 0.0 else 0.0
+    s[3] = v
+    g2 = c[_SMO_KD33] * (u - h) / c[_SMO_N]
+    # eq. (24): f_hat' = -P0^-1 G' P e, G = (0, g2)
+    f_hat = s[2] + c[_SMO_TS] * (-(g2 / c[_SMO_P0]) * (c[_SMO_P10] * e0 + c[_SMO_P11] * e1))
+    s[2] = f_hat
+    t_sgn = 0.0
+    if c[_SMO_DEC] != 0.0:
+        t_sgn = 1.0 if p_hat > 0 else (0.5 if p_hat == 0 else 0.0)
+    force = factor * c[_SMO_KD33] * (u - h) + g2 * f_hat + t_sgn * p_hat
+    i0 = c[_SMO_L] * m0 + c[_SMO_L + 1] * m1 + v
+    i1 = c[_SMO_L + 2] * m0 + c[_SMO_L + 3] * m1 + force + v
+    ph, ga = _SMO_PHI, _SMO_GAM
+    s[0] = c[ph] * xa + c[ph + 1] * xb + c[ga] * i0 + c[ga + 1] * i1
+    s[1] = c[ph + 2] * xa + c[ph + 3] * xb + c[ga + 2] * i0 + c[ga + 3] * i1
+    return f_hat
+
+
+@njit("UniTuple(float64, 2)(float64[::1], float64[:, ::1], float64[::1], float64[::1], float64, float64, float64, float64[::1], float64[::1], float64, float64, float64, float64)", cache=True, nogil=True)
+def _chain_step(hs, ad, g0, g1, kd33, k_m, b_m, ss, sc, y, u, factor, h):  # pragma: no cover - compiled
+    """HGO, TPO (eq. 10 with h) and the sliding-mode observer in one call: (f_hat, p_hat)."""
+    _hgo_step(hs, ad, g0, g1, kd33, y, u, factor, h)
+    p = hs[2] + b_m * hs[1] + k_m * hs[0] - factor * kd33 * (u - h)
+    return _smo_step(ss, sc, hs[0], hs[1], p, u, factor, h), p
+
 
 class HGO:
     """High-gain observer of (x, x', x'') from the displacement (eq. 6-9, trap 6)."""
@@ -71,30 +128,26 @@ class HGO:
         a = np.array([[-h1, 1.0, 0.0], [-h2, 0.0, 1.0], [-h3, -model.k_m, -model.b_m]])
         b = np.array([[h1], [h2], [h3]])
         self.a_h = a
-        self.ad, g0, g1 = foh(a, b, ts)
-        self._g0, self._g1 = g0[:, 0], g1[:, 0]
-        self._ad = self.ad.tolist()            # plain floats for the per-step products
-        self._g0l, self._g1l = self._g0.tolist(), self._g1.tolist()
-        self._y_prev: float | None = None
+        ad, g0, g1 = foh(a, b, ts)
+        self.ad = np.ascontiguousarray(ad)
+        self._g0, self._g1 = np.ascontiguousarray(g0[:, 0]), np.ascontiguousarray(g1[:, 0])
         self.kd33 = model.kd33_m * 1e6
-        self.x = [0.0, 0.0, 0.0]
-        self._f_prev = 0.0
+        self._s = np.zeros(6)   # x0, x1, x2, f_prev, y_prev, has_y_prev (see _hgo_step)
+
+    @property
+    def x(self) -> list[float]:
+        """(x, x', x'') estimate as a list of floats; settable (initial conditions)."""
+        return self._s[:3].tolist()
+
+    @x.setter
+    def x(self, value) -> None:
+        self._s[:3] = value
 
     def step(self, y: float, u: float, factor: float, h: float):
         """y at sample k; u, h: the command held over the period that ended at k.
         Returns (x, x', x'') as a list of floats."""
-        f = factor * (u - h)
-        x0, x1, x2 = self.x
-        x2 += self.kd33 * (f - self._f_prev)   # impulse of g0 at the start of the period
-        self._f_prev = f
-        y0 = y if self._y_prev is None else self._y_prev
-        self._y_prev = y
-        dy = y - y0
-        a, g0, g1 = self._ad, self._g0l, self._g1l
-        self.x = [a[0][0] * x0 + a[0][1] * x1 + a[0][2] * x2 + g0[0] * y0 + g1[0] * dy,
-                  a[1][0] * x0 + a[1][1] * x1 + a[1][2] * x2 + g0[1] * y0 + g1[1] * dy,
-                  a[2][0] * x0 + a[2][1] * x1 + a[2][2] * x2 + g0[2] * y0 + g1[2] * dy]
-        return self.x
+        _hgo_step(self._s, self.ad, self._g0, self._g1, self.kd33, y, u, factor, h)
+        return self._s[:3].tolist()
 
 
 class TPO:
@@ -133,34 +186,17 @@ class SlidingModeFaultObserver:
         self.phi, self.gam = zoh(self.a0, np.eye(2), ts)
         self.kd33 = model.kd33_m * 1e6
         self.n = model.n_nominal
-        self._F0, self._F1 = (float(v) for v in self.F)
-        self._P10, self._P11 = float(self.P[1, 0]), float(self.P[1, 1])
-        self._L, self._phi, self._gam = self.L.tolist(), self.phi.tolist(), self.gam.tolist()
-        self.x = (0.0, 0.0)
-        self.f_hat = 0.0
-        self.v = 0.0
-        self.e = (0.0, 0.0)
+        self._c = np.array([self.F[0], self.F[1], self.P[1, 0], self.P[1, 1], rho, delta, self.kd33, self.n, ts,
+                            p0, float(decouple), *self.L.ravel(), *self.phi.ravel(), *self.gam.ravel()])
+        self._s = np.zeros(6)   # xa, xb, f_hat, v, e0, e1 (see _smo_step)
+
+    x = property(lambda self: (float(self._s[0]), float(self._s[1])), doc="(x1, x2) estimate")
+    f_hat = property(lambda self: float(self._s[2]), doc="the fault estimate (lost layers, 0, -1, ...)")
+    v = property(lambda self: float(self._s[3]), doc="the sliding-mode injection of the last step")
+    e = property(lambda self: (float(self._s[4]), float(self._s[5])), doc="the output error of the last step")
 
     def step(self, xh12, p_hat: float, u: float, factor: float, h: float) -> float:
-        xa, xb = self.x
-        m0, m1 = xh12[0], xh12[1]
-        e0, e1 = xa - m0, xb - m1
-        self.e = (e0, e1)
-        fe = self._F0 * e0 + self._F1 * e1
-        v = -self.rho * fe / (abs(fe) + self.delta) if fe != 0.0 else 0.0
-        self.v = v
-        g2 = self.kd33 * (u - h) / self.n
-        # eq. (24): f_hat' = -P0^-1 G' P e, G = (0, g2)
-        self.f_hat += self.ts * (-(g2 / self.p0) * (self._P10 * e0 + self._P11 * e1))
-        t_sgn = (1.0 if p_hat > 0 else (0.5 if p_hat == 0 else 0.0)) if self.decouple else 0.0
-        force = factor * self.kd33 * (u - h) + g2 * self.f_hat + t_sgn * p_hat
-        (l00, l01), (l10, l11) = self._L
-        i0 = l00 * m0 + l01 * m1 + v
-        i1 = l10 * m0 + l11 * m1 + force + v
-        (p00, p01), (p10, p11) = self._phi
-        (q00, q01), (q10, q11) = self._gam
-        self.x = (p00 * xa + p01 * xb + q00 * i0 + q01 * i1, p10 * xa + p11 * xb + q10 * i0 + q11 * i1)
-        return self.f_hat
+        return _smo_step(self._s, self._c, xh12[0], xh12[1], p_hat, u, factor, h)
 
 
 class FaultObserver:
@@ -185,6 +221,9 @@ class FaultObserver:
         return self.tpo.p
 
     def step(self, y: float, u: float, factor: float, h: float) -> float:
-        xh = self.hgo.step(y, u, factor, h)
-        p = self.tpo.step(xh, u, factor, h)
-        return self.smo.step(xh, p, u, factor, h)
+        """HGO -> TPO -> SMO, as ``hgo.step``, ``tpo.step`` and ``smo.step`` in turn (tested),
+        in one compiled call."""
+        g, t = self.hgo, self.tpo
+        f_hat, self.tpo.p = _chain_step(g._s, g.ad, g._g0, g._g1, g.kd33, t.k_m, t.b_m, self.smo._s, self.smo._c,
+                                        y, u, factor, h)
+        return f_hat

@@ -22,6 +22,7 @@ import signal
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from numba import njit
 
 from .hysteresis import PIInverse
 from .lti import tf_bilinear, tf_zoh
@@ -80,6 +81,46 @@ class PID:
         pass
 
 
+@njit("Tuple((boolean, float64))(float64[:, ::1], float64[::1], float64[::1], float64, float64[::1], int64, float64, float64, float64)", cache=True, nogil=True)
+def _mpc_unconstrained(gain, w, x, y, ref, p, u_prev, lo, hi):  # pragma: no cover - compiled
+    """U* = gain @ w with w = (x, y, r_{k+1..k+p}, u_{k-1}), a short preview held at its
+    last value (as ``MPC.qp_terms`` pads it). Returns (inside, u*_k): inside is False as
+    soon as one move of U* leaves [lo, hi]."""
+    n = x.shape[0]
+    for i in range(n):
+        w[i] = x[i]
+    w[n] = y
+    nr = ref.shape[0] - 1
+    last = ref[nr] if nr >= 1 else ref[0]
+    for i in range(p):
+        w[n + 1 + i] = ref[1 + i] if i < nr else last
+    w[n + 1 + p] = u_prev
+    z0 = 0.0
+    for i in range(gain.shape[0]):
+        z = 0.0
+        for j in range(gain.shape[1]):
+            z += gain[i, j] * w[j]
+        if z < lo or z > hi:
+            return False, 0.0
+        if i == 0:
+            z0 = z
+    return True, z0
+
+
+@njit("void(float64[:, ::1], float64[::1], float64[::1], float64)", cache=True, nogil=True)
+def _lti_advance(a, b, x, u):  # pragma: no cover - compiled
+    """x <- A x + b u in place."""
+    n = x.shape[0]
+    tmp = np.empty(n)
+    for i in range(n):
+        acc = b[i] * u
+        for j in range(n):
+            acc += a[i, j] * x[j]
+        tmp[i] = acc
+    for i in range(n):
+        x[i] = tmp[i]
+
+
 class MPC:
     """MPC on the nominal G(s) of eq. (20) with integral action, solved with OSQP.
 
@@ -104,7 +145,7 @@ class MPC:
     convex (H > 0) with box constraints only, so when the unconstrained minimiser
     U* = -H^-1 q lies inside the box it *is* the QP's solution. U* is linear in
     (x, y, r_{k+1..k+p}, u_{k-1}); one precomputed matrix-vector product gives it
-    (about 2 µs). OSQP is called only when U* leaves the box, i.e. when a bound is
+    (compiled: under a microsecond). OSQP is called only when U* leaves the box, i.e. when a bound is
     active, and its status is checked as before. The command equals OSQP's to
     OSQP's tolerance (tested); ``exact_shortcut=False`` solves every step with OSQP.
     ``solves`` counts OSQP solves, ``exact`` the steps the closed form settled.
@@ -119,7 +160,7 @@ class MPC:
         self.ts, self.p, self.m = ts, p, m
         self.u_min, self.u_max, self.ki = u_min, u_max, ki
         a, b, c, _ = tf_zoh(model.g_num, model.g_den, ts)
-        self.a, self.b, self.c = a, b[:, 0], c[0]
+        self.a, self.b, self.c = np.ascontiguousarray(a), np.ascontiguousarray(b[:, 0]), c[0]
         n = a.shape[0]
         # prediction y_{k+i} = c A^i x + sum_j c A^{i-1-j} b u_{k+j}
         psi = np.zeros((p, n))
@@ -212,22 +253,11 @@ class MPC:
 
     def _unconstrained(self, y: float, ref) -> float | None:
         """First move of the unconstrained minimiser if it satisfies every bound, else None."""
-        n, p = self.x.shape[0], self.p
-        w = self._w
-        w[:n] = self.x
-        w[n] = y
-        r = ref[1:p + 1] if np.ndim(ref) else ()
-        if len(r) == p:
-            w[n + 1:n + 1 + p] = r
-        else:  # short preview at the end of a profile: hold its last value, as qp_terms does
-            last = r[-1] if len(r) else (ref[0] if np.ndim(ref) else ref)
-            w[n + 1:n + 1 + p] = last
-            w[n + 1:n + 1 + len(r)] = r
-        w[-1] = self.u_prev
-        z = (self._gain @ w).tolist()   # 10 floats: Python's min/max beat numpy's here
-        if min(z) < self.u_min - self.integral or max(z) > self.u_max - self.integral:
-            return None
-        return z[0]
+        if type(ref) is not np.ndarray or ref.dtype != np.float64 or ref.ndim != 1 or not ref.shape[0]:
+            ref = np.atleast_1d(np.asarray(ref, dtype=float))
+        ok, z0 = _mpc_unconstrained(self._gain, self._w, self.x, y, ref, self.p, self.u_prev,
+                                    self.u_min - self.integral, self.u_max - self.integral)
+        return z0 if ok else None
 
     def _solve(self, qv, lo, hi) -> tuple[int, float]:
         """Update and solve; returns (status_val, first move). Uses the extension object
@@ -253,9 +283,7 @@ class MPC:
 
     def applied(self, u: float) -> None:
         """Advance the internal model with the command actually applied."""
-        x = self.a @ self.x
-        x += self.b * u
-        self.x = x
+        _lti_advance(self.a, self.b, self.x, u)
         self.u_prev = u
 
 

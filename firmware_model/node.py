@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 
 import can
 import numpy as np
+from numba import njit
 
 from . import protocol as P
 from .chamber import Chamber
@@ -47,6 +48,23 @@ CHAMBER_EVERY = 25  # samples between chamber updates (10 ms)
 EXTREMUM_HYSTERESIS_UM = 0.02  # "at the next max/min": peak detector hysteresis (µm)
 EXTREMUM_FILTER_S = 0.001      # and its low-pass time constant
 _ENABLE_BITS = np.array([[(m >> i) & 1 for i in range(N_CHANNELS)] for m in range(256)], dtype=float)
+
+
+@njit("boolean(int64[::1], float64[::1], float64, float64[::1])", cache=True, nogil=True)
+def _dac_to_channels(codes, row, v_max, out):  # pragma: no cover - compiled
+    """DAC code x (V per code, 0 where the enable bit is clear) -> volts, clamped to
+    0..v_max always (even a corrupt code register cannot drive a channel outside it).
+    Returns whether an enabled channel was asked for more than v_max."""
+    clamped = False
+    for c in range(codes.shape[0]):
+        v = codes[c] * row[c]
+        if v > v_max:
+            v = v_max
+            clamped = True
+        elif not v > 0.0:
+            v = 0.0
+        out[c] = v
+    return clamped
 
 
 @dataclass
@@ -114,8 +132,6 @@ class VirtualNode:
         self._dac_scale = el.dac_full_scale_v * el.amplifier_gain / el.dac_max_code
         self._scale_by_mask = _ENABLE_BITS * self._dac_scale  # enable mask -> per-channel V/code
         self._sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
-        self._code_limit = el.channel_max_v / self._dac_scale  # codes above this clamp
-        self._over = False   # the last command asked for more than channel_max_v somewhere
         self._row_mask, self._row = 0, self._scale_by_mask[0]
         self._cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
         self._control = P.codec("NODE_CONTROL")
@@ -192,7 +208,6 @@ class VirtualNode:
                 self.enable = v[1]
                 codes = v[2:2 + N_CHANNELS]
                 self.codes[:] = codes
-                self._over = max(codes) > self._code_limit
                 self.since_valid = 0
                 self.cmd_fresh = True
             elif valid:
@@ -205,7 +220,6 @@ class VirtualNode:
     # -- sampling -----------------------------------------------------------------
     def _to_zero(self) -> None:
         self.codes[:] = 0
-        self._over = False
         self.enable = 0
 
     def channel_volts(self) -> np.ndarray:
@@ -214,17 +228,11 @@ class VirtualNode:
             self.volts[:] = 0.0
             self.clamped = False
             return self.volts
-        # DAC x amplifier x enable, one product; then the clamp, always (even a corrupt
-        # code register cannot drive a channel outside 0..channel_max_v)
+        # DAC x amplifier x enable, then the clamp, always (compiled: _dac_to_channels)
         if self.enable != self._row_mask:   # the per-channel V/code row of this enable mask
             self._row_mask, self._row = self.enable, self._scale_by_mask[self.enable]
-        v = np.multiply(self.codes, self._row, out=self.volts)
-        # the flag reports whether an enabled channel was asked for more than the clamp
-        # (codes are unsigned, so only the top can clamp); checked only when a code was over
-        self.clamped = self._over and bool(v.max() > self.el.channel_max_v)
-        np.minimum(v, self.el.channel_max_v, out=v)
-        np.maximum(v, 0.0, out=v)
-        return v
+        self.clamped = _dac_to_channels(self.codes, self._row, self.el.channel_max_v, self.volts)
+        return self.volts
 
     def tick(self) -> None:
         """One sample period: watchdog, hold the channel voltages, sample the sensor."""

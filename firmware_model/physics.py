@@ -25,6 +25,7 @@ import bisect
 import math
 
 import numpy as np
+from numba import njit
 from scipy.interpolate import PchipInterpolator
 from scipy.linalg import expm
 
@@ -68,8 +69,8 @@ class PIHysteresisBank:
     """
 
     def __init__(self, weights, thresholds, channels: int):
-        self.w = np.asarray(weights, dtype=float)
-        self.r = np.asarray(thresholds, dtype=float)
+        self.w = np.ascontiguousarray(weights, dtype=float)
+        self.r = np.ascontiguousarray(thresholds, dtype=float)
         self.state = np.zeros((channels, len(self.r)))
 
     def update(self, u: np.ndarray, weight_scale: float = 1.0) -> np.ndarray:
@@ -88,6 +89,48 @@ def zoh_matrices(k_m: float, b_m: float, ts: float) -> tuple[np.ndarray, np.ndar
     m[:2, 2:] = b * ts
     e = expm(m)
     return e[:2, :2], e[:2, 2]
+
+
+# _plant_step's coefficient vector: indices into DPSAPlant._coef
+_GAIN, _PSI, _HSCALE, _A00, _A01, _A10, _A11, _B0, _B1 = range(9)
+_D_AMP, _D_OMEGA, _D_PHASE = 9, 12, 15   # three each
+
+
+@njit("UniTuple(float64, 2)(float64[::1], float64[:, ::1], float64[::1], float64[:, ::1], float64[::1], float64[::1], float64[::1], float64)", cache=True, nogil=True)
+def _plant_step(volts, st, r, aw, alive, coef, state, t):  # pragma: no cover - compiled
+    """One period of eq. (1)-(4), compiled: clamp, PI operators in place (eq. 4), the
+    force of all layers, the disturbance, the exact ZOH of the mechanics. Returns
+    (x, f) and updates ``st`` (operators) and ``state`` ([x, x']) in place. The same
+    arithmetic as ``PIHysteresisBank.update`` and eq. (1) (tested against them)."""
+    su = 0.0
+    sh = 0.0
+    for c in range(st.shape[0]):
+        u = volts[c]
+        if u > 100.0:
+            u = 100.0
+        if not u > 0.0:     # also maps NaN to 0 V
+            u = 0.0
+        su += alive[c] * u
+        for j in range(st.shape[1]):
+            v = st[c, j]
+            hi = u + r[j]
+            if v > hi:
+                v = hi
+            lo = u - r[j]
+            if v < lo:
+                v = lo
+            st[c, j] = v
+            sh += aw[c, j] * v
+    tw = 2.0 * math.pi * t
+    d = 0.0
+    for i in range(3):
+        d += coef[_D_AMP + i] * math.sin(tw * coef[_D_OMEGA + i] + coef[_D_PHASE + i])
+    f = coef[_GAIN] * (coef[_PSI] * su - coef[_HSCALE] * sh) + d
+    s0, s1 = state[0], state[1]
+    x0 = coef[_A00] * s0 + coef[_A01] * s1 + coef[_B0] * f
+    state[1] = coef[_A10] * s0 + coef[_A11] * s1 + coef[_B1] * f
+    state[0] = x0
+    return x0, f
 
 
 class DPSAPlant:
@@ -125,6 +168,13 @@ class DPSAPlant:
         self._d_freq = [float(v) for v in rng.uniform(0.5, 40.0, 3)]
         self._d_phase = [float(v) for v in rng.uniform(0, 2 * np.pi, 3)]
         self._d_amp = [0.5 * params.disturbance_um, 0.3 * params.disturbance_um, 0.2 * params.disturbance_um]
+        self._coef = np.zeros(18)
+        self._coef[_GAIN] = self._gain
+        self._coef[_A00:_B1 + 1] = [self._a00, self._a01, self._a10, self._a11, self._b0, self._b1]
+        self._coef[_D_AMP:_D_AMP + 3] = self._d_amp
+        self._coef[_D_OMEGA:_D_OMEGA + 3] = self._d_freq
+        self._coef[_D_PHASE:_D_PHASE + 3] = self._d_phase
+        self._coef[_PSI], self._coef[_HSCALE] = self.psi, self._hscale
         self.noise_um = params.noise_um
         self._noise: list[float] = []
         self._noise_i = 0
@@ -142,6 +192,9 @@ class DPSAPlant:
         self.psi = self.psi_curve(self._temp)
         cold = 22.0 - self._temp
         self._hscale = 1.0 + self.p.cold_hysteresis_per_c * cold if cold > 0 else 1.0
+        coef = getattr(self, "_coef", None)
+        if coef is not None:
+            coef[_PSI], coef[_HSCALE] = self.psi, self._hscale
 
     @property
     def displacement_um(self) -> float:
@@ -167,23 +220,17 @@ class DPSAPlant:
     def step(self, volts: np.ndarray) -> float:
         """Hold ``volts`` (8 channels, clamped to 0-100 V) for one period.
 
-        The same arithmetic as ``PIHysteresisBank.update`` and eq. (1), fused to save
-        numpy calls (this runs every period): the operators are updated in place, and
-        sum_i a_i (psi u_i - s h_i) = psi (a . u) - s sum_ij a_i w_j state_ij.
+        The arithmetic of ``PIHysteresisBank.update`` and eq. (1), fused in one compiled
+        kernel (``_plant_step``: this runs every period, and numpy's per-call cost at
+        eight channels was most of the plant's time): the operators are updated in
+        place, and sum_i a_i (psi u_i - s h_i) = psi (a . u) - s sum_ij a_i w_j state_ij.
         """
-        u = np.minimum(volts, 100.0, out=self._u)
-        np.maximum(u, 0.0, out=u)
-        uc = u.reshape(-1, 1)
-        st = self.hyst.state
-        np.minimum(np.add(uc, self.hyst.r, out=self._hi), st, out=st)        # eq. (4)
-        np.maximum(np.subtract(uc, self.hyst.r, out=self._lo), st, out=st)
-        f = self._gain * (self.psi * float(self.alive @ u) - self._hscale * float(np.vdot(self._aw, st))) \
-            + self.disturbance(self.t)
-        self.last_force = f
-        s = self.state
-        s0, s1 = s.tolist()
-        x0 = self._a00 * s0 + self._a01 * s1 + self._b0 * f
-        s[0], s[1] = x0, self._a10 * s0 + self._a11 * s1 + self._b1 * f
+        if type(volts) is not np.ndarray or volts.dtype != np.float64 or volts.shape != (N_CHANNELS,):
+            volts = np.asarray(volts, dtype=float)   # the kernel reads exactly 8 float64, unchecked
+            if volts.shape != (N_CHANNELS,):
+                raise ValueError(f"volts: expected {N_CHANNELS} channel voltages, got shape {volts.shape}")
+        x0, self.last_force = _plant_step(volts, self.hyst.state, self.hyst.r, self._aw, self.alive, self._coef,
+                                          self.state, self.t)
         # thermal expansion, driven by the body temperature's rate of change
         temp = self._temp
         if self._prev_temp is not None and (temp != self._prev_temp or self.x_thermal):

@@ -265,3 +265,20 @@ def test_mpc_hands_a_swallowed_ctrl_c_back_to_python(monkeypatch):
         signal.signal(signal.SIGINT, prev)
     assert seen == [signal.SIGINT]
     assert u == pytest.approx(u0) and mpc.failures == 1
+
+
+def test_compiled_pi_model_is_eq_4_operator_by_operator():
+    # PIModel steps through a compiled loop; reference: eq. (4) per operator in plain Python,
+    # max(u - r, min(u + r, s)), over a random walk that reverses often.
+    m = ModelDescription()
+    pi = PIModel(m.pi_weights, m.pi_thresholds)
+    state = [0.0] * len(m.pi_thresholds)
+    u = 0.0
+    rng = np.random.default_rng(4)
+    for _ in range(3000):
+        u = float(np.clip(u + rng.normal(0, 8), -5, 105))
+        state = [max(u - r, min(u + r, s)) for s, r in zip(state, m.pi_thresholds)]
+        h = sum(w * s for w, s in zip(m.pi_weights, state))
+        peek = pi.peek(u)
+        assert pi.step(u) == pytest.approx(h, abs=1e-12) and peek == pytest.approx(h, abs=1e-12)
+    assert np.allclose(pi.state, state, atol=1e-12)

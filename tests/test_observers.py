@@ -126,3 +126,20 @@ def test_full_loop_first_fault_first_backup_second_fault_second_backup():
 def test_observer_kind_is_checked():
     with pytest.raises(ValueError, match="observer"):
         FaultObserver(ts=TS, kind="kalman")
+
+
+def test_observer_chain_in_one_call_equals_hgo_tpo_smo_in_turn():
+    # FaultObserver.step runs HGO, TPO and the SMO in one compiled call; stepping the three
+    # objects in turn on the same inputs must give the same f-hat and p-hat bit for bit.
+    fused, parts = FaultObserver(ts=TS), FaultObserver(ts=TS)
+    rng = np.random.default_rng(2)
+    for k in range(3000):
+        y, u, h = 3.0 + np.sin(k * 0.01) + 0.01 * rng.standard_normal(), 40.0 + 10 * np.sin(k * 0.013), 0.1
+        factor = 1.0 if k < 1500 else 5 / 6
+        f1 = fused.step(y, u, factor, h)
+        xh = parts.hgo.step(y, u, factor, h)
+        p2 = parts.tpo.step(xh, u, factor, h)
+        f2 = parts.smo.step(xh, p2, u, factor, h)
+        assert (f1, fused.p_hat) == (f2, p2)
+    assert fused.hgo.x == parts.hgo.x and fused.smo.x == parts.smo.x and fused.smo.e == parts.smo.e
+    assert fused.f_hat != 0.0

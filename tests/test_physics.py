@@ -180,3 +180,32 @@ def test_chamber_heats_at_its_rate_and_internal_tc_lags():
     assert ch.internal == pytest.approx(40.0, abs=0.05)
     with pytest.raises(ValueError, match="setpoint"):
         ch.set_setpoint(500.0)
+
+
+def test_compiled_plant_step_is_eq_1_to_4_in_numpy():
+    # The plant's step is a compiled kernel. Reference: the same period written with numpy
+    # from eq. (1)-(4) (PIHysteresisBank for eq. 4, the ZOH matrices for the mechanics),
+    # over random volts that leave 0-100 V (clamped), a breakdown, and a cold body (the
+    # loop broadens). Expected equal to rounding.
+    from firmware_model.physics import zoh_matrices
+    p = PlantParams(noise_um=0.0)
+    plant = DPSAPlant(p, TS, np.random.default_rng(5))
+    plant.temperature_c = 18.0
+    bank = PIHysteresisBank(p.pi_weights, p.pi_thresholds, 8)
+    ad, bd = zoh_matrices(p.k_m, p.b_m, TS)
+    alive, x, t = np.ones(8), np.zeros(2), 0.0
+    rng = np.random.default_rng(1)
+    for k in range(2000):
+        if k == 700:
+            plant.break_layer(3)
+            alive[3] = 0.0
+        v = rng.uniform(-20.0, 120.0, 8)
+        u = np.clip(v, 0.0, 100.0)
+        h = bank.update(u, plant.hysteresis_scale())
+        f = p.d33_um_per_v / p.n_nominal * float(alive @ (plant.psi * u - h)) + plant.disturbance(t)
+        x = ad @ x + bd * f
+        t += TS
+        assert plant.step(v) == pytest.approx(x[0], rel=1e-12, abs=1e-12)
+    assert np.allclose(plant.hyst.state, bank.state, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="volts: expected 8 channel voltages"):
+        plant.step(np.zeros(7))
