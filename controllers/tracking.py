@@ -107,6 +107,19 @@ def _mpc_unconstrained(gain, w, x, y, ref, p, u_prev, lo, hi):  # pragma: no cov
     return True, z0
 
 
+@njit("Tuple((boolean, float64, float64))(float64[:, ::1], float64[::1], float64[::1], float64, float64[::1], int64, "
+      "float64, float64, float64, float64, float64, float64)", cache=True, nogil=True)
+def _mpc_exact_step(gain, w, x, y, ref, p, u_prev, integral, ki, ts, u_min, u_max):  # pragma: no cover - compiled
+    """``MPC.step`` up to the QP: the conditionally integrated u_I, then the closed form.
+    Returns (inside, u, u_I); when not inside, the caller solves the QP with u_I."""
+    e = ref[0] - y
+    if ki != 0.0:
+        if not ((u_prev >= u_max and e > 0) or (u_prev <= u_min and e < 0)):
+            integral = integral + ki * e * ts   # conditional integration (anti-windup)
+    ok, z0 = _mpc_unconstrained(gain, w, x, y, ref, p, u_prev, u_min - integral, u_max - integral)
+    return ok, min(max(z0 + integral, u_min), u_max), integral
+
+
 @njit("void(float64[:, ::1], float64[::1], float64[::1], float64)", cache=True, nogil=True)
 def _lti_advance(a, b, x, u):  # pragma: no cover - compiled
     """x <- A x + b u in place."""
@@ -223,19 +236,24 @@ class MPC:
         return qv, lo, hi
 
     def step(self, y: float, ref) -> float:
-        r0 = ref[0] if np.ndim(ref) else ref
-        e = r0 - y
-        if self.ki:
+        if (type(ref) is not np.ndarray or ref.dtype != np.float64 or ref.ndim != 1 or not ref.shape[0]
+                or not ref.flags.c_contiguous):   # the kernels take a C-contiguous float64 vector
+            ref = np.ascontiguousarray(np.atleast_1d(np.asarray(ref, dtype=float)))
+            if ref.ndim != 1 or not ref.shape[0]:
+                raise ValueError(f"ref: expected r[k] (a number) or r[k], r[k+1], ... (1-D), got shape {ref.shape}")
+        if self.exact_shortcut:   # the integral and the closed form in one compiled call
+            ok, u, self.integral = _mpc_exact_step(self._gain, self._w, self.x, y, ref, self.p, self.u_prev,
+                                                   self.integral, self.ki, self.ts, self.u_min, self.u_max)
+            if ok:
+                self.exact += 1
+                self.last_status = 1
+                return u
+        elif self.ki:
+            e = ref[0] - y
             cand = self.integral + self.ki * e * self.ts
             if not ((self.u_prev >= self.u_max and e > 0) or (self.u_prev <= self.u_min and e < 0)):
                 self.integral = cand  # conditional integration (anti-windup)
-        if self.exact_shortcut:
-            z0 = self._unconstrained(y, ref)
-            if z0 is not None:
-                self.exact += 1
-                self.last_status = 1
-                return min(max(z0 + self.integral, self.u_min), self.u_max)
-        qv, lo, hi = self.qp_terms(y, ref if np.ndim(ref) else [ref])
+        qv, lo, hi = self.qp_terms(y, ref)
         status, x0 = self._solve(qv, lo, hi)
         self.solves += 1
         self.last_status = status
@@ -253,8 +271,9 @@ class MPC:
 
     def _unconstrained(self, y: float, ref) -> float | None:
         """First move of the unconstrained minimiser if it satisfies every bound, else None."""
-        if type(ref) is not np.ndarray or ref.dtype != np.float64 or ref.ndim != 1 or not ref.shape[0]:
-            ref = np.atleast_1d(np.asarray(ref, dtype=float))
+        if (type(ref) is not np.ndarray or ref.dtype != np.float64 or ref.ndim != 1 or not ref.shape[0]
+                or not ref.flags.c_contiguous):   # the kernels take a C-contiguous float64 vector
+            ref = np.ascontiguousarray(np.atleast_1d(np.asarray(ref, dtype=float)))
         ok, z0 = _mpc_unconstrained(self._gain, self._w, self.x, y, ref, self.p, self.u_prev,
                                     self.u_min - self.integral, self.u_max - self.integral)
         return z0 if ok else None
