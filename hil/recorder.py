@@ -19,8 +19,10 @@ from pathlib import Path
 import can
 import numpy as np
 
+from .blf import FastBLFWriter
+
 FLUSH_EVERY_S = 1.0  # wall seconds between flushes of the rerun stream to disk
-BLF_COMPRESSION = 1  # zlib level of the BLF containers: 1.6 µs a frame vs 2.6 at the default 6
+BLF_COMPRESSION = 1  # zlib level of the BLF containers (level 6, the default, cost 1 µs more a frame)
 
 CHANNEL_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
                   (140, 86, 75), (227, 119, 194), (127, 127, 127)]
@@ -150,7 +152,7 @@ class BusLog:
     def __init__(self, path: Path):
         self.path = Path(path)
         if self.path.suffix == ".blf":
-            self.writer = can.BLFWriter(str(self.path), compression_level=BLF_COMPRESSION)
+            self.writer = FastBLFWriter(self.path, compression_level=BLF_COMPRESSION)
         elif self.path.suffix == ".asc":
             self.writer = can.ASCWriter(str(self.path))
         else:

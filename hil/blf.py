@@ -1,0 +1,142 @@
+"""A BLF (Vector binary logging format) writer for the run's bus log, built for the
+lock-step hot path.
+
+Why not ``can.BLFWriter``: it spends about 3 µs of Python per frame (channel parsing,
+a DLC lookup, three ``struct`` packs and a list of pieces per object); two frames a
+period made the bus log 15-30 % of the MPC loop. Here each frame is one precompiled
+``struct`` pack into the current container (about 0.5 µs). The file is the same
+format python-can writes and reads: the tests read it back with ``can.LogReader``
+and decode it with the DBC, and compare it message by message with ``can.BLFWriter``
+on the same frames.
+
+Format facts used (Vector BLF, as python-can reads it): a 144-byte file header
+("LOGG", sizes, object count, start/stop time as SYSTEMTIME), then LOG_CONTAINER
+objects (type 10) holding zlib-deflated runs of objects; each object is "LOBJ" with a
+V1 header (timestamp in ns from the file's start, flag TIME_ONE_NANS). Frames are
+CAN_MESSAGE (type 1), CAN_FD_MESSAGE (type 100) and CAN_ERROR_EXT (type 73).
+Containers hold at most 128 KiB uncompressed and an object may continue in the next
+container. The header is rewritten with the sizes and counts on ``stop()``; a killed
+run leaves every full container readable (the header then still says 0 objects,
+which the reader does not need).
+"""
+from __future__ import annotations
+
+import datetime
+import struct
+import zlib
+from pathlib import Path
+
+FILE_HEADER = struct.Struct("<4sLBBBBBBBBQQLL8H8H")
+FILE_HEADER_SIZE = 144
+APPLICATION_ID = 5
+OBJ_BASE = struct.Struct("<4sHHLL")            # signature, header size, header version, object size, type
+OBJ_V1 = struct.Struct("<LHHQ")                 # flags, client index, object version, timestamp
+CONTAINER = struct.Struct("<H6xL4x")            # compression method, uncompressed size
+HEAD = OBJ_BASE.size + OBJ_V1.size              # 32
+# one struct per frame object: base header + V1 header + body
+FD_OBJ = struct.Struct("<4sHHLL" "LHHQ" "HBBLLBBB5x64s")   # body: channel, flags, dlc, id, frame length,
+CAN_OBJ = struct.Struct("<4sHHLL" "LHHQ" "HBBL8s")         # bit count, FD flags, valid bytes, data
+ERR_OBJ = struct.Struct("<4sHHLL" "LHHQ" "HHLBBBxLLH2x8s")
+CAN_MESSAGE, LOG_CONTAINER, CAN_ERROR_EXT, CAN_FD_MESSAGE = 1, 10, 73, 100
+TIME_ONE_NANS = 2
+ZLIB_DEFLATE, NO_COMPRESSION = 2, 0
+EXT_ID = 0x80000000
+REMOTE, DIR = 0x80, 0x1
+EDL, BRS, ESI = 0x1, 0x2, 0x4
+MAX_CONTAINER = 128 * 1024
+# CAN FD data length -> DLC code
+_FD_DLC = [n if n <= 8 else next(i for i, L in enumerate((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
+                                  if L >= n) for n in range(65)]
+
+
+def _systemtime(ts: float | None) -> tuple:
+    if ts is None or ts < 631152000:   # not a Unix time: unknown
+        return (0,) * 8
+    t = datetime.datetime.fromtimestamp(round(ts, 3), tz=datetime.timezone.utc)
+    return t.year, t.month, t.isoweekday() % 7, t.day, t.hour, t.minute, t.second, t.microsecond // 1000
+
+
+class FastBLFWriter:
+    """``on_message_received(msg)`` / ``stop()``, like python-can's writers; logs every
+    frame on ``channel`` (the run's log holds one bus)."""
+
+    def __init__(self, path: str | Path, *, channel: int = 1, compression_level: int = 1):
+        self.file = open(path, "wb")
+        self.channel = channel
+        self.level = compression_level
+        self.object_count = 0
+        self.uncompressed_size = FILE_HEADER_SIZE
+        self.start: float | None = None
+        self.last: float | None = None
+        self._parts: list[bytes] = []
+        self._size = 0
+        self._write_header(FILE_HEADER_SIZE)
+
+    def on_message_received(self, msg) -> None:
+        ts = msg.timestamp
+        start = self.start
+        if start is None:   # the file's time origin, kept to the ms (SYSTEMTIME's resolution)
+            start = self.start = int(ts * 1000) / 1000
+        self.last = ts
+        tns = int((ts - start) * 1e9)
+        if tns < 0:
+            tns = 0
+        arb = msg.arbitration_id | EXT_ID if msg.is_extended_id else msg.arbitration_id
+        flags = REMOTE if msg.is_remote_frame else 0
+        if not msg.is_rx:
+            flags |= DIR
+        data = bytes(msg.data)
+        if msg.is_error_frame:
+            obj = ERR_OBJ.pack(b"LOBJ", HEAD, 1, ERR_OBJ.size, CAN_ERROR_EXT, TIME_ONE_NANS, 0, 0, tns,
+                               self.channel, 0, 0, 0, 0, _FD_DLC[min(msg.dlc, 64)], 0, arb, 0, data)
+        elif msg.is_fd:
+            fd = EDL | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0)
+            obj = FD_OBJ.pack(b"LOBJ", HEAD, 1, FD_OBJ.size, CAN_FD_MESSAGE, TIME_ONE_NANS, 0, 0, tns,
+                              self.channel, flags, _FD_DLC[min(msg.dlc, 64)], arb, 0, 0, fd, len(data), data)
+        else:
+            obj = CAN_OBJ.pack(b"LOBJ", HEAD, 1, CAN_OBJ.size, CAN_MESSAGE, TIME_ONE_NANS, 0, 0, tns,
+                               self.channel, flags, msg.dlc, arb, data)
+        self._parts.append(obj)
+        self._size += len(obj)
+        self.object_count += 1
+        if self._size >= MAX_CONTAINER:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Write full containers (and, at the end, the rest) to the file."""
+        if not self._size:
+            return
+        buf = b"".join(self._parts)
+        while buf:
+            raw, buf = buf[:MAX_CONTAINER], buf[MAX_CONTAINER:]
+            if len(raw) < MAX_CONTAINER and not self._closing:
+                buf = raw   # keep a partial container for later
+                break
+            payload = zlib.compress(raw, self.level) if self.level else raw
+            method = ZLIB_DEFLATE if self.level else NO_COMPRESSION
+            size = OBJ_BASE.size + CONTAINER.size + len(payload)
+            self.file.write(OBJ_BASE.pack(b"LOBJ", OBJ_BASE.size, 1, size, LOG_CONTAINER)
+                            + CONTAINER.pack(method, len(raw)) + payload + b"\x00" * (size % 4))
+            self.uncompressed_size += OBJ_BASE.size + CONTAINER.size + len(raw)
+        self._parts = [buf] if buf else []
+        self._size = len(buf)
+
+    _closing = False
+
+    def _write_header(self, file_size: int) -> None:
+        self.file.write(FILE_HEADER.pack(b"LOGG", FILE_HEADER_SIZE, APPLICATION_ID, 0, 0, 0, 2, 6, 8, 1, file_size,
+                                         self.uncompressed_size, self.object_count, 0, *_systemtime(self.start),
+                                         *_systemtime(self.last)))
+        self.file.write(b"\x00" * (FILE_HEADER_SIZE - FILE_HEADER.size))
+
+    def stop(self) -> None:
+        if self.file.closed:
+            return
+        self._closing = True
+        try:
+            self._flush()
+            size = self.file.tell()
+            self.file.seek(0)
+            self._write_header(size)
+        finally:
+            self.file.close()
