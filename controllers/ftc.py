@@ -34,6 +34,8 @@ BACKUPS = (0, 7)
 OPERATIONAL = (1, 2, 3, 4, 5, 6)
 N_CHANNELS = 8
 _OPERATIONAL_MASK = sum(1 << c for c in OPERATIONAL)
+# eq. (16)'s (s1, 1, 1, 1, 1, 1, 1, s2) for (s1, s2) = index bits 0 and 1
+_CHANNEL_ROWS = [np.array([float(i & 1), 1, 1, 1, 1, 1, 1, float(i >> 1)]) for i in range(4)]
 
 
 class Reallocation:
@@ -45,13 +47,20 @@ class Reallocation:
         self.thresholds = tuple(thresholds)
         self.integrals = [0.0, 0.0]
         self.states = [False, False]
+        self._mask = _OPERATIONAL_MASK
+        self._row = _CHANNEL_ROWS[0]
 
     def update(self, f_hat_prev: float, ts: float) -> list[bool]:
         """Integrate with f_hat of the previous sample; returns (s1, s2)."""
+        if f_hat_prev >= self.thresholds[0]:   # r1 > r2: both integrands are 0, nothing moves
+            return self.states
         for i, r in enumerate(self.thresholds):
             self.integrals[i] += max(r - f_hat_prev, 0.0) * ts
             if self.integrals[i] > 0.0:
                 self.states[i] = True
+        s1, s2 = self.states
+        self._mask = _OPERATIONAL_MASK | (1 << BACKUPS[0] if s1 else 0) | (1 << BACKUPS[1] if s2 else 0)
+        self._row = _CHANNEL_ROWS[s1 + 2 * s2]
         return self.states
 
     @property
@@ -59,18 +68,11 @@ class Reallocation:
         return self.states[0] + self.states[1]
 
     def channels(self, u: float, out: np.ndarray) -> np.ndarray:
-        out[:] = u
-        out[BACKUPS[0]] = u if self.states[0] else 0.0
-        out[BACKUPS[1]] = u if self.states[1] else 0.0
-        return out
+        """Eq. (16): u on the operational layers and on the backups switched on, else 0."""
+        return np.multiply(self._row, u, out=out)
 
     def enable_mask(self) -> int:
-        m = _OPERATIONAL_MASK
-        if self.states[0]:
-            m |= 1 << BACKUPS[0]
-        if self.states[1]:
-            m |= 1 << BACKUPS[1]
-        return m
+        return self._mask
 
 
 @dataclass(slots=True)

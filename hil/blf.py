@@ -18,12 +18,17 @@ Containers hold at most 128 KiB uncompressed and an object may continue in the n
 container. The header is rewritten with the sizes and counts on ``stop()``; a killed
 run leaves every full container readable (the header then still says 0 objects,
 which the reader does not need).
+
+Full containers are deflated and written by one background thread, in order: zlib
+releases the GIL, so compression runs on the other core while the loop goes on. An
+error there (disk full) is raised by the next call or by ``stop()``.
 """
 from __future__ import annotations
 
 import datetime
 import struct
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 FILE_HEADER = struct.Struct("<4sLBBBBBBBBQQLL8H8H")
@@ -70,6 +75,8 @@ class FastBLFWriter:
         self.last: float | None = None
         self._parts: list[bytes] = []
         self._size = 0
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="blf-writer")
+        self._pending: list = []
         self._write_header(FILE_HEADER_SIZE)
 
     def on_message_received(self, msg) -> None:
@@ -103,7 +110,7 @@ class FastBLFWriter:
             self._flush()
 
     def _flush(self) -> None:
-        """Write full containers (and, at the end, the rest) to the file."""
+        """Hand full containers (and, when closing, the rest) to the writer thread."""
         if not self._size:
             return
         buf = b"".join(self._parts)
@@ -112,14 +119,24 @@ class FastBLFWriter:
             if len(raw) < MAX_CONTAINER and not self._closing:
                 buf = raw   # keep a partial container for later
                 break
-            payload = zlib.compress(raw, self.level) if self.level else raw
-            method = ZLIB_DEFLATE if self.level else NO_COMPRESSION
-            size = OBJ_BASE.size + CONTAINER.size + len(payload)
-            self.file.write(OBJ_BASE.pack(b"LOBJ", OBJ_BASE.size, 1, size, LOG_CONTAINER)
-                            + CONTAINER.pack(method, len(raw)) + payload + b"\x00" * (size % 4))
-            self.uncompressed_size += OBJ_BASE.size + CONTAINER.size + len(raw)
+            self._check()
+            self._pending.append(self._pool.submit(self._write_container, raw))
         self._parts = [buf] if buf else []
         self._size = len(buf)
+
+    def _check(self) -> None:
+        """Raise what the writer thread raised; forget finished writes."""
+        while self._pending and self._pending[0].done():
+            self._pending.pop(0).result()
+
+    def _write_container(self, raw: bytes) -> None:
+        payload = zlib.compress(raw, self.level) if self.level else raw
+        method = ZLIB_DEFLATE if self.level else NO_COMPRESSION
+        size = OBJ_BASE.size + CONTAINER.size + len(payload)
+        self.file.write(OBJ_BASE.pack(b"LOBJ", OBJ_BASE.size, 1, size, LOG_CONTAINER)
+                        + CONTAINER.pack(method, len(raw)) + payload + b"\x00" * (size % 4))
+        self.file.flush()
+        self.uncompressed_size += OBJ_BASE.size + CONTAINER.size + len(raw)
 
     _closing = False
 
@@ -135,6 +152,9 @@ class FastBLFWriter:
         self._closing = True
         try:
             self._flush()
+            self._pool.shutdown(wait=True)
+            for f in self._pending:
+                f.result()
             size = self.file.tell()
             self.file.seek(0)
             self._write_header(size)

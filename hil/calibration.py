@@ -9,6 +9,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from numba import njit
+
+
+@njit("UniTuple(int64, 8)(float64[::1], float64)", cache=True, nogil=True)
+def channel_codes(volts, code_per_v):  # pragma: no cover - compiled
+    """The eight channel volts -> DAC codes, each clamped to 0-100 V first (what
+    ``Calibration.volts_to_code`` does per value; NaN gives 0)."""
+    c = [0] * 8
+    for i in range(8):
+        v = volts[i]
+        if v > 100.0:
+            v = 100.0
+        c[i] = int(v * code_per_v + 0.5) if v > 0.0 else 0
+    return (c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7])
+
 
 @dataclass(frozen=True, kw_only=True)
 class Calibration:

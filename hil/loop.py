@@ -35,7 +35,7 @@ from firmware_model import protocol as P
 
 from . import metrics as M
 from .bus import BusSpec, open_bus, parse_bus
-from .calibration import Calibration
+from .calibration import Calibration, channel_codes
 from .config import (  # noqa: F401 (API)
     CONTROLLERS,
     OBSERVERS,
@@ -356,6 +356,7 @@ class Run:
         volts, backups, latency = self.volts, self.backups, self.latency
         ctrl_step = ctrl.step if closed else None
         pack, send, pump, perf = cmd.pack, self._send, self.pump, time.perf_counter
+        to_codes = channel_codes
         k = 0
         while k < n:
             t_rx = perf()
@@ -389,9 +390,8 @@ class Run:
                 u_arr[k] = u
             volts[k] = chans
             counter = (counter + 1) & 0xFF
-            # channel volts -> DAC codes, clamped to 0-100 V (plain floats: 8 values)
-            codes = [int((c if c < 100.0 else 100.0) * code_per_v + 0.5) if c > 0.0 else 0 for c in chans.tolist()]
-            send(P.fd_frame(P.ID_CMD, pack(counter, enable, *codes)))
+            # channel volts -> DAC codes, clamped to 0-100 V (compiled, 8 values)
+            send(P.fd_frame(P.ID_CMD, pack(counter, enable, *to_codes(chans, code_per_v))))
             latency[k] = perf() - t_rx
             k += 1
             self.k_done = k

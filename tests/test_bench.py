@@ -437,3 +437,16 @@ def test_heating_run_measures_the_papers_thermal_expansion(tmp_path):
     assert m["drift"]["internal_tc_rate_c_per_min"] == pytest.approx(1.0, abs=0.35)
     with pytest.raises(ConfigError, match="--warmup"):
         run(RunConfig(controller="open-loop", drive="step:0:0:0", warmup_s=10.0, clock="realtime", out=str(tmp_path)))
+
+
+def test_compiled_channel_codes_equal_the_calibrations_per_value_conversion():
+    # the loop converts the eight channel volts to DAC codes in one compiled call; each code
+    # must be Calibration.volts_to_code of its value, clamps at 0 and 100 V included
+    from hil.calibration import Calibration, channel_codes
+    cal = Calibration()
+    per_v = cal.volts_to_code(100.0) / 100.0
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        v = rng.uniform(-20, 120, 8)
+        v[rng.integers(0, 8)] = rng.choice([0.0, 100.0, 1e-9, 99.9999])
+        assert channel_codes(v, per_v) == tuple(cal.volts_to_code(x) for x in v)

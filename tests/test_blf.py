@@ -62,7 +62,7 @@ def test_fast_blf_without_stop_keeps_its_full_containers(tmp_path):
     frames = _frames(4000, seed=1)
     for m in frames:
         fast.on_message_received(m)
-    fast.file.flush()   # what the OS has when the process dies
+    fast._pool.shutdown(wait=True)   # the writer thread has written what it was given: the OS has it
     got = _read(tmp_path / "k.blf")
     assert 0 < len(got) < len(frames)
     assert all(x.equals(y, timestamp_delta=None, check_channel=False) for x, y in zip(got, frames))
