@@ -49,7 +49,11 @@ from .recorder import BusLog, RerunRecorder, write_json_atomic
 from .references import Profile, drive, reference
 from .simlink import TcpSim
 
-CHUNK = 1250  # samples per recording chunk (0.5 s; rerun's send_columns costs ~150 µs a call)
+# Samples per recording chunk. rerun's send_columns costs ~200 µs a call whatever its
+# length, and a chunk is 17 calls: 3.4 µs a sample at 1250 samples, 1.3 µs at 5000.
+# Real time sends 0.5 s chunks (0.5 s of wall time); lock-step 2 s of samples, which
+# at its speed is a fraction of a wall second, so the recording on disk is as current.
+CHUNK = {"realtime": 1250, "lockstep": 5000}
 
 
 def build_controller(cfg: RunConfig, model: ModelDescription, ts: float):
@@ -357,73 +361,78 @@ class Run:
         ctrl_step = ctrl.step if closed else None
         pack, send, pump, perf = cmd.pack, self._send, self.pump, time.perf_counter
         to_codes = channel_codes
+        chunk = CHUNK[self.cfg.clock]
         k = 0
-        while k < n:
-            t_rx = perf()
-            if v[1] == P.STATE_SAFE:
-                raise NodeStateError(f"node went to SAFE state at t = {k * ts:.4f} s (watchdog or fault); "
-                                     "the run stops, records so far are kept")
-            y = v[4] * um_per_code + um_zero
-            y_arr[k] = y
-            self.late_frames += v[3]
-            self.clamped += v[2]
-            if closed:
-                out = ctrl_step(y, ref[k:k + p_len])
-                chans, enable = out.channels, out.enable
-                u_arr[k], f_arr[k], p_arr[k] = out.u, out.f_hat, out.p_hat
-                states = out.backups
-                if states[0] or states[1]:
-                    backups[k] = states
-                if states != prev_states:
-                    for i, (a, b) in enumerate(zip(prev_states, states)):
-                        if b and not a:
-                            # eq. (16) switches on the previous sample's f̂a (the one below r_i)
-                            f_prev = f_arr[k - 1] if k else out.f_hat
-                            rec.event(k * ts, f"backup {i + 1} ON: f̂a = {f_prev:.3f} < r{i + 1} = "
-                                              f"{ctrl.realloc.thresholds[i]:g}", "WARN")
-                            rec.marker("tracking/fault_detected", k * ts, y)
-                    prev_states = states
-            else:
-                u = float(ref[k])
-                chans = np.where(open_on, u, 0.0)
-                enable = open_mask
-                u_arr[k] = u
-            volts[k] = chans
-            counter = (counter + 1) & 0xFF
-            # channel volts -> DAC codes, clamped to 0-100 V (compiled, 8 values)
-            send(P.fd_frame(P.ID_CMD, pack(counter, enable, *to_codes(chans, code_per_v))))
-            latency[k] = perf() - t_rx
-            k += 1
-            self.k_done = k
-            if self._stop_requested:
-                break
-            if k - self._flushed >= CHUNK:
-                self._flush_records(k)
-            if not k & 0xFF:
-                prog.update(k)
-            if k >= n:
-                break
-            if pump:
-                pump()
-            msg = self._wait_sensor(timeout, k * ts)
-            if realtime:
-                msg = self._newest_sensor(msg, k * ts)
-            v = unpack(msg.data)
-            if realtime:
-                # use the newest sample; samples we never answered are deadline misses
-                idx = v[5] - sample0
-                while idx < k:  # an older sample than the one due: wait for a newer one
-                    msg = self._newest_sensor(self._wait_sensor(timeout, k * ts), k * ts)
-                    v = unpack(msg.data)
+        late = clamped = 0   # the node's late/clamped flags, summed (kept in self after the loop)
+        try:
+            while k < n:
+                t_rx = perf()
+                if v[1] == P.STATE_SAFE:
+                    raise NodeStateError(f"node went to SAFE state at t = {k * ts:.4f} s (watchdog or fault); "
+                                         "the run stops, records so far are kept")
+                y = v[4] * um_per_code + um_zero
+                y_arr[k] = y
+                late += v[3]
+                clamped += v[2]
+                if closed:
+                    out = ctrl_step(y, ref[k:k + p_len])
+                    chans, enable = out.channels, out.enable
+                    u_arr[k], f_arr[k], p_arr[k] = out.u, out.f_hat, out.p_hat
+                    states = out.backups
+                    if states != prev_states:
+                        backups[k:] = states   # held until the next change (one write per change)
+                        for i, (a, b) in enumerate(zip(prev_states, states)):
+                            if b and not a:
+                                # eq. (16) switches on the previous sample's f̂a (the one below r_i)
+                                f_prev = f_arr[k - 1] if k else out.f_hat
+                                rec.event(k * ts, f"backup {i + 1} ON: f̂a = {f_prev:.3f} < r{i + 1} = "
+                                                  f"{ctrl.realloc.thresholds[i]:g}", "WARN")
+                                rec.marker("tracking/fault_detected", k * ts, y)
+                        prev_states = states
+                else:
+                    u = float(ref[k])
+                    chans = np.where(open_on, u, 0.0)
+                    enable = open_mask
+                    u_arr[k] = u
+                volts[k] = chans
+                counter = (counter + 1) & 0xFF
+                # channel volts -> DAC codes, clamped to 0-100 V (compiled, 8 values)
+                send(P.fd_frame(P.ID_CMD, pack(counter, enable, *to_codes(chans, code_per_v))))
+                latency[k] = perf() - t_rx
+                k += 1
+                self.k_done = k
+                if self._stop_requested:
+                    break
+                if k - self._flushed >= chunk:
+                    self._flush_records(k)
+                if not k & 0xFF:
+                    prog.update(k)
+                if k >= n:
+                    break
+                if pump:
+                    pump()
+                msg = self._wait_sensor(timeout, k * ts)
+                if realtime:
+                    msg = self._newest_sensor(msg, k * ts)
+                v = unpack(msg.data)
+                if realtime:
+                    # use the newest sample; samples we never answered are deadline misses
                     idx = v[5] - sample0
-                if idx > k:
-                    self.deadline_misses += min(idx, n) - k
-                    skip = min(idx, n) - k
-                    self.y[k:k + skip] = np.nan
-                    k = min(idx, n)
-                    self.k_done = k  # skipped samples are part of the run (their y is NaN)
-                    if k >= n:
-                        break
+                    while idx < k:  # an older sample than the one due: wait for a newer one
+                        msg = self._newest_sensor(self._wait_sensor(timeout, k * ts), k * ts)
+                        v = unpack(msg.data)
+                        idx = v[5] - sample0
+                    if idx > k:
+                        self.deadline_misses += min(idx, n) - k
+                        skip = min(idx, n) - k
+                        self.y[k:k + skip] = np.nan
+                        k = min(idx, n)
+                        self.k_done = k  # skipped samples are part of the run (their y is NaN)
+                        if k >= n:
+                            break
+        finally:   # also when the loop ends by an error or Ctrl-C
+            self.late_frames += late
+            self.clamped += clamped
         prog.done()
         self._flush_records(self.k_done)
         self._control(P.REQ_STOP)

@@ -1,8 +1,8 @@
 """Records of a run: rerun recording (run.rrd), bus log (bus.asc/.blf), metrics.json.
 
-The rerun recording is written as the run goes: samples are sent in 0.5 s chunks
-(hil.loop.CHUNK samples) with ``send_columns`` on the ``time`` duration timeline (no
-per-sample log calls); rerun writes them from its own thread, and the stream is
+The rerun recording is written as the run goes: samples are sent in chunks
+(hil.loop.CHUNK: 0.5 s of samples in real time, 2 s in lock-step) with
+``send_columns`` on the ``time`` duration timeline (no per-sample log calls); rerun writes them from its own thread, and the stream is
 flushed to disk at least once a second of wall time (``FLUSH_EVERY_S``), so a killed
 run still leaves a readable file up to about its last second. A flush waits for
 rerun's writer; flushing every chunk cost ~2 µs per sample. The blueprint opens on the views an engineer
