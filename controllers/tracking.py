@@ -134,6 +134,14 @@ def _lti_advance(a, b, x, u):  # pragma: no cover - compiled
         x[i] = tmp[i]
 
 
+def _ref_vector(ref) -> np.ndarray:
+    """The reference as the kernels take it: a non-empty C-contiguous float64 vector."""
+    ref = np.ascontiguousarray(np.atleast_1d(np.asarray(ref, dtype=float)))
+    if ref.ndim != 1 or not ref.shape[0]:
+        raise ValueError(f"ref: expected r[k] (a number) or r[k], r[k+1], ... (1-D), got shape {ref.shape}")
+    return ref
+
+
 class MPC:
     """MPC on the nominal G(s) of eq. (20) with integral action, solved with OSQP.
 
@@ -237,10 +245,8 @@ class MPC:
 
     def step(self, y: float, ref) -> float:
         if (type(ref) is not np.ndarray or ref.dtype != np.float64 or ref.ndim != 1 or not ref.shape[0]
-                or not ref.flags.c_contiguous):   # the kernels take a C-contiguous float64 vector
-            ref = np.ascontiguousarray(np.atleast_1d(np.asarray(ref, dtype=float)))
-            if ref.ndim != 1 or not ref.shape[0]:
-                raise ValueError(f"ref: expected r[k] (a number) or r[k], r[k+1], ... (1-D), got shape {ref.shape}")
+                or not ref.flags.c_contiguous):
+            ref = _ref_vector(ref)
         if self.exact_shortcut:   # the integral and the closed form in one compiled call
             ok, u, self.integral = _mpc_exact_step(self._gain, self._w, self.x, y, ref, self.p, self.u_prev,
                                                    self.integral, self.ki, self.ts, self.u_min, self.u_max)
@@ -272,8 +278,8 @@ class MPC:
     def _unconstrained(self, y: float, ref) -> float | None:
         """First move of the unconstrained minimiser if it satisfies every bound, else None."""
         if (type(ref) is not np.ndarray or ref.dtype != np.float64 or ref.ndim != 1 or not ref.shape[0]
-                or not ref.flags.c_contiguous):   # the kernels take a C-contiguous float64 vector
-            ref = np.ascontiguousarray(np.atleast_1d(np.asarray(ref, dtype=float)))
+                or not ref.flags.c_contiguous):
+            ref = _ref_vector(ref)
         ok, z0 = _mpc_unconstrained(self._gain, self._w, self.x, y, ref, self.p, self.u_prev,
                                     self.u_min - self.integral, self.u_max - self.integral)
         return z0 if ok else None
