@@ -138,6 +138,10 @@ class VirtualNode:
         self._status = P.codec("NODE_STATUS")
         self._temps = P.codec("NODE_TEMPS")
         self.sent = 0
+        # the per-sample path's constants, looked up once (tick runs 2500 times a second)
+        self._v_max = float(el.channel_max_v)
+        self._status_every = self.cfg.status_every
+        self._adc = (el.sensor_zero_um, el.sensor_v_per_um, el.adc_full_scale_v, el.adc_max_code)
         self._lock = threading.RLock()
 
     # -- frames in ------------------------------------------------------------------
@@ -194,6 +198,7 @@ class VirtualNode:
                 self.send_sensor()
 
     def _on_cmd(self, msg: can.Message) -> None:
+        """A BENCH_CMD (lock held by ``handle``); in lock-step it advances one sample."""
         valid = self._check_len(msg, self._cmd)
         if valid:
             v = self._cmd.unpack(msg.data)   # (Counter, Enable, Dac1..Dac8), DBC order
@@ -215,7 +220,7 @@ class VirtualNode:
         if self.clock == "lockstep" and self.state in (P.STATE_RUNNING, P.STATE_SAFE):
             if not valid or not self.cmd_fresh:
                 self.since_valid += 1
-            self.tick()
+            self._tick()   # the lock is already held: handle() took it
 
     # -- sampling -----------------------------------------------------------------
     def _to_zero(self) -> None:
@@ -231,38 +236,46 @@ class VirtualNode:
         # DAC x amplifier x enable, then the clamp, always (compiled: _dac_to_channels)
         if self.enable != self._row_mask:   # the per-channel V/code row of this enable mask
             self._row_mask, self._row = self.enable, self._scale_by_mask[self.enable]
-        self.clamped = _dac_to_channels(self.codes, self._row, self.el.channel_max_v, self.volts)
+        self.clamped = _dac_to_channels(self.codes, self._row, self._v_max, self.volts)
         return self.volts
 
     def tick(self) -> None:
         """One sample period: watchdog, hold the channel voltages, sample the sensor."""
         with self._lock:
-            if self.state == P.STATE_BOOT:
-                return
-            if self.clock == "realtime" and self.state == P.STATE_RUNNING:
+            self._tick()
+
+    def _tick(self) -> None:
+        """``tick`` with the lock held (lock-step: from ``_on_cmd``, under ``handle``'s lock)."""
+        state = self.state
+        if state == P.STATE_BOOT:
+            return
+        if state == P.STATE_RUNNING:
+            if self.clock == "realtime":
                 if not self.cmd_fresh:
                     self.since_valid += 1
                     self.late = True
                 else:
                     self.late = False
-            if self.state == P.STATE_RUNNING and self.since_valid > self.watchdog_periods:
+            if self.since_valid > self.watchdog_periods:
                 self.state = P.STATE_SAFE
                 self.safe_reason = P.SAFE_WATCHDOG
                 self.watchdog_trips += 1
                 self._to_zero()
                 self.send_status()
-            self.cmd_fresh = False
-            volts = self.channel_volts()
-            if self.sample % CHAMBER_EVERY == 0:
-                self.plant.temperature_c = self.chamber.step(CHAMBER_EVERY * self.el.ts)
+        self.cmd_fresh = False
+        volts = self.channel_volts()
+        sample = self.sample
+        if sample % CHAMBER_EVERY == 0:
+            self.plant.temperature_c = self.chamber.step(CHAMBER_EVERY * self.el.ts)
+        if self.pending_faults:
             self._fault_triggers()
-            x = self.plant.step(volts)
-            self._x_filt += (x - self._x_filt) * self._filt_a
-            self.sample += 1
-            self.send_sensor()
-            if self.sample % self.cfg.status_every == 0:
-                self.send_status()
-                self.send_temps()
+        x = self.plant.step_unchecked(volts)   # volts: the node's own 8-float64 buffer
+        self._x_filt += (x - self._x_filt) * self._filt_a
+        self.sample = sample = sample + 1
+        self.send_sensor()
+        if sample % self._status_every == 0:
+            self.send_status()
+            self.send_temps()
 
     def add_fault(self, fault: "PendingFault") -> None:
         """Queue a fault for ``_fault_triggers`` (the simulation port's way in)."""
@@ -313,8 +326,11 @@ class VirtualNode:
     def send_sensor(self) -> None:
         if self.bus is None:
             return
-        data = self._sensor.pack(self.cmd_counter, self.state, int(self.clamped), int(self.late),
-                                 self.el.um_to_adc(self.plant.measure()), self.sample & 0xFFFFFFFF)
+        zero, v_per_um, full_scale, max_code = self._adc   # el.um_to_adc, inlined (same arithmetic)
+        code = int(round((self.plant.measure() - zero) * v_per_um / full_scale * max_code))
+        code = 0 if code < 0 else max_code if code > max_code else code
+        data = self._sensor.pack(self.cmd_counter, self.state, int(self.clamped), int(self.late), code,
+                                 self.sample & 0xFFFFFFFF)
         try:
             self.bus.send(P.fd_frame(P.ID_SENSOR, data))
             self.sent += 1

@@ -225,10 +225,16 @@ class DPSAPlant:
         eight channels was most of the plant's time): the operators are updated in
         place, and sum_i a_i (psi u_i - s h_i) = psi (a . u) - s sum_ij a_i w_j state_ij.
         """
-        if type(volts) is not np.ndarray or volts.dtype != np.float64 or volts.shape != (N_CHANNELS,):
-            volts = np.asarray(volts, dtype=float)   # the kernel reads exactly 8 float64, unchecked
+        if (type(volts) is not np.ndarray or volts.dtype != np.float64 or volts.shape != (N_CHANNELS,)
+                or not volts.flags.c_contiguous):
+            volts = np.ascontiguousarray(volts, dtype=float)   # the kernel reads exactly 8 float64, unchecked
             if volts.shape != (N_CHANNELS,):
                 raise ValueError(f"volts: expected {N_CHANNELS} channel voltages, got shape {volts.shape}")
+        return self.step_unchecked(volts)
+
+    def step_unchecked(self, volts: np.ndarray) -> float:
+        """``step`` for a caller whose buffer is already a C-contiguous float64 array of
+        the eight channels (the node's own DAC output): the same arithmetic, no check."""
         x0, self.last_force = _plant_step(volts, self.hyst.state, self.hyst.r, self._aw, self.alive, self._coef,
                                           self.state, self.t)
         # thermal expansion, driven by the body temperature's rate of change
