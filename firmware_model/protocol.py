@@ -12,10 +12,11 @@ with bit-rate switch, stuff bits counted worst case (see ``frame_bits``).
 from __future__ import annotations
 
 import math
+from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
-from typing import Iterable
 
 import can
 import cantools
@@ -305,22 +306,29 @@ def frame_time_s(n_bytes: int, *, nominal_bitrate: float = 1e6, data_bitrate: fl
     return nom / nominal_bitrate + dat / data_bitrate
 
 
-def bus_load(frames: Iterable, duration_s: float, *, nominal_bitrate: float = 1e6,
+def frame_shape(msg) -> tuple:
+    """What the bus time of a frame depends on: (n_bytes, is_fd, brs, extended)."""
+    return len(msg.data), msg.is_fd, msg.bitrate_switch, msg.is_extended_id
+
+
+def bus_load(frames, duration_s: float, *, nominal_bitrate: float = 1e6,
              data_bitrate: float = 5e6) -> float:
     """Fraction of ``duration_s`` the bus is busy carrying ``frames``.
 
-    ``frames`` are python-can Messages or (n_bytes, is_fd, brs, extended) tuples.
+    ``frames`` are python-can Messages or ``frame_shape`` tuples (n_bytes, is_fd, brs,
+    extended), or a mapping of such tuples to how many frames had that shape (the
+    bench's bus log counts them so).
     """
     if duration_s <= 0:
         raise ValueError(f"duration_s: expected > 0, got {duration_s}")
+    if isinstance(frames, Mapping):
+        counts = frames
+    else:
+        counts = Counter(f if isinstance(f, tuple) else frame_shape(f) for f in frames)
     busy = 0.0
-    for f in frames:
-        if isinstance(f, tuple):
-            n, fd, brs, ext = f
-        else:
-            n, fd, brs, ext = len(f.data), f.is_fd, f.bitrate_switch, f.is_extended_id
-        busy += frame_time_s(n, nominal_bitrate=nominal_bitrate, data_bitrate=data_bitrate,
-                             fd=fd, brs=brs and fd, extended=ext)
+    for (n, fd, brs, ext), count in counts.items():
+        busy += count * frame_time_s(n, nominal_bitrate=nominal_bitrate, data_bitrate=data_bitrate,
+                                     fd=fd, brs=brs and fd, extended=ext)
     return busy / duration_s
 
 

@@ -78,35 +78,52 @@ class FastBLFWriter:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="blf-writer")
         self._pending: list = []
         self._write_header(FILE_HEADER_SIZE)
+        self.file.flush()   # a run killed before its first container still leaves a BLF file
 
     def on_message_received(self, msg) -> None:
-        ts = msg.timestamp
+        self.write((msg,))
+
+    def write(self, msgs) -> None:
+        """Log frames in order (the bench hands over a recording chunk's worth at once:
+        one tight loop over the batch costs about half of a call per frame made while
+        the control loop runs, whose own work keeps the caches busy in between)."""
+        if not msgs:
+            return
         start = self.start
         if start is None:   # the file's time origin, kept to the ms (SYSTEMTIME's resolution)
-            start = self.start = int(ts * 1000) / 1000
+            start = self.start = int(msgs[0].timestamp * 1000) / 1000
+        parts = self._parts
+        append = parts.append
+        chan = self.channel
+        fd_pack, can_pack, err_pack = FD_OBJ.pack, CAN_OBJ.pack, ERR_OBJ.pack
+        fd_dlc = _FD_DLC
+        size = self._size
+        for msg in msgs:
+            ts = msg.timestamp
+            tns = int((ts - start) * 1e9)
+            if tns < 0:
+                tns = 0
+            arb = msg.arbitration_id | EXT_ID if msg.is_extended_id else msg.arbitration_id
+            flags = REMOTE if msg.is_remote_frame else 0
+            if not msg.is_rx:
+                flags |= DIR
+            data = bytes(msg.data)
+            if msg.is_error_frame:
+                obj = err_pack(b"LOBJ", HEAD, 1, ERR_OBJ.size, CAN_ERROR_EXT, TIME_ONE_NANS, 0, 0, tns,
+                               chan, 0, 0, 0, 0, fd_dlc[min(msg.dlc, 64)], 0, arb, 0, data)
+            elif msg.is_fd:
+                fd = EDL | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0)
+                obj = fd_pack(b"LOBJ", HEAD, 1, FD_OBJ.size, CAN_FD_MESSAGE, TIME_ONE_NANS, 0, 0, tns,
+                              chan, flags, fd_dlc[min(msg.dlc, 64)], arb, 0, 0, fd, len(data), data)
+            else:
+                obj = can_pack(b"LOBJ", HEAD, 1, CAN_OBJ.size, CAN_MESSAGE, TIME_ONE_NANS, 0, 0, tns,
+                               chan, flags, msg.dlc, arb, data)
+            append(obj)
+            size += len(obj)
         self.last = ts
-        tns = int((ts - start) * 1e9)
-        if tns < 0:
-            tns = 0
-        arb = msg.arbitration_id | EXT_ID if msg.is_extended_id else msg.arbitration_id
-        flags = REMOTE if msg.is_remote_frame else 0
-        if not msg.is_rx:
-            flags |= DIR
-        data = bytes(msg.data)
-        if msg.is_error_frame:
-            obj = ERR_OBJ.pack(b"LOBJ", HEAD, 1, ERR_OBJ.size, CAN_ERROR_EXT, TIME_ONE_NANS, 0, 0, tns,
-                               self.channel, 0, 0, 0, 0, _FD_DLC[min(msg.dlc, 64)], 0, arb, 0, data)
-        elif msg.is_fd:
-            fd = EDL | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0)
-            obj = FD_OBJ.pack(b"LOBJ", HEAD, 1, FD_OBJ.size, CAN_FD_MESSAGE, TIME_ONE_NANS, 0, 0, tns,
-                              self.channel, flags, _FD_DLC[min(msg.dlc, 64)], arb, 0, 0, fd, len(data), data)
-        else:
-            obj = CAN_OBJ.pack(b"LOBJ", HEAD, 1, CAN_OBJ.size, CAN_MESSAGE, TIME_ONE_NANS, 0, 0, tns,
-                               self.channel, flags, msg.dlc, arb, data)
-        self._parts.append(obj)
-        self._size += len(obj)
-        self.object_count += 1
-        if self._size >= MAX_CONTAINER:
+        self.object_count += len(msgs)
+        self._size = size
+        if size >= MAX_CONTAINER:
             self._flush()
 
     def _flush(self) -> None:

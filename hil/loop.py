@@ -171,8 +171,8 @@ class Run:
     def _send(self, msg: can.Message) -> None:
         self.bus.send(msg)
         msg.timestamp = time.time()
+        msg.is_rx = False   # logged as the bench's own (Tx) frame
         self.log(msg)
-        self.tx_frames.append((len(msg.data), True, True, False))
 
     def _other(self, msg: can.Message, t: float) -> None:
         """STATUS and TEMPS frames: recorded; a safe state ends the run."""
@@ -205,7 +205,6 @@ class Run:
                                               f"{timeout:g} s on {self.spec}; is the node running on this bus?")
                     continue
             self.log(msg)
-            self.rx_frames.append((len(msg.data), msg.is_fd, msg.bitrate_switch, msg.is_extended_id))
             if msg.arbitration_id == P.ID_SENSOR:
                 return msg
             self._other(msg, t)
@@ -218,7 +217,6 @@ class Run:
             if nxt is None:
                 return msg
             self.log(nxt)
-            self.rx_frames.append((len(nxt.data), nxt.is_fd, nxt.bitrate_switch, nxt.is_extended_id))
             if nxt.arbitration_id == P.ID_SENSOR:
                 msg = nxt
             else:
@@ -244,9 +242,7 @@ class Run:
             if other != cfg.log_format:
                 (self.out / f"bus.{other}").unlink(missing_ok=True)
         self.buslog = BusLog(self.out / f"bus.{cfg.log_format}")
-        self.log = self.buslog
-        self.tx_frames: list = []
-        self.rx_frames: list = []
+        self.log = self.buslog.append   # one list append per frame; written at each flush
         self.temps_seen: list = []
         self.safe_seen = False
         self.last_status = None
@@ -361,6 +357,7 @@ class Run:
         ctrl_step = ctrl.step if closed else None
         pack, send, pump, perf = cmd.pack, self._send, self.pump, time.perf_counter
         to_codes = channel_codes
+        buslog_flush = self.buslog.flush
         chunk = CHUNK[self.cfg.clock]
         k = 0
         late = clamped = 0   # the node's late/clamped flags, summed (kept in self after the loop)
@@ -407,6 +404,8 @@ class Run:
                     self._flush_records(k)
                 if not k & 0xFF:
                     prog.update(k)
+                    if not k & 0x1FF:   # the bus log on disk lags by at most 512 periods
+                        buslog_flush()
                 if k >= n:
                     break
                 if pump:
@@ -475,6 +474,10 @@ class Run:
                 truth = self.sim.truth()
         except Exception as e:  # scoring without truth is still worth the records
             self.error = (self.error or "") + f"; ground truth unavailable: {e}"
+        try:   # the bus log's last frames (STOP, the drain) are counted in the metrics too
+            self.buslog.flush()
+        except Exception as e:  # a full disk must not cost the metrics
+            self.error = (self.error or "") + f"; bus log not written completely: {e}"
         try:
             metrics = self._metrics(truth, wall)
         finally:
@@ -527,7 +530,8 @@ class Run:
             faults = [{"layer": f["layer"], "t_fault_s": f["t_fault_s"], "t_detected_s": None, "t_backup_on_s": None,
                        "backup_layer": None, "convergence_s": None} for f in truth.get("faults", [])]
             diag = {"false_alarms": 0, "missed": len(faults) if closed and cfg.observer != "none" else None}
-        frames = self.tx_frames + self.rx_frames
+        shapes = self.buslog.shapes[False] + self.buslog.shapes[True]   # every frame, by shape
+        n_tx, n_rx = self.buslog.tx_frames, self.buslog.rx_frames
         dur = max(k, 1) * self.ts
         lat = self.latency[:k] * 1e6
         u_done = self.u[:k][valid]  # samples the bench answered (real time skips some)
@@ -550,8 +554,8 @@ class Run:
             "drift": self._drift(k, valid) if not closed else None,
             "saturation": {"samples_at_limit": sat, "fraction": sat / max(int(valid.sum()), 1),
                            "clamped_frames": self.clamped},
-            "bus": {"frames": len(frames), "tx_frames": len(self.tx_frames), "rx_frames": len(self.rx_frames),
-                    "load": P.bus_load(frames, dur) if frames else 0.0, "nominal_bitrate": 1_000_000,
+            "bus": {"frames": n_tx + n_rx, "tx_frames": n_tx, "rx_frames": n_rx,
+                    "load": P.bus_load(shapes, dur) if shapes else 0.0, "nominal_bitrate": 1_000_000,
                     "data_bitrate": 5_000_000, "period_load": P.period_load()},
             "timing": {"steps": k, "wall_s": wall, "loop_s": getattr(self, "loop_s", None),
                        "steps_per_s": k / self.loop_s if getattr(self, "loop_s", 0) else None,

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import Counter
 from pathlib import Path
 
 import can
@@ -147,7 +148,17 @@ class RerunRecorder:
 
 
 class BusLog:
-    """The bus traffic in a python-can log format (.asc default, or .blf)."""
+    """The bench's bus traffic: every frame it sends and receives, in a python-can log
+    format (.blf, the default, or .asc), and the frames counted by direction and shape
+    for the bus load.
+
+    Logging a frame is one list append (``append``, or calling the log); ``flush()``
+    writes what was collected. The loop flushes every 512 periods, with every
+    recording chunk and on any exit, so a killed run loses at most the last ~0.2 s:
+    writing a batch in one tight loop cost far less than writing each frame in the
+    middle of the control period (MPC loop: ~5 µs a period less, measured). Logged frames must not change afterwards (the bench logs the frames it
+    received and the ones it built to send, and neither is touched again).
+    """
 
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -157,23 +168,53 @@ class BusLog:
             self.writer = can.ASCWriter(str(self.path))
         else:
             raise ValueError(f"bus log: expected a .asc or .blf path, got {self.path}")
+        self._batch: list = []
+        self.append = self._batch.append
         self.frames = 0
+        self.shapes: dict[bool, Counter] = {False: Counter(), True: Counter()}   # is_rx -> frame_shape -> n
 
     def __call__(self, msg: can.Message) -> None:
-        # BLF stores channels as numbers and python-can derives them from the channel
-        # name's digits: a virtual bus named 'piezo-hil-1a2b70041' would overflow the
-        # 16-bit field. The log holds one bus, logged as the writer's default channel.
-        msg.channel = None
-        self.writer.on_message_received(msg)
-        self.frames += 1
+        self._batch.append(msg)
+
+    @property
+    def tx_frames(self) -> int:
+        return sum(self.shapes[False].values())
+
+    @property
+    def rx_frames(self) -> int:
+        return sum(self.shapes[True].values())
 
     def flush(self) -> None:
+        """Write the collected frames and count them (the batch is emptied even if
+        writing fails, so a full disk does not make the next flush repeat frames)."""
+        batch = self._batch
+        if batch:
+            try:
+                tx, rx = self.shapes[False], self.shapes[True]
+                for m in batch:
+                    # P.frame_shape, inlined
+                    (rx if m.is_rx else tx)[(len(m.data), m.is_fd, m.bitrate_switch, m.is_extended_id)] += 1
+                if isinstance(self.writer, FastBLFWriter):
+                    self.writer.write(batch)
+                else:
+                    # ASC numbers channels from the name's digits: a virtual bus called
+                    # 'piezo-hil-1a2b70041' is not channel 1a2b70041. The log holds one
+                    # bus, logged as the writer's default channel.
+                    for m in batch:
+                        m.channel = None
+                        self.writer.on_message_received(m)
+                self.frames += len(batch)
+            finally:
+                batch.clear()
         f = getattr(self.writer, "file", None)
         if f is not None and hasattr(f, "flush") and self.path.suffix == ".asc":
             f.flush()
 
     def close(self) -> None:
-        self.writer.stop()
+        try:
+            self.flush()
+        finally:
+            self.writer.stop()
 
 
 def write_json_atomic(path: Path, data: dict) -> None:

@@ -10,6 +10,7 @@ import can
 import numpy as np
 import pytest
 
+from firmware_model import protocol as P
 from hil.bus import open_bus, parse_bus
 from hil.cli import main as cli_main
 from hil.errors import BusOpenError, ConfigError
@@ -110,8 +111,14 @@ def test_bus_log_reads_back_with_python_can_and_decodes_with_the_dbc(paper_run):
     assert all(c["Enable"] & 0b01111110 == 0b01111110 for c in cmds)       # operational always on
     assert cmds[-1]["Enable"] == 0xFF                                       # both backups at the end
     assert sensors[1]["Sample"] == 1 and sensors[-1]["Sample"] == 8024
-    total = sum(1 for _ in can.LogReader(str(out / "bus.blf")))
-    assert total == m["bus"]["frames"]
+    # direction: the bench's commands are its own (Tx), the node's frames received (Rx)
+    assert not any(c["_rx"] for c in cmds) and all(s["_rx"] for s in sensors)
+    logged = list(can.LogReader(str(out / "bus.blf")))
+    assert len(logged) == m["bus"]["frames"]
+    assert sum(not f.is_rx for f in logged) == m["bus"]["tx_frames"] == 8025 + 2    # + START, STOP
+    assert sum(f.is_rx for f in logged) == m["bus"]["rx_frames"]
+    # the load from the log's own frames equals the one the metrics counted while logging
+    assert m["bus"]["load"] == pytest.approx(P.bus_load(logged, m["run"]["duration_s"]), rel=1e-12)
 
 
 @pytest.mark.parametrize("controller", ["pid", "fffb"])
@@ -342,6 +349,7 @@ def test_cli_run_prints_a_summary_and_writes_records(tmp_path, capsys):
     assert m["faults"] == [] and m["records"]["bus_log"] == "bus.asc"
     frames = bus_frames(tmp_path / "r" / "bus.asc")
     assert len(frames["BENCH_CMD"]) == 3000
+    assert not any(c["_rx"] for c in frames["BENCH_CMD"]) and all(s["_rx"] for s in frames["NODE_SENSOR"])
     rc = cli_main(["run", "--out", str(tmp_path / "x"), "--bus", "socketcan:vcan9", "--quiet"])
     assert rc == 1
 

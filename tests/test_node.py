@@ -108,6 +108,13 @@ def test_classic_frame_worst_case_is_the_textbook_135_bits():
 def test_bus_load_counts_messages():
     msgs = [frame(P.ID_CMD, bytes(20)) for _ in range(2500)]
     assert P.bus_load(msgs, 1.0) == pytest.approx(2500 * (33e-6 + 240 / 5e6))
+    # the same frames as shape tuples, or as shape -> count (what the bench's bus log keeps)
+    mixed = msgs + [frame(P.ID_SENSOR, bytes(12)) for _ in range(2500)]
+    shapes = [P.frame_shape(m) for m in mixed]
+    counts = {(20, True, True, False): 2500, (12, True, True, False): 2500}
+    assert P.bus_load(shapes, 1.0) == pytest.approx(P.bus_load(mixed, 1.0), rel=1e-12)
+    assert P.bus_load(counts, 1.0) == pytest.approx(P.bus_load(mixed, 1.0), rel=1e-12)
+    assert P.bus_load(mixed, 1.0) > P.bus_load(msgs, 1.0)
 
 
 # -- state machine, clamping, watchdog ---------------------------------------------------------

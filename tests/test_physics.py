@@ -209,3 +209,15 @@ def test_compiled_plant_step_is_eq_1_to_4_in_numpy():
     assert np.allclose(plant.hyst.state, bank.state, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="volts: expected 8 channel voltages"):
         plant.step(np.zeros(7))
+
+
+def test_step_takes_any_eight_voltages_the_same_way():
+    # a list, ints, a strided column of a table: converted, and the same period as a plain
+    # float64 vector (the kernel itself reads only C-contiguous float64)
+    table = np.tile(np.array([0, 10, 20, 30, 40, 50, 60, 70], dtype=float)[:, None], (1, 3))
+    runs = []
+    for volts in (table[:, 1], [0, 10, 20, 30, 40, 50, 60, 70], np.arange(0, 80, 10), table[:, 0].copy()):
+        plant = DPSAPlant(PlantParams(noise_um=0.0), TS, np.random.default_rng(5))
+        runs.append([plant.step(volts) for _ in range(50)])
+    assert all(r == runs[-1] for r in runs)
+    assert runs[-1][-1] > 0.5
