@@ -33,6 +33,7 @@ R1, R2 = -0.5, -0.6
 BACKUPS = (0, 7)
 OPERATIONAL = (1, 2, 3, 4, 5, 6)
 N_CHANNELS = 8
+N_OPERATIONAL = len(OPERATIONAL)
 _OPERATIONAL_MASK = sum(1 << c for c in OPERATIONAL)
 # eq. (16)'s (s1, 1, 1, 1, 1, 1, 1, s2) for (s1, s2) = index bits 0 and 1
 _CHANNEL_ROWS = [np.array([float(i & 1), 1, 1, 1, 1, 1, 1, float(i >> 1)]) for i in range(4)]
@@ -71,18 +72,31 @@ class Reallocation:
         """Eq. (16): u on the operational layers and on the backups switched on, else 0."""
         return np.multiply(self._row, u, out=out)
 
+    @property
+    def row(self) -> np.ndarray:
+        """Eq. (16)'s (s1, 1, 1, 1, 1, 1, 1, s2) as floats: channels = row * u (shared; do
+        not write to it)."""
+        return self._row
+
     def enable_mask(self) -> int:
         return self._mask
 
 
 @dataclass(slots=True)
 class StepOut:
+    """One period's result. The eight channel commands are ``row * u`` (eq. 16):
+    ``channels`` computes them; the bench's compiled DAC conversion takes ``row`` and
+    ``u`` directly."""
     u: float
-    channels: np.ndarray
+    row: np.ndarray
     enable: int
     f_hat: float
     p_hat: float
     backups: tuple
+
+    @property
+    def channels(self) -> np.ndarray:
+        return self.row * self.u
 
 
 class FaultTolerantController:
@@ -106,7 +120,6 @@ class FaultTolerantController:
         self.u_prev = 0.0
         self.h_prev = 0.0
         self.n = self.model.n_nominal
-        self._channels = np.zeros(N_CHANNELS)
         self.f_hat = 0.0
 
     @property
@@ -121,19 +134,18 @@ class FaultTolerantController:
         """One period: observers on (y, last command), reallocation, tracking command."""
         p_hat = 0.0
         realloc = self.realloc
-        if self.observer is not None:
-            switched = realloc.n_switched
-            factor = ((len(OPERATIONAL) + switched) - switched) / self.n   # (n_on + f_ar) / n, trap 4
+        states = realloc.states
+        observer = self.observer
+        if observer is not None:
+            switched = states[0] + states[1]
+            factor = ((N_OPERATIONAL + switched) - switched) / self.n   # (n_on + f_ar) / n, trap 4
             f_prev = self.f_hat
-            self.f_hat = self.observer.step(y, self.u_prev, factor, self.h_prev)
-            p_hat = self.observer.tpo.p
-            if self.reallocate:
+            self.f_hat, p_hat = observer.step2(y, self.u_prev, factor, self.h_prev)
+            if self.reallocate and f_prev < realloc.thresholds[0]:   # else eq. (16) cannot move
                 realloc.update(f_prev, self.ts)
         tracking = self.tracking
         u = tracking.step(y, ref)
         tracking.applied(u)
         self.h_prev = self.pi.step(u)
         self.u_prev = u
-        states = realloc.states
-        return StepOut(u, realloc.channels(u, self._channels), realloc.enable_mask(), self.f_hat, p_hat,
-                       (states[0], states[1]))
+        return StepOut(u, realloc._row, realloc._mask, self.f_hat, p_hat, (states[0], states[1]))

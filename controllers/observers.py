@@ -222,8 +222,12 @@ class FaultObserver:
 
     def step(self, y: float, u: float, factor: float, h: float) -> float:
         """HGO -> TPO -> SMO, as ``hgo.step``, ``tpo.step`` and ``smo.step`` in turn (tested),
-        in one compiled call."""
+        in one compiled call. Returns f-hat."""
+        return self.step2(y, u, factor, h)[0]
+
+    def step2(self, y: float, u: float, factor: float, h: float) -> tuple[float, float]:
+        """``step`` returning (f-hat, p-hat)."""
         g, t = self.hgo, self.tpo
-        f_hat, self.tpo.p = _chain_step(g._s, g.ad, g._g0, g._g1, g.kd33, t.k_m, t.b_m, self.smo._s, self.smo._c,
-                                        y, u, factor, h)
-        return f_hat
+        f_hat, t.p = _chain_step(g._s, g.ad, g._g0, g._g1, g.kd33, t.k_m, t.b_m, self.smo._s, self.smo._c,
+                                 y, u, factor, h)
+        return f_hat, t.p

@@ -35,7 +35,7 @@ from firmware_model import protocol as P
 
 from . import metrics as M
 from .bus import BusSpec, open_bus, parse_bus
-from .calibration import Calibration, channel_codes
+from .calibration import Calibration, command_codes
 from .config import (  # noqa: F401 (API)
     CONTROLLERS,
     OBSERVERS,
@@ -187,7 +187,14 @@ class Run:
                 self.safe_seen = True
                 self.rec.event(t, f"node in SAFE state (reason {v['SafeReason']})", "ERROR")
 
-    def _wait_sensor(self, timeout: float, t: float) -> can.Message:
+    def _wait_sensor(self, timeout: float, t: float, first: can.Message | None = None) -> can.Message:
+        """The next NODE_SENSOR frame; frames before it are logged and handled.
+        ``first``: a frame the caller has already taken off the bus."""
+        if first is not None:
+            self.log(first)
+            if first.arbitration_id == P.ID_SENSOR:
+                return first
+            self._other(first, t)
         recv = self.bus.recv
         deadline = None
         while True:
@@ -349,15 +356,16 @@ class Run:
         code_per_v = cal.volts_to_code(100.0) / 100.0  # the calibration's DAC code per channel volt
         um_per_code, um_zero = cal.um_per_code, cal.sensor_zero_um   # y = cal.adc_to_um(code), inlined
         open_mask = sum(1 << c for c in (1, 2, 3, 4, 5, 6))
-        open_on = np.array([(open_mask >> c) & 1 for c in range(8)], dtype=bool)
+        open_row = np.array([float((open_mask >> c) & 1) for c in range(8)])   # open loop: u on ch2-7
         realtime = self.cfg.clock == "realtime"
         prev_states = (False, False)
         y_arr, u_arr, f_arr, p_arr = self.y, self.u, self.f_hat, self.p_hat
         volts, backups, latency = self.volts, self.backups, self.latency
         ctrl_step = ctrl.step if closed else None
         pack, send, pump, perf = cmd.pack, self._send, self.pump, time.perf_counter
-        to_codes = channel_codes
+        to_codes = command_codes
         buslog_flush = self.buslog.flush
+        recv, log, id_sensor = self.bus.recv, self.log, P.ID_SENSOR
         chunk = CHUNK[self.cfg.clock]
         k = 0
         late = clamped = 0   # the node's late/clamped flags, summed (kept in self after the loop)
@@ -373,8 +381,8 @@ class Run:
                 clamped += v[2]
                 if closed:
                     out = ctrl_step(y, ref[k:k + p_len])
-                    chans, enable = out.channels, out.enable
-                    u_arr[k], f_arr[k], p_arr[k] = out.u, out.f_hat, out.p_hat
+                    u, row, enable = out.u, out.row, out.enable   # channels: row * u (eq. 16)
+                    u_arr[k], f_arr[k], p_arr[k] = u, out.f_hat, out.p_hat
                     states = out.backups
                     if states != prev_states:
                         backups[k:] = states   # held until the next change (one write per change)
@@ -388,16 +396,14 @@ class Run:
                         prev_states = states
                 else:
                     u = float(ref[k])
-                    chans = np.where(open_on, u, 0.0)
+                    row = open_row
                     enable = open_mask
                     u_arr[k] = u
-                volts[k] = chans
                 counter = (counter + 1) & 0xFF
-                # channel volts -> DAC codes, clamped to 0-100 V (compiled, 8 values)
-                send(P.fd_frame(P.ID_CMD, pack(counter, enable, *to_codes(chans, code_per_v))))
+                # channel volts row * u -> volts[k] and DAC codes, clamped to 0-100 V (compiled)
+                send(P.fd_frame(P.ID_CMD, pack(counter, enable, *to_codes(volts, k, row, u, code_per_v))))
                 latency[k] = perf() - t_rx
                 k += 1
-                self.k_done = k
                 if self._stop_requested:
                     break
                 if k - self._flushed >= chunk:
@@ -410,7 +416,11 @@ class Run:
                     break
                 if pump:
                     pump()
-                msg = self._wait_sensor(timeout, k * ts)
+                msg = recv(0.0)   # lock-step: the node's answer is queued by now
+                if msg is not None and msg.arbitration_id == id_sensor:
+                    log(msg)
+                else:
+                    msg = self._wait_sensor(timeout, k * ts, msg)
                 if realtime:
                     msg = self._newest_sensor(msg, k * ts)
                 v = unpack(msg.data)
@@ -426,10 +436,10 @@ class Run:
                         skip = min(idx, n) - k
                         self.y[k:k + skip] = np.nan
                         k = min(idx, n)
-                        self.k_done = k  # skipped samples are part of the run (their y is NaN)
                         if k >= n:
                             break
         finally:   # also when the loop ends by an error or Ctrl-C
+            self.k_done = k   # skipped samples (real time) are part of the run: their y is NaN
             self.late_frames += late
             self.clamped += clamped
         prog.done()

@@ -458,3 +458,20 @@ def test_compiled_channel_codes_equal_the_calibrations_per_value_conversion():
         v = rng.uniform(-20, 120, 8)
         v[rng.integers(0, 8)] = rng.choice([0.0, 100.0, 1e-9, 99.9999])
         assert channel_codes(v, per_v) == tuple(cal.volts_to_code(x) for x in v)
+
+
+def test_command_codes_record_row_times_u_and_convert_it():
+    # the loop's per-period command: volts[k] = row * u (eq. 16), and their DAC codes
+    from controllers.ftc import _CHANNEL_ROWS
+    from hil.calibration import Calibration, channel_codes, command_codes
+    cal = Calibration()
+    per_v = cal.volts_to_code(100.0) / 100.0
+    volts = np.full((4, 8), -7.0)
+    for k, (row, u) in enumerate(zip(_CHANNEL_ROWS, (55.5, 0.0, 120.0, 12.25))):
+        codes = command_codes(volts, k, row, u, per_v)
+        assert np.array_equal(volts[k], row * u)
+        assert codes == channel_codes(row * u, per_v) == tuple(cal.volts_to_code(x) for x in row * u)
+    codes = command_codes(volts, 2, _CHANNEL_ROWS[2], 12.25, per_v)   # row 2: backup 2 on, backup 1 off
+    assert codes[0] == 0 and codes[1:] == (cal.volts_to_code(12.25),) * 7
+    assert command_codes(volts, 2, _CHANNEL_ROWS[3], 120.0, per_v) == (cal.volts_to_code(100.0),) * 8
+    assert volts[2, 0] == 120.0   # the record keeps what was asked; the codes are clamped
