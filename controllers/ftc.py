@@ -111,6 +111,7 @@ class FaultTolerantController:
                  thresholds=(R1, R2), p0: float | None = None, reallocate: bool = True):
         self.model = model or ModelDescription()
         self.tracking = tracking
+        self._advance = getattr(tracking, "step_applied", None) or self._step_then_applied
         self.ts = ts
         kw = {} if p0 is None else {"p0": p0}
         self.observer = FaultObserver(self.model, ts=ts, kind=observer, **kw) if observer else None
@@ -121,6 +122,12 @@ class FaultTolerantController:
         self.h_prev = 0.0
         self.n = self.model.n_nominal
         self.f_hat = 0.0
+
+    def _step_then_applied(self, y: float, ref) -> float:
+        """For a tracking controller without ``step_applied``."""
+        u = self.tracking.step(y, ref)
+        self.tracking.applied(u)
+        return u
 
     @property
     def f_ar(self) -> int:
@@ -143,9 +150,7 @@ class FaultTolerantController:
             self.f_hat, p_hat = observer.step2(y, self.u_prev, factor, self.h_prev)
             if self.reallocate and f_prev < realloc.thresholds[0]:   # else eq. (16) cannot move
                 realloc.update(f_prev, self.ts)
-        tracking = self.tracking
-        u = tracking.step(y, ref)
-        tracking.applied(u)
+        u = self._advance(y, ref)   # tracking.step, then tracking.applied with that command
         self.h_prev = self.pi.step(u)
         self.u_prev = u
         return StepOut(u, realloc._row, realloc._mask, self.f_hat, p_hat, (states[0], states[1]))

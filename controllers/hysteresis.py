@@ -68,7 +68,7 @@ class PIModel:
         return self._apply(u, False)
 
     def step(self, u: float) -> float:
-        return self._apply(u, True)
+        return _pi_apply(self.state, self.r, self.w, float(u), True)
 
     def reset(self) -> None:
         self.state[:] = 0.0

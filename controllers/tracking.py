@@ -80,6 +80,10 @@ class PID:
     def applied(self, u: float) -> None:  # noqa: D401 - interface
         pass
 
+    def step_applied(self, y: float, ref) -> float:
+        """``step`` then ``applied`` (a PID keeps nothing of the applied command)."""
+        return self.step(y, ref)
+
 
 @njit("Tuple((boolean, float64))(float64[:, ::1], float64[::1], float64[::1], float64, float64[::1], int64, float64, float64, float64)", cache=True, nogil=True)
 def _mpc_unconstrained(gain, w, x, y, ref, p, u_prev, lo, hi):  # pragma: no cover - compiled
@@ -134,8 +138,23 @@ def _lti_advance(a, b, x, u):  # pragma: no cover - compiled
         x[i] = tmp[i]
 
 
+@njit("Tuple((boolean, float64, float64))(float64[:, ::1], float64[::1], float64[::1], float64[:, ::1], "
+      "float64[::1], float64, float64[::1], int64, float64, float64, float64, float64, float64, float64)",
+      cache=True, nogil=True)
+def _mpc_exact_advance(gain, w, x, a, b, y, ref, p, u_prev, integral, ki, ts, u_min, u_max):  # pragma: no cover
+    """``_mpc_exact_step``, and when the closed form settles the step, also the model
+    advance of ``MPC.applied`` with that command (x <- A x + b u)."""
+    ok, u, integral = _mpc_exact_step(gain, w, x, y, ref, p, u_prev, integral, ki, ts, u_min, u_max)
+    if ok:
+        _lti_advance(a, b, x, u)
+    return ok, u, integral
+
+
 def _ref_vector(ref) -> np.ndarray:
     """The reference as the kernels take it: a non-empty C-contiguous float64 vector."""
+    if (type(ref) is np.ndarray and ref.dtype == np.float64 and ref.ndim == 1 and ref.shape[0]
+            and ref.flags.c_contiguous):
+        return ref   # the loop's own slices of the profile: nothing to convert
     ref = np.ascontiguousarray(np.atleast_1d(np.asarray(ref, dtype=float)))
     if ref.ndim != 1 or not ref.shape[0]:
         raise ValueError(f"ref: expected r[k] (a number) or r[k], r[k+1], ... (1-D), got shape {ref.shape}")
@@ -244,9 +263,7 @@ class MPC:
         return qv, lo, hi
 
     def step(self, y: float, ref) -> float:
-        if (type(ref) is not np.ndarray or ref.dtype != np.float64 or ref.ndim != 1 or not ref.shape[0]
-                or not ref.flags.c_contiguous):
-            ref = _ref_vector(ref)
+        ref = _ref_vector(ref)
         if self.exact_shortcut:   # the integral and the closed form in one compiled call
             ok, u, self.integral = _mpc_exact_step(self._gain, self._w, self.x, y, ref, self.p, self.u_prev,
                                                    self.integral, self.ki, self.ts, self.u_min, self.u_max)
@@ -259,6 +276,29 @@ class MPC:
             cand = self.integral + self.ki * e * self.ts
             if not ((self.u_prev >= self.u_max and e > 0) or (self.u_prev <= self.u_min and e < 0)):
                 self.integral = cand  # conditional integration (anti-windup)
+        return self._qp_step(y, ref)
+
+    def step_applied(self, y: float, ref) -> float:
+        """``u = step(y, ref)`` then ``applied(u)``, what the fault-tolerant loop does every
+        period; when the closed form settles the step, one compiled call does both."""
+        if not self.exact_shortcut:
+            u = self.step(y, ref)
+        else:
+            ref = _ref_vector(ref)
+            ok, u, self.integral = _mpc_exact_advance(self._gain, self._w, self.x, self.a, self.b, y, ref, self.p,
+                                                      self.u_prev, self.integral, self.ki, self.ts, self.u_min,
+                                                      self.u_max)
+            if ok:
+                self.exact += 1
+                self.last_status = 1
+                self.u_prev = u
+                return u
+            u = self._qp_step(y, ref)
+        self.applied(u)
+        return u
+
+    def _qp_step(self, y: float, ref: np.ndarray) -> float:
+        """The rest of ``step`` when a bound is active: solve the QP with this step's u_I."""
         qv, lo, hi = self.qp_terms(y, ref)
         status, x0 = self._solve(qv, lo, hi)
         self.solves += 1
@@ -277,9 +317,7 @@ class MPC:
 
     def _unconstrained(self, y: float, ref) -> float | None:
         """First move of the unconstrained minimiser if it satisfies every bound, else None."""
-        if (type(ref) is not np.ndarray or ref.dtype != np.float64 or ref.ndim != 1 or not ref.shape[0]
-                or not ref.flags.c_contiguous):
-            ref = _ref_vector(ref)
+        ref = _ref_vector(ref)
         ok, z0 = _mpc_unconstrained(self._gain, self._w, self.x, y, ref, self.p, self.u_prev,
                                     self.u_min - self.integral, self.u_max - self.integral)
         return z0 if ok else None
@@ -382,3 +420,8 @@ class FFFB:
 
     def applied(self, u: float) -> None:
         self.u_prev = u
+
+    def step_applied(self, y: float, ref) -> float:
+        """``u = step(y, ref)`` then ``applied(u)``."""
+        self.u_prev = u = self.step(y, ref)
+        return u

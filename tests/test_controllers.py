@@ -157,6 +157,37 @@ def test_mpc_exact_shortcut_gives_osqps_commands_and_leaves_active_bounds_to_osq
     assert u_fast.min() == pytest.approx(0.0, abs=1e-6) and u_fast.max() == pytest.approx(100.0, abs=1e-6)
 
 
+@pytest.mark.parametrize("make", [lambda: MPC(ts=TS), lambda: MPC(ts=TS, exact_shortcut=False),
+                                  lambda: PID(ts=TS), lambda: FFFB(ts=TS)], ids=["mpc", "mpc-osqp", "pid", "fffb"])
+def test_step_applied_is_step_then_applied(make):
+    # the fault-tolerant loop calls step_applied (the MPC fuses the model advance into the
+    # closed form); it must be step + applied exactly, through both MPC paths (bounds hit)
+    t = np.arange(1500) * TS
+    r = 5 + 6 * np.sin(2 * np.pi * 20 * t)
+    a, b, c = g_plant(ModelDescription())
+    runs = []
+    for fused in (False, True):
+        ctrl, x, us = make(), np.zeros(3), []
+        for k in range(len(r) - 11):
+            y = float(c @ x)
+            if fused:
+                u = ctrl.step_applied(y, r[k:k + 11])
+            else:
+                u = ctrl.step(y, r[k:k + 11])
+                ctrl.applied(u)
+            us.append(u)
+            x = a @ x + b * u
+        runs.append((us, ctrl))
+    (u_pair, pair), (u_fused, fused) = runs
+    assert u_pair == u_fused                                   # bit for bit
+    assert max(u_pair) > 99.0 and min(u_pair) < 1.0                # near or at both limits
+    for name in ("x", "integral", "u_prev", "exact", "solves"):
+        if hasattr(pair, name):
+            assert np.array_equal(getattr(pair, name), getattr(fused, name)), name
+    if isinstance(pair, MPC) and pair.exact_shortcut:
+        assert fused.exact > 0 and fused.solves > 0            # both paths were taken
+
+
 def test_mpc_shortcut_pads_a_short_preview_like_the_qp():
     mpc = MPC(ts=TS, ki=0.0, eps=1e-9, max_iter=20000)
     for _ in range(500):
