@@ -139,6 +139,11 @@ class FaultTolerantController:
 
     def step(self, y: float, ref) -> StepOut:
         """One period: observers on (y, last command), reallocation, tracking command."""
+        return StepOut(*self.step_values(y, ref))
+
+    def step_values(self, y: float, ref) -> tuple:
+        """``step`` as a plain tuple in StepOut's field order (u, row, enable, f_hat, p_hat,
+        backups): what the bench's loop unpacks every period."""
         p_hat = 0.0
         realloc = self.realloc
         states = realloc.states
@@ -153,4 +158,4 @@ class FaultTolerantController:
         u = self._advance(y, ref)   # tracking.step, then tracking.applied with that command
         self.h_prev = self.pi.step(u)
         self.u_prev = u
-        return StepOut(u, realloc._row, realloc._mask, self.f_hat, p_hat, (states[0], states[1]))
+        return u, realloc._row, realloc._mask, self.f_hat, p_hat, (states[0], states[1])

@@ -152,24 +152,74 @@ class FastCodec:
             self._pack, self._unpack = self._generated()
 
     def _generated(self):
-        """pack/unpack for bit-packed messages, generated from the signal plan."""
+        """pack/unpack for bit-packed messages, generated from the signal plan.
+
+        When every signal lies inside one little-endian word of a split of the payload
+        into 8-byte words (and a 4/2/1-byte tail), the words go through one ``struct``
+        and the signals are shifted out of words of at most 64 bits; otherwise the
+        whole payload is one Python integer (slower: NODE_SENSOR's 12 bytes make a
+        96-bit integer, which cost about twice the split)."""
         args = [f"v{i}" for i in range(len(self._plan))]
         checks = " and ".join(f"{lo} <= {a} <= {hi}" for a, (_n, _s, _m, _sb, lo, hi, *_r) in zip(args, self._plan))
-        word = " | ".join(f"(({a} & {m}) << {st})" for a, (_n, st, m, *_r) in zip(args, self._plan))
-        fields = []
-        for _n, st, m, sbit, *_r in self._plan:
-            f = f"((w >> {st}) & {m})"
-            fields.append(f"({f} - (({f} & {sbit}) << 1))" if sbit else f)
-        src = (f"def pack({', '.join(args)}):\n"
-               f"    if not ({checks}):\n"
-               f"        raise ValueError('a raw value is outside its signal range')\n"
-               f"    return ({word}).to_bytes({self.length}, 'little')\n"
-               f"def unpack(data):\n"
-               f"    w = int.from_bytes(data, 'little')\n"
-               f"    return ({', '.join(fields)},)\n")
         ns: dict = {}
+        words = self._words()
+        if words is not None:
+            import struct
+            ns["_S"] = struct.Struct("<" + "".join(code for _o, _n, code in words))
+            names = [f"w{i}" for i in range(len(words))]
+            packed, fields = [], []
+            for off, nbytes, _c in words:
+                lo_bit, hi_bit = 8 * off, 8 * (off + nbytes)
+                terms = [f"(({a} & {m}) << {st - lo_bit})" for a, (_n, st, m, *_r) in zip(args, self._plan)
+                         if lo_bit <= st < hi_bit]
+                packed.append(" | ".join(terms) or "0")
+            for _n, st, m, sbit, *_r in self._plan:
+                i = next(i for i, (off, nb, _c) in enumerate(words) if 8 * off <= st < 8 * (off + nb))
+                f = f"(({names[i]} >> {st - 8 * words[i][0]}) & {m})"
+                fields.append(f"({f} - (({f} & {sbit}) << 1))" if sbit else f)
+            src = (f"def pack({', '.join(args)}):\n"
+                   f"    if not ({checks}):\n"
+                   f"        raise ValueError('a raw value is outside its signal range')\n"
+                   f"    return _S.pack({', '.join(packed)})\n"
+                   f"def unpack(data):\n"
+                   f"    {', '.join(names)}, = _S.unpack(data)\n"
+                   f"    return ({', '.join(fields)},)\n")
+        else:
+            word = " | ".join(f"(({a} & {m}) << {st})" for a, (_n, st, m, *_r) in zip(args, self._plan))
+            fields = []
+            for _n, st, m, sbit, *_r in self._plan:
+                f = f"((w >> {st}) & {m})"
+                fields.append(f"({f} - (({f} & {sbit}) << 1))" if sbit else f)
+            src = (f"def pack({', '.join(args)}):\n"
+                   f"    if not ({checks}):\n"
+                   f"        raise ValueError('a raw value is outside its signal range')\n"
+                   f"    return ({word}).to_bytes({self.length}, 'little')\n"
+                   f"def unpack(data):\n"
+                   f"    w = int.from_bytes(data, 'little')\n"
+                   f"    return ({', '.join(fields)},)\n")
         exec(compile(src, f"<FastCodec {self.name}>", "exec"), ns)
         return ns["pack"], ns["unpack"]
+
+    def _words(self):
+        """[(byte offset, bytes, struct code)] splitting the payload into 8-byte words and
+        a 4/2/1-byte tail, if no signal crosses a word boundary; else None."""
+        words, off = [], 0
+        while off < self.length:
+            n = next(n for n in (8, 4, 2, 1) if n <= self.length - off)
+            words.append((off, n, {8: "Q", 4: "I", 2: "H", 1: "B"}[n]))
+            off += n
+        for s in self.signals:
+            if not any(8 * o <= s.start and s.start + s.length <= 8 * (o + n) for o, n, _c in words):
+                return None
+        return words
+
+    @property
+    def layout(self) -> str:
+        """'struct' (whole-byte signals), 'words' (bit fields inside 64-bit words) or
+        'integer' (a signal crosses a word boundary: one integer for the payload)."""
+        if self._struct is not None:
+            return "struct"
+        return "words" if self._words() is not None else "integer"
 
     def _struct_layout(self):
         import struct

@@ -361,7 +361,7 @@ class Run:
         prev_states = (False, False)
         y_arr, u_arr, f_arr, p_arr = self.y, self.u, self.f_hat, self.p_hat
         volts, backups, latency = self.volts, self.backups, self.latency
-        ctrl_step = ctrl.step if closed else None
+        ctrl_step = ctrl.step_values if closed else None
         pack, send, pump, perf = cmd.pack, self._send, self.pump, time.perf_counter
         to_codes = command_codes
         buslog_flush = self.buslog.flush
@@ -380,16 +380,15 @@ class Run:
                 late += v[3]
                 clamped += v[2]
                 if closed:
-                    out = ctrl_step(y, ref[k:k + p_len])
-                    u, row, enable = out.u, out.row, out.enable   # channels: row * u (eq. 16)
-                    u_arr[k], f_arr[k], p_arr[k] = u, out.f_hat, out.p_hat
-                    states = out.backups
+                    # StepOut's fields as a tuple; the channels are row * u (eq. 16)
+                    u, row, enable, f_hat, p_hat, states = ctrl_step(y, ref[k:k + p_len])
+                    u_arr[k], f_arr[k], p_arr[k] = u, f_hat, p_hat
                     if states != prev_states:
                         backups[k:] = states   # held until the next change (one write per change)
                         for i, (a, b) in enumerate(zip(prev_states, states)):
                             if b and not a:
                                 # eq. (16) switches on the previous sample's f̂a (the one below r_i)
-                                f_prev = f_arr[k - 1] if k else out.f_hat
+                                f_prev = f_arr[k - 1] if k else f_hat
                                 rec.event(k * ts, f"backup {i + 1} ON: f̂a = {f_prev:.3f} < r{i + 1} = "
                                                   f"{ctrl.realloc.thresholds[i]:g}", "WARN")
                                 rec.marker("tracking/fault_detected", k * ts, y)

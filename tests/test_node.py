@@ -76,6 +76,11 @@ def test_fast_codec_rejects_out_of_range_and_wrong_length():
     with pytest.raises(P.ProtocolError, match="expected 20 data bytes"):
         CMD.decode(bytes(8))
     assert not SENSOR.has_struct   # bit-packed: the generated tuple path
+    # the round trip above covers all three layouts the DBC has (words of <= 64 bits,
+    # one integer when a signal crosses a word, whole-byte struct)
+    layouts = {m.name: P.codec(m.name).layout for m in P.load_database().messages}
+    assert layouts["NODE_SENSOR"] == "words" and layouts["BENCH_CMD"] == "struct"
+    assert "integer" in layouts.values()
     with pytest.raises(P.ProtocolError, match=r"NODE_SENSOR\.State: raw value 16 outside 0\.\.15"):
         SENSOR.pack(0, 16, 0, 0, 0, 0)
     with pytest.raises(P.ProtocolError, match=r"BENCH_CMD\.Dac3: raw value -1 outside 0\.\.65535"):

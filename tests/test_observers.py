@@ -123,6 +123,29 @@ def test_full_loop_first_fault_first_backup_second_fault_second_backup():
     assert np.max(np.abs(res.f_hat[res.t > 2.8])) < 0.3
 
 
+def test_step_and_step_values_agree_field_by_field():
+    # the bench unpacks step_values(); StepOut names the same values. Two identical loops,
+    # one through each, over two faults (both backups switch, the rows change)
+    t = np.arange(int(3.3 / TS)) * TS
+    ref = paper_profile(0.7, 6.29, t)
+    ctrls = [FaultTolerantController(PID(ts=TS), ts=TS, observer="fdesmo") for _ in range(2)]
+    plants = [DPSAPlant(PlantParams(), TS, np.random.default_rng(2)) for _ in range(2)]
+    seen = set()
+    for k in range(int(3.0 / TS)):
+        if k in (int(1.5 / TS), int(2.5 / TS)):
+            for p in plants:
+                p.break_layer(2 if k < int(2.0 / TS) else 4)
+        out = ctrls[0].step(plants[0].measure(), ref[k:k + 11])
+        u, row, enable, f_hat, p_hat, backups = ctrls[1].step_values(plants[1].measure(), ref[k:k + 11])
+        assert (out.u, out.enable, out.f_hat, out.p_hat, out.backups) == (u, enable, f_hat, p_hat, backups)
+        assert np.array_equal(out.channels, row * u) and np.array_equal(out.row, row)
+        assert enable == sum(1 << c for c in range(8) if row[c])          # the mask names the row's channels
+        seen.add(backups)
+        plants[0].step(out.channels)
+        plants[1].step(row * u)
+    assert seen == {(False, False), (True, False), (True, True)}
+
+
 def test_observer_kind_is_checked():
     with pytest.raises(ValueError, match="observer"):
         FaultObserver(ts=TS, kind="kalman")
