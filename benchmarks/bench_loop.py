@@ -46,10 +46,14 @@ def transport_floor(steps: int, repeats: int) -> float:
                     m = P.fd_frame(P.ID_CMD, cmd.pack(k & 0xFF, 0x7E, *([30000] * 8)))
                     bench.send(m)
                     m.timestamp = time.time()
+                    m.is_rx = False
                     log(m)
                     node.recv(0.0)
                     node.send(P.fd_frame(P.ID_SENSOR, sensor.pack(k & 0xFF, 2, 0, 0, 100000, k)))
                     log(bench.recv(0.0))
+                    if not k & 0x1FF:
+                        log.flush()    # as the loop does: the log written every 512 periods
+                log.flush()
                 best = max(best, steps / (time.perf_counter() - t0))
             log.close()
     finally:

@@ -134,6 +134,7 @@ class VirtualNode:
         self._sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
         self._row_mask, self._row = 0, self._scale_by_mask[0]
         self._cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
+        self._cmd_len, self._cmd_unpack = self._cmd.length, self._cmd.raw_unpack
         self._control = P.codec("NODE_CONTROL")
         self._status = P.codec("NODE_STATUS")
         self._temps = P.codec("NODE_TEMPS")
@@ -199,9 +200,12 @@ class VirtualNode:
 
     def _on_cmd(self, msg: can.Message) -> None:
         """A BENCH_CMD (lock held by ``handle``); in lock-step it advances one sample."""
-        valid = self._check_len(msg, self._cmd)
-        if valid:
-            v = self._cmd.unpack(msg.data)   # (Counter, Enable, Dac1..Dac8), DBC order
+        data = msg.data
+        valid = not msg.is_remote_frame and msg.is_fd and len(data) == self._cmd_len   # as _check_len
+        if not valid:
+            self.bad.wrong_length += 1
+        else:
+            v = self._cmd_unpack(data)   # (Counter, Enable, Dac1..Dac8), DBC order; length checked
             c = v[0]
             if self.last_counter is not None and c != (self.last_counter + 1) & 0xFF:
                 self.bad.counter += 1
@@ -272,7 +276,7 @@ class VirtualNode:
         x = self.plant.step_unchecked(volts)   # volts: the node's own 8-float64 buffer
         self._x_filt += (x - self._x_filt) * self._filt_a
         self.sample = sample = sample + 1
-        self.send_sensor()
+        self.send_sensor(x)
         if sample % self._status_every == 0:
             self.send_status()
             self.send_temps()
@@ -323,11 +327,13 @@ class VirtualNode:
         except can.CanError:
             pass  # a full queue must not crash the node; the bench sees the missing sample
 
-    def send_sensor(self) -> None:
+    def send_sensor(self, true_um: float | None = None) -> None:
+        """NODE_SENSOR with the sensor's reading (``true_um``: the displacement the plant
+        has just stepped to, if known)."""
         if self.bus is None:
             return
         zero, v_per_um, full_scale, max_code = self._adc   # el.um_to_adc, inlined (same arithmetic)
-        code = int(round((self.plant.measure() - zero) * v_per_um / full_scale * max_code))
+        code = int(round((self.plant.measure(true_um) - zero) * v_per_um / full_scale * max_code))
         code = 0 if code < 0 else max_code if code > max_code else code
         data = self._sensor.pack(self.cmd_counter, self.state, int(self.clamped), int(self.late), code,
                                  self.sample & 0xFFFFFFFF)

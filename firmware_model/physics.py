@@ -264,13 +264,16 @@ class DPSAPlant:
         self.x_thermal = 0.0  # the sensor is zeroed after a soak (params.expansion_um_per_c)
         self.t += seconds
 
-    def measure(self) -> float:
-        """Capacitive sensor reading (µm) with seeded white noise (drawn in blocks)."""
+    def measure(self, true_um: float | None = None) -> float:
+        """Capacitive sensor reading (µm) with seeded white noise (drawn in blocks).
+        ``true_um``: the displacement ``step`` has just returned (saves recomputing it;
+        it equals ``displacement_um``)."""
+        x = self.displacement_um if true_um is None else true_um
         if self.noise_um <= 0:
-            return self.displacement_um
-        if self._noise_i >= len(self._noise):
+            return x
+        i = self._noise_i
+        if i >= len(self._noise):
             self._noise = self.rng.standard_normal(4096).tolist()
-            self._noise_i = 0
-        z = self._noise[self._noise_i]
-        self._noise_i += 1
-        return self.displacement_um + self.noise_um * z
+            i = 0
+        self._noise_i = i + 1
+        return x + self.noise_um * self._noise[i]

@@ -257,6 +257,11 @@ class FastCodec:
                     raise ProtocolError(f"{self.name}.{name}: raw value {v} outside {lo}..{hi}") from None
             raise ProtocolError(f"{self.name}: cannot pack {values}: {e}") from None
 
+    @property
+    def raw_unpack(self):
+        """``unpack`` without the length check, for a caller that has checked it."""
+        return self._unpack
+
     def unpack(self, data: bytes) -> tuple:
         """Data bytes -> raw integers in signal order."""
         if len(data) != self.length:
