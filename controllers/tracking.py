@@ -150,6 +150,16 @@ def _mpc_exact_advance(gain, w, x, a, b, y, ref, p, u_prev, integral, ki, ts, u_
     return ok, u, integral
 
 
+@njit("float64(float64[:, ::1], float64[::1], float64[::1], float64, float64[::1], float64)", cache=True, nogil=True)
+def _lti_output_advance(a, b, c, d, x, u):  # pragma: no cover - compiled
+    """y = c x + d u, then x <- A x + b u in place; returns y."""
+    y = d * u
+    for j in range(x.shape[0]):
+        y += c[j] * x[j]
+    _lti_advance(a, b, x, u)
+    return y
+
+
 def _ref_vector(ref) -> np.ndarray:
     """The reference as the kernels take it: a non-empty C-contiguous float64 vector."""
     if (type(ref) is np.ndarray and ref.dtype == np.float64 and ref.ndim == 1 and ref.shape[0]
@@ -392,6 +402,9 @@ class FFFB:
             raise ValueError("FFFB: the inverse is improper even after the roll-off; raise its order")
         self.nmp_zeros = nmp
         self.a, self.b, self.c, self.d = tf_bilinear(inv_num, inv_den, ts)
+        # the filter's step in one compiled call: contiguous A, b, c and the state
+        self._ab = (np.ascontiguousarray(self.a, dtype=float), np.ascontiguousarray(self.b[:, 0], dtype=float),
+                    np.ascontiguousarray(self.c[0], dtype=float), float(self.d[0, 0]))
         self.x = np.zeros(self.a.shape[0])
         self.d33 = model.d33_um_per_v
         self.inverse = PIInverse(model.pi_weights, model.pi_thresholds, u_min=u_min, u_max=u_max)
@@ -400,12 +413,14 @@ class FFFB:
         self.last_ff = 0.0
 
     def feedforward(self, r_ahead: float) -> float:
-        v = float(self.c[0] @ self.x + self.d[0, 0] * r_ahead)
-        self.x = self.a @ self.x + self.b[:, 0] * r_ahead
+        """v = C x + D r, x <- A x + B r (the rolled-off inverse of Gn), then PI^-1(v / d33)."""
+        a, b, c, d = self._ab
+        v = _lti_output_advance(a, b, c, d, self.x, float(r_ahead))
         return self.inverse.step(v / self.d33)
 
     def step(self, y: float, ref) -> float:
-        ref = np.atleast_1d(ref)
+        if type(ref) is not np.ndarray or ref.ndim != 1:
+            ref = np.atleast_1d(ref)
         r_ahead = ref[min(self.preview, len(ref) - 1)]
         uff = self.feedforward(r_ahead)
         self.last_ff = uff

@@ -261,6 +261,27 @@ def test_fffb_npz_ignore_finds_the_rhp_zeros_and_tracks_the_model_open_loop():
     assert np.sqrt(np.mean(np.square(err[1000:]))) < 0.05  # µm at 10 Hz without any feedback
 
 
+def test_fffb_compiled_filter_step_is_the_state_space_formula():
+    # the feedforward's inverse filter runs in one compiled call; it must be
+    # v = C x + D r, x <- A x + B r of the filter's own (A, B, C, D), and feedforward()
+    # that filter followed by the PI inverse of v / d33
+    from controllers.tracking import _lti_output_advance
+    m = ModelDescription()
+    ff, ff2 = FFFB(m, ts=TS, ki=0.0), FFFB(m, ts=TS, ki=0.0)
+    inv = PIInverse(m.pi_weights, m.pi_thresholds)
+    a, b, c, d = ff._ab
+    x_ref, x = np.zeros(ff.a.shape[0]), np.zeros(ff.a.shape[0])
+    rng = np.random.default_rng(4)
+    for r in rng.uniform(0.0, 7.0, 3000):
+        v_ref = float(ff.c[0] @ x_ref + ff.d[0, 0] * r)
+        x_ref = ff.a @ x_ref + ff.b[:, 0] * r
+        v = _lti_output_advance(a, b, c, d, x, r)
+        assert v == pytest.approx(v_ref, rel=1e-9, abs=1e-12)
+        assert np.allclose(x, x_ref, rtol=1e-9, atol=1e-12)
+        assert ff2.feedforward(r) == inv.step(v / ff2.d33)
+    assert np.array_equal(ff2.x, x)
+
+
 def test_model_file_round_trip_and_clear_errors(tmp_path):
     m = ModelDescription(k_m=1.5e7, psi={22.0: 1.0, 40.0: 1.07}, source="test")
     p = tmp_path / "model.toml"
