@@ -6,11 +6,12 @@ A last row measures the transport floor: only the two frames of a period (BENCH_
 out, NODE_SENSOR back) through python-can's virtual bus and into the BLF log, with no
 node firmware, physics, controller or recording. No loop on this bus can beat it.
 
-    .venv/bin/python benchmarks/bench_loop.py [--duration 2.0]
+    .venv/bin/python benchmarks/bench_loop.py [--duration 2.0] [--repeats 5]
 """
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 import time
@@ -107,31 +108,33 @@ def without_physics(duration: float, repeats: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=2.0)
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     rows = []
     for ctrl in ("pid", "mpc", "fffb", "open-loop"):
-        best_bus, best_direct = 0.0, 0.0
-        for _ in range(args.repeats):
+        bus, dirs = [], []
+        for _ in range(args.repeats):   # alternated, so a noisy phase of the machine hits both
             kw = {"drive": "sine:10:10:90"} if ctrl == "open-loop" else {}
             with tempfile.TemporaryDirectory() as d:
                 m = run(RunConfig(controller=ctrl, duration_s=args.duration, out=d, progress=False, **kw))
-            loop_s = m["timing"]["loop_s"]
-            best_bus = max(best_bus, m["timing"]["steps"] / loop_s)
-            best_direct = max(best_direct, direct(ctrl, args.duration))
-        rows.append((ctrl, f"{best_bus:,.0f}", f"{best_bus * TS:.2f}x", f"{best_direct:,.0f}",
-                     f"{best_direct * TS:.2f}x", f"{best_bus / best_direct:.2f}"))
+            bus.append(m["timing"]["steps"] / m["timing"]["loop_s"])
+            dirs.append(direct(ctrl, args.duration))
+        best_bus, best_direct = max(bus), max(dirs)
+        rows.append((ctrl, f"{best_bus:,.0f}", f"{best_bus * TS:.2f}x", f"{statistics.median(bus) * TS:.2f}x",
+                     f"{best_direct:,.0f}", f"{best_direct * TS:.2f}x", f"{best_bus / best_direct:.2f}"))
     glue = without_physics(args.duration, args.repeats)
-    rows.append(("(no physics, no controller)", f"{glue:,.0f}", f"{glue * TS:.2f}x", "", "", ""))
+    rows.append(("(no physics, no controller)", f"{glue:,.0f}", f"{glue * TS:.2f}x", "", "", "", ""))
     floor = transport_floor(int(args.duration * 2500), args.repeats + 1)
-    rows.append(("(transport floor)", f"{floor:,.0f}", f"{floor * TS:.2f}x", "", "", ""))
-    print(table(rows, ["controller", "bus loop steps/s", "vs real time", "direct steps/s", "vs real time",
-                       "bus/direct"]))
-    print("\nbus loop = hil run lock-step on python-can's virtual bus with the in-process node, rerun recording "
+    rows.append(("(transport floor)", f"{floor:,.0f}", f"{floor * TS:.2f}x", "", "", "", ""))
+    print(table(rows, ["controller", "bus loop steps/s", "vs real time", "median", "direct steps/s",
+                       "vs real time", "bus/direct"]))
+    print(f"\nbest of {args.repeats} runs of {args.duration:g} s (median: the middle run). bus loop = hil run "
+          "lock-step on python-can's virtual bus with the in-process node, rerun recording "
           "and BLF log (loop time, set-up excluded); direct = the same physics and controller without bus, "
           "codec, firmware or records; open-loop = the loop with no controller (a 10 Hz drive), so its bus "
-          "loop figure bounds what any controller can reach; no physics, no controller = the same with the plant's step replaced by a constant (firmware, codec, bus, loop and records alone); transport floor = the period's two frames through the virtual bus "
-          "and the BLF log, nothing else.")
+          "loop figure bounds what any controller can reach; no physics, no controller = the same with the "
+          "plant's step replaced by a constant (firmware, codec, bus, loop and records alone); transport "
+          "floor = the period's two frames through the virtual bus and the BLF log, nothing else.")
 
 
 if __name__ == "__main__":

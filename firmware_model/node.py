@@ -132,6 +132,7 @@ class VirtualNode:
         self._dac_scale = el.dac_full_scale_v * el.amplifier_gain / el.dac_max_code
         self._scale_by_mask = _ENABLE_BITS * self._dac_scale  # enable mask -> per-channel V/code
         self._sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
+        self._sensor_pack = self._sensor.raw_pack
         self._row_mask, self._row = 0, self._scale_by_mask[0]
         self._cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
         self._cmd_len, self._cmd_unpack = self._cmd.length, self._cmd.raw_unpack
@@ -335,7 +336,8 @@ class VirtualNode:
         zero, v_per_um, full_scale, max_code = self._adc   # el.um_to_adc, inlined (same arithmetic)
         code = int(round((self.plant.measure(true_um) - zero) * v_per_um / full_scale * max_code))
         code = 0 if code < 0 else max_code if code > max_code else code
-        data = self._sensor.pack(self.cmd_counter, self.state, int(self.clamped), int(self.late), code,
+        # raw pack: every value is in its signal's range by construction (code clamped above)
+        data = self._sensor_pack(self.cmd_counter, self.state, int(self.clamped), int(self.late), code,
                                  self.sample & 0xFFFFFFFF)
         try:
             self.bus.send(P.fd_frame(P.ID_SENSOR, data))

@@ -262,6 +262,13 @@ class FastCodec:
         """``unpack`` without the length check, for a caller that has checked it."""
         return self._unpack
 
+    @property
+    def raw_pack(self):
+        """``pack`` without the error translation, for a caller whose values are in range
+        by construction (an out-of-range value still raises, as ``struct.error`` or
+        ``ValueError`` without the signal's name)."""
+        return self._pack
+
     def unpack(self, data: bytes) -> tuple:
         """Data bytes -> raw integers in signal order."""
         if len(data) != self.length:

@@ -362,7 +362,8 @@ class Run:
         y_arr, u_arr, f_arr, p_arr = self.y, self.u, self.f_hat, self.p_hat
         volts, backups, latency = self.volts, self.backups, self.latency
         ctrl_step = ctrl.step_values if closed else None
-        pack, send, pump, perf = cmd.pack, self._send, self.pump, time.perf_counter
+        # raw pack: counter masked to 8 bits, enable a mask, codes clamped to the DAC range
+        pack, send, pump, perf = cmd.raw_pack, self._send, self.pump, time.perf_counter
         to_codes = command_codes
         buslog_flush = self.buslog.flush
         recv, log, id_sensor = self.bus.recv, self.log, P.ID_SENSOR
