@@ -52,8 +52,8 @@ def transport_floor(steps: int, repeats: int) -> float:
                     node.recv(0.0)
                     node.send(P.fd_frame(P.ID_SENSOR, sensor.pack(k & 0xFF, 2, 0, 0, 100000, k)))
                     log(bench.recv(0.0))
-                    if not k & 0x1FF:
-                        log.flush()    # as the loop does: the log written every 512 periods
+                    if not k & 0xFF:
+                        log.flush()    # as the loop does: the log written every 256 periods
                 log.flush()
                 best = max(best, steps / (time.perf_counter() - t0))
             log.close()

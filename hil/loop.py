@@ -54,6 +54,9 @@ from .simlink import TcpSim
 # Real time sends 0.5 s chunks (0.5 s of wall time); lock-step 2 s of samples, which
 # at its speed is a fraction of a wall second, so the recording on disk is as current.
 CHUNK = {"realtime": 1250, "lockstep": 5000}
+# Periods between the loop's periodic work: the stop request (Ctrl-C), the records (a
+# chunk once CHUNK samples are due; else the bus log alone), the progress line.
+PERIODIC = 256
 
 
 def build_controller(cfg: RunConfig, model: ModelDescription, ts: float):
@@ -367,13 +370,15 @@ class Run:
         to_codes = command_codes
         buslog_flush = self.buslog.flush
         recv, log, id_sensor = self.bus.recv, self.log, P.ID_SENSOR
+        bus_send, wall_time, fd_frame, id_cmd, state_safe = self.bus.send, time.time, P.fd_frame, P.ID_CMD, P.STATE_SAFE
+        next_check = min(PERIODIC, n)
         chunk = CHUNK[self.cfg.clock]
         k = 0
         late = clamped = 0   # the node's late/clamped flags, summed (kept in self after the loop)
         try:
             while k < n:
                 t_rx = perf()
-                if v[1] == P.STATE_SAFE:
+                if v[1] == state_safe:
                     raise NodeStateError(f"node went to SAFE state at t = {k * ts:.4f} s (watchdog or fault); "
                                          "the run stops, records so far are kept")
                 y = v[4] * um_per_code + um_zero
@@ -401,19 +406,22 @@ class Run:
                     u_arr[k] = u
                 counter = (counter + 1) & 0xFF
                 # channel volts row * u -> volts[k] and DAC codes, clamped to 0-100 V (compiled)
-                send(P.fd_frame(P.ID_CMD, pack(counter, enable, *to_codes(volts, k, row, u, code_per_v))))
+                cmd_msg = fd_frame(id_cmd, pack(counter, enable, *to_codes(volts, k, row, u, code_per_v)))
+                bus_send(cmd_msg)   # as self._send, inlined
+                cmd_msg.timestamp = wall_time()
+                cmd_msg.is_rx = False
+                log(cmd_msg)
                 latency[k] = perf() - t_rx
                 k += 1
-                if self._stop_requested:
-                    break
-                if k - self._flushed >= chunk:
-                    self._flush_records(k)
-                if not k & 0xFF:
+                if k >= next_check:   # every PERIODIC periods and at the end: stop, records, progress
+                    if self._stop_requested or k >= n:
+                        break
+                    if k - self._flushed >= chunk:
+                        self._flush_records(k)   # the recording and the bus log
+                    else:
+                        buslog_flush()           # the bus log on disk lags by at most PERIODIC periods
                     prog.update(k)
-                    if not k & 0x1FF:   # the bus log on disk lags by at most 512 periods
-                        buslog_flush()
-                if k >= n:
-                    break
+                    next_check = min(k + PERIODIC, n)
                 if pump:
                     pump()
                 msg = recv(0.0)   # lock-step: the node's answer is queued by now

@@ -153,7 +153,7 @@ class BusLog:
     for the bus load.
 
     Logging a frame is one list append (``append``, or calling the log); ``flush()``
-    writes what was collected. The loop flushes every 512 periods, with every
+    writes what was collected. The loop flushes every 256 periods, with every
     recording chunk and on any exit, so a killed run loses at most the last ~0.2 s:
     writing a batch in one tight loop cost far less than writing each frame in the
     middle of the control period (MPC loop: ~5 µs a period less, measured). Logged frames must not change afterwards (the bench logs the frames it
