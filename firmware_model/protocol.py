@@ -167,36 +167,37 @@ class FastCodec:
             import struct
             ns["_S"] = struct.Struct("<" + "".join(code for _o, _n, code in words))
             names = [f"w{i}" for i in range(len(words))]
-            packed, fields = [], []
+            packed = []
             for off, nbytes, _c in words:
                 lo_bit, hi_bit = 8 * off, 8 * (off + nbytes)
                 terms = [f"(({a} & {m}) << {st - lo_bit})" for a, (_n, st, m, *_r) in zip(args, self._plan)
                          if lo_bit <= st < hi_bit]
                 packed.append(" | ".join(terms) or "0")
-            for _n, st, m, sbit, *_r in self._plan:
+            pack_value = f"_S.pack({', '.join(packed)})"
+            unpack_head = f"{', '.join(names)}, = _S.unpack(data)"
+
+            def word_of(st):   # (the word's name, the signal's shift inside it)
                 i = next(i for i, (off, nb, _c) in enumerate(words) if 8 * off <= st < 8 * (off + nb))
-                f = f"(({names[i]} >> {st - 8 * words[i][0]}) & {m})"
-                fields.append(f"({f} - (({f} & {sbit}) << 1))" if sbit else f)
-            src = (f"def pack({', '.join(args)}):\n"
-                   f"    if not ({checks}):\n"
-                   f"        raise ValueError('a raw value is outside its signal range')\n"
-                   f"    return _S.pack({', '.join(packed)})\n"
-                   f"def unpack(data):\n"
-                   f"    {', '.join(names)}, = _S.unpack(data)\n"
-                   f"    return ({', '.join(fields)},)\n")
+                return names[i], st - 8 * words[i][0]
         else:
             word = " | ".join(f"(({a} & {m}) << {st})" for a, (_n, st, m, *_r) in zip(args, self._plan))
-            fields = []
-            for _n, st, m, sbit, *_r in self._plan:
-                f = f"((w >> {st}) & {m})"
-                fields.append(f"({f} - (({f} & {sbit}) << 1))" if sbit else f)
-            src = (f"def pack({', '.join(args)}):\n"
-                   f"    if not ({checks}):\n"
-                   f"        raise ValueError('a raw value is outside its signal range')\n"
-                   f"    return ({word}).to_bytes({self.length}, 'little')\n"
-                   f"def unpack(data):\n"
-                   f"    w = int.from_bytes(data, 'little')\n"
-                   f"    return ({', '.join(fields)},)\n")
+            pack_value = f"({word}).to_bytes({self.length}, 'little')"
+            unpack_head = "w = int.from_bytes(data, 'little')"
+
+            def word_of(st):
+                return "w", st
+        fields = []
+        for _n, st, m, sbit, *_r in self._plan:
+            name, shift = word_of(st)
+            f = f"(({name} >> {shift}) & {m})"
+            fields.append(f"({f} - (({f} & {sbit}) << 1))" if sbit else f)
+        src = (f"def pack({', '.join(args)}):\n"
+               f"    if not ({checks}):\n"
+               f"        raise ValueError('a raw value is outside its signal range')\n"
+               f"    return {pack_value}\n"
+               f"def unpack(data):\n"
+               f"    {unpack_head}\n"
+               f"    return ({', '.join(fields)},)\n")
         exec(compile(src, f"<FastCodec {self.name}>", "exec"), ns)
         return ns["pack"], ns["unpack"]
 
