@@ -274,10 +274,10 @@ class VirtualNode:
             self.plant.temperature_c = self.chamber.step(CHAMBER_EVERY * self.el.ts)
         if self.pending_faults:
             self._fault_triggers()
-        x = self.plant.step_unchecked(volts)   # volts: the node's own 8-float64 buffer
+        x, reading = self.plant.step_measure(volts)   # volts: the node's own 8-float64 buffer
         self._x_filt += (x - self._x_filt) * self._filt_a
         self.sample = sample = sample + 1
-        self.send_sensor(x)
+        self.send_sensor(reading)
         if sample % self._status_every == 0:
             self.send_status()
             self.send_temps()
@@ -328,13 +328,15 @@ class VirtualNode:
         except can.CanError:
             pass  # a full queue must not crash the node; the bench sees the missing sample
 
-    def send_sensor(self, true_um: float | None = None) -> None:
-        """NODE_SENSOR with the sensor's reading (``true_um``: the displacement the plant
-        has just stepped to, if known)."""
+    def send_sensor(self, reading_um: float | None = None) -> None:
+        """NODE_SENSOR with the sensor's reading (``reading_um``: the one the plant's
+        ``step_measure`` has just taken; else the sensor is read now)."""
         if self.bus is None:
             return
+        if reading_um is None:
+            reading_um = self.plant.measure()
         zero, v_per_um, full_scale, max_code = self._adc   # el.um_to_adc, inlined (same arithmetic)
-        code = int(round((self.plant.measure(true_um) - zero) * v_per_um / full_scale * max_code))
+        code = int(round((reading_um - zero) * v_per_um / full_scale * max_code))
         code = 0 if code < 0 else max_code if code > max_code else code
         # raw pack: every value is in its signal's range by construction (code clamped above)
         data = self._sensor_pack(self.cmd_counter, self.state, int(self.clamped), int(self.late), code,
@@ -444,9 +446,7 @@ class SimPort:
                     raise ValueError(f"noise_um: expected >= 0, got {noise_um}")
                 self.node.plant.noise_um = noise_um
             if disturbance_um is not None:
-                if disturbance_um < 0:
-                    raise ValueError(f"disturbance_um: expected >= 0, got {disturbance_um}")
-                self.node.plant._d_amp = [0.5 * disturbance_um, 0.3 * disturbance_um, 0.2 * disturbance_um]
+                self.node.plant.set_disturbance(disturbance_um)
 
     def truth(self) -> dict:
         n = self.node

@@ -31,6 +31,8 @@ from scipy.linalg import expm
 
 from .params import N_CHANNELS, PlantParams
 
+NOISE_BLOCK = 4096   # sensor noise samples drawn from the generator at a time
+
 
 class PsiCurve:
     """psi(T): PCHIP through the support points, linear outside (trap 8)."""
@@ -94,6 +96,10 @@ def zoh_matrices(k_m: float, b_m: float, ts: float) -> tuple[np.ndarray, np.ndar
 # _plant_step's coefficient vector: indices into DPSAPlant._coef
 _GAIN, _PSI, _HSCALE, _A00, _A01, _A10, _A11, _B0, _B1 = range(9)
 _D_AMP, _D_OMEGA, _D_PHASE = 9, 12, 15   # three each
+_TEMP, _EXPANSION, _TS, _TAU = 18, 19, 20, 21   # body temperature, thermal expansion (_plant_advance)
+N_COEF = 22
+# DPSAPlant._th: the thermal expansion's state
+_XTH, _PREV_TEMP, _HAS_PREV = 0, 1, 2
 
 
 @njit("UniTuple(float64, 2)(float64[::1], float64[:, ::1], float64[::1], float64[:, ::1], float64[::1], float64[::1], float64[::1], float64)", cache=True, nogil=True)
@@ -133,6 +139,25 @@ def _plant_step(volts, st, r, aw, alive, coef, state, t):  # pragma: no cover - 
     return x0, f
 
 
+@njit("UniTuple(float64, 3)(float64[::1], float64[:, ::1], float64[::1], float64[:, ::1], float64[::1], "
+      "float64[::1], float64[::1], float64[::1], float64, float64[::1], int64, float64)", cache=True, nogil=True)
+def _plant_advance(volts, st, r, aw, alive, coef, state, th, t, noise, i, noise_um):  # pragma: no cover
+    """A whole period of the plant, compiled: ``_plant_step`` (eq. 1-4), the thermal
+    expansion driven by the body temperature's change since the last period, and, when
+    ``i`` >= 0, the sensor reading x + noise_um * noise[i]. Returns (x, reading, f).
+    The same arithmetic, in the same order, as the Python it replaced (tested)."""
+    x0, f = _plant_step(volts, st, r, aw, alive, coef, state, t)
+    temp = coef[_TEMP]
+    if th[_HAS_PREV] != 0.0 and (temp != th[_PREV_TEMP] or th[_XTH] != 0.0):
+        dtemp = temp - th[_PREV_TEMP]
+        th[_XTH] += coef[_EXPANSION] * dtemp - th[_XTH] * coef[_TS] / coef[_TAU]
+    th[_PREV_TEMP] = temp
+    th[_HAS_PREV] = 1.0
+    x = x0 + th[_XTH]
+    y = x + noise_um * noise[i] if i >= 0 else x
+    return x, y, f
+
+
 class DPSAPlant:
     """Eight-layer DPSA with breakdown, temperature, disturbance and noise.
 
@@ -159,24 +184,24 @@ class DPSAPlant:
         self._hi = np.zeros_like(self._lo)
         self._aw = np.outer(self.alive, self.hyst.w)
         self._gain = params.d33_um_per_v / params.n_nominal
+        self._th = np.zeros(3)   # x_thermal, previous body temperature, whether there is one
         self.temperature_c = 22.0
-        self._prev_temp = None
-        self.x_thermal = 0.0
         self.t = 0.0
         # d(t): three sines with seeded frequencies (0.5-40 Hz) and phases, bounded by
         # disturbance_um (sum of amplitudes).
         self._d_freq = [float(v) for v in rng.uniform(0.5, 40.0, 3)]
         self._d_phase = [float(v) for v in rng.uniform(0, 2 * np.pi, 3)]
         self._d_amp = [0.5 * params.disturbance_um, 0.3 * params.disturbance_um, 0.2 * params.disturbance_um]
-        self._coef = np.zeros(18)
+        self._coef = np.zeros(N_COEF)
         self._coef[_GAIN] = self._gain
         self._coef[_A00:_B1 + 1] = [self._a00, self._a01, self._a10, self._a11, self._b0, self._b1]
         self._coef[_D_AMP:_D_AMP + 3] = self._d_amp
         self._coef[_D_OMEGA:_D_OMEGA + 3] = self._d_freq
         self._coef[_D_PHASE:_D_PHASE + 3] = self._d_phase
-        self._coef[_PSI], self._coef[_HSCALE] = self.psi, self._hscale
+        self._coef[_PSI], self._coef[_HSCALE], self._coef[_TEMP] = self.psi, self._hscale, self._temp
+        self._coef[_EXPANSION], self._coef[_TS], self._coef[_TAU] = params.expansion_um_per_c, ts, params.expansion_tau_s
         self.noise_um = params.noise_um
-        self._noise: list[float] = []
+        self._noise = np.zeros(0)   # white noise, drawn in blocks of NOISE_BLOCK
         self._noise_i = 0
         self.last_force = 0.0
 
@@ -194,7 +219,33 @@ class DPSAPlant:
         self._hscale = 1.0 + self.p.cold_hysteresis_per_c * cold if cold > 0 else 1.0
         coef = getattr(self, "_coef", None)
         if coef is not None:
-            coef[_PSI], coef[_HSCALE] = self.psi, self._hscale
+            coef[_PSI], coef[_HSCALE], coef[_TEMP] = self.psi, self._hscale, self._temp
+
+    @property
+    def x_thermal(self) -> float:
+        """Thermal expansion accumulated since the sensor was zeroed (µm)."""
+        return float(self._th[_XTH])
+
+    @x_thermal.setter
+    def x_thermal(self, value: float) -> None:
+        self._th[_XTH] = value
+
+    @property
+    def _prev_temp(self) -> float | None:
+        """The body temperature of the last period (None before the first)."""
+        return float(self._th[_PREV_TEMP]) if self._th[_HAS_PREV] else None
+
+    @_prev_temp.setter
+    def _prev_temp(self, value: float | None) -> None:
+        self._th[_HAS_PREV] = value is not None
+        self._th[_PREV_TEMP] = 0.0 if value is None else value
+
+    def set_disturbance(self, disturbance_um: float) -> None:
+        """New bound of d(t) (the sum of its three amplitudes), same frequencies and phases."""
+        if disturbance_um < 0:
+            raise ValueError(f"disturbance_um: expected >= 0, got {disturbance_um}")
+        self._d_amp = [0.5 * disturbance_um, 0.3 * disturbance_um, 0.2 * disturbance_um]
+        self._coef[_D_AMP:_D_AMP + 3] = self._d_amp
 
     @property
     def displacement_um(self) -> float:
@@ -234,17 +285,28 @@ class DPSAPlant:
 
     def step_unchecked(self, volts: np.ndarray) -> float:
         """``step`` for a caller whose buffer is already a C-contiguous float64 array of
-        the eight channels (the node's own DAC output): the same arithmetic, no check."""
-        x0, self.last_force = _plant_step(volts, self.hyst.state, self.hyst.r, self._aw, self.alive, self._coef,
-                                          self.state, self.t)
-        # thermal expansion, driven by the body temperature's rate of change
-        temp = self._temp
-        if self._prev_temp is not None and (temp != self._prev_temp or self.x_thermal):
-            dtemp = temp - self._prev_temp
-            self.x_thermal += self.p.expansion_um_per_c * dtemp - self.x_thermal * self.ts / self.p.expansion_tau_s
-        self._prev_temp = temp
+        the eight channels: the same arithmetic, no check."""
+        x, _y, self.last_force = _plant_advance(volts, self.hyst.state, self.hyst.r, self._aw, self.alive,
+                                                self._coef, self.state, self._th, self.t, self._noise, -1, 0.0)
         self.t += self.ts
-        return x0 + self.x_thermal
+        return x
+
+    def step_measure(self, volts: np.ndarray) -> tuple[float, float]:
+        """``x = step_unchecked(volts)`` and the sensor's ``measure(x)``, in one compiled
+        call: (true displacement, reading). What the node does every sample; the noise
+        stream is the one ``measure`` draws from."""
+        i = -1
+        if self.noise_um > 0:
+            i = self._noise_i
+            if i >= self._noise.shape[0]:
+                self._noise = self.rng.standard_normal(NOISE_BLOCK)
+                i = 0
+            self._noise_i = i + 1
+        x, y, self.last_force = _plant_advance(volts, self.hyst.state, self.hyst.r, self._aw, self.alive,
+                                               self._coef, self.state, self._th, self.t, self._noise, i,
+                                               self.noise_um)
+        self.t += self.ts
+        return x, y
 
     def advance_idle(self, seconds: float, temp_fn, dt: float = 1.0) -> None:
         """Fast-forward an idle soak: channels at 0 V, mechanics at rest.
@@ -272,8 +334,8 @@ class DPSAPlant:
         if self.noise_um <= 0:
             return x
         i = self._noise_i
-        if i >= len(self._noise):
-            self._noise = self.rng.standard_normal(4096).tolist()
+        if i >= self._noise.shape[0]:
+            self._noise = self.rng.standard_normal(NOISE_BLOCK)
             i = 0
         self._noise_i = i + 1
-        return x + self.noise_um * self._noise[i]
+        return x + self.noise_um * float(self._noise[i])

@@ -2,6 +2,10 @@
 python-can's LogReader decoded with the shipped DBC. Used by tests and ``hil identify``."""
 from __future__ import annotations
 
+import subprocess
+import sys
+import tempfile
+import warnings
 from pathlib import Path
 
 import can
@@ -10,12 +14,66 @@ import numpy as np
 from firmware_model import protocol as P
 
 
+class TruncatedRecordingWarning(UserWarning):
+    """The recording ends inside a message (a killed run); what came before it is read."""
+
+
+def salvage_recording(path: str | Path, dest: str | Path) -> Path:
+    """Copy every complete message of ``path`` into a valid recording at ``dest`` with
+    rerun's own ``rerun rrd merge --continue-on-error``: for a run killed while rerun
+    was writing, whose file ends inside a message (rerun's reader and viewer refuse it
+    as a whole)."""
+    dest = Path(dest)
+    r = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "merge", "--continue-on-error", str(path),
+                        "-o", str(dest)], capture_output=True, text=True)
+    if r.returncode != 0 or not dest.exists():
+        raise RuntimeError(f"{path}: rerun could not salvage the recording: {r.stderr.strip()[-300:]}")
+    return dest
+
+
+def recording_problem(path: str | Path) -> str | None:
+    """None if rerun's reader takes the recording, else its error (a killed run's file
+    cut inside a message)."""
+    from rerun.chunk import RrdReader
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # a missing footer alone is fine
+        try:
+            RrdReader(str(path)).recordings()
+        except RuntimeError as e:
+            return str(e)
+    return None
+
+
+def _chunks(path: str | Path) -> list:
+    """Every chunk of the recording's first store, with ``rerun.chunk.RrdReader``.
+
+    A file without a footer (a killed run) reads as it is. A run killed while rerun was
+    writing can also leave half a message at the end, which rerun's reader refuses as a
+    whole; then the complete messages are salvaged into a temporary copy
+    (``salvage_recording``), that copy is read, and a ``TruncatedRecordingWarning``
+    says so."""
+    from rerun.chunk import RrdReader
+    try:
+        return RrdReader(str(path)).stream().to_chunks()
+    except RuntimeError as e:
+        first = e
+    with tempfile.TemporaryDirectory() as d:
+        try:
+            fixed = salvage_recording(path, Path(d) / "salvaged.rrd")
+        except RuntimeError as e:
+            raise RuntimeError(f"{path}: cannot read the recording ({first}); {e}") from first
+        warnings.warn(f"{path}: the recording ends inside a message (the run was killed while it was being "
+                      f"written); reading the complete messages before it ({first})", TruncatedRecordingWarning,
+                      stacklevel=3)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # the salvaged copy's own notes are not the caller's
+            return RrdReader(str(fixed)).stream().to_chunks()
+
+
 def _timed_batches(path: str | Path):
     """(entity path, record batch, time s) of every temporal chunk on the ``time``
-    timeline, read with ``rerun.chunk.RrdReader`` (works on files without a footer,
-    as a killed run leaves them)."""
-    from rerun.chunk import RrdReader
-    for chunk in RrdReader(str(path)).stream().to_chunks():
+    timeline (see ``_chunks`` for footerless and truncated files)."""
+    for chunk in _chunks(path):
         if chunk.is_static:
             continue
         rb = chunk.to_record_batch()

@@ -102,6 +102,25 @@ def test_rrd_reads_back_with_rerun_and_matches_the_metrics(paper_run):
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")   # a cut file has none, as expected
+@pytest.mark.parametrize("keep", [0.55, 0.9])
+def test_a_recording_cut_inside_a_message_still_reads_up_to_the_cut(paper_run, tmp_path, keep):
+    # kill -9 while rerun writes can leave half a message at the end of run.rrd; the
+    # readers salvage the complete messages before it (and say so) instead of failing
+    from hil.readback import TruncatedRecordingWarning
+    out, _m = paper_run
+    full = rrd_series(out / "run.rrd")["/tracking/sensor"]
+    data = (out / "run.rrd").read_bytes()
+    cut = tmp_path / "run.rrd"
+    cut.write_bytes(data[:int(len(data) * keep)])
+    with pytest.warns(TruncatedRecordingWarning, match="ends inside a message"):
+        t, y = rrd_series(cut)["/tracking/sensor"]
+    assert 0 < len(t) <= len(full[0])
+    assert np.array_equal(t, full[0][:len(t)]) and np.array_equal(y, full[1][:len(t)])   # a prefix
+    with pytest.warns(TruncatedRecordingWarning):
+        assert rrd_events(cut)[0][2].startswith("run ")
+
+
 def test_bus_log_reads_back_with_python_can_and_decodes_with_the_dbc(paper_run):
     out, m = paper_run
     frames = bus_frames(out / "bus.blf")
@@ -225,6 +244,7 @@ def test_bad_csv_references_name_the_line_and_what_was_expected(tmp_path, text, 
         run(RunConfig(reference=f"csv:{p}", out=str(tmp_path / "o")))
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_hil_view_finds_recordings_and_says_what_to_run_without_a_display(paper_run, tmp_path, monkeypatch,
                                                                           capsys):
     out, _ = paper_run
@@ -246,6 +266,22 @@ def test_hil_view_finds_recordings_and_says_what_to_run_without_a_display(paper_
     assert "the rerun viewer exited with code 3" in capsys.readouterr().err
     assert cli_main(["view", str(tmp_path / "nothing.txt")]) == 1
     assert "expected a .rrd file or a folder with recordings" in capsys.readouterr().err
+    # a recording cut inside a message (kill -9): the viewer gets a salvaged copy, and the
+    # advice says how to make one
+    data = (out / "run.rrd").read_bytes()
+    cut = tmp_path / "killed" / "run.rrd"
+    cut.parent.mkdir()
+    cut.write_bytes(data[:len(data) * 2 // 3])
+    assert cli_main(["view", "--print-only", str(cut.parent)]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        f"rerun rrd merge --continue-on-error {cut} -o {cut.with_suffix('.salvaged.rrd')}",
+        f"rerun {cut.with_suffix('.salvaged.rrd')}"]
+    (fake / "rerun").write_text("#!/bin/sh\nfor f in \"$@\"; do python3 -c 'import sys; assert open(sys.argv[1], \"rb\")"
+                                ".read(4) == b\"RRF2\"' \"$f\" || exit 4; echo \"$f\" >> \"$0.args\"; done\n")
+    assert cli_main(["view", str(cut)]) == 0
+    assert "ends inside a message" in capsys.readouterr().err
+    opened = (fake / "rerun.args").read_text().split()
+    assert len(opened) == 1 and opened[0].endswith("0-run.rrd") and opened[0] != str(cut)
 
 
 def test_hil_node_refuses_a_bad_or_taken_simulation_port(capsys):

@@ -299,3 +299,17 @@ def test_fast_frame_paths_equal_their_reference_forms():
     assert twin.equals(fast, timestamp_delta=None) and twin.data is not fast.data
     twin.data[0] = 99
     assert fast.data[0] == 0                      # an independent copy
+
+
+def test_sim_port_noise_and_disturbance_reach_the_physics():
+    # set_noise(disturbance_um=0) must silence d(t) in the plant's own period, not only in
+    # its Python helper: with 0 V on every channel the stack then stays at rest
+    node = VirtualNode(None, seed=3)
+    node.sim().set_noise(noise_um=0.0, disturbance_um=0.0)
+    xs = [node.plant.step(np.zeros(8)) for _ in range(5000)]
+    assert max(abs(x) for x in xs) == 0.0 and node.plant.measure() == 0.0
+    node.sim().set_noise(disturbance_um=0.05)
+    xs = [node.plant.step(np.zeros(8)) for _ in range(2500)]
+    assert max(abs(x) for x in xs) > 1e-3
+    with pytest.raises(ValueError, match="disturbance_um"):
+        node.sim().set_noise(disturbance_um=-0.1)

@@ -234,3 +234,34 @@ def test_measure_of_the_stepped_displacement_is_measure():
         b.append(plants[1].measure())
     assert a == b
     assert np.std(np.diff(a[-1000:])) > 0.5 * PlantParams().noise_um   # noise is in there
+
+
+def test_thermal_expansion_in_the_kernel_is_the_documented_recursion():
+    # x = mechanics + x_th with x_th += e dT - x_th ts / tau (tau finite here), dT the
+    # body temperature's change since the last period; the compiled period must add
+    # exactly that to the same plant without expansion
+    kw = dict(disturbance_um=0.0, noise_um=0.0, expansion_tau_s=3.0)
+    hot = DPSAPlant(PlantParams(**kw), TS, np.random.default_rng(0))
+    cold = DPSAPlant(PlantParams(expansion_um_per_c=0.0, **kw), TS, np.random.default_rng(0))
+    e, x_th, prev = PlantParams().expansion_um_per_c, 0.0, None
+    v = np.full(8, 30.0)
+    for k in range(4000):
+        temp = 22.0 + 3.0 * np.sin(k / 300.0)
+        hot.temperature_c = cold.temperature_c = temp
+        if prev is not None and (temp != prev or x_th):
+            x_th += e * (temp - prev) - x_th * TS / 3.0
+        prev = temp
+        assert hot.step(v) - cold.step(v) == pytest.approx(x_th, abs=1e-12)
+    assert hot.x_thermal == pytest.approx(x_th, abs=1e-15) and abs(x_th) > 0.1
+
+
+def test_disturbance_can_be_changed_and_reaches_the_physics():
+    plant = DPSAPlant(PlantParams(noise_um=0.0, disturbance_um=0.02), TS, np.random.default_rng(1))
+    moved = [plant.step(np.zeros(8)) for _ in range(2500)]
+    assert np.max(np.abs(moved)) > 1e-3            # d(t) alone moves the stack at 0 V
+    plant.set_disturbance(0.0)
+    for _ in range(5000):                          # let the mechanics ring down
+        x = plant.step(np.zeros(8))
+    assert abs(x) < 1e-9 and plant.disturbance(1.0) == 0.0
+    with pytest.raises(ValueError, match="disturbance_um: expected >= 0"):
+        plant.set_disturbance(-1.0)
