@@ -23,7 +23,7 @@ def main() -> None:
     ts = 1 / 2500
     plant = DPSAPlant(PlantParams(), ts, np.random.default_rng(0))
     volts = np.array([0, 50, 50, 50, 50, 50, 50, 0], float)
-    t_phys = best_per_call(lambda: (plant.step(volts), plant.measure()), 20000)
+    t_phys = best_per_call(lambda: plant.step_measure(volts), 20000)   # what the node calls every sample
 
     class NullBus:  # takes the node's frames and drops them: firmware + encode, no transport
         def send(self, msg, timeout=None):
