@@ -76,6 +76,7 @@ class FastBLFWriter:
         self._parts: list[bytes] = []
         self._size = 0
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="blf-writer")
+        self._pool.submit(int)   # start the writer thread now, not in the middle of a run's loop
         self._pending: list = []
         self._write_header(FILE_HEADER_SIZE)
         self.file.flush()   # a run killed before its first container still leaves a BLF file

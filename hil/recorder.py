@@ -4,8 +4,8 @@ The rerun recording is written as the run goes: samples are sent in chunks
 (hil.loop.CHUNK: 0.5 s of samples in real time, 2 s in lock-step) with
 ``send_columns`` on the ``time`` duration timeline (no per-sample log calls); rerun writes them from its own thread, and the stream is
 flushed to disk at least once a second of wall time (``FLUSH_EVERY_S``), so a killed
-run still leaves a readable file up to about its last second. A flush waits for
-rerun's writer; flushing every chunk cost ~2 µs per sample. The blueprint opens on the views an engineer
+run still leaves a readable file up to about its last second. These flushes start
+rerun's writer without waiting for it (only closing waits). The blueprint opens on the views an engineer
 reads: tracking, error, channel voltages, fault estimate with r1/r2, p-hat, backups,
 temperatures and the fault markers.
 """
@@ -128,8 +128,10 @@ class RerunRecorder:
         self.rec.log(path, self.rr.Scalars(value))
 
     def flush(self, force: bool = True) -> None:
-        """Send buffered temperatures; write the stream to disk (always if ``force``,
-        else only when FLUSH_EVERY_S of wall time have passed since the last write)."""
+        """Send buffered temperatures; write the stream to disk: with ``force``, now and
+        waiting until it is written (closing); else, once FLUSH_EVERY_S of wall time have
+        passed, started on rerun's writer thread without waiting for it (waiting held the
+        control loop for 10-20 ms a flush)."""
         rr, rec = self.rr, self.rec
         if self._temps:
             arr = np.asarray(self._temps)
@@ -138,8 +140,11 @@ class RerunRecorder:
                 rec.send_columns(f"temperature/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=arr[:, j]))
             self._temps.clear()
         now = time.monotonic()
-        if force or now - self._flushed_at >= FLUSH_EVERY_S:
+        if force:
             rec.flush(timeout_sec=10.0)
+            self._flushed_at = now
+        elif now - self._flushed_at >= FLUSH_EVERY_S:
+            rec.flush(timeout_sec=0.0)   # 0: start the flush, do not wait for it
             self._flushed_at = now
 
     def close(self) -> None:

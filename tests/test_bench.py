@@ -117,8 +117,10 @@ def test_a_recording_cut_inside_a_message_still_reads_up_to_the_cut(paper_run, t
         t, y = rrd_series(cut)["/tracking/sensor"]
     assert 0 < len(t) <= len(full[0])
     assert np.array_equal(t, full[0][:len(t)]) and np.array_equal(y, full[1][:len(t)])   # a prefix
+    full_events = rrd_events(out / "run.rrd")
     with pytest.warns(TruncatedRecordingWarning):
-        assert rrd_events(cut)[0][2].startswith("run ")
+        events = rrd_events(cut)
+    assert all(e in full_events for e in events)                 # whatever was written whole
 
 
 def test_bus_log_reads_back_with_python_can_and_decodes_with_the_dbc(paper_run):
