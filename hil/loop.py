@@ -366,7 +366,7 @@ class Run:
         volts, backups, latency = self.volts, self.backups, self.latency
         ctrl_step = ctrl.step_values if closed else None
         # raw pack: counter masked to 8 bits, enable a mask, codes clamped to the DAC range
-        pack, send, pump, perf = cmd.raw_pack, self._send, self.pump, time.perf_counter
+        pack, pump, perf = cmd.raw_pack, self.pump, time.perf_counter
         to_codes = command_codes
         buslog_flush = self.buslog.flush
         recv, log, id_sensor = self.bus.recv, self.log, P.ID_SENSOR
