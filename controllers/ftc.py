@@ -33,7 +33,6 @@ R1, R2 = -0.5, -0.6
 BACKUPS = (0, 7)
 OPERATIONAL = (1, 2, 3, 4, 5, 6)
 N_CHANNELS = 8
-N_OPERATIONAL = len(OPERATIONAL)
 _OPERATIONAL_MASK = sum(1 << c for c in OPERATIONAL)
 # eq. (16)'s (s1, 1, 1, 1, 1, 1, 1, s2) for (s1, s2) = index bits 0 and 1
 _CHANNEL_ROWS = [np.array([float(i & 1), 1, 1, 1, 1, 1, 1, float(i >> 1)]) for i in range(4)]
@@ -146,16 +145,15 @@ class FaultTolerantController:
         backups): what the bench's loop unpacks every period."""
         p_hat = 0.0
         realloc = self.realloc
-        states = realloc.states
         observer = self.observer
         if observer is not None:
-            switched = states[0] + states[1]
-            factor = ((N_OPERATIONAL + switched) - switched) / self.n   # (n_on + f_ar) / n, trap 4
+            factor = (self.n_on + self.f_ar) / self.n   # trap 4
             f_prev = self.f_hat
             self.f_hat, p_hat = observer.step2(y, self.u_prev, factor, self.h_prev)
-            if self.reallocate and f_prev < realloc.thresholds[0]:   # else eq. (16) cannot move
+            if self.reallocate:
                 realloc.update(f_prev, self.ts)
         u = self._advance(y, ref)   # tracking.step, then tracking.applied with that command
         self.h_prev = self.pi.step(u)
         self.u_prev = u
-        return u, realloc._row, realloc._mask, self.f_hat, p_hat, (states[0], states[1])
+        states = realloc.states
+        return u, realloc.row, realloc.enable_mask(), self.f_hat, p_hat, (states[0], states[1])

@@ -135,7 +135,7 @@ class VirtualNode:
         self._sensor_pack = self._sensor.raw_pack
         self._row_mask, self._row = 0, self._scale_by_mask[0]
         self._cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
-        self._cmd_len, self._cmd_unpack = self._cmd.length, self._cmd.raw_unpack
+        self._cmd_unpack = self._cmd.raw_unpack
         self._control = P.codec("NODE_CONTROL")
         self._status = P.codec("NODE_STATUS")
         self._temps = P.codec("NODE_TEMPS")
@@ -143,7 +143,6 @@ class VirtualNode:
         # the per-sample path's constants, looked up once (tick runs 2500 times a second)
         self._v_max = float(el.channel_max_v)
         self._status_every = self.cfg.status_every
-        self._adc = (el.sensor_zero_um, el.sensor_v_per_um, el.adc_full_scale_v, el.adc_max_code)
         self._lock = threading.RLock()
 
     # -- frames in ------------------------------------------------------------------
@@ -201,12 +200,9 @@ class VirtualNode:
 
     def _on_cmd(self, msg: can.Message) -> None:
         """A BENCH_CMD (lock held by ``handle``); in lock-step it advances one sample."""
-        data = msg.data
-        valid = not msg.is_remote_frame and msg.is_fd and len(data) == self._cmd_len   # as _check_len
-        if not valid:
-            self.bad.wrong_length += 1
-        else:
-            v = self._cmd_unpack(data)   # (Counter, Enable, Dac1..Dac8), DBC order; length checked
+        valid = self._check_len(msg, self._cmd)
+        if valid:
+            v = self._cmd_unpack(msg.data)   # (Counter, Enable, Dac1..Dac8), DBC order; length checked
             c = v[0]
             if self.last_counter is not None and c != (self.last_counter + 1) & 0xFF:
                 self.bad.counter += 1
@@ -335,11 +331,9 @@ class VirtualNode:
             return
         if reading_um is None:
             reading_um = self.plant.measure()
-        zero, v_per_um, full_scale, max_code = self._adc   # el.um_to_adc, inlined (same arithmetic)
-        code = int(round((reading_um - zero) * v_per_um / full_scale * max_code))
-        code = 0 if code < 0 else max_code if code > max_code else code
-        # raw pack: every value is in its signal's range by construction (code clamped above)
-        data = self._sensor_pack(self.cmd_counter, self.state, int(self.clamped), int(self.late), code,
+        # raw pack: every value is in its signal's range by construction (um_to_adc clamps)
+        data = self._sensor_pack(self.cmd_counter, self.state, int(self.clamped), int(self.late),
+                                 self.el.um_to_adc(reading_um),
                                  self.sample & 0xFFFFFFFF)
         try:
             self.bus.send(P.fd_frame(P.ID_SENSOR, data))

@@ -281,32 +281,33 @@ class DPSAPlant:
             volts = np.ascontiguousarray(volts, dtype=float)   # the kernel reads exactly 8 float64, unchecked
             if volts.shape != (N_CHANNELS,):
                 raise ValueError(f"volts: expected {N_CHANNELS} channel voltages, got shape {volts.shape}")
-        return self.step_unchecked(volts)
-
-    def step_unchecked(self, volts: np.ndarray) -> float:
-        """``step`` for a caller whose buffer is already a C-contiguous float64 array of
-        the eight channels: the same arithmetic, no check."""
-        x, _y, self.last_force = _plant_advance(volts, self.hyst.state, self.hyst.r, self._aw, self.alive,
-                                                self._coef, self.state, self._th, self.t, self._noise, -1, 0.0)
-        self.t += self.ts
-        return x
+        return self._advance(volts, -1)[0]
 
     def step_measure(self, volts: np.ndarray) -> tuple[float, float]:
-        """``x = step_unchecked(volts)`` and the sensor's ``measure(x)``, in one compiled
-        call: (true displacement, reading). What the node does every sample; the noise
-        stream is the one ``measure`` draws from."""
-        i = -1
-        if self.noise_um > 0:
-            i = self._noise_i
-            if i >= self._noise.shape[0]:
-                self._noise = self.rng.standard_normal(NOISE_BLOCK)
-                i = 0
-            self._noise_i = i + 1
+        """``step(volts)`` and then ``measure()``, in one compiled call: (true displacement,
+        reading), the same numbers and the same noise stream. What the node does every
+        sample; ``volts`` must be a C-contiguous float64 array of the eight channels (the
+        node's own DAC buffer: not checked)."""
+        return self._advance(volts, self._noise_index())
+
+    def _advance(self, volts: np.ndarray, i: int) -> tuple[float, float]:
+        """One compiled period (``_plant_advance``); a reading with noise[i] if i >= 0."""
         x, y, self.last_force = _plant_advance(volts, self.hyst.state, self.hyst.r, self._aw, self.alive,
                                                self._coef, self.state, self._th, self.t, self._noise, i,
                                                self.noise_um)
         self.t += self.ts
         return x, y
+
+    def _noise_index(self) -> int:
+        """The next sample of the sensor's noise stream (drawn in blocks), or -1 without noise."""
+        if self.noise_um <= 0:
+            return -1
+        i = self._noise_i
+        if i >= self._noise.shape[0]:
+            self._noise = self.rng.standard_normal(NOISE_BLOCK)
+            i = 0
+        self._noise_i = i + 1
+        return i
 
     def advance_idle(self, seconds: float, temp_fn, dt: float = 1.0) -> None:
         """Fast-forward an idle soak: channels at 0 V, mechanics at rest.
@@ -326,16 +327,8 @@ class DPSAPlant:
         self.x_thermal = 0.0  # the sensor is zeroed after a soak (params.expansion_um_per_c)
         self.t += seconds
 
-    def measure(self, true_um: float | None = None) -> float:
-        """Capacitive sensor reading (µm) with seeded white noise (drawn in blocks).
-        ``true_um``: the displacement ``step`` has just returned (saves recomputing it;
-        it equals ``displacement_um``)."""
-        x = self.displacement_um if true_um is None else true_um
-        if self.noise_um <= 0:
-            return x
-        i = self._noise_i
-        if i >= self._noise.shape[0]:
-            self._noise = self.rng.standard_normal(NOISE_BLOCK)
-            i = 0
-        self._noise_i = i + 1
-        return x + self.noise_um * float(self._noise[i])
+    def measure(self) -> float:
+        """Capacitive sensor reading (µm) with seeded white noise (drawn in blocks)."""
+        i = self._noise_index()
+        x = self.displacement_um
+        return x if i < 0 else x + self.noise_um * float(self._noise[i])

@@ -190,14 +190,8 @@ class Run:
                 self.safe_seen = True
                 self.rec.event(t, f"node in SAFE state (reason {v['SafeReason']})", "ERROR")
 
-    def _wait_sensor(self, timeout: float, t: float, first: can.Message | None = None) -> can.Message:
-        """The next NODE_SENSOR frame; frames before it are logged and handled.
-        ``first``: a frame the caller has already taken off the bus."""
-        if first is not None:
-            self.log(first)
-            if first.arbitration_id == P.ID_SENSOR:
-                return first
-            self._other(first, t)
+    def _wait_sensor(self, timeout: float, t: float) -> can.Message:
+        """The next NODE_SENSOR frame; frames before it are logged and handled."""
         recv = self.bus.recv
         deadline = None
         while True:
@@ -366,11 +360,10 @@ class Run:
         volts, backups, latency = self.volts, self.backups, self.latency
         ctrl_step = ctrl.step_values if closed else None
         # raw pack: counter masked to 8 bits, enable a mask, codes clamped to the DAC range
-        pack, pump, perf = cmd.raw_pack, self.pump, time.perf_counter
+        pack, send, pump, perf = cmd.raw_pack, self._send, self.pump, time.perf_counter
         to_codes = command_codes
         buslog_flush = self.buslog.flush
-        recv, log, id_sensor = self.bus.recv, self.log, P.ID_SENSOR
-        bus_send, wall_time, fd_frame, id_cmd, state_safe = self.bus.send, time.time, P.fd_frame, P.ID_CMD, P.STATE_SAFE
+        fd_frame, id_cmd, state_safe = P.fd_frame, P.ID_CMD, P.STATE_SAFE
         next_check = min(PERIODIC, n)
         chunk = CHUNK[self.cfg.clock]
         k = 0
@@ -406,11 +399,7 @@ class Run:
                     u_arr[k] = u
                 counter = (counter + 1) & 0xFF
                 # channel volts row * u -> volts[k] and DAC codes, clamped to 0-100 V (compiled)
-                cmd_msg = fd_frame(id_cmd, pack(counter, enable, *to_codes(volts, k, row, u, code_per_v)))
-                bus_send(cmd_msg)   # as self._send, inlined
-                cmd_msg.timestamp = wall_time()
-                cmd_msg.is_rx = False
-                log(cmd_msg)
+                send(fd_frame(id_cmd, pack(counter, enable, *to_codes(volts, k, row, u, code_per_v))))
                 latency[k] = perf() - t_rx
                 k += 1
                 if k >= next_check:   # every PERIODIC periods and at the end: stop, records, progress
@@ -424,11 +413,7 @@ class Run:
                     next_check = min(k + PERIODIC, n)
                 if pump:
                     pump()
-                msg = recv(0.0)   # lock-step: the node's answer is queued by now
-                if msg is not None and msg.arbitration_id == id_sensor:
-                    log(msg)
-                else:
-                    msg = self._wait_sensor(timeout, k * ts, msg)
+                msg = self._wait_sensor(timeout, k * ts)
                 if realtime:
                     msg = self._newest_sensor(msg, k * ts)
                 v = unpack(msg.data)

@@ -20,6 +20,8 @@ from pathlib import Path
 import can
 import numpy as np
 
+from firmware_model.protocol import frame_shape
+
 from .blf import FastBLFWriter
 
 FLUSH_EVERY_S = 1.0  # wall seconds between flushes of the rerun stream to disk
@@ -197,8 +199,7 @@ class BusLog:
             try:
                 tx, rx = self.shapes[False], self.shapes[True]
                 for m in batch:
-                    # P.frame_shape, inlined
-                    (rx if m.is_rx else tx)[(len(m.data), m.is_fd, m.bitrate_switch, m.is_extended_id)] += 1
+                    (rx if m.is_rx else tx)[frame_shape(m)] += 1
                 if isinstance(self.writer, FastBLFWriter):
                     self.writer.write(batch)
                 else:

@@ -223,14 +223,15 @@ def test_step_takes_any_eight_voltages_the_same_way():
     assert runs[-1][-1] > 0.5
 
 
-def test_measure_of_the_stepped_displacement_is_measure():
-    # the node hands measure() the displacement step() returned; same readings, same noise
+def test_step_measure_is_step_then_measure():
+    # the node's one compiled call: same displacement, same readings, same noise stream
     plants = [DPSAPlant(PlantParams(), TS, np.random.default_rng(9)) for _ in range(2)]
     v = np.full(8, 60.0)
     a, b = [], []
     for _ in range(5000):   # past the first 4096-sample noise block
-        a.append(plants[0].measure(plants[0].step(v)))
-        plants[1].step(v)
+        x, reading = plants[0].step_measure(v)
+        a.append(reading)
+        assert x == plants[1].step(v)
         b.append(plants[1].measure())
     assert a == b
     assert np.std(np.diff(a[-1000:])) > 0.5 * PlantParams().noise_um   # noise is in there
