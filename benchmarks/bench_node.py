@@ -36,7 +36,7 @@ def main() -> None:
     node.handle(can.Message(arbitration_id=P.ID_CONTROL, is_fd=True, is_extended_id=False, data=ctrl))
     cmd = P.codec("BENCH_CMD")
     sensor = P.codec("NODE_SENSOR")
-    sensor_vals = {"Counter": 1, "State": 2, "Clamped": 0, "Late": 0, "AdcCode": 100000, "Sample": 12345}
+    sensor_vals = {"Counter": 1, "State": 2, "Clamped": 0, "Late": 0, "Sensor": 100000 * 10 / 262143, "Sample": 12345}
     sensor_raw = tuple(sensor_vals[n] for n in sensor.names)
     state = {"k": 0}
 
@@ -48,7 +48,7 @@ def main() -> None:
     t_node = best_per_call(node_step, 20000)
     db = P.load_database()
     m = db.get_message_by_name("BENCH_CMD")
-    vals = {"Counter": 1, "Enable": 0x7E, **{f"Dac{i}": 32768 for i in range(1, 9)}}
+    vals = {"Counter": 1, **P.enable_bits(0x7E), **{f"Ch{i}": 50.0 for i in range(1, 9)}}
     t_cantools = best_per_call(lambda: m.decode(m.encode(vals)), 20000)
     t_fast = best_per_call(lambda: cmd.decode(cmd.encode(vals)), 20000)
     ms = db.get_message_by_name("NODE_SENSOR")

@@ -140,9 +140,32 @@ class FaultTolerantController:
         """One period: observers on (y, last command), reallocation, tracking command."""
         return StepOut(*self.step_values(y, ref))
 
-    def step_values(self, y: float, ref) -> tuple:
+    def step_values(self, y: float, ref, applied: float | None = None, measured: bool = True) -> tuple:
         """``step`` as a plain tuple in StepOut's field order (u, row, enable, f_hat, p_hat,
-        backups): what the bench's loop unpacks every period."""
+        backups): what the bench's loop unpacks every period.
+
+        ``applied``: the per-layer command the actuator really held over the period that
+        ended at this measurement, when it differs from the last one this controller
+        returned (a late or lost command: the node held the previous one). Decision: the
+        observers and the tracking controller's internal model always advance with what
+        was applied, never with what was asked for; the tracking controller corrects its
+        model for the difference (``correct_applied``). So a controller stepped for a
+        sample whose command never went out (the bench skipped it) stays consistent: the
+        next step's ``applied`` tells it what the node held instead. The hysteresis model
+        of the observers is committed with the applied command at the next step (not when
+        the command is computed), which gives the same sequence as before when every
+        command is applied.
+
+        ``measured=False``: ``y`` is not a measurement but a stand-in for a lost one (the
+        bench bridges lost readings). The observers and the tracking controller advance
+        with it, so their time base stays right, but backup switching is suspended for
+        that sample: a diagnosis never acts on data that was not measured."""
+        if applied is not None and applied != self.u_prev:
+            fix = getattr(self.tracking, "correct_applied", None)
+            if fix is not None:
+                fix(self.u_prev, applied)
+            self.u_prev = applied
+        self.h_prev = self.pi.step(self.u_prev)   # eq. (2)-(4) on the command of the last period
         p_hat = 0.0
         realloc = self.realloc
         observer = self.observer
@@ -150,10 +173,9 @@ class FaultTolerantController:
             factor = (self.n_on + self.f_ar) / self.n   # trap 4
             f_prev = self.f_hat
             self.f_hat, p_hat = observer.step2(y, self.u_prev, factor, self.h_prev)
-            if self.reallocate:
+            if self.reallocate and measured:
                 realloc.update(f_prev, self.ts)
         u = self._advance(y, ref)   # tracking.step, then tracking.applied with that command
-        self.h_prev = self.pi.step(u)
         self.u_prev = u
         states = realloc.states
         return u, realloc.row, realloc.enable_mask(), self.f_hat, p_hat, (states[0], states[1])

@@ -80,6 +80,9 @@ class PID:
     def applied(self, u: float) -> None:  # noqa: D401 - interface
         pass
 
+    def correct_applied(self, sent: float, actual: float) -> None:
+        """The node held ``actual`` instead of ``sent``: a PID keeps no model of its command."""
+
     def step_applied(self, y: float, ref) -> float:
         """``step`` then ``applied`` (a PID keeps nothing of the applied command)."""
         return self.step(y, ref)
@@ -359,6 +362,12 @@ class MPC:
         _lti_advance(self.a, self.b, self.x, u)
         self.u_prev = u
 
+    def correct_applied(self, sent: float, actual: float) -> None:
+        """The last ``applied(sent)`` was in fact ``actual`` (the node held another command):
+        the model is linear, so its state moves by b (actual - sent)."""
+        self.x += self.b * (actual - sent)
+        self.u_prev = actual
+
 
 class FFFB:
     """Feedforward + feedback (Sec. VI-D 3): approximate inverse of G(s) by NPZ-Ignore,
@@ -435,6 +444,10 @@ class FFFB:
 
     def applied(self, u: float) -> None:
         self.u_prev = u
+
+    def correct_applied(self, sent: float, actual: float) -> None:
+        """The node held ``actual``: the feedforward filter runs on the reference alone."""
+        self.u_prev = actual
 
     def step_applied(self, y: float, ref) -> float:
         """``u = step(y, ref)`` then ``applied(u)``."""

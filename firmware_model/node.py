@@ -14,24 +14,43 @@ State machine::
 * Watchdog: ``watchdog_periods`` sample periods without a valid command put the node
   in ``safe`` (SafeReason watchdog). In real time the periods are the node's clock;
   in lock-step a period is one received command frame, so a run of invalid or stale
-  commands trips it.
-* Alive counter: a command whose counter repeats the last one is stale and ignored
-  (counted as a counter fault); one that skips values is applied (it is the freshest
-  command) and counted.
-* Bad frames are counted per class -- unknown id, wrong length (or not CAN FD, or a
-  remote frame), counter fault, out-of-range value -- and never raise: ``handle()``
-  catches nothing because nothing in it can raise on frame contents (property-tested).
+  commands trips it. Lock-step has a second, wall-clock watchdog: ``lockstep_timeout_s``
+  (NODE_CONTROL LockstepTimeout) without a valid command while running also means
+  safe, so a bench that stops sending altogether is caught although no sample passes
+  (``poll()``; the node process calls it between frames).
+* End-to-end protection (DBC version 2). A BENCH_CMD or NODE_CONTROL whose Crc does not
+  match is dropped and counted (``bad.crc``): random payloads never reach the DAC.
+  Freshness of BENCH_CMD by its alive counter: a counter 1..``MAX_COUNTER_DELTA`` ahead
+  of the last applied one is applied (a jump over lost commands is counted as a counter
+  fault); a repeat (delta 0) is stale and ignored; anything else (a replay of an older
+  frame, delta 16..255) is refused and counted. Resynchronisation: after a long outage
+  the bench's counter may lie outside the window for good, so ``RESYNC_FRAMES``
+  consecutive refused commands whose counters follow each other by +1 are taken as the
+  bench's new sequence and the last of them is applied. (An 8-bit counter cannot tell a
+  replay of exactly 256k periods ago, nor a replayed run of three consecutive frames,
+  from the real sequence: E2E protection is against faults, not attacks.)
+* Bad frames are counted per class -- unknown id (and error frames), wrong length (or
+  not CAN FD, or a remote frame), CRC, counter fault, out-of-range value, wrong state --
+  and never raise: ``handle()`` catches nothing because nothing in it can raise on frame
+  contents (property-tested).
 
 Clocks: in lock-step the node advances exactly one sample per BENCH_CMD received while
-running and answers with NODE_SENSOR; in real time ``RealtimeClock`` calls ``tick()``
-every 1/2500 s and each tick samples and sends NODE_SENSOR. The frames are the same.
+running and answers with NODE_SENSOR; on the real-time clock ``firmware_model.runner``
+calls ``tick()`` at every sample instant (2.5 kHz) and each tick samples and sends
+NODE_SENSOR. The frames are the same. NODE_SENSOR's Counter is the counter of the
+command the node *held* over the period that ended at that sample, so the bench knows
+what was really applied (a late or lost command shows as the previous counter).
+
+The node has no threads and no locks: in process the bench calls it; as its own
+process ``firmware_model.runner`` runs it in one thread (frames, timer, simulation
+channel).
 
 Ground truth (true faults, temperature, psi) never goes into board frames; it is read
-through ``SimPort`` (in process) or the TCP simulation channel of ``simport.py``.
+through ``SimPort`` (in process) or the simulation channel of ``simserver.py``.
 """
 from __future__ import annotations
 
-import threading
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -47,6 +66,15 @@ from .physics import DPSAPlant
 CHAMBER_EVERY = 25  # samples between chamber updates (10 ms)
 EXTREMUM_HYSTERESIS_UM = 0.02  # "at the next max/min": peak detector hysteresis (µm)
 EXTREMUM_FILTER_S = 0.001      # and its low-pass time constant
+MAX_COUNTER_DELTA = 15   # freshness window of the alive counter (see module doc)
+RESYNC_FRAMES = 3        # consecutive in-sequence refused commands that resynchronise
+DEFAULT_LOCKSTEP_TIMEOUT_S = 1.0
+#: Simulation-channel limits (SimPort): every request is checked against them.
+MAX_FAST_FORWARD_S = 48 * 3600.0
+FAST_FORWARD_SLICE_S = 600.0
+MAX_NOISE_UM = 1.0
+MAX_FAULT_TIME_S = 1e6
+TEMPERATURE_RANGE_C = (-40.0, 150.0)
 _ENABLE_BITS = np.array([[(m >> i) & 1 for i in range(N_CHANNELS)] for m in range(256)], dtype=float)
 
 
@@ -71,9 +99,11 @@ def _dac_to_channels(codes, row, v_max, out):  # pragma: no cover - compiled
 class BadFrameCounters:
     unknown_id: int = 0
     wrong_length: int = 0
+    crc: int = 0
     counter: int = 0
     out_of_range: int = 0
     wrong_state: int = 0
+    error_frames: int = 0
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -93,15 +123,18 @@ class GroundTruth:
 
 
 class VirtualNode:
-    """Firmware model on a python-can bus. ``bus`` may be None for pure unit tests."""
+    """Firmware model on a python-can bus. ``bus`` may be None for pure unit tests.
+
+    ``wall`` is the wall clock of the lock-step watchdog (injectable for tests)."""
 
     def __init__(self, bus: can.BusABC | None, *, config: NodeConfig | None = None, seed: int = 0,
-                 clock: str = "lockstep", temperature_c: float = 22.0):
+                 clock: str = "lockstep", temperature_c: float = 22.0, wall=time.monotonic):
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock: expected 'lockstep' or 'realtime', got {clock!r}")
         self.cfg = config or NodeConfig()
         self.bus = bus
         self.clock = clock
+        self.wall = wall
         self.rng = np.random.default_rng(seed)
         el = self.cfg.electronics
         self.el = el
@@ -112,6 +145,7 @@ class VirtualNode:
         self.state = P.STATE_BOOT
         self.safe_reason = P.SAFE_NONE
         self.watchdog_periods = self.cfg.watchdog_periods
+        self.lockstep_timeout_s = DEFAULT_LOCKSTEP_TIMEOUT_S
         self.watchdog_trips = 0
         self.bad = BadFrameCounters()
         self.sample = 0
@@ -119,11 +153,16 @@ class VirtualNode:
         self.enable = 0
         self.volts = np.zeros(N_CHANNELS)
         self.last_counter: int | None = None
+        self._resync: tuple[int, int] | None = None   # (last refused counter, run length)
         self.since_valid = 0
+        self._valid_at = wall()
         self.cmd_counter = 0
         self.cmd_fresh = False
         self.late = False
         self.clamped = False
+        self.late_commands = 0   # real time: samples with no new command (the previous one held)
+        self.clock_slips = 0     # real time: sample instants the timer missed (set by the runner)
+        self.timer_report = None  # the runner's timer figures (a callable), for ``SimPort.truth``
         self.pending_faults: list[PendingFault] = []
         self._arm_t = float("-inf")   # earliest time a pending fault can fire or must be watched
         self.truth = GroundTruth()
@@ -143,22 +182,23 @@ class VirtualNode:
         # the per-sample path's constants, looked up once (tick runs 2500 times a second)
         self._v_max = float(el.channel_max_v)
         self._status_every = self.cfg.status_every
-        self._lock = threading.RLock()
 
     # -- frames in ------------------------------------------------------------------
     def handle(self, msg: can.Message) -> None:
         """Process one received frame. Never raises on frame contents."""
-        with self._lock:
-            if msg.is_error_frame or msg.is_extended_id:
-                self.bad.unknown_id += 1
-                return
-            fid = msg.arbitration_id
-            if fid == P.ID_CMD:
-                self._on_cmd(msg)
-            elif fid == P.ID_CONTROL:
-                self._on_control(msg)
-            else:
-                self.bad.unknown_id += 1
+        if msg.is_error_frame:
+            self.bad.error_frames += 1
+            return
+        if msg.is_extended_id:
+            self.bad.unknown_id += 1
+            return
+        fid = msg.arbitration_id
+        if fid == P.ID_CMD:
+            self._on_cmd(msg)
+        elif fid == P.ID_CONTROL:
+            self._on_control(msg)
+        else:
+            self.bad.unknown_id += 1
 
     def _check_len(self, msg: can.Message, codec: P.FastCodec) -> bool:
         if msg.is_remote_frame or not msg.is_fd or len(msg.data) != codec.length:
@@ -169,20 +209,27 @@ class VirtualNode:
     def _on_control(self, msg: can.Message) -> None:
         if not self._check_len(msg, self._control):
             return
+        if not self._control.crc_ok(msg.data):
+            self.bad.crc += 1
+            return
         v = self._control.decode(bytes(msg.data))
-        req, wd = v["Request"], v["WatchdogPeriods"]
-        if req > P.REQ_RESET or wd == 0 or (v["SetpointValid"] and not
-                                              self.cfg.chamber.setpoint_min_c <= v["ChamberSetpoint"] <= self.cfg.chamber.setpoint_max_c):
+        req, wd, lt = v["Request"], v["WatchdogPeriods"], v["LockstepTimeout"]
+        chamber = self.cfg.chamber
+        if req > P.REQ_RESET or wd == 0 or lt <= 0 or (v["SetpointValid"] and not
+                                                       chamber.setpoint_min_c <= v["ChamberSetpoint"] <= chamber.setpoint_max_c):
             self.bad.out_of_range += 1
             return
         self.watchdog_periods = wd
+        self.lockstep_timeout_s = lt
         if v["SetpointValid"]:
             self.chamber.set_setpoint(v["ChamberSetpoint"])
         changed = False
         if req == P.REQ_START and self.state == P.STATE_READY:
             self.state, changed = P.STATE_RUNNING, True
             self.since_valid = 0
+            self._valid_at = self.wall()
             self.last_counter = None
+            self._resync = None
         elif req == P.REQ_STOP and self.state == P.STATE_RUNNING:
             self._to_zero()
             self.state, changed = P.STATE_READY, True
@@ -198,30 +245,64 @@ class VirtualNode:
                 # the next tick brings it (an extra frame here would repeat a sample number).
                 self.send_sensor()
 
+    def _fresh(self, c: int) -> bool:
+        """The alive-counter freshness check of the module doc; counts what it refuses."""
+        last = self.last_counter
+        if last is None:
+            return True
+        d = (c - last) & 0xFF
+        if d == 1:
+            self._resync = None
+            return True
+        self.bad.counter += 1
+        if d == 0:
+            return False   # stale repeat
+        if d <= MAX_COUNTER_DELTA:
+            self._resync = None
+            return True    # the freshest command, after lost ones
+        rs = self._resync
+        run = rs[1] + 1 if rs is not None and c == (rs[0] + 1) & 0xFF else 1
+        if run >= RESYNC_FRAMES:
+            self._resync = None
+            return True    # the bench's new sequence
+        self._resync = (c, run)
+        return False
+
     def _on_cmd(self, msg: can.Message) -> None:
-        """A BENCH_CMD (lock held by ``handle``); in lock-step it advances one sample."""
-        valid = self._check_len(msg, self._cmd)
-        if valid:
-            v = self._cmd_unpack(msg.data)   # (Counter, Enable, Dac1..Dac8), DBC order; length checked
-            c = v[0]
-            if self.last_counter is not None and c != (self.last_counter + 1) & 0xFF:
-                self.bad.counter += 1
-                if c == self.last_counter:
-                    valid = False  # stale repeat
-            if valid and self.state == P.STATE_RUNNING:
-                self.last_counter = c
-                self.cmd_counter = c
+        """A BENCH_CMD; in lock-step it advances one sample."""
+        v = self._cmd_unpack(msg.data) if self._check_len(msg, self._cmd) else False
+        valid = False
+        if v is None:
+            self.bad.crc += 1
+        elif v and self._fresh(v[0]):
+            if self.state == P.STATE_RUNNING:
+                valid = True
+                self.last_counter = self.cmd_counter = v[0]
                 self.enable = v[1]
-                codes = v[2:2 + N_CHANNELS]
-                self.codes[:] = codes
+                self.codes[:] = v[2:2 + N_CHANNELS]
                 self.since_valid = 0
+                self._valid_at = self.wall()
                 self.cmd_fresh = True
-            elif valid:
+            else:
                 self.bad.wrong_state += 1
         if self.clock == "lockstep" and self.state in (P.STATE_RUNNING, P.STATE_SAFE):
-            if not valid or not self.cmd_fresh:
+            if not valid and not self.cmd_fresh:
                 self.since_valid += 1
-            self._tick()   # the lock is already held: handle() took it
+            self.tick()
+
+    def poll(self) -> None:
+        """Lock-step wall-clock watchdog: a running node that has had no valid command for
+        ``lockstep_timeout_s`` of wall time goes to safe. Call between frames."""
+        if (self.clock == "lockstep" and self.state == P.STATE_RUNNING
+                and self.wall() - self._valid_at > self.lockstep_timeout_s):
+            self._trip()
+
+    def _trip(self) -> None:
+        self.state = P.STATE_SAFE
+        self.safe_reason = P.SAFE_WATCHDOG
+        self.watchdog_trips += 1
+        self._to_zero()
+        self.send_status()
 
     # -- sampling -----------------------------------------------------------------
     def _to_zero(self) -> None:
@@ -242,27 +323,17 @@ class VirtualNode:
 
     def tick(self) -> None:
         """One sample period: watchdog, hold the channel voltages, sample the sensor."""
-        with self._lock:
-            self._tick()
-
-    def _tick(self) -> None:
-        """``tick`` with the lock held (lock-step: from ``_on_cmd``, under ``handle``'s lock)."""
         state = self.state
         if state == P.STATE_BOOT:
             return
         if state == P.STATE_RUNNING:
             if self.clock == "realtime":
-                if not self.cmd_fresh:
+                self.late = not self.cmd_fresh
+                if self.late:
                     self.since_valid += 1
-                    self.late = True
-                else:
-                    self.late = False
+                    self.late_commands += 1
             if self.since_valid > self.watchdog_periods:
-                self.state = P.STATE_SAFE
-                self.safe_reason = P.SAFE_WATCHDOG
-                self.watchdog_trips += 1
-                self._to_zero()
-                self.send_status()
+                self._trip()
         self.cmd_fresh = False
         volts = self.channel_volts()
         sample = self.sample
@@ -280,9 +351,8 @@ class VirtualNode:
 
     def add_fault(self, fault: "PendingFault") -> None:
         """Queue a fault for ``_fault_triggers`` (the simulation port's way in)."""
-        with self._lock:
-            self.pending_faults.append(fault)
-            self._arm_t = float("-inf")   # look at it on the next sample
+        self.pending_faults.append(fault)
+        self._arm_t = float("-inf")   # look at it on the next sample
 
     def _fault_triggers(self) -> None:
         if not self.pending_faults:
@@ -322,7 +392,7 @@ class VirtualNode:
             self.bus.send(msg)
             self.sent += 1
         except can.CanError:
-            pass  # a full queue must not crash the node; the bench sees the missing sample
+            pass  # a full queue (or a bus-off) must not crash the node; the bench sees the gap
 
     def send_sensor(self, reading_um: float | None = None) -> None:
         """NODE_SENSOR with the sensor's reading (``reading_um``: the one the plant's
@@ -333,37 +403,37 @@ class VirtualNode:
             reading_um = self.plant.measure()
         # raw pack: every value is in its signal's range by construction (um_to_adc clamps)
         data = self._sensor_pack(self.cmd_counter, self.state, int(self.clamped), int(self.late),
-                                 self.el.um_to_adc(reading_um),
-                                 self.sample & 0xFFFFFFFF)
+                                 self.el.um_to_adc(reading_um), self.sample & 0xFFFFFFFF)
         try:
             self.bus.send(P.fd_frame(P.ID_SENSOR, data))
             self.sent += 1
         except can.CanError:
-            pass  # a full queue must not crash the node; the bench sees the missing sample
+            pass  # a full queue (or a bus-off) must not crash the node; the bench sees the gap
 
     def send_status(self) -> None:
         cap = 0xFFFF
+        bad = self.bad
         self._send(self._status, {
             "State": self.state, "SafeReason": self.safe_reason,
-            "EnableApplied": self.enable if self.state == P.STATE_RUNNING else 0,
+            **P.enable_bits(self.enable if self.state == P.STATE_RUNNING else 0, "Applied"),
             "WatchdogTrips": min(self.watchdog_trips, 255),
-            "BadUnknownId": min(self.bad.unknown_id, cap), "BadLength": min(self.bad.wrong_length, cap),
-            "BadCounter": min(self.bad.counter, cap), "BadRange": min(self.bad.out_of_range, cap),
-            "Uptime": self.sample & 0xFFFFFFFF})
+            "BadUnknownId": min(bad.unknown_id + bad.error_frames, cap), "BadLength": min(bad.wrong_length, cap),
+            "BadCounter": min(bad.counter, cap), "BadRange": min(bad.out_of_range, cap),
+            "Uptime": self.sample & 0xFFFFFFFF, "BadCrc": min(bad.crc, cap),
+            "LateCommands": min(self.late_commands, cap), "ClockSlips": min(self.clock_slips, cap)})
 
     def send_temps(self) -> None:
         t1, t2, ti = self.chamber.readings()
-        clip = lambda t: min(max(round(t, 2), -50.0), 250.0)  # noqa: E731
+        clip = lambda t: min(max(round(t, 2), -50.0), 250.0) if math.isfinite(t) else 0.0  # noqa: E731
         self._send(self._temps, {"ChamberTc1": clip(t1), "ChamberTc2": clip(t2), "InternalTc": clip(ti),
                                  "HeaterDuty": int(round(self.chamber.heater_duty * 100))})
 
     # -- running ----------------------------------------------------------------------
     def boot(self) -> None:
-        with self._lock:
-            if self.state == P.STATE_BOOT:
-                self.state = P.STATE_READY
-                self.send_status()
-                self.send_temps()
+        if self.state == P.STATE_BOOT:
+            self.state = P.STATE_READY
+            self.send_status()
+            self.send_temps()
 
     def service(self, timeout: float = 0.0, *, until_cmd: bool = False) -> int:
         """Handle the frames waiting on the bus (lock-step pump). Returns the count.
@@ -371,7 +441,7 @@ class VirtualNode:
         ``until_cmd``: return right after a BENCH_CMD (the frame that advances the
         lock-step clock), leaving later frames queued for the next call. The bench
         pumps once per command, so nothing waits longer, and the empty poll that ends
-        the drain (1.5 µs on the virtual bus) is saved on every period."""
+        the drain is saved on every period."""
         if self.state == P.STATE_BOOT:
             self.boot()
         n = 0
@@ -392,9 +462,23 @@ class VirtualNode:
         return SimPort(self)
 
 
+class SimRequestError(ValueError):
+    """A simulation-channel request with a bad value (names the field and what was expected)."""
+
+
+def _finite(name: str, v, lo: float, hi: float) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise SimRequestError(f"{name}: expected a finite number, got {v!r}")
+    if not lo <= v <= hi:
+        raise SimRequestError(f"{name}: expected {lo:g}..{hi:g}, got {v!r}")
+    return float(v)
+
+
 class SimPort:
-    """Fault-injection port and ground truth, separate from the board protocol
-    (a fault insertion unit and the simulator's own knowledge)."""
+    """Fault-injection port and ground truth, separate from the board protocol (a fault
+    insertion unit and the simulator's own knowledge). Every request is checked (finite
+    numbers in range, known names) and refused with ``SimRequestError`` before it
+    changes anything; none can stop the node's clock or switch off its watchdog."""
 
     def __init__(self, node: VirtualNode):
         self.node = node
@@ -402,99 +486,61 @@ class SimPort:
     def break_layer(self, layer: int, *, at_s: float | None = None, when: str = "now") -> None:
         """Break layer ``layer`` (1..8): now, at time ``at_s``, or at the next maximum
         ('max') / minimum ('min') of displacement after ``at_s``."""
-        if not 1 <= layer <= N_CHANNELS:
-            raise ValueError(f"layer: expected 1..{N_CHANNELS}, got {layer}")
+        if isinstance(layer, bool) or not isinstance(layer, int) or not 1 <= layer <= N_CHANNELS:
+            raise SimRequestError(f"layer: expected an integer 1..{N_CHANNELS}, got {layer!r}")
         if when not in ("now", "time", "max", "min"):
-            raise ValueError(f"when: expected 'now', 'time', 'max' or 'min', got {when!r}")
+            raise SimRequestError(f"when: expected 'now', 'time', 'max' or 'min', got {when!r}")
         if when == "time" and at_s is None:
-            raise ValueError("at_s: expected a time in seconds for when='time'")
+            raise SimRequestError("at_s: expected a time in seconds for when='time'")
         if when == "now":
             self.node.add_fault(PendingFault(layer - 1, "now"))
         else:
-            self.node.add_fault(PendingFault(layer - 1, when, float(at_s or 0.0)))
+            t = _finite("at_s", 0.0 if at_s is None else at_s, 0.0, MAX_FAULT_TIME_S)
+            self.node.add_fault(PendingFault(layer - 1, when, t))
 
     def set_temperature(self, temp_c: float) -> None:
         """The chamber has soaked at temp_c (instant; for a realistic soak use the
         setpoint and fast_forward)."""
-        with self.node._lock:
-            self.node.chamber.soak_at(temp_c)
-            self.node.plant.temperature_c = temp_c
-            self.node.plant._prev_temp = temp_c
-            self.node.plant.x_thermal = 0.0  # sensor zeroed after the soak
+        temp_c = _finite("temp_c", temp_c, *TEMPERATURE_RANGE_C)
+        n = self.node
+        n.chamber.soak_at(temp_c)
+        n.plant.temperature_c = temp_c
+        n.plant._prev_temp = temp_c
+        n.plant.x_thermal = 0.0  # sensor zeroed after the soak
 
-    def fast_forward(self, seconds: float) -> None:
-        """Lock-step only: advance an idle soak (channels off) by ``seconds``."""
+    def fast_forward(self, seconds: float, *, slice_s: float = FAST_FORWARD_SLICE_S, between=None) -> None:
+        """Lock-step only: advance an idle soak (channels off) by ``seconds`` (at most
+        MAX_FAST_FORWARD_S), in slices of ``slice_s``; ``between()`` is called after each
+        slice (the node process services its frames there)."""
+        seconds = _finite("seconds", seconds, 0.0, MAX_FAST_FORWARD_S)
         n = self.node
         if n.clock != "lockstep":
-            raise ValueError("fast_forward: only available on the lock-step clock")
+            raise SimRequestError("fast_forward: only available on the lock-step clock")
         if n.state == P.STATE_RUNNING:
-            raise ValueError("fast_forward: the node is running; stop it first (channels must be idle)")
-        with n._lock:
-            n.plant.advance_idle(seconds, n.chamber.step)
-            n.sample += int(round(seconds / n.el.ts))
+            raise SimRequestError("fast_forward: the node is running; stop it first (channels must be idle)")
+        left = seconds
+        while left > 0:
+            dt = min(left, slice_s)
+            n.plant.advance_idle(dt, n.chamber.step)
+            n.sample += int(round(dt / n.el.ts))
+            left -= dt
+            if between is not None:
+                between()
 
     def set_noise(self, noise_um: float | None = None, disturbance_um: float | None = None) -> None:
-        with self.node._lock:
-            if noise_um is not None:
-                if noise_um < 0:
-                    raise ValueError(f"noise_um: expected >= 0, got {noise_um}")
-                self.node.plant.noise_um = noise_um
-            if disturbance_um is not None:
-                self.node.plant.set_disturbance(disturbance_um)
+        n = self.node
+        noise = None if noise_um is None else _finite("noise_um", noise_um, 0.0, MAX_NOISE_UM)
+        dist = None if disturbance_um is None else _finite("disturbance_um", disturbance_um, 0.0, MAX_NOISE_UM)
+        if noise is not None:
+            n.plant.noise_um = noise
+        if dist is not None:
+            n.plant.set_disturbance(dist)
 
     def truth(self) -> dict:
         n = self.node
-        with n._lock:
-            return {"faults": [dict(f) for f in n.truth.faults],
-                    "temperature_c": n.plant.temperature_c, "psi": n.plant.psi,
-                    "alive": [int(a) for a in n.plant.alive], "displacement_um": n.plant.displacement_um,
-                    "sample": n.sample, "bad_frames": n.bad.as_dict(), "watchdog_trips": n.watchdog_trips,
-                    "state": P.STATE_NAMES[n.state]}
-
-
-class RealtimeClock:
-    """Samples the node on its own clock (2.5 kHz) in a thread, like the board's timer.
-
-    Frames are received in a second thread and handled as they come. Python cannot
-    hold 400 µs perfectly; overruns are counted in ``overruns``.
-    """
-
-    def __init__(self, node: VirtualNode):
-        if node.clock != "realtime":
-            raise ValueError("RealtimeClock: the node must be built with clock='realtime'")
-        self.node = node
-        self.overruns = 0
-        self._stop = threading.Event()
-        self._threads = [threading.Thread(target=self._rx, daemon=True, name="node-rx"),
-                         threading.Thread(target=self._timer, daemon=True, name="node-timer")]
-
-    def start(self) -> "RealtimeClock":
-        self.node.boot()
-        for t in self._threads:
-            t.start()
-        return self
-
-    def _rx(self) -> None:
-        while not self._stop.is_set():
-            msg = self.node.bus.recv(0.05)
-            if msg is not None:
-                self.node.handle(msg)
-
-    def _timer(self) -> None:
-        ts = self.node.el.ts
-        nxt = time.perf_counter()
-        while not self._stop.is_set():
-            nxt += ts
-            self.node.tick()
-            delay = nxt - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -ts:
-                self.overruns += 1
-                nxt = time.perf_counter()
-
-    def stop(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            if t.is_alive():
-                t.join(timeout=2.0)
+        return {"faults": [dict(f) for f in n.truth.faults],
+                "temperature_c": n.plant.temperature_c, "psi": n.plant.psi,
+                "alive": [int(a) for a in n.plant.alive], "displacement_um": n.plant.displacement_um,
+                "sample": n.sample, "bad_frames": n.bad.as_dict(), "watchdog_trips": n.watchdog_trips,
+                "late_commands": n.late_commands, "clock_slips": n.clock_slips,
+                "timer": n.timer_report() if n.timer_report else None, "state": P.STATE_NAMES[n.state]}

@@ -137,9 +137,15 @@ class ElectronicsParams:
         return min(max(v, 0.0), self.channel_max_v)
 
     def um_to_adc(self, um: float) -> int:
-        v = (um - self.sensor_zero_um) * self.sensor_v_per_um
-        code = int(round(v / self.adc_full_scale_v * self.adc_max_code))
-        return min(max(code, 0), self.adc_max_code)
+        """The ADC code of a displacement, clamped to the converter's range; a reading
+        that is not a number (never expected) reads as code 0, so no value can make the
+        node's sensor frame fail."""
+        v = (um - self.sensor_zero_um) * self.sensor_v_per_um / self.adc_full_scale_v * self.adc_max_code
+        if not v > 0.0:
+            return 0
+        if v >= self.adc_max_code:
+            return self.adc_max_code
+        return int(round(v))
 
     def adc_to_um(self, code: int) -> float:
         return code / self.adc_max_code * self.adc_full_scale_v / self.sensor_v_per_um + self.sensor_zero_um

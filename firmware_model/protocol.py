@@ -12,9 +12,11 @@ with bit-rate switch, stuff bits counted worst case (see ``frame_bits``).
 from __future__ import annotations
 
 import math
+from binascii import crc_hqx
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
+
 from functools import lru_cache
 from importlib import resources
 
@@ -110,23 +112,43 @@ class _Sig:
     is_int: bool
 
 
+CRC_SIGNAL = "Crc"
+CRC_INIT = 0xFFFF
+
+
+def crc16(data) -> int:
+    """CRC-16/CCITT-FALSE (polynomial 0x1021, initial value 0xFFFF, no reflection, no
+    final XOR): ``binascii.crc_hqx`` with 0xFFFF, in C (0.17 µs for 18 bytes here).
+    Check value: crc16(b"123456789") == 0x29B1 (tested)."""
+    return crc_hqx(data, CRC_INIT)
+
+
 class FastCodec:
-    """Encode/decode one DBC message with integer bit operations.
+    """Encode/decode one DBC message with integer bit operations, compiled from the DBC.
 
     Only little-endian (Intel) integer signals are supported; the constructor refuses
     anything else with the message and signal named, so a DBC change cannot silently
     break the fast path. Physical values are rounded to the raw integer like cantools
     does, and raw values outside the signal's bit width raise ``ProtocolError``.
 
-    ``pack(*raw)`` / ``unpack(data)`` work on tuples of raw integers in signal order,
-    the cheapest form for the per-period frames. Messages whose signals are all whole
-    bytes (8/16/32 bits, byte aligned, scale 1, offset 0) use a ``struct`` layout; the
-    others a function generated from the DBC's signal plan when the codec is built
-    (straight-line shifts and masks, range checks included), so no per-signal loop
-    runs per frame.
+    End-to-end protection (DBC version 2): a message with a 16-bit, byte-aligned signal
+    ``Crc`` carries a CRC-16/CCITT-FALSE over its payload without the two Crc bytes,
+    followed by the frame id as two little-endian bytes (the data ID, as AUTOSAR E2E
+    profiles do, so a frame of one id cannot pass for another). ``encode`` and ``pack``
+    compute it, ``unpack`` checks it (None on a mismatch), ``decode`` returns it as it is
+    and ``crc_ok`` checks it.
+
+    ``pack(*fields)`` / ``unpack(data)`` work on tuples of raw integers, the cheapest form
+    for the per-period frames. A field is a signal, or a group ``"Prefix*"`` of the
+    one-bit signals Prefix1..PrefixN on consecutive bits, taken as one bit mask (the
+    eight channel enables of BENCH_CMD travel as one integer on the hot path, although
+    the DBC names each bit). The Crc is not a field: pack computes it. Both functions
+    are generated from the DBC's signal plan when the codec is built (straight-line
+    shifts and masks over <= 64-bit struct words, range checks included), so no
+    per-signal loop runs per frame.
     """
 
-    def __init__(self, message):
+    def __init__(self, message, fields: tuple[str, ...] | None = None):
         self.name = message.name
         self.frame_id = message.frame_id
         self.length = message.length
@@ -139,67 +161,42 @@ class FastCodec:
             sigs.append(_Sig(s.name, s.start, s.length, s.is_signed, float(s.scale), float(s.offset), is_int))
         self.signals = tuple(sigs)
         self.names = tuple(s.name for s in sigs)
+        by_name = {s.name: s for s in sigs}
+        crc = by_name.get(CRC_SIGNAL)
+        if crc is not None and (crc.length != 16 or crc.start % 8 or crc.signed or crc.scale != 1 or crc.offset):
+            raise ProtocolError(f"{message.name}.{CRC_SIGNAL}: expected an unsigned 16-bit, byte-aligned CRC signal")
+        self.crc_offset = None if crc is None else crc.start // 8
+        self._data_id = self.frame_id.to_bytes(2, "little")
         # (name, start, mask, signed bit or 0, lo, hi, scale, offset, plain) per signal
         self._plan = tuple(
             (s.name, s.start, (1 << s.length) - 1, (1 << (s.length - 1)) if s.signed else 0,
              -(1 << (s.length - 1)) if s.signed else 0,
              (1 << (s.length - 1)) - 1 if s.signed else (1 << s.length) - 1,
              s.scale, s.offset, s.scale == 1 and s.offset == 0) for s in sigs)
-        self._struct = self._struct_layout()
-        if self._struct is not None:
-            self._pack, self._unpack = self._struct.pack, self._struct.unpack
-        else:
-            self._pack, self._unpack = self._generated()
+        if fields is None:
+            fields = tuple(n for n in self.names if n != CRC_SIGNAL)
+        self.fields = tuple(fields)
+        # (start bit, width, signed bit, lo, hi) per field
+        self._fields = tuple(self._field(f, by_name) for f in self.fields)
+        self._pack, self._unpack = self._generated()
 
-    def _generated(self):
-        """pack/unpack for bit-packed messages, generated from the signal plan.
-
-        When every signal lies inside one little-endian word of a split of the payload
-        into 8-byte words (and a 4/2/1-byte tail), the words go through one ``struct``
-        and the signals are shifted out of words of at most 64 bits; otherwise the
-        whole payload is one Python integer (slower: NODE_SENSOR's 12 bytes make a
-        96-bit integer, which cost about twice the split)."""
-        args = [f"v{i}" for i in range(len(self._plan))]
-        checks = " and ".join(f"{lo} <= {a} <= {hi}" for a, (_n, _s, _m, _sb, lo, hi, *_r) in zip(args, self._plan))
-        ns: dict = {}
-        words = self._words()
-        if words is not None:
-            import struct
-            ns["_S"] = struct.Struct("<" + "".join(code for _o, _n, code in words))
-            names = [f"w{i}" for i in range(len(words))]
-            packed = []
-            for off, nbytes, _c in words:
-                lo_bit, hi_bit = 8 * off, 8 * (off + nbytes)
-                terms = [f"(({a} & {m}) << {st - lo_bit})" for a, (_n, st, m, *_r) in zip(args, self._plan)
-                         if lo_bit <= st < hi_bit]
-                packed.append(" | ".join(terms) or "0")
-            pack_value = f"_S.pack({', '.join(packed)})"
-            unpack_head = f"{', '.join(names)}, = _S.unpack(data)"
-
-            def word_of(st):   # (the word's name, the signal's shift inside it)
-                i = next(i for i, (off, nb, _c) in enumerate(words) if 8 * off <= st < 8 * (off + nb))
-                return names[i], st - 8 * words[i][0]
-        else:
-            word = " | ".join(f"(({a} & {m}) << {st})" for a, (_n, st, m, *_r) in zip(args, self._plan))
-            pack_value = f"({word}).to_bytes({self.length}, 'little')"
-            unpack_head = "w = int.from_bytes(data, 'little')"
-
-            def word_of(st):
-                return "w", st
-        fields = []
-        for _n, st, m, sbit, *_r in self._plan:
-            name, shift = word_of(st)
-            f = f"(({name} >> {shift}) & {m})"
-            fields.append(f"({f} - (({f} & {sbit}) << 1))" if sbit else f)
-        src = (f"def pack({', '.join(args)}):\n"
-               f"    if not ({checks}):\n"
-               f"        raise ValueError('a raw value is outside its signal range')\n"
-               f"    return {pack_value}\n"
-               f"def unpack(data):\n"
-               f"    {unpack_head}\n"
-               f"    return ({', '.join(fields)},)\n")
-        exec(compile(src, f"<FastCodec {self.name}>", "exec"), ns)
-        return ns["pack"], ns["unpack"]
+    def _field(self, f: str, by_name: dict) -> tuple:
+        if f.endswith("*"):
+            prefix = f[:-1]
+            bits = sorted((s for s in self.signals if s.name.startswith(prefix) and s.name[len(prefix):].isdigit()),
+                          key=lambda s: int(s.name[len(prefix):]))
+            if not bits or any(s.length != 1 for s in bits) or \
+                    [s.start for s in bits] != list(range(bits[0].start, bits[0].start + len(bits))) or \
+                    [int(s.name[len(prefix):]) for s in bits] != list(range(1, len(bits) + 1)):
+                raise ProtocolError(f"{self.name}: field {f!r}: expected one-bit signals {prefix}1..{prefix}N on "
+                                    "consecutive bits")
+            return bits[0].start, len(bits), 0, 0, (1 << len(bits)) - 1
+        s = by_name.get(f)
+        if s is None or f == CRC_SIGNAL:
+            raise ProtocolError(f"{self.name}: no signal {f!r} to pack (the Crc is computed); signals: {self.names}")
+        sbit = (1 << (s.length - 1)) if s.signed else 0
+        lo, hi = (-sbit, sbit - 1) if s.signed else (0, (1 << s.length) - 1)
+        return s.start, s.length, sbit, lo, hi
 
     def _words(self):
         """[(byte offset, bytes, struct code)] splitting the payload into 8-byte words and
@@ -216,42 +213,87 @@ class FastCodec:
 
     @property
     def layout(self) -> str:
-        """'struct' (whole-byte signals), 'words' (bit fields inside 64-bit words) or
-        'integer' (a signal crosses a word boundary: one integer for the payload)."""
-        if self._struct is not None:
-            return "struct"
+        """'words' (bit fields inside <= 64-bit struct words) or 'integer' (a signal
+        crosses a word boundary: one Python integer for the whole payload)."""
         return "words" if self._words() is not None else "integer"
 
-    def _struct_layout(self):
-        import struct
-        codes = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h", (32, False): "I",
-                 (32, True): "i"}
-        fmt, pos = "<", 0
-        for s in sorted(self.signals, key=lambda s: s.start):
-            if s.start % 8 or (s.length, s.signed) not in codes or not (s.scale == 1 and s.offset == 0):
-                return None
-            if s.start < 8 * pos:
-                return None
-            fmt += "x" * (s.start // 8 - pos) + codes[(s.length, s.signed)]
-            pos = s.start // 8 + s.length // 8
-        if [s.start for s in self.signals] != sorted(s.start for s in self.signals):
-            return None  # tuples follow signal order; keep it simple: DBC order = byte order
-        fmt += "x" * (self.length - pos)
-        return struct.Struct(fmt)
+    def _crc_source(self, data: str) -> str:
+        """Python expression of the CRC of payload ``data`` (its Crc bytes left out)."""
+        o, n = self.crc_offset, self.length
+        expr = f"_crc(_data[0:{o}], 0xFFFF)" if o else "0xFFFF"
+        if o + 2 < n:
+            expr = f"_crc(_data[{o + 2}:{n}], {expr})"
+        return f"_crc(_ID, {expr})".replace("_data", data)
 
-    @property
-    def has_struct(self) -> bool:
-        return self._struct is not None
+    def _generated(self):
+        """pack/unpack over ``self.fields``, generated from the signal plan (see class doc).
+
+        When every signal lies inside one little-endian word of a split of the payload
+        into 8-byte words (and a 4/2/1-byte tail), the words go through one ``struct``
+        and the fields are shifted out of words of at most 64 bits; otherwise the whole
+        payload is one Python integer (NODE_SENSOR's 12 bytes as a 96-bit integer cost
+        about twice the split)."""
+        import struct
+        args = [f"v{i}" for i in range(len(self._fields))]
+        checks = " and ".join(f"{lo} <= {a} <= {hi}" for a, (_st, _w, _sb, lo, hi) in zip(args, self._fields))
+        ns: dict = {"_crc": crc_hqx, "_ID": self._data_id}
+        words = self._words()
+        if words is not None:
+            ns["_S"] = struct.Struct("<" + "".join(code for _o, _n, code in words))
+            names = [f"w{i}" for i in range(len(words))]
+            packed = []
+            for off, nbytes, _c in words:
+                lo_bit, hi_bit = 8 * off, 8 * (off + nbytes)
+                terms = [f"(({a} & {(1 << w) - 1}) << {st - lo_bit})" for a, (st, w, *_r) in zip(args, self._fields)
+                         if lo_bit <= st < hi_bit]
+                packed.append(" | ".join(terms) or "0")
+            pack_value = f"_S.pack({', '.join(packed)})"
+            unpack_head = f"{', '.join(names)}, = _S.unpack(data)"
+
+            def word_of(st):   # (the word's name, the field's shift inside it)
+                i = next(i for i, (off, nb, _c) in enumerate(words) if 8 * off <= st < 8 * (off + nb))
+                return names[i], st - 8 * words[i][0]
+        else:
+            word = " | ".join(f"(({a} & {(1 << w) - 1}) << {st})" for a, (st, w, *_r) in zip(args, self._fields))
+            pack_value = f"({word}).to_bytes({self.length}, 'little')"
+            unpack_head = "w = int.from_bytes(data, 'little')"
+
+            def word_of(st):
+                return "w", st
+        out = []
+        for st, w, sbit, *_r in self._fields:
+            name, shift = word_of(st)
+            f = f"(({name} >> {shift}) & {(1 << w) - 1})"
+            out.append(f"({f} - (({f} & {sbit}) << 1))" if sbit else f)
+        if self.crc_offset is None:
+            pack_body = f"    return {pack_value}\n"
+            crc_check = ""
+        else:
+            o = self.crc_offset
+            pack_body = (f"    b = {pack_value}\n"
+                         f"    return b[:{o}] + {self._crc_source('b')}.to_bytes(2, 'little') + b[{o + 2}:]\n")
+            crc_check = (f"    if {self._crc_source('data')} != data[{o}] | (data[{o + 1}] << 8):\n"
+                         f"        return None\n")
+        src = (f"def pack({', '.join(args)}):\n"
+               f"    if not ({checks or 'True'}):\n"
+               f"        raise ValueError('a raw value is outside its signal range')\n"
+               f"{pack_body}"
+               f"def unpack(data):\n"
+               f"{crc_check}"
+               f"    {unpack_head}\n"
+               f"    return ({', '.join(out)},)\n")
+        exec(compile(src, f"<FastCodec {self.name}>", "exec"), ns)
+        return ns["pack"], ns["unpack"]
 
     def pack(self, *values) -> bytes:
-        """Raw integers in signal order -> data bytes."""
+        """Raw integers of ``fields`` in order -> data bytes (the Crc computed)."""
         try:
             return self._pack(*values)
         except Exception as e:  # struct.error / ValueError / TypeError: range, type or count
-            if len(values) != len(self._plan):
-                raise ProtocolError(f"{self.name}: expected {len(self._plan)} values {self.names}, "
+            if len(values) != len(self._fields):
+                raise ProtocolError(f"{self.name}: expected {len(self._fields)} values {self.fields}, "
                                     f"got {len(values)}") from None
-            for v, (name, _st, _m, _sb, lo, hi, *_r) in zip(values, self._plan):
+            for v, name, (_st, _w, _sb, lo, hi) in zip(values, self.fields, self._fields):
                 if not isinstance(v, int):
                     raise ProtocolError(f"{self.name}.{name}: expected a raw integer, got {v!r}") from None
                 if not lo <= v <= hi:
@@ -260,7 +302,8 @@ class FastCodec:
 
     @property
     def raw_unpack(self):
-        """``unpack`` without the length check, for a caller that has checked it."""
+        """``unpack`` without the length check, for a caller that has checked it: the
+        fields as a tuple, or None when the Crc does not match."""
         return self._unpack
 
     @property
@@ -270,26 +313,56 @@ class FastCodec:
         ``ValueError`` without the signal's name)."""
         return self._pack
 
-    def unpack(self, data: bytes) -> tuple:
-        """Data bytes -> raw integers in signal order."""
+    def unpack(self, data: bytes) -> tuple | None:
+        """Data bytes -> raw integers of ``fields`` in order; None if the Crc does not match."""
         if len(data) != self.length:
             raise ProtocolError(f"{self.name}: expected {self.length} data bytes, got {len(data)}")
         return self._unpack(data)
 
-    def encode(self, values: dict) -> bytes:
+    def crc(self, data: bytes) -> int:
+        """The Crc that ``data`` should carry (its own Crc bytes are not part of it)."""
+        if self.crc_offset is None:
+            raise ProtocolError(f"{self.name}: no {CRC_SIGNAL} signal")
+        o = self.crc_offset
+        return crc_hqx(self._data_id, crc_hqx(bytes(data[o + 2:]), crc_hqx(bytes(data[:o]), CRC_INIT)))
+
+    def crc_ok(self, data: bytes) -> bool:
+        """Whether ``data`` has this message's length and a matching Crc (True for a
+        message without Crc of the right length)."""
+        if len(data) != self.length:
+            return False
+        if self.crc_offset is None:
+            return True
+        o = self.crc_offset
+        return self.crc(data) == data[o] | (data[o + 1] << 8)
+
+    def encode(self, values: dict, *, seal: bool = True) -> bytes:
+        """Physical values -> data bytes, like cantools. ``seal``: compute the Crc (a
+        ``Crc`` in ``values`` is then not needed and ignored); else it is taken from
+        ``values`` like any signal (to build a frame with a wrong one)."""
         word = 0
         for name, start, mask, _sbit, lo, hi, scale, offset, plain in self._plan:
+            if name == CRC_SIGNAL and seal:
+                continue
             try:
                 phys = values[name]
             except KeyError:
                 raise ProtocolError(f"{self.name}: missing signal '{name}'") from None
-            raw = int(phys) if plain else int(round((phys - offset) / scale))
+            try:
+                raw = int(phys) if plain else int(round((phys - offset) / scale))
+            except (TypeError, ValueError, OverflowError):
+                raise ProtocolError(f"{self.name}.{name}: expected a finite number, got {phys!r}") from None
             if raw < lo or raw > hi:
                 raise ProtocolError(f"{self.name}.{name}: raw value {raw} outside {lo}..{hi}")
             word |= (raw & mask) << start
-        return word.to_bytes(self.length, "little")
+        data = word.to_bytes(self.length, "little")
+        if seal and self.crc_offset is not None:
+            o = self.crc_offset
+            data = data[:o] + self.crc(data).to_bytes(2, "little") + data[o + 2:]
+        return data
 
     def decode(self, data: bytes) -> dict:
+        """Data bytes -> physical values of every signal (Crc as it is; see ``crc_ok``)."""
         if len(data) != self.length:
             raise ProtocolError(f"{self.name}: expected {self.length} data bytes, got {len(data)}")
         word = int.from_bytes(data, "little")
@@ -303,22 +376,31 @@ class FastCodec:
 
 
 @lru_cache(maxsize=None)
-def codec(name: str) -> FastCodec:
-    return FastCodec(load_database().get_message_by_name(name))
+def codec(name: str, fields: tuple[str, ...] | None = None) -> FastCodec:
+    """The FastCodec of DBC message ``name``; ``fields`` as in FastCodec (default: every
+    signal but the Crc, one by one)."""
+    return FastCodec(load_database().get_message_by_name(name), fields)
 
 
-# the tuple order the per-period code relies on (signal order in the DBC)
-CMD_FIELDS = ("Counter", "Enable", "Dac1", "Dac2", "Dac3", "Dac4", "Dac5", "Dac6", "Dac7", "Dac8")
-SENSOR_FIELDS = ("Counter", "State", "Clamped", "Late", "AdcCode", "Sample")
+# the tuple order the per-period code relies on ("Enable*": the eight enable bits as one mask)
+CMD_FIELDS = ("Counter", "Enable*", "Ch1", "Ch2", "Ch3", "Ch4", "Ch5", "Ch6", "Ch7", "Ch8")
+SENSOR_FIELDS = ("Counter", "State", "Clamped", "Late", "Sensor", "Sample")
 
 
 def tuple_codec(name: str, fields: tuple[str, ...]) -> FastCodec:
-    """``codec(name)`` after checking that its pack/unpack tuples are ``fields``, so a
-    DBC edit that reorders signals fails loudly instead of shifting values."""
-    c = codec(name)
-    if c.names != fields:
-        raise ProtocolError(f"{name}: expected the signals {fields} in this order in the DBC, got {c.names}")
-    return c
+    """``codec(name, fields)``: the DBC must have these signals (groups as in FastCodec),
+    so a DBC edit that renames or moves them fails loudly instead of shifting values."""
+    return codec(name, tuple(fields))
+
+
+def enable_mask(values: dict, prefix: str = "Enable") -> int:
+    """The channel bit mask of a decoded message's Enable1..Enable8 (or Applied1..8)."""
+    return sum(int(values[f"{prefix}{i + 1}"]) << i for i in range(8))
+
+
+def enable_bits(mask: int, prefix: str = "Enable") -> dict:
+    """Enable1..Enable8 of a channel bit mask, for ``FastCodec.encode``."""
+    return {f"{prefix}{i + 1}": (mask >> i) & 1 for i in range(8)}
 
 
 # -- bus load -------------------------------------------------------------------------

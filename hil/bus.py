@@ -1,7 +1,10 @@
 """Open a python-can bus from a ``--bus`` spec.
 
-Specs: ``virtual`` (python-can's in-process virtual bus, the default),
-``virtual:NAME``, ``socketcan:vcan0``, or any python-can ``interface:channel``.
+Specs: ``hil-local`` (in process, the default on the lock-step clock), ``hil-ipc``
+(between processes of this machine, the default on the real-time clock), ``virtual``
+(python-can's in-process virtual bus), each with an optional ``:NAME``; ``socketcan:vcan0``,
+or any python-can ``interface:channel``. A bare ``hil-local``, ``hil-ipc`` or ``virtual``
+gets a channel name of its own, so parallel runs do not hear each other.
 Every bus is opened CAN FD with ``ignore_config=True``, so a bench never picks up
 ``~/can.conf`` or CAN_* environment variables by accident.
 """
@@ -28,16 +31,27 @@ class BusSpec:
 
     @property
     def is_virtual(self) -> bool:
-        return self.interface == "virtual"
+        """In-process only (python-can's virtual bus or hil-local): no other process hears it."""
+        return self.interface in ("virtual", "hil-local")
+
+
+PRIVATE = ("virtual", "hil-local", "hil-ipc")
+
+
+def default_bus(clock: str) -> str:
+    """The bus of a run that names none: in process on the lock-step clock, between
+    processes on the real-time clock (the node runs in a process of its own)."""
+    return "hil-ipc" if clock == "realtime" else "hil-local"
 
 
 def parse_bus(spec: str, *, private_virtual: bool = True) -> BusSpec:
-    """``virtual`` gets a private channel name (so parallel runs in one process do not
-    hear each other) unless ``private_virtual`` is False."""
+    """A bare ``virtual``, ``hil-local`` or ``hil-ipc`` gets a private channel name (so
+    parallel runs do not hear each other) unless ``private_virtual`` is False."""
     if not spec or not isinstance(spec, str):
-        raise ConfigError(f"--bus: expected 'virtual', 'socketcan:vcan0' or 'interface:channel', got {spec!r}")
-    if spec == "virtual":
-        return BusSpec("virtual", f"piezo-hil-{uuid.uuid4().hex[:8]}" if private_virtual else "piezo-hil")
+        raise ConfigError(f"--bus: expected 'hil-local', 'hil-ipc', 'virtual', 'socketcan:vcan0' or "
+                          f"'interface:channel', got {spec!r}")
+    if spec in PRIVATE:
+        return BusSpec(spec, f"piezo-hil-{uuid.uuid4().hex[:8]}" if private_virtual else "piezo-hil")
     if ":" not in spec:
         interfaces = sorted(can.interfaces.VALID_INTERFACES)
         raise ConfigError(f"--bus: expected 'interface:channel' (e.g. socketcan:vcan0), got {spec!r}; "

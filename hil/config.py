@@ -66,7 +66,8 @@ class RunConfig:
     faults: list | None = None
     seed: int = 0
     duration_s: float | None = None
-    bus: str = "virtual"
+    #: None: hil-local on the lock-step clock, hil-ipc on the real-time clock (hil.bus.default_bus)
+    bus: str | None = None
     clock: str = "lockstep"
     out: str = "runs/run"
     node: str = "inprocess"          # inprocess | external
@@ -91,6 +92,24 @@ class RunConfig:
     #: Sec. II-C: heat at 1 °C/min, then measure the drift while heating goes on).
     setpoint_c: float | None = None
     warmup_s: float = 0.0
+    #: Bus faults to inject (hil.interfaces.faults: KIND:DIRECTION[:PARAM][@START[-END]|:RATE%]).
+    bus_faults: list | None = None
+    #: What the bench sends for a sample whose reading did not come in time: "hold" the last
+    #: command, or "ramp" it towards 0 V at ramp_v_per_s (hil.period).
+    on_missing: str = "hold"
+    ramp_v_per_s: float = 250.0
+    #: Lock-step with a node in another process: wait this long for a reading before the
+    #: fallback command (a lost command or reading costs one sample, not the run).
+    answer_timeout_s: float = 0.05
+    #: Lock-step node's wall-clock watchdog (NODE_CONTROL LockstepTimeout), 0.01-2.55 s.
+    lockstep_timeout_s: float = 1.0
+    #: Real time: a run whose deadline misses exceed this fraction of its samples ends with
+    #: a failed verdict (hil.verdict).
+    max_miss_rate: float = 0.005
+    #: Real time: the scheduling policy asked for (SCHED_FIFO where permitted, else normal)
+    #: and whether the bench and the node are pinned to CPUs of their own.
+    sched: str = "fifo"
+    pin_cpus: bool = True
 
     def validate(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -99,6 +118,19 @@ class RunConfig:
             raise ConfigError(f"--observer: expected one of {', '.join(OBSERVERS)}, got {self.observer!r}")
         if self.clock not in ("lockstep", "realtime"):
             raise ConfigError(f"--clock: expected lockstep or realtime, got {self.clock!r}")
+        if self.on_missing not in ("hold", "ramp"):
+            raise ConfigError(f"--on-missing: expected hold or ramp, got {self.on_missing!r}")
+        if self.sched not in ("fifo", "other"):
+            raise ConfigError(f"--sched: expected fifo or other, got {self.sched!r}")
+        if not 0.01 <= self.lockstep_timeout_s <= 2.55:
+            raise ConfigError(f"--lockstep-timeout: expected 0.01-2.55 s, got {self.lockstep_timeout_s}")
+        if not 0.0 <= self.max_miss_rate <= 1.0:
+            raise ConfigError(f"--max-miss-rate: expected a fraction 0-1, got {self.max_miss_rate}")
+        from .interfaces.faults import BusFaultSpecError, parse_bus_faults
+        try:
+            parse_bus_faults(self.bus_faults)
+        except BusFaultSpecError as e:
+            raise ConfigError(str(e)) from None
         if self.controller == "open-loop" and not self.drive:
             raise ConfigError("--controller open-loop needs --drive (sine:F:VLO:VHI, step:T:V0:V1, chirp:..., csv:PATH)")
         if self.drive and self.controller != "open-loop":

@@ -92,7 +92,9 @@ def load_sweep(path: str | Path, cal: Calibration | None = None) -> Sweep:
     if path.suffix not in (".blf", ".asc"):
         raise IdentificationError(f"{path}: expected a bus log (.blf, .asc) or a recording (.rrd)")
     import can
-    cmd, sensor, temps = P.codec("BENCH_CMD"), P.codec("NODE_SENSOR"), P.codec("NODE_TEMPS")
+    cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)         # raw DAC codes, CRC checked
+    sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)  # raw ADC code
+    temps = P.codec("NODE_TEMPS")
     us, ys, tcs = [], {}, []
     try:
         for msg in can.LogReader(str(path)):
@@ -101,9 +103,11 @@ def load_sweep(path: str | Path, cal: Calibration | None = None) -> Sweep:
             fid = msg.arbitration_id
             try:
                 if fid == P.ID_CMD:
-                    v = cmd.decode(bytes(msg.data))
-                    codes = [v[f"Dac{i + 1}"] for i in range(8)]
-                    if v["Enable"] & 0x81:
+                    v = cmd.unpack(bytes(msg.data))
+                    if v is None:
+                        continue     # a frame with a bad CRC carries nothing
+                    codes = v[2:10]
+                    if v[1] & 0x81:
                         raise IdentificationError(f"{path}: a backup channel is enabled; expected open-loop "
                                                   "sweeps on the six operational layers only")
                     op = [codes[c] for c in OPERATIONAL]
@@ -112,8 +116,10 @@ def load_sweep(path: str | Path, cal: Calibration | None = None) -> Sweep:
                                                   "expected the same voltage on channels 2-7")
                     us.append(cal.code_to_volts(op[0]))
                 elif fid == P.ID_SENSOR:
-                    v = sensor.decode(bytes(msg.data))
-                    ys[v["Sample"]] = v["AdcCode"]
+                    v = sensor.unpack(bytes(msg.data))
+                    if v is None:
+                        continue
+                    ys[v[5]] = v[4]
                 elif fid == P.ID_TEMPS:
                     tcs.append(temps.decode(bytes(msg.data))["InternalTc"])
             except P.ProtocolError as e:

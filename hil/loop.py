@@ -1,22 +1,19 @@
 """One bench run: closed loop (or open-loop drive) against the node, over CAN only.
 
-Per period (lock-step clock, the default)::
+    Run.execute():  set up (records, node, bus, faults)  ->  START  ->  the clock's loop
+                    ->  STOP (on every exit)  ->  ground truth, metrics, verdict, records closed
 
-    NODE_SENSOR  ->  decode ADC -> µm  ->  observers + controller  ->  BENCH_CMD
-    (node advances one sample per BENCH_CMD and answers with the next NODE_SENSOR)
-
-With the in-process node the bench gives it CPU time after each command (``pump``);
-nothing but frames passes between them. The ground truth (true faults, psi) comes
-through the simulation channel, for scoring only, after the run.
-
-Real time (``clock="realtime"``): the node samples on its own 2.5 kHz clock; the bench
-answers each NODE_SENSOR as fast as it can. A sample whose command is not back before
-the node's next sample is a deadline miss (the node flags the late frame, the bench
-counts the samples it had to skip); the loop latency (sensor received -> command sent)
-is reported as a distribution.
+The period itself (a reading in, a command out) is ``hil.period.Period``; the two clocks
+around it are ``hil.clocks.lockstep`` and ``hil.clocks.realtime``; the records are written
+by ``hil.writer`` (between periods on the lock-step clock, by a process of its own on the
+real-time clock). The node lives in this process (lock-step default), in a child process
+this run starts and stops (real-time default) or elsewhere (``--node external``); in
+every case only frames pass between bench and node, and the ground truth (true faults,
+psi) comes through the simulation channel after the run, for scoring only.
 """
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import threading
@@ -25,7 +22,6 @@ import uuid
 from dataclasses import asdict
 from pathlib import Path
 
-import can
 import numpy as np
 
 from controllers.ftc import FaultTolerantController
@@ -34,8 +30,10 @@ from controllers.tracking import FFFB, MPC, PID
 from firmware_model import protocol as P
 
 from . import metrics as M
-from .bus import BusSpec, open_bus, parse_bus
-from .calibration import Calibration, command_codes
+from . import verdict as V
+from .bus import default_bus, open_bus, parse_bus
+from .calibration import Calibration
+from .clocks import Link, lockstep, realtime
 from .config import (  # noqa: F401 (API)
     CONTROLLERS,
     OBSERVERS,
@@ -44,19 +42,15 @@ from .config import (  # noqa: F401 (API)
     RunConfig,
     parse_faults,
 )
-from .errors import BusTimeoutError, ConfigError, HilError, NodeStateError
-from .recorder import BusLog, RerunRecorder, write_json_atomic
+from .errors import ConfigError, HilError
+from .nodes import InProcessNode, NodeProcess
+from .period import Period, Trace
+from .recorder import write_json_atomic
 from .references import Profile, drive, reference
 from .simlink import TcpSim
+from .writer import CHUNK, RecordProcess, RecordWriter
 
-# Samples per recording chunk. rerun's send_columns costs ~200 µs a call whatever its
-# length, and a chunk is 17 calls: 3.4 µs a sample at 1250 samples, 1.3 µs at 5000.
-# Real time sends 0.5 s chunks (0.5 s of wall time); lock-step 2 s of samples, which
-# at its speed is a fraction of a wall second, so the recording on disk is as current.
-CHUNK = {"realtime": 1250, "lockstep": 5000}
-# Periods between the loop's periodic work: the stop request (Ctrl-C), the records (a
-# chunk once CHUNK samples are due; else the bus log alone), the progress line.
-PERIODIC = 256
+PROGRESS_EVERY = 1024   # periods between checks of the stop request, records and progress (lock-step)
 
 
 def build_controller(cfg: RunConfig, model: ModelDescription, ts: float):
@@ -99,35 +93,6 @@ class Progress:
             print(" " * 79, end="\r", file=sys.stderr)
 
 
-class InProcessNode:
-    """A VirtualNode on its own bus object in this process."""
-
-    def __init__(self, spec: BusSpec, *, seed: int, clock: str, temperature_c: float, plant: dict | None = None):
-        from firmware_model.node import RealtimeClock, VirtualNode
-        from firmware_model.params import NodeConfig, PlantParams
-        config = None
-        if plant:
-            known = set(PlantParams.__dataclass_fields__)
-            bad = sorted(set(plant) - known)
-            if bad:
-                raise ConfigError(f"plant: unknown parameter(s) {bad}; expected some of {sorted(known)}")
-            config = NodeConfig(plant=PlantParams(**{k: tuple(v) if isinstance(v, list) else v
-                                                     for k, v in plant.items()}))
-        self.bus = open_bus(spec)
-        self.node = VirtualNode(self.bus, config=config, seed=seed, clock=clock, temperature_c=temperature_c)
-        self.sim = self.node.sim()
-        self.rt = RealtimeClock(self.node).start() if clock == "realtime" else None
-        if self.rt is None:
-            self.node.boot()
-        self.pump = self.node.pump if clock == "lockstep" else None      # once per command
-        self.drain = self.node.service if clock == "lockstep" else None  # everything queued
-
-    def close(self) -> None:
-        if self.rt is not None:
-            self.rt.stop()
-        self.bus.shutdown()
-
-
 class Run:
     """Everything of one run; ``execute()`` returns the metrics dict."""
 
@@ -144,11 +109,12 @@ class Run:
         except ValueError as e:       # a model that loads but cannot build the controller
             where = f"--model {cfg.model}" if cfg.model else "the built-in model"
             raise ConfigError(f"{where}: cannot build the {cfg.controller} controller: {e}") from None
+        self.preview = (getattr(self.ctrl.tracking, "p", 10) + 1) if self.ctrl else 0
         if cfg.controller == "open-loop":
             self.profile: Profile = drive(cfg.drive, ts=self.ts, duration_s=cfg.duration_s)
         else:
             self.profile = reference(cfg.reference, ts=self.ts, duration_s=cfg.duration_s,
-                                     preview=getattr(self.ctrl.tracking, "p", 10) + 1)
+                                     preview=self.preview or 11)
         self.n_steps = int(round(self.profile.duration_s / self.ts))
         specs, explicit = cfg.fault_specs(self.profile.duration_s)
         self.faults = parse_faults(specs)
@@ -158,118 +124,135 @@ class Run:
                 raise ConfigError(f"--fault {f.layer}@{'' if f.when == 'time' else f.when + '>'}{f.at_s:g}: {what}, "
                                   f"not before the run ends ({self.profile.duration_s:g} s); expected a time inside "
                                   "the run, or a longer --duration")
+        self.bus_spec = cfg.bus or default_bus(cfg.clock)
+        self.spec = parse_bus(self.bus_spec)
+        if cfg.clock == "realtime" and cfg.node == "inprocess" and self.spec.is_virtual:
+            raise ConfigError(f"--bus {self.bus_spec} with --realtime: the real-time node runs in a process of its "
+                              "own, which an in-process bus cannot reach; expected hil-ipc (the default), "
+                              "socketcan:CHANNEL or another bus between processes")
         self.out = Path(cfg.out)
         self.run_id = uuid.uuid4().hex
         self.status = "created"
         self.error: str | None = None
+        self.closed = cfg.controller != "open-loop"
+        self.has_obs = self.closed and cfg.observer != "none"
+        self.events: list = []          # (t, text, level) not yet recorded
+        self.loop_s: float | None = None
+        self.hygiene: dict = {}
+        self.node_status: dict | None = None
+        self.temps_seen: list = []
+        self.safe_seen = False
+        self.started_at = None
 
-    # -- frames ---------------------------------------------------------------------------
-    def _control(self, req: int, setpoint_c: float | None = None) -> None:
-        wd = self.cfg.watchdog_periods or (250 if self.cfg.clock == "realtime" else 25)
-        data = P.codec("NODE_CONTROL").encode({"Request": req, "WatchdogPeriods": wd,
-                                               "ChamberSetpoint": setpoint_c or 0.0,
-                                               "SetpointValid": int(setpoint_c is not None)})
-        self._send(P.fd_frame(P.ID_CONTROL, data))
+    # -- set-up -----------------------------------------------------------------------------
+    def name(self) -> str:
+        """The recording's name in the viewer: what the run is, at a glance."""
+        c = self.cfg
+        what = f"{c.controller}+{c.observer}" if self.closed else f"open-loop {c.drive}"
+        return f"{what} {c.temperature_c:g}°C seed {c.seed} {c.clock} [{self.run_id[:8]}]"
 
-    def _send(self, msg: can.Message) -> None:
-        self.bus.send(msg)
-        msg.timestamp = time.time()
-        msg.is_rx = False   # logged as the bench's own (Tx) frame
-        self.log(msg)
-
-    def _other(self, msg: can.Message, t: float) -> None:
-        """STATUS and TEMPS frames: recorded; a safe state ends the run."""
-        if msg.arbitration_id == P.ID_TEMPS:
-            v = self._temps_codec.decode(bytes(msg.data))
-            self.rec.temperatures(t, v["ChamberTc1"], v["ChamberTc2"], v["InternalTc"])
-            self.temps_seen.append((t, v["ChamberTc1"], v["ChamberTc2"], v["InternalTc"]))
-        elif msg.arbitration_id == P.ID_STATUS:
-            v = self._status_codec.decode(bytes(msg.data))
-            self.last_status = v
-            if v["State"] == P.STATE_SAFE and not self.safe_seen:
-                self.safe_seen = True
-                self.rec.event(t, f"node in SAFE state (reason {v['SafeReason']})", "ERROR")
-
-    def _wait_sensor(self, timeout: float, t: float) -> can.Message:
-        """The next NODE_SENSOR frame; frames before it are logged and handled."""
-        recv = self.bus.recv
-        deadline = None
-        while True:
-            msg = recv(0.0 if self.pump else timeout)
-            if msg is None:
-                if self.pump is not None:
-                    self.pump()
-                    msg = recv(0.0)
-                if msg is None:
-                    now = time.perf_counter()
-                    if deadline is None:
-                        deadline = now + timeout
-                    elif now > deadline:
-                        raise BusTimeoutError(f"no NODE_SENSOR frame (id 0x{P.ID_SENSOR:03x}) from the node within "
-                                              f"{timeout:g} s on {self.spec}; is the node running on this bus?")
-                    continue
-            self.log(msg)
-            if msg.arbitration_id == P.ID_SENSOR:
-                return msg
-            self._other(msg, t)
-
-    def _newest_sensor(self, msg: can.Message, t: float) -> can.Message:
-        """Real time: drain what is queued and act on the newest sample (older ones are
-        deadline misses, counted by the caller from the sample numbers)."""
-        while True:
-            nxt = self.bus.recv(0.0)
-            if nxt is None:
-                return msg
-            self.log(nxt)
-            if nxt.arbitration_id == P.ID_SENSOR:
-                msg = nxt
-            else:
-                self._other(nxt, t)
-
-    # -- the run ----------------------------------------------------------------------------
-    def execute(self) -> dict:
+    def _records(self):
         cfg = self.cfg
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.spec = parse_bus(cfg.bus)
-        closed = cfg.controller != "open-loop"
-        has_obs = closed and cfg.observer != "none"
-        peak = self.profile.peak if closed else 8.0
+        peak = self.profile.peak if self.closed else 8.0
         t_c = cfg.temperature_c
         ranges = {"/tracking": (-0.3, 1.15 * peak + 0.2), "/error": (-0.12 * peak, 0.12 * peak),
                   "/diagnosis/fault": (-1.3, 0.6), "/temperature": (t_c - 3.0, t_c + 3.0),
                   "/diagnosis/p_hat": (-3e6, 6e6)}
-        self.rec = RerunRecorder(self.out / "run.rrd", run_id=self.run_id, closed_loop=closed, observer=has_obs,
-                                 strict=cfg.strict_rerun, ranges=ranges)
-        # a run folder holds one run: the new run replaces run.rrd and metrics.json, so a bus
-        # log of the other format left by an earlier run would pass for this run's
+        thresholds = self.ctrl.realloc.thresholds if self.ctrl else (-0.5, -0.6)
+        kw = dict(run_id=self.run_id, name=self.name(), closed=self.closed, observer=self.has_obs,
+                  reference=self.profile.values if self.closed else None, ranges=ranges, log_format=cfg.log_format,
+                  strict=cfg.strict_rerun, clock=cfg.clock, thresholds=thresholds)
+        if cfg.clock == "realtime":
+            return RecordProcess(self.out, self.n_steps, self.ts, {**kw, "blf": "python-can"})
+        trace = Trace(self.n_steps, self.ts)
+        return RecordWriter(self.out, trace, **kw)
+
+    def _claim_folder(self) -> None:
+        """A run folder holds one run: before anything in it is replaced, metrics.json says
+        that this run has it (status running), so a run killed at any moment never leaves
+        another run's metrics beside its recording. A bus log of the other format left by
+        an earlier run would pass for this run's: it goes."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.started_at = time.time()
+        write_json_atomic(self.out / "metrics.json", {"schema": M.SCHEMA, "status": "running",
+                                                      "run": {**asdict(self.cfg), "bus": self.bus_spec,
+                                                              "run_id": self.run_id}})
         for other in ("blf", "asc"):
-            if other != cfg.log_format:
+            if other != self.cfg.log_format:
                 (self.out / f"bus.{other}").unlink(missing_ok=True)
-        self.buslog = BusLog(self.out / f"bus.{cfg.log_format}")
-        self.log = self.buslog.append   # one list append per frame; written at each flush
-        self.temps_seen: list = []
-        self.safe_seen = False
-        self.last_status = None
+
+    def _control(self, req: int, setpoint_c: float | None = None) -> None:
+        cfg = self.cfg
+        wd = cfg.watchdog_periods or (250 if cfg.clock == "realtime" else 25)
+        data = P.codec("NODE_CONTROL").encode({"Request": req, "WatchdogPeriods": wd,
+                                               "ChamberSetpoint": setpoint_c or 0.0,
+                                               "SetpointValid": int(setpoint_c is not None),
+                                               "LockstepTimeout": cfg.lockstep_timeout_s})
+        self.link.send_control(P.fd_frame(P.ID_CONTROL, data))
+
+    def _on_bus_fault(self, t: float, spec: str, text: str) -> None:
+        self.events.append((t, f"bus fault {spec}: {text}", "WARN"))
+
+    def _other(self, msg) -> None:
+        """STATUS and TEMPS frames: recorded; a safe state is an event."""
+        t = msg.timestamp
+        codec = self._temps_codec if msg.arbitration_id == P.ID_TEMPS else self._status_codec
+        if len(msg.data) != codec.length or not codec.crc_ok(msg.data):
+            self.period.stats.bad_crc += 1
+            return
+        v = codec.decode(bytes(msg.data))
+        if msg.arbitration_id == P.ID_TEMPS:
+            self.records.apply([("temps", t, v["ChamberTc1"], v["ChamberTc2"], v["InternalTc"])])
+            self.temps_seen.append((t, v["ChamberTc1"], v["ChamberTc2"], v["InternalTc"]))
+            if self.ctrl is not None and hasattr(self.ctrl, "set_temperature"):
+                self.ctrl.set_temperature(v["InternalTc"])
+        else:
+            self.node_status = v
+            if v["State"] == P.STATE_SAFE and not self.safe_seen:
+                self.safe_seen = True
+                reason = {0: "none", 1: "watchdog", 2: "request", 3: "fault"}.get(v["SafeReason"], v["SafeReason"])
+                self.events.append((t, f"node in SAFE state ({reason})", "ERROR"))
+
+    def _sim_setup(self) -> None:
+        cfg = self.cfg
+        self.sim.set_temperature(cfg.temperature_c)
+        if cfg.noise_um is not None:
+            self.sim.set_noise(noise_um=cfg.noise_um)
+        for f in self.faults:
+            self.sim.break_layer(f.layer, at_s=f.at_s, when=f.when)
+        if cfg.setpoint_c is not None:
+            self._control(P.REQ_NONE, cfg.setpoint_c)   # the heater setpoint, over the bus
+            if self.pump:
+                self.pump()
+        if cfg.warmup_s:
+            self.sim.fast_forward(cfg.warmup_s)
+
+    def _open_bus(self):
+        bus = open_bus(self.spec)
+        if self.cfg.bus_faults:
+            from .interfaces.faults import FaultyBus, parse_bus_faults
+            self.faulty = FaultyBus(bus, parse_bus_faults(self.cfg.bus_faults), seed=self.cfg.seed,
+                                    clock=lambda: self.link.clock(), on_event=self._on_bus_fault)
+            return self.faulty
+        return bus
+
+    # -- the run ----------------------------------------------------------------------------
+    def execute(self) -> dict:
+        cfg = self.cfg
+        self._claim_folder()
+        self.records = self._records()
+        self.trace = self.records.trace
         self._temps_codec, self._status_codec = P.codec("NODE_TEMPS"), P.codec("NODE_STATUS")
-        n = self.n_steps
-        self.t = np.arange(n) * self.ts
-        self.y = np.full(n, np.nan)
-        self.u = np.zeros(n)
-        self.volts = np.zeros((n, 8))
-        self.f_hat = np.zeros(n)
-        self.p_hat = np.zeros(n)
-        self.backups = np.zeros((n, 2), bool)
-        self.latency = np.zeros(n)
-        self.k_done = 0
-        self._flushed = 0
-        self.closed, self.has_obs = closed, has_obs
-        self.deadline_misses = 0
-        self.late_frames = 0
-        self.clamped = 0
-        node = None
+        self.period = Period(trace=self.trace, ctrl=self.ctrl, reference=self.profile.values if self.closed else None,
+                             drive=None if self.closed else self.profile.values, cal=self.cal, preview=self.preview,
+                             on_missing=cfg.on_missing, ramp_v_per_s=cfg.ramp_v_per_s, events=self.events)
+        self.node = None
         self.bus = None
-        wall0 = time.perf_counter()
+        self.faulty = None
+        self.sim = None
+        self.pump = None
         self._stop_requested = False
+        wall0 = time.perf_counter()
         prev_sigint = signal.getsignal(signal.SIGINT)
         if threading.current_thread() is threading.main_thread():
             # Ctrl-C asks the loop to stop at the next period boundary, so no writer is cut
@@ -280,34 +263,17 @@ class Run:
                 self._stop_requested = True
             signal.signal(signal.SIGINT, on_sigint)
         try:
-            if cfg.node == "inprocess":
-                node = InProcessNode(self.spec, seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c,
-                                     plant=cfg.plant)
-                self.sim, self.pump, self.drain = node.sim, node.pump, node.drain
-            else:
-                self.sim = TcpSim(cfg.sim)
-                self.sim.reset(seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c)
-                self.pump = self.drain = None
-            self.bus = open_bus(self.spec)
-            self.sim.set_temperature(cfg.temperature_c)
-            if cfg.noise_um is not None:
-                self.sim.set_noise(noise_um=cfg.noise_um)
-            for f in self.faults:
-                self.sim.break_layer(f.layer, at_s=f.at_s, when=f.when)
-            if cfg.setpoint_c is not None:
-                self._control(P.REQ_NONE, cfg.setpoint_c)   # the heater setpoint, over the bus
-                if self.pump:
-                    self.pump()
-            if cfg.warmup_s:
-                self.sim.fast_forward(cfg.warmup_s)
+            self._start_node()
+            if isinstance(self.records, RecordProcess):
+                self.records.wait_ready()
+            self.bus = self._open_bus()
+            log = self.records.log if isinstance(self.records, RecordProcess) else self.records.buslog.append
+            self.link = Link(self.bus, pump=self.pump, log=log, on_other=self._other,
+                             stats=self.period.stats, realtime=cfg.clock == "realtime", ts=self.ts)
+            self._sim_setup()
             self.status = "running"
-            # a run killed outright (kill -9, power loss) still leaves a metrics.json saying so
-            write_json_atomic(self.out / "metrics.json", {"schema": M.SCHEMA, "status": "running",
-                                                          "run": {**asdict(cfg), "run_id": self.run_id}})
-            self.rec.event(0.0, self._describe(closed))
-            t_loop = time.perf_counter()
-            self._loop(closed)
-            self.loop_s = time.perf_counter() - t_loop
+            self.records.apply([("event", 0.0, self._describe(), "INFO")])
+            self._loop()
             if self._stop_requested:
                 raise KeyboardInterrupt
             self.status = "completed"
@@ -320,259 +286,329 @@ class Run:
         except Exception as e:  # record what we have, then re-raise for the CLI
             self.status = "failed"
             self.error = f"{type(e).__name__}: {e}"
-            self._finish(node, wall0)
+            self._finish(wall0)
             raise
         finally:
             if threading.current_thread() is threading.main_thread():
                 signal.signal(signal.SIGINT, prev_sigint)
-        return self._finish(node, wall0)
+        return self._finish(wall0)
 
-    def _loop(self, closed: bool) -> None:
-        cal, ts = self.cal, self.ts
-        cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
-        sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)   # tuples: v[1] State ... v[5] Sample
-        ctrl = self.ctrl
-        ref = self.profile.values
-        p_len = (getattr(ctrl.tracking, "p", 10) + 1) if ctrl else 0
-        timeout = self.cfg.node_timeout_s
-        rec = self.rec
-        self._control(P.REQ_START)
-        if self.pump:
-            self.pump()
-        unpack = sensor.unpack
-        msg = self._wait_sensor(timeout, 0.0)
-        v = unpack(msg.data)
-        while v[1] != P.STATE_RUNNING:   # frames the node sent before it started
-            if v[1] == P.STATE_SAFE:
-                break
-            v = unpack(self._wait_sensor(timeout, 0.0).data)
-        sample0 = v[5]
-        counter = 0
+    def _start_node(self) -> None:
+        cfg = self.cfg
+        if cfg.node == "external":
+            self.sim = TcpSim(cfg.sim)
+            self.sim.reset(seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c)
+        elif cfg.clock == "lockstep":
+            self.node = InProcessNode(self.spec, seed=cfg.seed, temperature_c=cfg.temperature_c, plant=cfg.plant)
+            self.sim, self.pump = self.node.sim, self.node.pump
+        else:
+            from firmware_model.rt import machine_cpus
+            if cfg.plant:
+                raise ConfigError("plant: overrides of the node's plant need the lock-step clock (the real-time "
+                                  "node runs in a process of its own with the default plant)")
+            cpus = machine_cpus()
+            node_cpu = cpus[-1] if cfg.pin_cpus and len(cpus) >= 2 else None
+            self.node = NodeProcess(self.spec, clock="realtime", temperature_c=cfg.temperature_c,
+                                    rt_priority=60 if cfg.sched == "fifo" else None, cpu=node_cpu)
+            self._warm_up()    # while the node and writer processes start
+            try:
+                self.node.wait_ready()
+            except BaseException:
+                self.node.close()
+                raise
+            self.sim = self.node.sim
+            self.sim.reset(seed=cfg.seed, clock="realtime", temperature_c=cfg.temperature_c)
+
+    def _warm_up(self) -> None:
+        """The period once on a throw-away controller and trace, so every compiled kernel
+        of it is loaded before the real-time clock starts (a first call loads it from numba's
+        cache, or compiles it on a fresh install: longer than the node's watchdog)."""
+        n = 8
+        ctrl = build_controller(self.cfg, self.model, self.ts)
+        ref = self.profile.values[:n + self.preview + 1] if self.closed else None
+        drv = None if self.closed else self.profile.values[:n + 1]
+        p = Period(trace=Trace(n, self.ts), ctrl=ctrl, reference=ref, drive=drv, cal=self.cal,
+                   preview=self.preview, events=[])
+        p.sample0 = 0
+        unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
+        sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_pack
+        for k in range(n - 1):
+            v = unpack(sensor(p.counter, P.STATE_RUNNING, 0, 0, 100000 + 1000 * k, k))
+            p.reading(v)
+            p.command(k)
+        p.fallback(n - 1)
+
+    def _periodic(self, k: int) -> bool:
+        """Between periods: the stop request, the records, the progress line; True: stop."""
+        if self._stop_requested:
+            return True
+        if self.events or self.period.backup_events:
+            self._record_events()
+        if not self._lockstep:
+            self.records.samples(k)          # real time: only publishes k; the writer process writes
+        elif k - self.records.flushed_k >= self._chunk:
+            self.records.samples(k)
+            self.records.flushed_k = k
+        else:
+            self.records.buslog.flush()    # the bus log on disk lags by at most a few hundred periods
+        self.prog.update(k)
+        return False
+
+    def _record_events(self) -> None:
+        items = []
+        for k, i, f_prev in self.period.backup_events:
+            t = k * self.ts
+            items.append(("event", t, f"backup {i + 1} ON: f̂a = {f_prev:.3f} < r{i + 1} = "
+                                      f"{self.ctrl.realloc.thresholds[i]:g}", "WARN"))
+            y = self.trace.y[k]
+            items.append(("marker", "tracking/fault_detected", t, float(y) if math.isfinite(y) else 0.0))
+        self.period.backup_events.clear()
+        items += [("event", t, text, level) for t, text, level in self.events]
+        self.events.clear()
+        self.records.apply(items)
+
+    def _loop(self) -> None:
+        cfg = self.cfg
         n = self.n_steps
-        prog = Progress(n, f"hil run {self.cfg.controller}", self.cfg.progress)
-        code_per_v = cal.volts_to_code(100.0) / 100.0  # the calibration's DAC code per channel volt
-        um_per_code, um_zero = cal.um_per_code, cal.sensor_zero_um   # y = cal.adc_to_um(code), inlined
-        open_mask = sum(1 << c for c in (1, 2, 3, 4, 5, 6))
-        open_row = np.array([float((open_mask >> c) & 1) for c in range(8)])   # open loop: u on ch2-7
-        realtime = self.cfg.clock == "realtime"
-        prev_states = (False, False)
-        y_arr, u_arr, f_arr, p_arr = self.y, self.u, self.f_hat, self.p_hat
-        volts, backups, latency = self.volts, self.backups, self.latency
-        ctrl_step = ctrl.step_values if closed else None
-        # raw pack: counter masked to 8 bits, enable a mask, codes clamped to the DAC range
-        pack, send, pump, perf = cmd.raw_pack, self._send, self.pump, time.perf_counter
-        to_codes = command_codes
-        buslog_flush = self.buslog.flush
-        fd_frame, id_cmd, state_safe = P.fd_frame, P.ID_CMD, P.STATE_SAFE
-        next_check = min(PERIODIC, n)
-        chunk = CHUNK[self.cfg.clock]
-        k = 0
-        late = clamped = 0   # the node's late/clamped flags, summed (kept in self after the loop)
+        self._lockstep = cfg.clock == "lockstep"
+        self._chunk = CHUNK[cfg.clock]
+        self.records.flushed_k = 0
+        self.prog = Progress(n, f"hil run {cfg.controller}", cfg.progress)
+        last_start = [0.0]
+
+        def restart():
+            if time.monotonic() - last_start[0] > 0.01:
+                last_start[0] = time.monotonic()
+                self._control(P.REQ_START)
+
+        hyg = None
+        if not self._lockstep:   # before START: the collector's last sweep must not delay a sample
+            from firmware_model.rt import Hygiene, machine_cpus
+            cpus = machine_cpus()
+            hyg = Hygiene(fifo=cfg.sched == "fifo", priority=50,
+                          cpus=[cpus[0]] if cfg.pin_cpus and len(cpus) >= 2 else None)
+            self.hygiene = {"bench": hyg.apply()}
+        restart()
+        t_loop = time.perf_counter()
         try:
-            while k < n:
-                t_rx = perf()
-                if v[1] == state_safe:
-                    raise NodeStateError(f"node went to SAFE state at t = {k * ts:.4f} s (watchdog or fault); "
-                                         "the run stops, records so far are kept")
-                y = v[4] * um_per_code + um_zero
-                y_arr[k] = y
-                late += v[3]
-                clamped += v[2]
-                if closed:
-                    # StepOut's fields as a tuple; the channels are row * u (eq. 16)
-                    u, row, enable, f_hat, p_hat, states = ctrl_step(y, ref[k:k + p_len])
-                    u_arr[k], f_arr[k], p_arr[k] = u, f_hat, p_hat
-                    if states != prev_states:
-                        backups[k:] = states   # held until the next change (one write per change)
-                        for i, (a, b) in enumerate(zip(prev_states, states)):
-                            if b and not a:
-                                # eq. (16) switches on the previous sample's f̂a (the one below r_i)
-                                f_prev = f_arr[k - 1] if k else f_hat
-                                rec.event(k * ts, f"backup {i + 1} ON: f̂a = {f_prev:.3f} < r{i + 1} = "
-                                                  f"{ctrl.realloc.thresholds[i]:g}", "WARN")
-                                rec.marker("tracking/fault_detected", k * ts, y)
-                        prev_states = states
-                else:
-                    u = float(ref[k])
-                    row = open_row
-                    enable = open_mask
-                    u_arr[k] = u
-                counter = (counter + 1) & 0xFF
-                # channel volts row * u -> volts[k] and DAC codes, clamped to 0-100 V (compiled)
-                send(fd_frame(id_cmd, pack(counter, enable, *to_codes(volts, k, row, u, code_per_v))))
-                latency[k] = perf() - t_rx
-                k += 1
-                if k >= next_check:   # every PERIODIC periods and at the end: stop, records, progress
-                    if self._stop_requested or k >= n:
-                        break
-                    if k - self._flushed >= chunk:
-                        self._flush_records(k)   # the recording and the bus log
-                    else:
-                        buslog_flush()           # the bus log on disk lags by at most PERIODIC periods
-                    prog.update(k)
-                    next_check = min(k + PERIODIC, n)
-                if pump:
-                    pump()
-                msg = self._wait_sensor(timeout, k * ts)
-                if realtime:
-                    msg = self._newest_sensor(msg, k * ts)
-                v = unpack(msg.data)
-                if realtime:
-                    # use the newest sample; samples we never answered are deadline misses
-                    idx = v[5] - sample0
-                    while idx < k:  # an older sample than the one due: wait for a newer one
-                        msg = self._newest_sensor(self._wait_sensor(timeout, k * ts), k * ts)
-                        v = unpack(msg.data)
-                        idx = v[5] - sample0
-                    if idx > k:
-                        self.deadline_misses += min(idx, n) - k
-                        skip = min(idx, n) - k
-                        self.y[k:k + skip] = np.nan
-                        k = min(idx, n)
-                        if k >= n:
-                            break
-        finally:   # also when the loop ends by an error or Ctrl-C
-            self.k_done = k   # skipped samples (real time) are part of the run: their y is NaN
-            self.late_frames += late
-            self.clamped += clamped
-        prog.done()
-        self._flush_records(self.k_done)
-        self._control(P.REQ_STOP)
-        if self.drain:
-            self.drain()
+            if self._lockstep:
+                lockstep(self.period, self.link, n=n, node_timeout_s=cfg.node_timeout_s,
+                         answer_timeout_s=cfg.answer_timeout_s, periodic=self._periodic, restart=restart)
+            else:
+                realtime(self.period, self.link, n=n, node_timeout_s=cfg.node_timeout_s,
+                         periodic=self._periodic, latency=self.trace.latency, restart=restart)
+        finally:
+            if hyg is not None:
+                hyg.release()
+            self.loop_s = time.perf_counter() - t_loop
+            self.period.finish()
+            self.prog.done()
+            self._stop_node_outputs()
 
-    def _flush_records(self, k: int) -> None:
-        """Send samples [flushed, k) to the recording and flush the bus log."""
-        i0 = self._flushed
-        if k <= i0:
-            return
-        sl = slice(i0, k)
-        cols = {"tracking/sensor": self.y[sl]}
-        if self.closed:
-            r = self.profile.values[sl]
-            cols.update({"tracking/reference": r, "error/tracking": r - self.y[sl]})
-            if self.has_obs:
-                cols.update({"diagnosis/fault/f_hat": self.f_hat[sl], "diagnosis/p_hat": self.p_hat[sl],
-                             "backups/backup1": self.backups[sl, 0], "backups/backup2": self.backups[sl, 1]})
-        for i in range(8):
-            cols[f"voltages/ch{i + 1}"] = self.volts[sl, i]
-        self.rec.columns(self.t[sl], cols)
-        self.buslog.flush()
-        self._flushed = k
+    def _stop_node_outputs(self) -> None:
+        """STOP on every exit of the loop (completed, failed, interrupted), so the node
+        takes its outputs to 0 V; then the node's last frames (its answer) are taken."""
+        try:
+            self._control(P.REQ_STOP)
+            if self.pump:
+                self.pump()
+            deadline = time.monotonic() + (0.0 if self.pump else 0.05)
+            while True:
+                msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
+                if msg is None:
+                    break
+                self.link._one(msg, [], self.period.sample0)
+        except Exception as e:  # a bus that is gone: the node's watchdog takes over
+            self.error = (self.error or "") + f"; STOP could not be sent: {e}"
 
-    def _describe(self, closed: bool) -> str:
+    def _describe(self) -> str:
         """The first line of the recording's event log: what this run is (short: the
         viewer's event table shows one line per entry)."""
         cfg = self.cfg
-        what = f"{cfg.controller}+{cfg.observer}, {cfg.reference}" if closed else f"open loop, {cfg.drive}"
+        what = f"{cfg.controller}+{cfg.observer}, {cfg.reference}" if self.closed else f"open loop, {cfg.drive}"
         sched = ", ".join(f"{f.layer}@{'' if f.when == 'time' else f.when + '>'}{f.at_s:g}" for f in self.faults)
+        extra = f", bus faults {', '.join(cfg.bus_faults)}" if cfg.bus_faults else ""
         return (f"run {self.run_id[:8]}: {what}, {cfg.temperature_c:g} °C, seed {cfg.seed}, "
-                f"{self.profile.duration_s:g} s, faults {sched or 'none'}, {cfg.clock} on {cfg.bus}")
+                f"{self.profile.duration_s:g} s, faults {sched or 'none'}{extra}, {cfg.clock} on {self.bus_spec}")
 
-    def _finish(self, node, wall0: float) -> dict:
+    # -- the end ------------------------------------------------------------------------------
+    def _finish(self, wall0: float) -> dict:
+        """Ground truth, the records closed, then the metrics (the real-time writer's frame
+        counts are known once it has closed) and metrics.json."""
         wall = time.perf_counter() - wall0
         truth = {"faults": []}
         try:
-            if getattr(self, "sim", None) is not None:
+            if self.sim is not None:
                 truth = self.sim.truth()
         except Exception as e:  # scoring without truth is still worth the records
             self.error = (self.error or "") + f"; ground truth unavailable: {e}"
-        try:   # the bus log's last frames (STOP, the drain) are counted in the metrics too
-            self.buslog.flush()
-        except Exception as e:  # a full disk must not cost the metrics
-            self.error = (self.error or "") + f"; bus log not written completely: {e}"
+        self._close(truth, self.period.k)
         try:
             metrics = self._metrics(truth, wall)
-        finally:
-            level = {"completed": "INFO", "interrupted": "WARN"}.get(self.status, "ERROR")
-            self.rec.event(self.k_done * self.ts, f"run {self.status} after {self.k_done} samples"
-                           + (f": {self.error}" if self.error else ""), level)
-            for f in truth.get("faults", []):
-                self.rec.marker("tracking/fault_true", f["t_fault_s"], float(np.nanmax(self.y[:max(self.k_done, 1)]))
-                                if self.k_done else 0.0)
-                self.rec.marker("diagnosis/fault/true", f["t_fault_s"], -1.0)
-                self.rec.event(f["t_fault_s"], f"true breakdown of layer {f['layer']} (ground truth)", "ERROR")
-            try:
-                self._flush_records(self.k_done)
-            except Exception:  # never lose the metrics for a failed flush
-                pass
-            self.rec.close()
-            self.buslog.close()
-            if self.bus is not None:
-                self.bus.shutdown()
-            if node is not None:
-                node.close()
-            elif getattr(self, "sim", None) is not None and hasattr(self.sim, "close"):
-                self.sim.close()
+        except Exception as e:  # never lose the records for a scoring error
+            self.status = "failed"
+            self.error = (self.error or "") + f"; scoring failed: {type(e).__name__}: {e}"
+            metrics = M.json_safe({"schema": M.SCHEMA, "status": self.status, "error": self.error,
+                                   "run": {**asdict(self.cfg), "run_id": self.run_id}})
         write_json_atomic(self.out / "metrics.json", metrics)
         return metrics
+
+    def _writer_counts(self):
+        c = getattr(self, "bus_counts", None) or {}
+        return c.get("tx", 0), c.get("rx", 0), c.get("shapes") or {}
+
+    def _close(self, truth: dict, k: int) -> None:
+        level = {"completed": "INFO", "interrupted": "WARN"}.get(self.status, "ERROR")
+        try:
+            self._record_events()
+            items = [("event", k * self.ts, f"run {self.status} after {k} samples"
+                      + (f": {self.error}" if self.error else ""), level)]
+            y = self.trace.y[:max(k, 1)]
+            top = float(np.nanmax(y)) if k and np.isfinite(y).any() else 0.0
+            for f in truth.get("faults", []):
+                items += [("marker", "tracking/fault_true", f["t_fault_s"], top),
+                          ("marker", "diagnosis/fault/true", f["t_fault_s"], -1.0),
+                          ("event", f["t_fault_s"], f"true breakdown of layer {f['layer']} (ground truth)", "ERROR")]
+            self.records.apply(items)
+        except Exception as e:
+            self.error = (self.error or "") + f"; events not recorded: {e}"
+        try:
+            if isinstance(self.records, RecordProcess):
+                self.bus_counts = self.records.close(k)
+            else:
+                self.records.samples(k)
+                self.records.close()
+        except Exception as e:  # a full disk must not cost the metrics
+            self.error = (self.error or "") + f"; records not written completely: {e}"
+            if self.status == "completed":
+                self.status = "failed"
+        if self.bus is not None:
+            try:
+                self.bus.shutdown()
+            except Exception:
+                pass
+        if self.node is not None:
+            err = self.node.close()
+            if err and self.status != "completed" and isinstance(self.node, NodeProcess):
+                last = [ln for ln in err.splitlines() if ln.strip()]
+                if last and "stopped" not in last[-1]:
+                    self.error = (self.error or "") + f"; node process: {last[-1]}"
+        elif self.sim is not None and hasattr(self.sim, "close"):
+            self.sim.close()
 
     def _drift(self, k: int, valid: np.ndarray) -> dict:
         """Open loop: displacement drift (µm/s, least-squares slope) and the internal
         thermocouple's rise over the run (thermal expansion while heating)."""
         temps = np.array(self.temps_seen) if self.temps_seen else np.zeros((0, 4))
-        return {"um_per_s": _drift_fit(self.t[:k][valid], self.y[:k][valid]),
+        t = self.trace.t
+        return {"um_per_s": _drift_fit(t[:k][valid], self.trace.y[:k][valid]),
                 "internal_tc_rise_c": float(temps[-1, 3] - temps[0, 3]) if len(temps) > 1 else None,
                 "internal_tc_rate_c_per_min": (60 * _drift_fit(temps[:, 0], temps[:, 3]) if len(temps) > 10
                                                else None)}
 
     def _metrics(self, truth: dict, wall: float) -> dict:
-        cfg, k = self.cfg, self.k_done
-        t = self.t[:k]
-        closed = cfg.controller != "open-loop"
-        valid = ~np.isnan(self.y[:k])
-        e = (self.profile.values[:k] - self.y[:k]) if closed else np.zeros(0)
+        cfg, k = self.cfg, self.period.k
+        tr = self.trace
+        t = tr.t[:k]
+        closed = self.closed
+        y = tr.y[:k]
+        valid = np.isfinite(y)
+        e = (self.profile.values[:k] - y) if closed else np.zeros(0)
         tracking = {"rmse_um": None, "maxe_um": None, "segments": []}
-        if closed and k:
+        if closed and valid.any():
             tracking = M.tracking_metrics(t[valid], e[valid], self.profile.segments, self.profile.peak)
         thresholds = self.ctrl.realloc.thresholds if self.ctrl else (-0.5, -0.6)
-        if closed and cfg.observer != "none" and k:
-            faults, diag = M.fault_metrics(t[valid], e[valid], self.f_hat[:k][valid], self.backups[:k][valid],
+        if self.has_obs and valid.any():
+            faults, diag = M.fault_metrics(t[valid], e[valid], tr.f_hat[:k][valid], tr.backups[:k][valid] > 0.5,
                                            truth.get("faults", []), thresholds, self.ts)
         else:
             faults = [{"layer": f["layer"], "t_fault_s": f["t_fault_s"], "t_detected_s": None, "t_backup_on_s": None,
                        "backup_layer": None, "convergence_s": None} for f in truth.get("faults", [])]
-            diag = {"false_alarms": 0, "missed": len(faults) if closed and cfg.observer != "none" else None}
-        shapes = self.buslog.shapes[False] + self.buslog.shapes[True]   # every frame, by shape
-        n_tx, n_rx = self.buslog.tx_frames, self.buslog.rx_frames
+            diag = {"false_alarms": 0 if self.has_obs else None,
+                    "missed": len(faults) if self.has_obs else None}
+        buslog = self.records.buslog if hasattr(self.records, "buslog") else None
+        shapes = (buslog.shapes[False] + buslog.shapes[True]) if buslog is not None else None
         dur = max(k, 1) * self.ts
-        lat = self.latency[:k] * 1e6
-        u_done = self.u[:k][valid]  # samples the bench answered (real time skips some)
+        answered = np.isfinite(tr.latency[:k])
+        lat = tr.latency[:k][answered] * 1e6
+        u_done = tr.u[:k][np.isfinite(tr.u[:k])]
         sat = int(np.sum((u_done <= 0.0) | (u_done >= 100.0))) if closed else 0
         mpc = self.ctrl.tracking if self.ctrl is not None and isinstance(self.ctrl.tracking, MPC) else None
-        return {
+        st = self.period.stats
+        realtime_clock = cfg.clock == "realtime"
+        misses = st.not_applied if realtime_clock else 0
+        node = self._node_counts(truth)
+        if buslog is not None:
+            n_tx, n_rx = buslog.tx_frames, buslog.rx_frames
+        else:   # real time: the writer process counted them (known once it has closed: see _close)
+            n_tx, n_rx, shapes = self._writer_counts()
+        bus = {"frames": n_tx + n_rx, "tx_frames": n_tx, "rx_frames": n_rx,
+               "load": P.bus_load(shapes, dur) if shapes else 0.0}
+        bus.update({"nominal_bitrate": 1_000_000, "data_bitrate": 5_000_000, "period_load": P.period_load()})
+        m = {
             "schema": M.SCHEMA,
             "status": self.status,
             "error": self.error,
             "run": {"controller": cfg.controller, "observer": cfg.observer if closed else None,
                     "temperature_c": cfg.temperature_c, "reference": cfg.reference if closed else None,
-                    "drive": cfg.drive, "seed": cfg.seed, "clock": cfg.clock, "bus": cfg.bus,
+                    "drive": cfg.drive, "seed": cfg.seed, "clock": cfg.clock, "bus": self.bus_spec,
                     "duration_s": k * self.ts, "planned_duration_s": self.profile.duration_s,
-                    "faults_scheduled": [asdict(f) for f in self.faults], "run_id": self.run_id,
-                    "model": self.model.source},
-            "records": {"rrd": "run.rrd", "bus_log": f"bus.{cfg.log_format}", "metrics": "metrics.json"},
+                    "faults_scheduled": [asdict(f) for f in self.faults], "bus_faults": list(cfg.bus_faults or []),
+                    "on_missing": cfg.on_missing, "run_id": self.run_id, "name": self.name(),
+                    "started_at": _iso(self.started_at), "model": self.model.source},
+            "records": {"rrd": "run.rrd", "bus_log": f"bus.{cfg.log_format}", "metrics": "metrics.json",
+                        "time_base": "sample time (sample index / 2.5 kHz from the run's start)" if not realtime_clock
+                        else "receive time, seconds from the first reading"},
             "tracking": tracking,
             "faults": faults,
             "diagnosis": diag,
             "drift": self._drift(k, valid) if not closed else None,
             "saturation": {"samples_at_limit": sat, "fraction": sat / max(int(valid.sum()), 1),
-                           "clamped_frames": self.clamped},
-            "bus": {"frames": n_tx + n_rx, "tx_frames": n_tx, "rx_frames": n_rx,
-                    "load": P.bus_load(shapes, dur) if shapes else 0.0, "nominal_bitrate": 1_000_000,
-                    "data_bitrate": 5_000_000, "period_load": P.period_load()},
-            "timing": {"steps": k, "wall_s": wall, "loop_s": getattr(self, "loop_s", None),
-                       "steps_per_s": k / self.loop_s if getattr(self, "loop_s", 0) else None,
-                       "realtime_factor": (k * self.ts) / self.loop_s if getattr(self, "loop_s", 0) else None,
-                       "deadline_misses": self.deadline_misses if cfg.clock == "realtime" else 0,
-                       "late_frames": self.late_frames,
+                           "clamped_frames": st.clamped_flags},
+            "bus": bus,
+            "link": st.as_dict(),
+            "bus_faults": self.faulty.summary() if self.faulty is not None else [],
+            "node": node,
+            "timing": {"steps": k, "wall_s": wall, "loop_s": self.loop_s,
+                       "steps_per_s": k / self.loop_s if self.loop_s else None,
+                       "realtime_factor": (k * self.ts) / self.loop_s if self.loop_s else None,
+                       "deadline_misses": misses, "miss_rate": misses / k if realtime_clock and k else None,
+                       "late_frames": st.late_flags, "answered": int(answered.sum()),
                        "latency_us": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-                                       "max": float(lat.max())} if k else None)},
+                                       "max": float(lat.max())} if lat.size else None),
+                       "hygiene": self.hygiene or None},
             "controller_stats": {"mpc_failures": mpc.failures if mpc else None,
                                  "mpc_solves": mpc.solves if mpc else None,
                                  "mpc_exact": mpc.exact if mpc else None},
             "truth": {"temperature_c": truth.get("temperature_c"), "psi": truth.get("psi"),
                       "alive": truth.get("alive"), "bad_frames": truth.get("bad_frames")},
         }
+        m["verdict"] = V.verdict(m, cfg)
+        return M.json_safe(m)
+
+    def _node_counts(self, truth: dict) -> dict:
+        """The node's own counts: its last NODE_STATUS (what a real board reports) and, for
+        the virtual node, its timer figures from the simulation channel."""
+        s = self.node_status or {}
+        out = {"late_commands": s.get("LateCommands"), "clock_slips": s.get("ClockSlips"),
+               "bad_crc": s.get("BadCrc"), "bad_counter": s.get("BadCounter"),
+               "watchdog_trips": s.get("WatchdogTrips"), "state": {0: "boot", 1: "ready", 2: "running",
+                                                                   3: "safe"}.get(s.get("State"))}
+        if truth.get("late_commands") is not None:   # the simulation channel has the exact counts
+            out["late_commands"] = truth["late_commands"]
+            out["clock_slips"] = truth.get("clock_slips")
+            out["watchdog_trips"] = truth.get("watchdog_trips")
+            out["state"] = truth.get("state")
+        if truth.get("timer"):
+            out["timer"] = truth["timer"]
+        return out
+
+
+def _iso(t: float | None) -> str | None:
+    if t is None:
+        return None
+    import datetime
+    return datetime.datetime.fromtimestamp(t, tz=datetime.timezone.utc).isoformat(timespec="milliseconds")
 
 
 def _drift_fit(t: np.ndarray, y: np.ndarray) -> float | None:

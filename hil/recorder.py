@@ -31,7 +31,7 @@ CHANNEL_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), 
                   (140, 86, 75), (227, 119, 194), (127, 127, 127)]
 
 
-def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | None = None):
+def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | None = None, timing: bool = False):
     """The run's default blueprint. ``ranges`` maps view origin -> (lo, hi) so every
     plot opens on its data (the viewer's auto-fit does not always catch up)."""
     import rerun.blueprint as rrb
@@ -53,6 +53,8 @@ def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | No
                   ts_view("/backups", "Backup layers ON/OFF", y_range=(-0.1, 1.1)),
                   ts_view("/diagnosis/p_hat", "Temperature perturbation p̂ (µm/s²)")]
     right += [ts_view("/temperature", "Temperatures (°C)")]
+    if timing:   # the real-time clock: loop latency per sample and the samples the node held
+        right += [ts_view("/timing", "Real time: latency (µs), missed samples")]
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Vertical(*left, rrb.TextLogView(origin="/events", name="Events",
                                                   # one entity: no path column, room for the text
@@ -68,14 +70,17 @@ class RerunRecorder:
     """Buffered, batched rerun recording of one run."""
 
     def __init__(self, path: Path, *, run_id: str, closed_loop: bool, observer: bool,
-                 thresholds=(-0.5, -0.6), strict: bool = False, ranges: dict | None = None):
+                 thresholds=(-0.5, -0.6), strict: bool = False, ranges: dict | None = None, name: str | None = None,
+                 timing: bool = False):
         import rerun as rr
         self.rr = rr
         self.path = Path(path)
         self.rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
         if strict:
             rr.set_strict_mode(True)
-        self.rec.save(str(self.path), default_blueprint=blueprint(closed_loop, observer, ranges))
+        self.rec.save(str(self.path), default_blueprint=blueprint(closed_loop, observer, ranges, timing))
+        if name:
+            self.rec.send_recording_name(name)   # the viewer lists the run by it
         self.closed_loop, self.observer, self.thresholds = closed_loop, observer, thresholds
         self._styles()
         self._temps: list[tuple[float, float, float, float]] = []
@@ -98,6 +103,8 @@ class RerunRecorder:
         for name, color in (("chamber_tc1", (255, 127, 14)), ("chamber_tc2", (214, 39, 40)),
                             ("internal_tc", (31, 119, 180))):
             style(f"temperature/{name}", colors=[color], names=[name])
+        style("timing/latency_us", colors=[(31, 119, 180)], names=["latency µs"])
+        style("timing/missed", colors=[(214, 39, 40)], names=["missed (1)"])
         for path, color, name in (("tracking/fault_true", (214, 39, 40), "true breakdown"),
                                   ("tracking/fault_detected", (44, 160, 44), "detected"),
                                   ("diagnosis/fault/true", (214, 39, 40), "true breakdown")):
@@ -167,10 +174,11 @@ class BusLog:
     received and the ones it built to send, and neither is touched again).
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, blf: str = "fast"):
         self.path = Path(path)
         if self.path.suffix == ".blf":
-            self.writer = FastBLFWriter(self.path, compression_level=BLF_COMPRESSION)
+            self.writer = (FastBLFWriter(self.path, compression_level=BLF_COMPRESSION) if blf == "fast"
+                           else can.BLFWriter(str(self.path), compression_level=BLF_COMPRESSION))
         elif self.path.suffix == ".asc":
             self.writer = can.ASCWriter(str(self.path))
         else:
@@ -202,6 +210,9 @@ class BusLog:
                     (rx if m.is_rx else tx)[frame_shape(m)] += 1
                 if isinstance(self.writer, FastBLFWriter):
                     self.writer.write(batch)
+                elif isinstance(self.writer, can.BLFWriter):
+                    for m in batch:
+                        self.writer.on_message_received(m)
                 else:
                     # ASC numbers channels from the name's digits: a virtual bus called
                     # 'piezo-hil-1a2b70041' is not channel 1a2b70041. The log holds one

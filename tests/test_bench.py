@@ -1,4 +1,4 @@
-"""The bench end to end over python-can's virtual bus, and its records read back."""
+"""The bench end to end over the in-process hil-local bus, and its records read back."""
 import json
 import os
 import signal
@@ -88,7 +88,7 @@ def test_rrd_reads_back_with_rerun_and_matches_the_metrics(paper_run):
     # the event log tells the run's story: what it is, each breakdown and backup, how it ended
     ev = rrd_events(out / "run.rrd")
     assert ev[0][0] == 0.0 and ev[0][2].startswith(f"run {m['run']['run_id'][:8]}: mpc+fdesmo, paper, 23 °C, seed 0")
-    assert "3.21 s, faults 3@max>1.4, 5@min>3.1, lockstep on virtual" in ev[0][2]
+    assert "3.21 s, faults 3@max>1.4, 5@min>3.1, lockstep on hil-local" in ev[0][2]
     for f in m["faults"]:
         assert (pytest.approx(f["t_fault_s"]), "ERROR", f"true breakdown of layer {f['layer']} (ground truth)") in ev
         on = [txt for t, lvl, txt in ev if t == pytest.approx(f["t_backup_on_s"]) and lvl == "WARN"]
@@ -127,11 +127,18 @@ def test_bus_log_reads_back_with_python_can_and_decodes_with_the_dbc(paper_run):
     out, m = paper_run
     frames = bus_frames(out / "bus.blf")
     cmds, sensors = frames["BENCH_CMD"], frames["NODE_SENSOR"]
-    assert len(cmds) == 8025 and len(sensors) == 8025
+    # a command per sample, and a reading of every sample up to the node's answer to the last one
+    assert len(cmds) == 8025 and len(sensors) == 8026
     assert [c["Counter"] for c in cmds[:300]] == [(k + 1) & 0xFF for k in range(300)]
-    assert all(c["Enable"] & 0b01111110 == 0b01111110 for c in cmds)       # operational always on
-    assert cmds[-1]["Enable"] == 0xFF                                       # both backups at the end
-    assert sensors[1]["Sample"] == 1 and sensors[-1]["Sample"] == 8024
+    assert all(P.enable_mask(c) & 0b01111110 == 0b01111110 for c in cmds)   # operational always on
+    assert P.enable_mask(cmds[-1]) == 0xFF                                  # both backups at the end
+    assert sensors[1]["Sample"] == 1 and sensors[-1]["Sample"] == 8025
+    # one clock for every record: in lock-step the log's time is the sample time, as in run.rrd
+    assert [s["_t"] for s in sensors[:5]] == pytest.approx([k / 2500 for k in range(5)])
+    assert sensors[-1]["_t"] == pytest.approx(8025 / 2500)
+    assert [c["_t"] for c in cmds[:3]] == pytest.approx([0.0, 0.0004, 0.0008])   # the sample each answers
+    t_rec = rrd_series(out / "run.rrd")["/tracking/sensor"][0]
+    assert np.allclose([s["_t"] for s in sensors[:8025]], t_rec)
     # direction: the bench's commands are its own (Tx), the node's frames received (Rx)
     assert not any(c["_rx"] for c in cmds) and all(s["_rx"] for s in sensors)
     logged = list(can.LogReader(str(out / "bus.blf")))
@@ -200,7 +207,7 @@ def test_runs_are_deterministic_per_seed_and_noise_is_a_knob(tmp_path):
     def codes(name, **kw):
         run(RunConfig(controller="open-loop", drive="sine:5:10:90", duration_s=0.3, out=str(tmp_path / name),
                       progress=False, **kw))
-        return np.array([f["AdcCode"] for f in bus_frames(tmp_path / name / "bus.blf")["NODE_SENSOR"]])
+        return np.array([f["Sensor"] for f in bus_frames(tmp_path / name / "bus.blf")["NODE_SENSOR"]])
     a, b, c = codes("a", seed=1), codes("b", seed=1), codes("c", seed=2)
     assert np.array_equal(a, b)                    # same seed: the same frames, bit for bit
     assert not np.array_equal(a, c)                # another seed: other noise and disturbance
@@ -450,26 +457,6 @@ def test_ctrl_c_closes_the_records_cleanly(tmp_path):
     r = subprocess.run([rerun, "rrd", "verify", str(tmp_path / "run.rrd")], capture_output=True, text=True,
                        env={**os.environ, "CI": "1"})
     assert r.returncode == 0, r.stderr
-
-
-def test_realtime_clock_accounts_for_every_sample(tmp_path):
-    # no assertion on speed: only that every sample is either answered or counted as missed
-    m = run(RunConfig(clock="realtime", controller="pid", reference="sine:5:1:6", duration_s=0.2, faults=[],
-                      out=str(tmp_path), progress=False))
-    assert m["status"] == "completed", m["error"]
-    ti = m["timing"]
-    assert ti["steps"] == 500
-    frames = bus_frames(tmp_path / "bus.blf")
-    answered = len(frames["BENCH_CMD"])
-    samples = [(f["Sample"], f["State"]) for f in frames["NODE_SENSOR"]]
-    assert answered + ti["deadline_misses"] == 500, (answered, ti, samples[:8], samples[-8:])
-    lat = ti["latency_us"]
-    assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
-    assert m["run"]["clock"] == "realtime"
-    from hil.commands.run import summary
-    text = summary(m, str(tmp_path))
-    assert f"real time: {ti['deadline_misses']} of 500 samples missed" in text
-    assert f"loop latency p50 {lat['p50']:.0f} µs, p99 {lat['p99']:.0f} µs" in text
 
 
 def test_heating_run_measures_the_papers_thermal_expansion(tmp_path):

@@ -37,7 +37,7 @@ def comparable(res):
     """A case's metrics without what depends on the machine (wall times, run ids, paths)."""
     m = dict(res["metrics"])
     m.pop("timing")
-    m["run"] = {k: v for k, v in m["run"].items() if k != "run_id"}
+    m["run"] = {k: v for k, v in m["run"].items() if k not in ("run_id", "name", "started_at")}
     return res["id"], res["status"], json.dumps(m, sort_keys=True)
 
 
@@ -142,7 +142,7 @@ duration_s = 0.4
     run_campaign(tmp_path / "c.toml", out, progress=False)
     again = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert len(again) == 8 and [r["id"] for r in again[4:]] == [r["id"] for r in again[:4]]
-    assert Results(out / "results.jsonl").done["model/model"]["metrics"]["fits"][0]["samples"] == 2999
+    assert Results(out / "results.jsonl").done["model/model"]["metrics"]["fits"][0]["samples"] == 3000   # every command answered, the last one too
     assert "## Identified model" in report and "PI thresholds (refined): 0.00, " in report
     assert "](cases/model/model/model.png)" in report
     assert (out / "cases/model/model/model.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

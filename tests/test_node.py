@@ -9,6 +9,7 @@ from firmware_model import protocol as P
 from firmware_model.node import VirtualNode
 
 CMD = P.codec("BENCH_CMD")
+CMD_T = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
 CONTROL = P.codec("NODE_CONTROL")
 SENSOR = P.codec("NODE_SENSOR")
 
@@ -17,14 +18,15 @@ def frame(fid, data, fd=True):
     return can.Message(arbitration_id=fid, is_extended_id=False, is_fd=fd, bitrate_switch=fd, data=data)
 
 
-def control(req, wd=25, setpoint=None):
+def control(req, wd=25, setpoint=None, timeout=1.0):
     return frame(P.ID_CONTROL, CONTROL.encode({"Request": req, "WatchdogPeriods": wd,
-                                               "ChamberSetpoint": setpoint or 0, "SetpointValid": int(setpoint is not None)}))
+                                               "ChamberSetpoint": setpoint or 0, "SetpointValid": int(setpoint is not None),
+                                               "LockstepTimeout": timeout}))
 
 
 def cmd(counter, codes, enable=0xFF):
-    return frame(P.ID_CMD, CMD.encode({"Counter": counter & 0xFF, "Enable": enable,
-                                       **{f"Dac{i + 1}": c for i, c in enumerate(codes)}}))
+    """A BENCH_CMD with raw DAC codes (CRC computed)."""
+    return frame(P.ID_CMD, CMD_T.pack(counter & 0xFF, enable, *codes))
 
 
 def running_node(**kw):
@@ -56,42 +58,89 @@ def test_dbc_round_trip_of_every_message_fast_codec_equals_cantools(name, data):
         lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
         raw = data.draw(st.integers(lo, hi), label=s.name)
         values[s.name] = raw * s.scale + s.offset
+    c = P.codec(name)
     ref = msg.encode(values, scaling=True, strict=False)
-    fast = P.codec(name).encode(values)
-    assert fast == ref
-    back = P.codec(name).decode(fast)
+    assert c.encode(values, seal=False) == ref            # a Crc given as any other signal
+    back = c.decode(ref)
     cant = msg.decode(ref, decode_choices=False)
     for k in values:
         assert back[k] == pytest.approx(cant[k], abs=1e-9)
-    c = P.codec(name)
-    # the tuple path (struct or generated) agrees with cantools too, on raw values
-    raws = tuple(int(round((values[s.name] - s.offset) / s.scale)) for s in msg.signals)
-    assert c.pack(*raws) == ref
-    assert c.unpack(ref) == raws
+    # sealed: the Crc is computed, and cantools reads the same frame
+    sealed = c.encode(values)
+    assert c.crc_ok(sealed)
+    cant = msg.decode(sealed, decode_choices=False)
+    assert all(cant[k] == pytest.approx(values[k], abs=1e-9) for k in values if k != "Crc")
+    # the tuple path (generated from the DBC) agrees on raw values, and computes the same Crc
+    raws = tuple(int(round((values[s.name] - s.offset) / s.scale)) for s in msg.signals if s.name != "Crc")
+    assert c.pack(*raws) == sealed
+    assert c.unpack(sealed) == raws
 
 
 def test_fast_codec_rejects_out_of_range_and_wrong_length():
-    with pytest.raises(P.ProtocolError, match="Dac1"):
-        CMD.encode({"Counter": 0, "Enable": 0, **{f"Dac{i}": 70000 if i == 1 else 0 for i in range(1, 9)}})
+    with pytest.raises(P.ProtocolError, match="Ch1"):
+        CMD.encode({"Counter": 0, **P.enable_bits(0), **{f"Ch{i}": 150.0 if i == 1 else 0 for i in range(1, 9)}})
+    with pytest.raises(P.ProtocolError, match=r"Ch2: expected a finite number"):
+        CMD.encode({"Counter": 0, **P.enable_bits(0), **{f"Ch{i}": float("nan") if i == 2 else 0 for i in range(1, 9)}})
     with pytest.raises(P.ProtocolError, match="expected 20 data bytes"):
         CMD.decode(bytes(8))
-    assert not SENSOR.has_struct   # bit-packed: the generated tuple path
-    # the round trip above covers all three layouts the DBC has (words of <= 64 bits,
-    # one integer when a signal crosses a word, whole-byte struct)
+    # the round trip above covers both layouts the DBC has (words of <= 64 bits, and one
+    # integer when a signal crosses a word)
     layouts = {m.name: P.codec(m.name).layout for m in P.load_database().messages}
-    assert layouts["NODE_SENSOR"] == "words" and layouts["BENCH_CMD"] == "struct"
+    assert layouts["NODE_SENSOR"] == "words" and layouts["BENCH_CMD"] == "words"
     assert "integer" in layouts.values()
     with pytest.raises(P.ProtocolError, match=r"NODE_SENSOR\.State: raw value 16 outside 0\.\.15"):
         SENSOR.pack(0, 16, 0, 0, 0, 0)
-    with pytest.raises(P.ProtocolError, match=r"BENCH_CMD\.Dac3: raw value -1 outside 0\.\.65535"):
-        CMD.pack(0, 3, 0, 0, -1, 0, 0, 0, 0, 0)
-    with pytest.raises(P.ProtocolError, match=r"NODE_SENSOR\.AdcCode: expected a raw integer"):
+    with pytest.raises(P.ProtocolError, match=r"BENCH_CMD\.Ch3: raw value -1 outside 0\.\.65535"):
+        CMD_T.pack(0, 3, 0, 0, -1, 0, 0, 0, 0, 0)
+    with pytest.raises(P.ProtocolError, match=r"BENCH_CMD\.Enable\*: raw value 256 outside 0\.\.255"):
+        CMD_T.pack(0, 256, 0, 0, 0, 0, 0, 0, 0, 0)
+    with pytest.raises(P.ProtocolError, match=r"NODE_SENSOR\.Sensor: expected a raw integer"):
         SENSOR.pack(0, 1, 0, 0, 1.5, 0)
     with pytest.raises(P.ProtocolError, match="expected 6 values"):
         SENSOR.pack(0, 1)
-    assert P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS) is SENSOR
-    with pytest.raises(P.ProtocolError, match="NODE_SENSOR: expected the signals"):
-        P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS[::-1])   # a reordered DBC is refused
+    assert P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS) is P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
+    with pytest.raises(P.ProtocolError, match="no signal 'AdcCode'"):
+        P.tuple_codec("NODE_SENSOR", ("Counter", "AdcCode"))   # a renamed signal is refused by name
+    with pytest.raises(P.ProtocolError, match="one-bit signals Counter1"):
+        P.tuple_codec("BENCH_CMD", ("Counter*",))
+
+
+def test_crc_is_ccitt_false_over_the_payload_and_the_frame_id():
+    assert P.crc16(b"123456789") == 0x29B1                  # the CRC-16/CCITT-FALSE check value
+    data = CMD_T.pack(7, 0x7E, *range(1000, 1008))
+    assert CMD_T.unpack(data) == (7, 0x7E, *range(1000, 1008))
+    assert int.from_bytes(data[18:20], "little") == P.crc16(data[:18] + P.ID_CMD.to_bytes(2, "little"))
+    for bit in range(8 * 18):                               # every single flipped payload bit is caught
+        bad = bytearray(data)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        assert CMD_T.unpack(bytes(bad)) is None
+    # the data ID: a NODE_SENSOR payload is not a valid frame of another id
+    s = SENSOR.pack(1, 2, 0, 0, 5, 6)
+    assert SENSOR.crc_ok(s) and not P.codec("NODE_CONTROL").crc_ok(s[:8])
+    # the node drops it: a random payload with a bad CRC never reaches the DAC
+    node = running_node()
+    bad = bytearray(data)
+    bad[5] ^= 0x10
+    node.handle(frame(P.ID_CMD, bytes(bad)))
+    assert node.bad.crc == 1 and np.all(node.codes == 0)
+    node.handle(frame(P.ID_CMD, data))
+    assert list(node.codes) == list(range(1000, 1008))
+
+
+def test_dbc_is_in_physical_units_with_cycle_times_and_value_tables():
+    db = P.load_database()
+    assert db.version == "piezo-hil 2"
+    cmd_msg, sensor = db.get_message_by_name("BENCH_CMD"), db.get_message_by_name("NODE_SENSOR")
+    assert cmd_msg.cycle_time == sensor.cycle_time == 0.4
+    assert db.get_message_by_name("NODE_STATUS").cycle_time == 100
+    assert cmd_msg.get_signal_by_name("Ch1").unit == "V" and cmd_msg.get_signal_by_name("Ch1").maximum == 100
+    assert sensor.get_signal_by_name("Sensor").unit == "V"
+    assert {s.name for s in cmd_msg.signals} >= {f"Enable{i}" for i in range(1, 9)}
+    full = CMD_T.pack(1, 0x81, *([65535] * 8))
+    d = db.decode_message("BENCH_CMD", full)
+    assert d["Enable1"] == "on" and d["Enable2"] == "off" and d["Ch1"] == pytest.approx(100.0)
+    assert db.decode_message("NODE_SENSOR", SENSOR.pack(0, 3, 0, 0, 262143, 0))["State"] == "safe"
+    assert all(n.comment for n in db.nodes) and all(m.comment for m in db.messages)
 
 
 def test_bus_load_of_one_period_fits_half_the_bus():
@@ -190,7 +239,7 @@ def test_every_bad_frame_class_is_counted():
     node.handle(cmd(1, [100] * 8))                          # stale repeat of counter 1
     node.handle(cmd(5, [100] * 8))                          # jump 1 -> 5 (applied, counted)
     node.handle(frame(P.ID_CONTROL, CONTROL.encode({"Request": 9, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
-                                                    "SetpointValid": 0})))  # request out of range
+                                                    "SetpointValid": 0, "LockstepTimeout": 1.0})))  # request out of range
     node.handle(control(P.REQ_NONE, setpoint=200.0))       # setpoint out of range
     b = node.bad
     assert (b.unknown_id, b.wrong_length, b.counter, b.out_of_range) == (1, 2, 2, 2)
@@ -267,7 +316,8 @@ def test_sensor_frame_carries_the_adc_code_of_the_displacement(bus_pair):
     last = [m for m in iter(lambda: a.recv(0), None) if m.arbitration_id == P.ID_SENSOR][-1]
     v = SENSOR.decode(bytes(last.data))
     el = node.el
-    assert el.adc_to_um(v["AdcCode"]) == pytest.approx(node.plant.displacement_um, abs=1e-4)
+    um = v["Sensor"] / el.sensor_v_per_um + el.sensor_zero_um     # the calibration the DBC comment gives
+    assert um == pytest.approx(node.plant.displacement_um, abs=1e-4)
     assert v["Sample"] == 2500 and v["Counter"] == 2500 & 0xFF
 
 
@@ -313,3 +363,51 @@ def test_sim_port_noise_and_disturbance_reach_the_physics():
     assert max(abs(x) for x in xs) > 1e-3
     with pytest.raises(ValueError, match="disturbance_um"):
         node.sim().set_noise(disturbance_um=-0.1)
+
+
+# -- freshness and the lock-step wall-clock watchdog (issue 13) -------------------------------
+
+def test_replayed_commands_are_refused_and_the_bench_can_resynchronise():
+    node = running_node()
+    node.handle(control(P.REQ_NONE, wd=255))       # 50 refused commands in a row would trip 25 periods
+    sent = [cmd(k, [1000 + k] * 8) for k in range(1, 60)]
+    for m in sent:
+        node.handle(m)
+    assert node.last_counter == 59
+    before = node.bad.counter
+    for age in range(2, 51):                       # replays of frames 2..50 periods old
+        node.handle(sent[-age])
+        assert node.last_counter == 59 and node.codes[0] == 1059, age   # never applied
+    assert node.bad.counter - before == 49
+    node.handle(sent[-1])                          # the immediate repeat: stale
+    assert node.codes[0] == 1059
+    node.handle(cmd(62, [2000] * 8))               # 59 -> 62: applied (two commands lost), counted
+    assert node.last_counter == 62 and node.codes[0] == 2000
+    # after a long outage the bench's counter lies outside the window: three in sequence resync
+    node.handle(cmd(200, [3000] * 8))
+    node.handle(cmd(201, [3000] * 8))
+    assert node.codes[0] == 2000
+    node.handle(cmd(202, [3000] * 8))
+    assert node.last_counter == 202 and node.codes[0] == 3000
+
+
+def test_a_silent_bench_in_lockstep_sends_the_node_to_safe_within_the_timeout():
+    now = [100.0]
+    node = VirtualNode(None, seed=1, wall=lambda: now[0])
+    node.boot()
+    node.handle(control(P.REQ_START, timeout=0.5))
+    node.handle(cmd(1, [40000] * 8))
+    assert node.state == P.STATE_RUNNING and node.volts.max() > 0
+    now[0] += 0.4
+    node.poll()
+    assert node.state == P.STATE_RUNNING          # within the timeout
+    node.handle(cmd(2, [40000] * 8))              # a valid command refreshes it
+    now[0] += 0.45
+    node.poll()
+    assert node.state == P.STATE_RUNNING
+    now[0] += 0.1                                  # 0.55 s without a valid command
+    node.poll()
+    assert node.state == P.STATE_SAFE and node.safe_reason == P.SAFE_WATCHDOG
+    assert np.all(node.channel_volts() == 0.0)
+    node.handle(control(P.REQ_NONE, timeout=0.0))  # 0 switches nothing off: refused
+    assert node.lockstep_timeout_s == 0.5 and node.bad.out_of_range == 1

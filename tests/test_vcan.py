@@ -48,24 +48,23 @@ def test_node_answers_over_socketcan_back_to_back():
         node = VirtualNode(nbus, seed=0)
         node.service()
         ctrl = P.codec("NODE_CONTROL").encode({"Request": P.REQ_START, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
-                                               "SetpointValid": 0})
+                                               "SetpointValid": 0, "LockstepTimeout": 2.0})
         bench.send(can.Message(arbitration_id=P.ID_CONTROL, is_fd=True, bitrate_switch=True, is_extended_id=False,
                                data=ctrl))
         node.service(timeout=2.0)
-        cmd = P.codec("BENCH_CMD")
+        cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
         sensors = []
         for k in range(1, 51):
             bench.send(can.Message(arbitration_id=P.ID_CMD, is_fd=True, bitrate_switch=True, is_extended_id=False,
-                                   data=cmd.encode({"Counter": k, "Enable": 0x7E,
-                                                    **{f"Dac{i}": 30000 for i in range(1, 9)}})))
+                                   data=cmd.pack(k, 0x7E, *([30000] * 8))))
             node.service(timeout=2.0)
         while (m := bench.recv(0.5)) is not None:
             if m.arbitration_id == P.ID_SENSOR:
                 assert m.is_fd and len(m.data) == 12
                 sensors.append(P.codec("NODE_SENSOR").decode(bytes(m.data)))
         assert [s["Sample"] for s in sensors] == list(range(51))   # sample 0 + one per command
-        assert node.bad.as_dict() == {"unknown_id": 0, "wrong_length": 0, "counter": 0, "out_of_range": 0,
-                                      "wrong_state": 0}
+        assert node.bad.as_dict() == {"unknown_id": 0, "wrong_length": 0, "crc": 0, "counter": 0, "out_of_range": 0,
+                                      "wrong_state": 0, "error_frames": 0}
     finally:
         bench.shutdown()
         nbus.shutdown()
@@ -84,7 +83,7 @@ def test_lockstep_run_against_a_separate_node_process(node_process, tmp_path):
     assert m["diagnosis"]["false_alarms"] == 0
     assert m["tracking"]["segments"][0]["rmse_um"] < 0.2
     frames = bus_frames(tmp_path / "bus.blf")
-    assert len(frames["BENCH_CMD"]) == 1500 and len(frames["NODE_SENSOR"]) == 1500
+    assert len(frames["BENCH_CMD"]) == 1500 and len(frames["NODE_SENSOR"]) == 1501   # + the answer to the last
     assert "/tracking/sensor" in rrd_series(tmp_path / "run.rrd")
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["faults"][0]["t_fault_s"] == pytest.approx(f["t_fault_s"])
@@ -98,13 +97,31 @@ def test_in_process_node_on_socketcan(tmp_path):
     assert abs(m["tracking"]["segments"][1]["rmse_um"]) < 1.0
 
 
+def test_realtime_run_over_vcan_with_the_node_process_the_run_starts(tmp_path):
+    # the real-time split over real SocketCAN: `hil run --realtime --bus socketcan:vcan0` starts
+    # its own node process on vcan0 and stops it. No timing is asserted (the VM runs Python ~15x
+    # slower): every sample is answered, skipped or lost, the records agree, the node is gone.
+    from hil.loop import Run
+    r = Run(RunConfig(bus="socketcan:vcan0", clock="realtime", controller="pid", reference="sine:5:1:6",
+                      duration_s=0.2, faults=[], out=str(tmp_path), progress=False, node_timeout_s=20.0,
+                      watchdog_periods=255, max_miss_rate=1.0))
+    m = r.execute()
+    assert m["status"] == "completed", m["error"]
+    assert m["run"]["bus"] == "socketcan:vcan0"
+    link = m["link"]
+    assert link["readings"] + link["lost"] == m["timing"]["steps"] == 500
+    assert m["timing"]["answered"] + link["skipped"] == link["readings"]
+    frames = bus_frames(tmp_path / "bus.blf")
+    assert len(frames["BENCH_CMD"]) == m["timing"]["answered"] + link["blind"] - link["send_errors"]
+    assert m["node"]["late_commands"] is not None
+    assert r.node.proc.poll() is not None          # the node process ended with the run
+
+
 def test_realtime_run_against_a_separate_node_process(node_process, tmp_path):
-    # the real-time path over SocketCAN: the node samples on its own clock in its own process.
-    # No timing is asserted (the VM runs Python ~15x slower): every sample must be answered or
-    # counted as a deadline miss, and the run must end cleanly.
+    # a node the user started (--node external) on its own real-time clock
     m = run(RunConfig(bus="socketcan:vcan0", node="external", sim=node_process, clock="realtime", controller="pid",
                       reference="sine:5:1:6", duration_s=0.2, faults=[], out=str(tmp_path), progress=False,
-                      node_timeout_s=20.0, watchdog_periods=255))
-    assert m["status"] == "completed", m["error"]   # watchdog 255 periods: 100 ms of slack
-    answered = len(bus_frames(tmp_path / "bus.blf")["BENCH_CMD"])
-    assert answered + m["timing"]["deadline_misses"] == m["timing"]["steps"] == 500
+                      node_timeout_s=20.0, watchdog_periods=255, max_miss_rate=1.0))
+    assert m["status"] == "completed", m["error"]
+    link = m["link"]
+    assert link["readings"] + link["lost"] == m["timing"]["steps"] == 500

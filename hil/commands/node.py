@@ -1,69 +1,82 @@
-"""``hil node``: the virtual node as its own process, on any bus."""
+"""``hil node``: the virtual node as its own process, on any bus.
+
+One thread serves the frames, the node's sample clock and the simulation channel
+(``firmware_model.runner``). ``hil run --realtime`` starts this command itself; on a
+real or virtual SocketCAN bus a user starts it by hand next to ``hil run --node external``.
+"""
 from __future__ import annotations
 
 import os
 import signal
 import sys
-import threading
 
 from ..bus import open_bus, parse_bus
 from ..errors import ConfigError, HilError
 
 
-class NodeHolder:
-    """Owns the bus and the current VirtualNode; ``reset`` builds a fresh one."""
-
-    def __init__(self, bus, *, seed: int, clock: str, temperature_c: float):
-        self.bus = bus
-        self.lock = threading.Lock()
-        self.node = None
-        self.rt = None
-        self.reset(seed=seed, clock=clock, temperature_c=temperature_c)
-
-    def reset(self, *, seed: int = 0, clock: str = "lockstep", temperature_c: float = 22.0) -> None:
-        from firmware_model.node import RealtimeClock, VirtualNode
-        with self.lock:
-            if self.rt is not None:
-                self.rt.stop()
-                self.rt = None
-            self.node = VirtualNode(self.bus, seed=seed, clock=clock, temperature_c=temperature_c)
-            if clock == "realtime":
-                self.rt = RealtimeClock(self.node)
-            self.node.boot()
-            if self.rt is not None:
-                self.rt.start()
-
-    def sim(self):
-        return self.node.sim()
-
-
 def add_parser(sub) -> None:
-    p = sub.add_parser("node", help="run the virtual node as its own process (for real buses and real time)")
+    p = sub.add_parser("node", help="run the virtual node as its own process (for real buses and real time)",
+                       description="The virtual amplifier/sensor node as its own process: it answers the frames of "
+                                   "the DBC on --bus (lock-step: one sample per command; real time: its own 2.5 kHz "
+                                   "clock) and serves the simulation channel (fault injection, ground truth) on "
+                                   "--sim. Stop it with Ctrl-C or SIGTERM.")
     p.add_argument("--bus", default=os.environ.get("HIL_BUS", "virtual"),
-                   help="socketcan:vcan0 or any python-can interface:channel (env HIL_BUS)")
-    p.add_argument("--sim", default="127.0.0.1:47800", help="HOST:PORT of the simulation channel (default "
-                                                             "127.0.0.1:47800; loopback only)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--clock", default="lockstep", choices=("lockstep", "realtime"))
-    p.add_argument("--temperature", type=float, default=22.0)
+                   help="socketcan:vcan0, hil-ipc:NAME or any python-can interface:channel (env HIL_BUS)")
+    p.add_argument("--sim", default="127.0.0.1:47800",
+                   help="HOST:PORT of the simulation channel (default 127.0.0.1:47800; port 0 takes a free one). "
+                        "Loopback only unless --sim-allow-remote-unauthenticated")
+    p.add_argument("--sim-allow-remote-unauthenticated", action="store_true",
+                   help="let the simulation channel listen on a non-loopback address; it has no authentication, so "
+                        "anyone who reaches the port can break layers and read the ground truth")
+    p.add_argument("--seed", type=int, default=0, help="seed of the node's noise and disturbance (default 0; the "
+                                                        "bench's 'reset' request sets it per run)")
+    p.add_argument("--clock", default="lockstep", choices=("lockstep", "realtime"),
+                   help="lockstep (default: one sample per BENCH_CMD) or realtime (2.5 kHz of its own)")
+    p.add_argument("--temperature", type=float, default=22.0, help="chamber temperature at start, °C (default 22)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="PRIO",
+                   help="real time: run under SCHED_FIFO at this priority where permitted (default: normal "
+                        "scheduling)")
+    p.add_argument("--cpu", type=int, default=None, help="pin the process to this CPU")
+    p.add_argument("--spin-us", type=float, default=300.0,
+                   help="real time: poll (instead of sleeping) this long before each sample instant (default 300)")
+    p.add_argument("--die-with-parent", action="store_true", help=argparse_suppress())
     p.set_defaults(func=main)
 
 
+def argparse_suppress():
+    import argparse
+    return argparse.SUPPRESS
+
+
 def main(args) -> int:
+    from firmware_model.node import SimRequestError
+    from firmware_model.rt import Hygiene, die_with_parent
+    from firmware_model.runner import NodeRunner
     from firmware_model.simserver import SimServer
+    if args.die_with_parent:
+        die_with_parent()
     host, _, port = args.sim.rpartition(":")
     if not port.isdigit() or not 0 <= int(port) <= 65535:
         raise ConfigError(f"--sim: expected HOST:PORT with a port 0-65535 (0: any free port), got {args.sim!r}")
-    host = host or "127.0.0.1"
+    host = (host or "127.0.0.1").strip("[]")
     spec = parse_bus(args.bus, private_virtual=False)
     if spec.is_virtual:
         print("hil node: note: python-can's virtual bus exists only inside this process, so no bench in another "
-              "process can reach this node; for a node of its own use --bus socketcan:vcan0 (or a real adapter)",
-              file=sys.stderr)
+              "process can reach this node; for a node of its own use --bus socketcan:vcan0, hil-ipc:NAME (this "
+              "machine) or a real adapter", file=sys.stderr)
+    hyg = Hygiene(fifo=args.rt_priority is not None, priority=args.rt_priority or 50,
+                  cpus=None if args.cpu is None else [args.cpu], gc_off=args.clock == "realtime")
     bus = open_bus(spec)
     try:
-        holder = NodeHolder(bus, seed=args.seed, clock=args.clock, temperature_c=args.temperature)
-        server = SimServer(host, int(port), holder).start()
+        if not 0 <= args.spin_us <= 400:
+            raise ConfigError(f"--spin-us: expected 0-400 µs (a sample period is 400 µs), got {args.spin_us:g}")
+        runner = NodeRunner(bus, seed=args.seed, clock=args.clock, temperature_c=args.temperature,
+                            hygiene=hyg.apply(), spin_s=args.spin_us * 1e-6)
+        runner.server = SimServer(host, int(port), runner, allow_remote=args.sim_allow_remote_unauthenticated,
+                                  between=runner._drain)
+    except SimRequestError as e:
+        bus.shutdown()
+        raise ConfigError(str(e)) from None
     except OSError as e:     # the port is taken (another hil node?) or the host is not ours
         bus.shutdown()
         raise HilError(f"--sim {args.sim}: cannot listen for the simulation channel: {e.strerror or e}; is another "
@@ -71,28 +84,20 @@ def main(args) -> int:
     except BaseException:
         bus.shutdown()
         raise
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    print(f"hil node: on {spec}, simulation channel {host}:{server.server_address[1]}, clock {args.clock}",
-          flush=True)
+    signal.signal(signal.SIGTERM, lambda *a: runner.stop())
+    addr = runner.server.server_address
+    if args.sim_allow_remote_unauthenticated:
+        print(f"hil node: warning: the simulation channel on {addr[0]}:{addr[1]} has no authentication",
+              file=sys.stderr)
+    print(f"hil node: on {spec}, simulation channel {addr[0]}:{addr[1]}, clock {args.clock}, "
+          f"{hyg.report.get('sched')}", flush=True)
     try:
-        while not stop.is_set():
-            with holder.lock:
-                realtime = holder.rt is not None
-            if realtime:            # real time: the node's own threads read the bus and tick
-                stop.wait(0.2)
-                continue
-            msg = bus.recv(0.2)
-            if msg is None:
-                continue
-            with holder.lock:       # the node *now*: a reset may have replaced it during recv
-                holder.node.handle(msg)   # lock-step: advances one sample and answers
+        runner.run()
     except KeyboardInterrupt:
         pass
     finally:
-        server.shutdown()
-        if holder.rt is not None:
-            holder.rt.stop()
+        runner.server.close()
+        hyg.release()
         bus.shutdown()
     print("hil node: stopped", file=sys.stderr)
     return 0

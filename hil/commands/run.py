@@ -62,6 +62,10 @@ def main(args) -> int:
     if m["status"] == "interrupted":
         print(f"hil run: interrupted; records up to the stop are in {args.out}", file=sys.stderr)
         return 130
+    if not (m.get("verdict") or {}).get("passed", True):
+        print(f"hil run: verdict FAIL: {', '.join(m['verdict']['failed'])} (see {args.out}/metrics.json)",
+              file=sys.stderr)
+        return 3
     return 0
 
 
@@ -70,45 +74,74 @@ def _f(v, fmt="{:.3f}"):
 
 
 def summary(m: dict, out: str) -> str:
-    r = m["run"]
-    lines = [f"run {r['run_id'][:8]}  {r['controller']}/{r['observer'] or '-'}  {r['temperature_c']:g} °C  "
-             f"{r['clock']} on {r['bus']}  {m['status']}"]
-    ti = m["timing"]
-    if not ti["steps"]:   # stopped before the first sample (bus, node): the error says why
+    """The run in a few lines; every value may be missing (a run that failed early), and
+    then prints as '-' (never a crash in the summary of a failed run)."""
+    r = m.get("run") or {}
+    lines = [f"run {str(r.get('run_id', ''))[:8]}  {r.get('controller')}/{r.get('observer') or '-'}  "
+             f"{_f(r.get('temperature_c'), '{:g}')} °C  {r.get('clock')} on {r.get('bus')}  {m.get('status')}"]
+    ti = m.get("timing") or {}
+    if not ti.get("steps"):   # stopped before the first sample (bus, node): the error says why
         lines.append(f"  no samples run; records: {out}/metrics.json")
         return "\n".join(lines)
-    tr = m["tracking"]
+    tr = m.get("tracking") or {}
     if tr.get("segments"):
         lines.append(f"  {'segment':<10} {'RMSE µm':>9} {'MAXE µm':>9} {'RMSE %':>7}")
         for s in tr["segments"]:
-            lines.append(f"  {s['name']:<10} {_f(s['rmse_um']):>9} {_f(s['maxe_um']):>9} {_f(s['rmse_pct'], '{:.2f}'):>7}")
-        lines.append(f"  {'overall':<10} {_f(tr['rmse_um']):>9} {_f(tr['maxe_um']):>9} {_f(tr.get('rmse_pct'), '{:.2f}'):>7}")
-    if m["faults"]:
+            lines.append(f"  {s['name']:<10} {_f(s['rmse_um']):>9} {_f(s['maxe_um']):>9} "
+                         f"{_f(s.get('rmse_pct'), '{:.2f}'):>7}")
+        lines.append(f"  {'overall':<10} {_f(tr.get('rmse_um')):>9} {_f(tr.get('maxe_um')):>9} "
+                     f"{_f(tr.get('rmse_pct'), '{:.2f}'):>7}")
+    if m.get("faults"):
         lines.append(f"  {'fault':<8} {'t_fault':>8} {'detected':>9} {'delay ms':>9} {'backup':>7} {'conv ms':>8}")
         for f in m["faults"]:
             d = f.get("detection_delay_s")
             c = f.get("convergence_s")
-            lines.append(f"  layer {f['layer']:<2} {f['t_fault_s']:8.4f} {_f(f['t_detected_s'], '{:.4f}'):>9} "
-                         f"{_f(None if d is None else 1e3 * d, '{:.1f}'):>9} {_f(f['backup_layer'], '{}'):>7} "
-                         f"{_f(None if c is None else 1e3 * c, '{:.1f}'):>8}")
+            lines.append(f"  layer {f['layer']:<2} {_f(f.get('t_fault_s'), '{:.4f}'):>8} "
+                         f"{_f(f.get('t_detected_s'), '{:.4f}'):>9} {_f(None if d is None else 1e3 * d, '{:.1f}'):>9} "
+                         f"{_f(f.get('backup_layer'), '{}'):>7} {_f(None if c is None else 1e3 * c, '{:.1f}'):>8}")
     dr = m.get("drift")
     if dr and dr.get("um_per_s") is not None:
         lines.append(f"  drift: {dr['um_per_s']:.4f} µm/s, internal thermocouple "
-                     f"{_f(dr['internal_tc_rate_c_per_min'], '{:.2f}')} °C/min")
-    d = m["diagnosis"]
-    lines.append(f"  diagnosis: false alarms {d.get('false_alarms')}, missed {d.get('missed')}; saturation "
-                 f"{100 * m['saturation']['fraction']:.1f}% of samples")
-    lines.append(f"  bus: {m['bus']['frames']} frames, load {100 * m['bus']['load']:.1f}% (1/5 Mbit/s)  timing: "
-                 f"{ti['steps']} steps, loop {ti['loop_s']:.2f} s ({_f(ti['realtime_factor'], '{:.1f}')}x real time) of "
-                 f"{ti['wall_s']:.2f} s, "
-                 f"deadline misses {ti['deadline_misses']}")
+                     f"{_f(dr.get('internal_tc_rate_c_per_min'), '{:.2f}')} °C/min")
+    d = m.get("diagnosis") or {}
+    sat = m.get("saturation") or {}
+    if d.get("missed") is not None:   # open loop and --observer none run no diagnosis
+        lines.append(f"  diagnosis: false alarms {d.get('false_alarms')}, missed {d.get('missed')}; saturation "
+                     f"{_f(100 * sat['fraction'] if sat.get('fraction') is not None else None, '{:.1f}')}% of samples")
+    elif sat.get("fraction") is not None and r.get("controller") != "open-loop":
+        lines.append(f"  saturation {100 * sat['fraction']:.1f}% of samples")
+    bus = m.get("bus") or {}
+    lines.append(f"  bus: {_f(bus.get('frames'), '{}')} frames, load "
+                 f"{_f(100 * bus['load'] if bus.get('load') is not None else None, '{:.1f}')}% at 1/5 Mbit/s")
+    rt = ti.get("realtime_factor")
+    lines.append(f"  timing: {ti['steps']} samples ({ti['steps'] / 2500:.2f} s of run time) in "
+                 f"{_f(ti.get('loop_s'), '{:.2f}')} s of loop"
+                 + (f", {rt:.1f}x faster than real time" if rt and r.get("clock") == "lockstep" else "")
+                 + f"; {_f(ti.get('wall_s'), '{:.2f}')} s with set-up and records")
+    link = m.get("link") or {}
+    trouble = {k: link.get(k) for k in ("lost", "duplicates", "stale", "blind", "bad_crc", "send_errors",
+                                        "error_frames") if link.get(k)}
+    if trouble:
+        lines.append("  link: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in trouble.items()))
+    for bf in m.get("bus_faults") or []:
+        lines.append(f"  bus fault {bf['spec']}: {bf['count']} injected")
     lat = ti.get("latency_us") or {}
-    if r["clock"] == "realtime" and lat:
+    if r.get("clock") == "realtime":
+        node = m.get("node") or {}
         # the real-time clock's figures of merit: what the node saw late, and how long the
         # bench took from a sensor frame to its command (400 µs is the whole period)
-        lines.append(f"  real time: {ti['deadline_misses']} of {ti['steps']} samples missed "
-                     f"({100 * ti['deadline_misses'] / max(ti['steps'], 1):.1f}%), {ti.get('late_frames', 0)} late "
-                     f"frames; loop latency p50 {lat['p50']:.0f} µs, p99 {lat['p99']:.0f} µs, max {lat['max']:.0f} µs")
+        lines.append(f"  real time: {ti.get('deadline_misses')} of {ti['steps']} samples missed "
+                     f"({100 * (ti.get('miss_rate') or 0):.2f}%), node: {node.get('late_commands')} late commands, "
+                     f"{node.get('clock_slips')} clock slips; latency p50 {_f(lat.get('p50'), '{:.0f}')} µs, "
+                     f"p99 {_f(lat.get('p99'), '{:.0f}')} µs, max {_f(lat.get('max'), '{:.0f}')} µs")
+    v = m.get("verdict") or {}
+    if v.get("checks"):
+        if v.get("passed"):
+            lines.append(f"  verdict: PASS ({len(v['checks'])} check(s))")
+        else:
+            bad = [c for c in v["checks"] if not c["passed"]]
+            lines.append("  verdict: FAIL: " + "; ".join(f"{c['name']} {_f(c['value'], '{:.4g}')} not {c['op']} "
+                                                        f"{c['limit']:g}" for c in bad))
     log = (m.get("records") or {}).get("bus_log", "bus.blf")
     lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/{log}   view: hil view {out}")
     return "\n".join(lines)

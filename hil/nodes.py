@@ -1,0 +1,125 @@
+"""Where the node lives during a run; the bench reaches it only through frames (and the
+simulation channel, for fault injection and scoring).
+
+* ``InProcessNode``: a VirtualNode on its own bus object in this process, pumped by the
+  lock-step loop after each command (the default on the lock-step clock, on ``hil-local``).
+* ``NodeProcess``: ``hil node`` as a child process that the run starts and stops itself
+  (the default on the real-time clock, on ``hil-ipc``, and for ``--bus socketcan:...``
+  with ``--realtime``). It dies with the bench: the kernel sends it SIGTERM if the bench
+  process dies (Linux), and ``close()`` stops it on every exit of the run, Ctrl-C and
+  failures included.
+* an external node (``--node external --sim HOST:PORT``): started by the user; the bench
+  only connects to its simulation channel (``hil.simlink.TcpSim``).
+"""
+from __future__ import annotations
+
+import os
+import selectors
+import subprocess
+import sys
+import time
+
+from .bus import BusSpec, open_bus
+from .errors import ConfigError, HilError
+from .simlink import TcpSim
+
+
+class InProcessNode:
+    """A VirtualNode on its own bus object in this process (lock-step)."""
+
+    def __init__(self, spec: BusSpec, *, seed: int, temperature_c: float, plant: dict | None = None):
+        from firmware_model.node import VirtualNode
+        from firmware_model.params import NodeConfig, PlantParams
+        config = None
+        if plant:
+            known = set(PlantParams.__dataclass_fields__)
+            bad = sorted(set(plant) - known)
+            if bad:
+                raise ConfigError(f"plant: unknown parameter(s) {bad}; expected some of {sorted(known)}")
+            try:
+                config = NodeConfig(plant=PlantParams(**{k: tuple(map(tuple, v)) if k == "psi_points" else
+                                                          (tuple(v) if isinstance(v, list) else v)
+                                                          for k, v in plant.items()}))
+                config.plant.validate()
+            except (TypeError, ValueError) as e:
+                raise ConfigError(f"plant: {e}") from None
+        self.bus = open_bus(spec)
+        self.node = VirtualNode(self.bus, config=config, seed=seed, clock="lockstep", temperature_c=temperature_c)
+        self.sim = self.node.sim()
+        self.node.boot()
+        self.pump = self.node.service     # everything queued for the node, after each command
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+class NodeProcess:
+    """``hil node`` as a child process of this run (see module doc)."""
+
+    READY_TIMEOUT_S = 60.0
+
+    def __init__(self, spec: BusSpec, *, clock: str, temperature_c: float, rt_priority: int | None = None,
+                 cpu: int | None = None, spin_us: float | None = None):
+        cmd = [sys.executable, "-m", "hil", "node", "--bus", str(spec), "--sim", "127.0.0.1:0", "--clock", clock,
+               "--temperature", repr(float(temperature_c)), "--die-with-parent"]
+        if rt_priority is not None:
+            cmd += ["--rt-priority", str(rt_priority)]
+        if cpu is not None:
+            cmd += ["--cpu", str(cpu)]
+        if spin_us is not None:
+            cmd += ["--spin-us", repr(float(spin_us))]
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+        try:
+            self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+        except OSError as e:
+            raise HilError(f"cannot start the node process ({' '.join(cmd[:4])} ...): {e}") from e
+        self.sim = None
+        self.hello = ""
+        self._t0 = time.monotonic()
+
+    def wait_ready(self) -> str:
+        """Wait for the node's 'on BUS, simulation channel HOST:PORT' line; returns it."""
+        sel = selectors.DefaultSelector()
+        sel.register(self.proc.stdout, selectors.EVENT_READ)
+        line = b""
+        try:
+            while not line.endswith(b"\n"):
+                left = self.READY_TIMEOUT_S - (time.monotonic() - self._t0)
+                if left <= 0 or not sel.select(left):
+                    raise HilError(f"the node process did not start within {self.READY_TIMEOUT_S:g} s")
+                chunk = os.read(self.proc.stdout.fileno(), 4096)
+                if not chunk:
+                    err = self.proc.stderr.read().decode(errors="replace").strip()
+                    self.proc.wait(5)
+                    raise HilError(f"the node process exited before it was ready (code {self.proc.returncode}): "
+                                   f"{err.splitlines()[-1] if err else 'no message'}")
+                line += chunk
+        finally:
+            sel.close()
+        self.hello = line.decode(errors="replace").strip()
+        addr = self.hello.split("simulation channel ", 1)[-1].split(",", 1)[0].strip()
+        self.sim = TcpSim(addr)
+        return self.hello
+
+    def close(self) -> str:
+        """Stop the node process (SIGTERM, then SIGKILL after 5 s); returns its stderr."""
+        if self.sim is not None:
+            self.sim.close()
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        err = b""
+        try:
+            err = self.proc.stderr.read() or b""
+        except (OSError, ValueError):
+            pass
+        for f in (self.proc.stdout, self.proc.stderr):
+            try:
+                f.close()
+            except OSError:
+                pass
+        return err.decode(errors="replace")

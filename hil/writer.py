@@ -1,0 +1,350 @@
+"""Writing a run's records: run.rrd and the bus log, from the trace (hil.period.Trace),
+the frames and the events.
+
+``RecordWriter`` does the writing. On the lock-step clock the loop calls it between
+periods (every 2 s of samples), which costs the loop nothing it waits for. On the
+real-time clock nothing of it runs on the control path: ``RecordProcess`` keeps the trace
+in shared memory, puts every frame in a shared ring (one ``struct.pack_into``), batches the
+events, and a writer process reads them and runs ``RecordWriter`` (issue 12: writing
+run.rrd and the bus log must never delay an answer to a sample). The writer dies with
+the bench (it is told by its pipe closing, and by SIGTERM from the kernel on Linux), and
+still closes its files first, so a killed run leaves readable records up to its last
+half second.
+"""
+from __future__ import annotations
+
+import mmap
+import os
+import signal
+import struct
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from firmware_model.protocol import Frame
+
+from .period import Trace
+from .recorder import BusLog, RerunRecorder
+
+CHUNK = {"realtime": 1250, "lockstep": 5000}   # samples per recording chunk (see RerunRecorder)
+WRITER_POLL_S = 0.05
+RING_FRAMES = 1 << 16
+
+# a frame in the ring: timestamp, id, flags, dlc, data length, data
+_REC = struct.Struct("<dIBBBx64s")
+_EXT, _RTR, _ERR, _FD, _BRS, _ESI, _RX = 1, 2, 4, 8, 16, 32, 64
+
+
+class RecordWriter:
+    """Writes the trace, the frames and the events of one run (see module doc)."""
+
+    def __init__(self, out: Path, trace: Trace, *, run_id: str, name: str, closed: bool, observer: bool,
+                 reference: np.ndarray | None, ranges: dict, log_format: str, strict: bool, clock: str,
+                 thresholds=(-0.5, -0.6), blf: str = "fast"):
+        self.out = Path(out)
+        self.trace = trace
+        self.closed, self.observer, self.clock = closed, observer, clock
+        self.reference = reference
+        self.rec = RerunRecorder(self.out / "run.rrd", run_id=run_id, name=name, closed_loop=closed,
+                                 observer=observer, strict=strict, ranges=ranges, timing=clock == "realtime",
+                                 thresholds=thresholds)
+        self.buslog = BusLog(self.out / f"bus.{log_format}", blf=blf)
+        self.flushed = 0
+
+    def samples(self, k: int) -> None:
+        """Send samples [flushed, k) to the recording and flush the bus log."""
+        i0 = self.flushed
+        if k > i0:
+            tr = self.trace
+            sl = slice(i0, k)
+            cols = {"tracking/sensor": tr.y[sl]}
+            if self.closed:
+                r = self.reference[sl]
+                cols.update({"tracking/reference": r, "error/tracking": r - tr.y[sl]})
+                if self.observer:
+                    cols.update({"diagnosis/fault/f_hat": tr.f_hat[sl], "diagnosis/p_hat": tr.p_hat[sl],
+                                 "backups/backup1": tr.backups[sl, 0], "backups/backup2": tr.backups[sl, 1]})
+            for i in range(8):
+                cols[f"voltages/ch{i + 1}"] = tr.volts[sl, i]
+            if self.clock == "realtime":
+                cols["timing/latency_us"] = tr.latency[sl] * 1e6
+                cols["timing/missed"] = tr.missed[sl]
+            self.rec.columns(tr.t[sl], cols)
+            self.flushed = k
+        self.buslog.flush()
+
+    def frames(self, batch) -> None:
+        for m in batch:
+            self.buslog(m)
+
+    def apply(self, items) -> None:
+        """Events, temperatures and markers: ("event", t, text, level), ("temps", t, a, b, c),
+        ("marker", path, t, value)."""
+        for it in items:
+            if it[0] == "event":
+                self.rec.event(it[1], it[2], it[3])
+            elif it[0] == "temps":
+                self.rec.temperatures(*it[1:])
+            elif it[0] == "marker":
+                self.rec.marker(*it[1:])
+
+    def close(self) -> None:
+        try:
+            self.buslog.close()
+        finally:
+            self.rec.close()
+
+
+class FrameRing:
+    """Frames in shared memory: the bench puts, the writer process takes (single producer,
+    single consumer; the counts are int64 words: put count at 0, taken count at 1)."""
+
+    def __init__(self, shm: "Shared", capacity: int):
+        self.shm, self.capacity = shm, capacity
+        self.head = np.ndarray((2,), dtype=np.int64, buffer=shm.buf[:16])
+        self.buf = shm.buf[16:16 + capacity * _REC.size]
+        self._pack = _REC.pack_into
+        self.lost = 0
+
+    @staticmethod
+    def size(capacity: int) -> int:
+        return 16 + capacity * _REC.size
+
+    def put(self, msg) -> None:
+        i = int(self.head[0])
+        if i - int(self.head[1]) >= self.capacity:
+            self.lost += 1            # the writer fell a whole ring behind: the log loses this frame
+            return
+        flags = ((_EXT if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0)
+                 | (_ERR if msg.is_error_frame else 0) | (_FD if msg.is_fd else 0)
+                 | (_BRS if msg.bitrate_switch else 0) | (_ESI if msg.error_state_indicator else 0)
+                 | (_RX if msg.is_rx else 0))
+        data = bytes(msg.data)
+        self._pack(self.buf, (i % self.capacity) * _REC.size, msg.timestamp, msg.arbitration_id, flags,
+                   msg.dlc, len(data), data)
+        self.head[0] = i + 1
+
+    def take(self) -> list:
+        i, w = int(self.head[1]), int(self.head[0])
+        out = []
+        for j in range(i, w):
+            ts, arb, flags, dlc, n, data = _REC.unpack_from(self.buf, (j % self.capacity) * _REC.size)
+            f = object.__new__(Frame)
+            f.timestamp, f.arbitration_id, f.dlc, f.channel = ts, arb, dlc, None
+            f.is_extended_id, f.is_remote_frame = bool(flags & _EXT), bool(flags & _RTR)
+            f.is_error_frame, f.is_fd = bool(flags & _ERR), bool(flags & _FD)
+            f.bitrate_switch, f.error_state_indicator = bool(flags & _BRS), bool(flags & _ESI)
+            f.is_rx = bool(flags & _RX)
+            f.data = bytearray(data[:n])
+            out.append(f)
+        self.head[1] = w
+        return out
+
+
+class Shared:
+    """A memory-mapped file both processes map (``buf``): in /dev/shm where there is one,
+    else in the temporary folder (POSIX shared memory needs /dev/shm, which e.g. a minimal
+    VM's root file system lacks)."""
+
+    def __init__(self, size: int, name: str | None = None):
+        if name is None:
+            base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else \
+                tempfile.gettempdir()
+            name = os.path.join(base, f"hil-{os.getpid()}-{uuid.uuid4().hex[:12]}")
+            with open(name, "wb") as f:
+                f.truncate(max(size, 8))
+            self.owner = True
+        else:
+            self.owner = False
+        self.name = name
+        self._f = open(name, "r+b")
+        self._mm = mmap.mmap(self._f.fileno(), 0)
+        self.buf = memoryview(self._mm)
+
+    def close(self) -> None:
+        try:
+            self.buf.release()
+            self._mm.close()
+        except (BufferError, ValueError):
+            pass        # arrays still map it: the mapping goes with them
+        self._f.close()
+
+    def unlink(self) -> None:
+        try:
+            os.unlink(self.name)
+        except FileNotFoundError:
+            pass
+
+
+def _trace_memory(n: int, create: bool, names: dict | None = None) -> dict:
+    sizes = Trace.nbytes(n)
+    if create:
+        return {k: Shared(v) for k, v in sizes.items()}
+    return {k: Shared(0, names[k]) for k in sizes}
+
+
+class RecordProcess:
+    """The real-time run's records, written by a process of their own (module doc). The
+    bench fills ``trace``, calls ``log(frame)`` per frame, ``apply(items)`` for events,
+    ``samples(k)`` now and then (only publishes k) and ``close()`` at the end.
+
+    The writer is started as ``python -m hil.writer`` (not with multiprocessing, whose
+    spawn re-imports the caller's main module: a user's script without a main guard would
+    run again in the child); bench and writer talk over a socket pair, pickled messages."""
+
+    def __init__(self, out: Path, n: int, ts: float, writer_kw: dict):
+        import socket
+        import subprocess
+        import sys
+        from multiprocessing.connection import Connection
+        self._mem = _trace_memory(n, True)
+        self.trace = Trace.on_buffers(n, ts, {k: m.buf for k, m in self._mem.items()})
+        self.trace.clear()
+        self._ring_mem = Shared(FrameRing.size(RING_FRAMES))
+        self.ring = FrameRing(self._ring_mem, RING_FRAMES)
+        self.ring.head[:] = 0
+        self.log = self.ring.put
+        self._items: list = []
+        mine, theirs = socket.socketpair()
+        self._conn = Connection(mine.detach())
+        fd = theirs.fileno()
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil.writer", str(fd)], pass_fds=(fd,),
+                                     stdin=subprocess.DEVNULL)
+        theirs.close()
+        self._conn.send({"out": str(out), "n": n, "ts": ts, "names": {k: m.name for k, m in self._mem.items()},
+                         "ring": self._ring_mem.name, "kw": writer_kw})
+        self._started = False
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        if self._started:
+            return
+        if not self._conn.poll(timeout):
+            raise RuntimeError("the records writer process did not start")
+        try:
+            msg = self._conn.recv()
+        except EOFError:
+            raise RuntimeError(f"the records writer process exited at start (code {self.proc.poll()})") from None
+        if msg != "ready":
+            raise RuntimeError(f"the records writer process failed to start: {msg}")
+        self._started = True
+
+    def apply(self, items) -> None:
+        self._items.extend(items)
+
+    def samples(self, k: int) -> None:
+        """Publish that the trace holds samples [0, k) and hand over the batched events."""
+        self.trace.progress[0] = k
+        if self._items:
+            self._conn.send(("items", self._items))
+            self._items = []
+
+    def close(self, k: int) -> dict:
+        """Tell the writer to write up to sample k and close; returns its frame counts
+        ({"tx", "rx", "shapes"}, as BusLog counts them)."""
+        try:
+            self.trace.progress[0] = k
+            self._conn.send(("close", self._items, k))
+            self._items = []
+            if not self._conn.poll(60.0):
+                raise RuntimeError("the records writer process did not close its files within 60 s")
+            try:
+                ans = self._conn.recv()
+            except EOFError:
+                raise RuntimeError(f"the records writer process died (code {self.proc.poll()})") from None
+            if not (isinstance(ans, tuple) and ans[0] == "closed"):
+                raise RuntimeError(f"the records writer process failed: {ans}")
+            return ans[1]
+        finally:
+            try:
+                self.proc.wait(10)
+            except Exception:
+                self.proc.kill()
+            self._conn.close()
+            self.trace.detach()            # the run reads the trace after this: private copies
+            self.ring.head = self.ring.buf = None
+            for m in (*self._mem.values(), self._ring_mem):
+                m.close()
+                m.unlink()
+
+
+def _writer_main(fd: int) -> None:
+    """The writer process: records what the bench publishes until told to close (or until
+    the bench is gone), then closes the files."""
+    from multiprocessing.connection import Connection
+    conn = Connection(fd)
+    setup = conn.recv()
+    out, n, ts, names, ring_name, kw = (setup[k] for k in ("out", "n", "ts", "names", "ring", "kw"))
+    import os
+    from firmware_model.rt import die_with_parent
+    die_with_parent()
+    try:
+        os.nice(10)   # the records wait; the bench's control process and the node must not
+    except OSError:
+        pass
+    stop = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *a: stop.update(now=True))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the bench's to handle
+    mem = _trace_memory(n, False, names)
+    ring_mem = Shared(0, ring_name)
+    writer = None
+    try:
+        trace = Trace.on_buffers(n, ts, {k: m.buf for k, m in mem.items()})
+        ring = FrameRing(ring_mem, RING_FRAMES)
+        writer = RecordWriter(Path(out), trace, **kw)
+        conn.send("ready")
+        chunk = CHUNK["realtime"]
+        final = None
+        orphan = False
+        last_flush = time.monotonic()
+        while not stop["now"]:
+            try:
+                if conn.poll(WRITER_POLL_S):
+                    msg = conn.recv()
+                    writer.apply(msg[1])
+                    if msg[0] == "close":
+                        final = msg[2]
+                        break
+            except (EOFError, OSError):
+                orphan = True
+                break      # the bench is gone: write what it published and close
+            writer.frames(ring.take())
+            k = int(trace.progress[0])
+            now = time.monotonic()
+            if k - writer.flushed >= chunk or (k > writer.flushed and now - last_flush > 1.0):
+                writer.samples(k)
+                last_flush = now
+        writer.frames(ring.take())
+        writer.samples(int(trace.progress[0]) if final is None else final)
+        log = writer.buslog
+        counts = {"tx": log.tx_frames, "rx": log.rx_frames,
+                  "shapes": dict(log.shapes[False] + log.shapes[True])}
+        writer.close()
+        writer = None
+        if orphan or stop["now"]:   # nobody is left to remove the mapped files
+            for m in (*mem.values(), ring_mem):
+                m.unlink()
+        try:
+            conn.send(("closed", counts))
+        except OSError:
+            pass
+    except Exception as e:  # tell the bench; it records the failure
+        try:
+            conn.send(f"{type(e).__name__}: {e}")
+        except OSError:
+            pass
+    finally:
+        if writer is not None:
+            try:
+                writer.close()
+            except Exception:
+                pass
+        # the mappings are not closed here: the trace's arrays still use them, and the
+        # process ends now (the bench unlinks the files)
+
+
+if __name__ == "__main__":
+    import sys
+    _writer_main(int(sys.argv[1]))

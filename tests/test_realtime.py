@@ -1,0 +1,163 @@
+"""The real-time clock: the node in a process of its own on hil-ipc, the records written by a
+writer process. No assertion here depends on how fast the machine is: only on what the
+records and counts must say whatever the timing was (issue 12)."""
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hil import period as period_mod
+from hil.loop import Run, RunConfig
+from hil.readback import bus_frames, rrd_events, rrd_series
+
+
+def rt(tmp_path, **kw):
+    base = dict(clock="realtime", controller="pid", reference="sine:5:2:6", duration_s=0.4, faults=[],
+                out=str(tmp_path), progress=False, max_miss_rate=1.0)
+    base.update(kw)
+    r = Run(RunConfig(**base))
+    return r, r.execute()
+
+
+def _gone(proc, timeout=5.0) -> bool:
+    t = time.monotonic() + timeout
+    while proc.poll() is None and time.monotonic() < t:
+        time.sleep(0.05)
+    return proc.poll() is not None
+
+
+def test_every_sample_is_answered_skipped_or_lost_and_the_records_agree(tmp_path):
+    r, m = rt(tmp_path)
+    assert m["status"] == "completed", m["error"]
+    n = m["timing"]["steps"]
+    link = m["link"]
+    assert n == 1000
+    assert link["readings"] + link["lost"] == n, link            # every sample: a reading, or bridged
+    assert m["timing"]["answered"] + link["skipped"] == link["readings"]
+    frames = bus_frames(tmp_path / "bus.blf")
+    assert len(frames["BENCH_CMD"]) == m["timing"]["answered"] + link["blind"] - link["send_errors"]
+    # the node's own counts reach metrics.json (the ground truth and its NODE_STATUS)
+    node = m["node"]
+    assert node["late_commands"] is not None and node["clock_slips"] is not None
+    assert node["timer"]["ticks"] >= n and set(node["timer"]["lateness_us"]) == {"p50", "p99", "max"}
+    assert m["timing"]["deadline_misses"] == link["not_applied"]
+    assert m["timing"]["hygiene"]["bench"]["gc"] == "frozen and off during the loop"
+    # the recording has a timing track: latency where answered, NaN where not; misses as 0/1
+    s = rrd_series(tmp_path / "run.rrd")
+    t_lat, lat = s["/timing/latency_us"]
+    assert len(t_lat) == n and np.isfinite(lat).sum() == m["timing"]["answered"]
+    assert s["/timing/missed"][1].sum() == m["timing"]["deadline_misses"]
+    # the bus log is on the run's clock: the receive time from the first reading
+    t_s = [f["_t"] for f in frames["NODE_SENSOR"] if f["State"] == 2]
+    assert t_s[0] == pytest.approx(0.0, abs=0.01) and t_s[-1] == pytest.approx(0.4, abs=0.2)
+
+
+def test_skipped_samples_are_recorded_as_what_the_node_held_never_as_zero_volts(tmp_path, monkeypatch):
+    # stall the bench on a few samples so that the node holds its previous command there
+    orig = period_mod.Period.reading
+    stalls = {300, 301, 302, 600}
+
+    def slow(self, v):
+        k = orig(self, v)
+        if k in stalls:
+            time.sleep(0.003)     # 7 periods
+        return k
+    monkeypatch.setattr(period_mod.Period, "reading", slow)
+    r, m = rt(tmp_path, reference="sine:2:3:5")       # every operational channel well above 0 V
+    assert m["status"] == "completed", m["error"]
+    tr = r.trace
+    n = m["timing"]["steps"]
+    ch = tr.volts[250:n - 1, 1:7]                         # after the integrator's first 0.1 s
+    assert m["link"]["skipped"] + m["timing"]["deadline_misses"] > 0     # the stall did cost samples
+    known = np.isfinite(ch)
+    assert np.all(ch[known] > 10.0)                      # never 0 V: what the node held, or a gap (NaN)
+    # the record is what the node reports it held: each reading's echoed counter names the
+    # BENCH_CMD (in the bus log) that was held over the period before it; its Ch2 is the record's
+    import can
+    from firmware_model import protocol as P
+    cmd_t, sen_t = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS), P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
+    last_by_counter, checked, sample0 = {}, 0, None
+    for f in can.LogReader(str(tmp_path / "bus.blf")):
+        if f.arbitration_id == P.ID_CMD:
+            c = cmd_t.unpack(bytes(f.data))
+            last_by_counter[c[0]] = r.cal.code_to_volts(c[3])          # Ch2's DAC code -> volts
+        elif f.arbitration_id == P.ID_SENSOR:
+            v = sen_t.unpack(bytes(f.data))
+            if v[1] != P.STATE_RUNNING:
+                continue
+            sample0 = v[5] if sample0 is None else sample0
+            k = v[5] - sample0
+            if 1 <= k < n and v[0] in last_by_counter:
+                assert tr.volts[k - 1, 1] == pytest.approx(last_by_counter[v[0]], abs=2e-3), k
+                checked += 1
+    assert checked > 0.9 * n
+    s = rrd_series(tmp_path / "run.rrd")["/voltages/ch2"][1][250:]
+    assert np.all((s > 10.0) | np.isnan(s))
+    ev = [e[2] for e in rrd_events(tmp_path / "run.rrd")]
+    if m["timing"]["deadline_misses"]:
+        assert any("not held in time" in e for e in ev)   # each burst of misses is an event
+
+
+def test_the_verdict_fails_a_run_with_an_injected_stall(tmp_path, monkeypatch):
+    orig = period_mod.Period.reading
+
+    def stall(self, v):
+        k = orig(self, v)
+        if k == 400:
+            time.sleep(0.06)      # 150 periods: the node holds the command and counts them late
+        return k
+    monkeypatch.setattr(period_mod.Period, "reading", stall)
+    r, m = rt(tmp_path, max_miss_rate=0.01, watchdog_periods=255)
+    assert m["status"] == "completed", m["error"]
+    v = m["verdict"]
+    assert not v["passed"] and v["failed"] == ["deadline miss rate"]
+    chk = v["checks"][0]
+    assert chk["value"] > 0.01 and chk["limit"] == 0.01
+    from hil.commands.run import summary
+    text = summary(m, str(tmp_path))
+    assert "verdict: FAIL" in text and "deadline miss rate" in text
+
+
+def test_the_node_and_writer_processes_end_with_the_run_also_on_failure_and_ctrl_c(tmp_path, monkeypatch):
+    r, m = rt(tmp_path / "ok", duration_s=0.1)
+    assert m["status"] == "completed"
+    assert _gone(r.node.proc) and _gone(r.records.proc)
+    # a failure inside the bench: the run records it, STOP is sent, both processes end
+    orig = period_mod.Period.reading
+
+    def boom(self, v):
+        k = orig(self, v)
+        if k == 50:
+            raise RuntimeError("bench bug")
+        return k
+    monkeypatch.setattr(period_mod.Period, "reading", boom)
+    r2 = Run(RunConfig(clock="realtime", controller="pid", reference="sine:5:2:6", duration_s=0.4, faults=[],
+                       out=str(tmp_path / "fail"), progress=False))
+    with pytest.raises(RuntimeError, match="bench bug"):
+        r2.execute()
+    assert _gone(r2.node.proc) and _gone(r2.records.proc)
+    import json
+    saved = json.loads((tmp_path / "fail" / "metrics.json").read_text())
+    assert saved["status"] == "failed" and "bench bug" in saved["error"]
+    monkeypatch.setattr(period_mod.Period, "reading", orig)
+    # Ctrl-C in the middle: interrupted, records closed, processes gone
+    r3 = Run(RunConfig(clock="realtime", controller="pid", reference="sine:5:2:6", duration_s=2.0, faults=[],
+                       out=str(tmp_path / "int"), progress=False))
+    timer = threading.Timer(1.5, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        m3 = r3.execute()
+    finally:
+        timer.cancel()
+    assert m3["status"] == "interrupted"
+    assert _gone(r3.node.proc) and _gone(r3.records.proc)
+    assert rrd_events(tmp_path / "int" / "run.rrd")[-1][2].startswith("run interrupted")
+
+
+def test_an_in_process_bus_cannot_carry_a_realtime_run(tmp_path):
+    from hil.errors import ConfigError
+    with pytest.raises(ConfigError, match="a process of its own"):
+        Run(RunConfig(clock="realtime", bus="virtual", out=str(tmp_path)))
