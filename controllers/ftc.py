@@ -30,6 +30,11 @@ from .model import ModelDescription
 from .observers import FaultObserver
 
 R1, R2 = -0.5, -0.6
+#: Lost measurements (``measured=False`` steps): after a gap longer than GAP_RESTART
+#: samples (10 ms) the observers restart from the next measurement, and backup switching
+#: waits HOLDOFF samples (20 ms) for them to settle.
+GAP_RESTART = 25
+HOLDOFF = 50
 BACKUPS = (0, 7)
 OPERATIONAL = (1, 2, 3, 4, 5, 6)
 N_CHANNELS = 8
@@ -121,6 +126,8 @@ class FaultTolerantController:
         self.h_prev = 0.0
         self.n = self.model.n_nominal
         self.f_hat = 0.0
+        self._gap = 0        # consecutive steps without a measurement
+        self._holdoff = 0    # steps left before backup switching may act again
 
     def _step_then_applied(self, y: float, ref) -> float:
         """For a tracking controller without ``step_applied``."""
@@ -157,9 +164,15 @@ class FaultTolerantController:
         command is applied.
 
         ``measured=False``: ``y`` is not a measurement but a stand-in for a lost one (the
-        bench bridges lost readings). The observers and the tracking controller advance
-        with it, so their time base stays right, but backup switching is suspended for
-        that sample: a diagnosis never acts on data that was not measured."""
+        bench bridges lost readings). Decision: the observers advance with it, so their
+        time base stays right; the tracking controller only advances its model with the
+        command the node held (``hold``), and no integral acts on the stand-in; no backup
+        is switched on it. The command returned is the held one. After a gap of more than
+        GAP_RESTART samples the observers restart from the next measurement and backup
+        switching waits HOLDOFF samples: an observer run blind for that long is no basis
+        for a diagnosis (tests/test_reliability.py)."""
+        if not y - y == 0.0:    # NaN or inf (cheaper than math.isfinite in the hot path)
+            raise ValueError(f"y: expected a finite measurement (µm), got {y!r}")
         if applied is not None and applied != self.u_prev:
             fix = getattr(self.tracking, "correct_applied", None)
             if fix is not None:
@@ -169,13 +182,28 @@ class FaultTolerantController:
         p_hat = 0.0
         realloc = self.realloc
         observer = self.observer
+        if not measured:
+            self._gap += 1
+        elif self._gap:
+            if self._gap > GAP_RESTART and observer is not None:
+                observer.restart(y)
+                self._holdoff = HOLDOFF
+            self._gap = 0
         if observer is not None:
             factor = (self.n_on + self.f_ar) / self.n   # trap 4
             f_prev = self.f_hat
             self.f_hat, p_hat = observer.step2(y, self.u_prev, factor, self.h_prev)
-            if self.reallocate and measured:
+            if self._holdoff:
+                self._holdoff -= 1
+            elif self.reallocate and measured:
                 realloc.update(f_prev, self.ts)
-        u = self._advance(y, ref)   # tracking.step, then tracking.applied with that command
+        if measured:
+            u = self._advance(y, ref)   # tracking.step, then tracking.applied with that command
+        else:
+            u = self.u_prev
+            hold = getattr(self.tracking, "hold", None)
+            if hold is not None:
+                hold(u, ref)
         self.u_prev = u
         states = realloc.states
         return u, realloc.row, realloc.enable_mask(), self.f_hat, p_hat, (states[0], states[1])

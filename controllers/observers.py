@@ -225,6 +225,16 @@ class FaultObserver:
         in one compiled call. Returns f-hat."""
         return self.step2(y, u, factor, h)[0]
 
+    def restart(self, y: float) -> None:
+        """Start the state estimates again from a measurement ``y`` after a gap in the data
+        (at rest at y: the HGO's derivatives and the SMO's velocity at 0, the SMO's position
+        at y); the fault estimate f-hat is kept. The HGO settles in a few ms (its poles are
+        at about 2200-3000 rad/s)."""
+        g, smo = self.hgo, self.smo
+        g._s[:] = (y, 0.0, 0.0, g._s[3], y, 1.0)
+        smo._s[0], smo._s[1] = y, 0.0
+        smo._s[3:6] = 0.0
+
     def step2(self, y: float, u: float, factor: float, h: float) -> tuple[float, float]:
         """``step`` returning (f-hat, p-hat)."""
         g, t = self.hgo, self.tpo

@@ -29,6 +29,54 @@ from .lti import tf_bilinear, tf_zoh
 from .model import ModelDescription
 
 OSQP_SIGINT = 10  # osqp.SolverStatus.OSQP_SIGINT
+UPDATE_FAILED = -100   # our status for an OSQP update that refused its data
+
+
+class _quiet_stdout:
+    """Keep OSQP's messages off the user's stdout for a block: its extension prints errors
+    whatever ``verbose`` says, through Python's ``sys.stdout`` and through C's stdout (file
+    descriptor 1), so both are pointed at nothing. Only around the QP path (about 1 % of
+    MPC steps); it costs a few µs."""
+
+    _null = None
+
+    def __enter__(self):
+        import io
+        import os
+        import sys
+        try:
+            sys.stdout.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
+        self._py = sys.stdout
+        sys.stdout = io.StringIO()
+        if _quiet_stdout._null is None:
+            _quiet_stdout._null = os.open(os.devnull, os.O_WRONLY)
+        try:
+            self._saved = os.dup(1)
+        except OSError:
+            self._saved = None
+            return self
+        os.dup2(_quiet_stdout._null, 1)
+        return self
+
+    def __exit__(self, *exc):
+        import os
+        import sys
+        sys.stdout = self._py
+        if self._saved is not None:
+            _c_fflush()          # C's stdout buffer too, before fd 1 points back at the user
+            os.dup2(self._saved, 1)
+            os.close(self._saved)
+        return False
+
+
+def _c_fflush() -> None:
+    try:
+        import ctypes
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
 PAPER_KI_BENCH = 1000.0  # (DAC V) / (sensor V * s), Sec. VI-D
 
 
@@ -82,6 +130,9 @@ class PID:
 
     def correct_applied(self, sent: float, actual: float) -> None:
         """The node held ``actual`` instead of ``sent``: a PID keeps no model of its command."""
+
+    def hold(self, u: float, ref) -> None:
+        """A sample without a measurement: the integral waits (nothing to integrate)."""
 
     def step_applied(self, y: float, ref) -> float:
         """``step`` then ``applied`` (a PID keeps nothing of the applied command)."""
@@ -209,6 +260,13 @@ class MPC:
                  u_max: float = 100.0, eps: float = 1e-6, max_iter: int = 200, exact_shortcut: bool = True):
         if not 1 <= m <= p:
             raise ValueError(f"m: expected 1 <= m <= p = {p}, got {m}")
+        if not (np.isfinite(u_min) and np.isfinite(u_max) and u_min < u_max):
+            raise ValueError(f"u_min/u_max: expected finite bounds with u_min < u_max, got {u_min} and {u_max}")
+        for name, v in (("q", q), ("r_du", r_du), ("ki", ki), ("eps", eps)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a finite number >= 0, got {v}")
+        if max_iter < 1:
+            raise ValueError(f"max_iter: expected >= 1, got {max_iter}")
         model = model or ModelDescription()
         self.ts, self.p, self.m = ts, p, m
         self.u_min, self.u_max, self.ki = u_min, u_max, ki
@@ -256,6 +314,7 @@ class MPC:
         self.u_prev = 0.0
         self.integral = 0.0
         self.failures = 0
+        self.inaccurate = 0
         self.solves = 0
         self.exact = 0
         self.last_status = "unsolved"
@@ -311,9 +370,19 @@ class MPC:
         return u
 
     def _qp_step(self, y: float, ref: np.ndarray) -> float:
-        """The rest of ``step`` when a bound is active: solve the QP with this step's u_I."""
+        """The rest of ``step`` when a bound is active: solve the QP with this step's u_I.
+
+        Every solve's status is checked. Decision (fallback): a solve that does not reach a
+        solution (status other than solved / solved inaccurate, a failed update, or a
+        non-finite result) is counted in ``failures``, and the command is the first move of
+        the unconstrained minimiser, clipped to the bounds: the QP-free approximation of the
+        same cost (holding the last good command instead would hold 0 V for good when no
+        solve ever succeeds, which is what OSQP with max_iter=1 did). Inaccurate solves are
+        used and counted in ``inaccurate``. OSQP's own messages (it prints errors on stdout
+        from C) are kept off the user's stdout (``_quiet_stdout``)."""
         qv, lo, hi = self.qp_terms(y, ref)
-        status, x0 = self._solve(qv, lo, hi)
+        with _quiet_stdout():
+            status, x0 = self._solve(qv, lo, hi)
         self.solves += 1
         self.last_status = status
         if status == OSQP_SIGINT:
@@ -321,10 +390,14 @@ class MPC:
             # hand the Ctrl-C back to Python so the caller's handler sees it.
             signal.raise_signal(signal.SIGINT)
         if status in (1, 2) and np.isfinite(x0):  # OSQP_SOLVED or OSQP_SOLVED_INACCURATE
+            self.inaccurate += status == 2
             u = x0 + self.integral
         else:
             self.failures += 1
-            u = self.u_prev
+            _, z0 = _mpc_unconstrained(self._gain, self._w, self.x, y, ref, self.p, self.u_prev, -np.inf, np.inf)
+            u = z0 + self.integral
+            if not np.isfinite(u):
+                u = self.u_prev
         u = min(max(u, self.u_min), self.u_max)
         return u
 
@@ -341,7 +414,8 @@ class MPC:
         packing per step), else the public API."""
         raw = self._raw
         if raw is not None:
-            raw.update_data_vec(q=qv, l=lo, u=hi)
+            if raw.update_data_vec(q=qv, l=lo, u=hi):
+                return UPDATE_FAILED, float("nan")     # the data was refused: nothing was solved
             raw.solve()
             return int(raw.info.status_val), float(raw.solution.x[0])
         self.solver.update(q=qv, l=lo, u=hi)
@@ -367,6 +441,11 @@ class MPC:
         the model is linear, so its state moves by b (actual - sent)."""
         self.x += self.b * (actual - sent)
         self.u_prev = actual
+
+    def hold(self, u: float, ref) -> None:
+        """A sample without a measurement: the model advances with the held command, the
+        integral waits."""
+        self.applied(u)
 
 
 class FFFB:
@@ -448,6 +527,14 @@ class FFFB:
     def correct_applied(self, sent: float, actual: float) -> None:
         """The node held ``actual``: the feedforward filter runs on the reference alone."""
         self.u_prev = actual
+
+    def hold(self, u: float, ref) -> None:
+        """A sample without a measurement: the feedforward filter advances with the reference
+        (its time base), the integral waits."""
+        if type(ref) is not np.ndarray or ref.ndim != 1:
+            ref = np.atleast_1d(ref)
+        self.last_ff = self.feedforward(ref[min(self.preview, len(ref) - 1)])
+        self.u_prev = u
 
     def step_applied(self, y: float, ref) -> float:
         """``u = step(y, ref)`` then ``applied(u)``."""

@@ -9,8 +9,10 @@ answer to the latest command is still to come: wait for it). When no reading com
 (pumped: none came back; a node in another process: none within ``answer_timeout_s``),
 the command for the next sample is the fallback (hold or ramp) -- a lost command or a
 lost reading costs one sample, not the run. The run ends when the node's sample
-``n - 1`` is answered or the bench has sent ``n`` commands; the node is gone when no
-reading comes for ``node_timeout_s`` (then the run fails: BusTimeoutError).
+``n - 1`` is answered (or, if commands keep getting lost, after ``2 n`` commands); the
+node is gone when no reading comes for ``node_timeout_s`` of wall time or of sample time
+(that many seconds' worth of fallback commands), and then the run fails
+(BusTimeoutError), after STOP.
 
 Real time (``realtime``): the node samples on its own clock. The bench waits for a
 reading until 1.5 periods after the last one: blocked until ``SPIN_S`` before the next
@@ -187,6 +189,8 @@ def lockstep(period, link: Link, *, n: int, node_timeout_s: float, answer_timeou
     pumped = link.pump is not None
     take = link.take
     last_rx = time.monotonic()
+    rx_period = 0
+    gone_periods = int(node_timeout_s / ts)
     next_check = PERIODIC
     while True:
         vs = take(answer_timeout_s, period.sample0)
@@ -198,20 +202,22 @@ def lockstep(period, link: Link, *, n: int, node_timeout_s: float, answer_timeou
         if newest is not None:
             k, v = newest
             last_rx = time.monotonic()
+            rx_period = link.periods
             if v[0] != period.counter and k and not pumped:
                 continue   # an extra reading (a duplicated command): the answer to our latest comes next
             _check_state(v, k, ts)
             link.t_now = k * ts
             link.send(period.command(k), k * ts)
-            if k + 1 >= n or link.periods >= n:
+            if k + 1 >= n or link.periods >= 2 * n:
                 return
         else:
             if period.sample0 is not None:
-                if time.monotonic() - last_rx > node_timeout_s:
+                if time.monotonic() - last_rx > node_timeout_s or link.periods - rx_period > gone_periods:
                     raise BusTimeoutError(f"no NODE_SENSOR frame (id 0x{P.ID_SENSOR:03x}) from the node for "
-                                          f"{node_timeout_s:g} s on {link.bus.channel_info}; the node is gone")
+                                          f"{node_timeout_s:g} s (of wall or of sample time) on "
+                                          f"{link.bus.channel_info}; the node is gone")
                 j = period.next_index()
-                if j >= n or link.periods >= n:
+                if j >= n or link.periods >= 2 * n:
                     return
                 link.t_now = j * ts
                 link.send(period.fallback(j), j * ts)

@@ -191,6 +191,11 @@ class Run:
         self.link.send_control(P.fd_frame(P.ID_CONTROL, data))
 
     def _on_bus_fault(self, t: float, spec: str, text: str) -> None:
+        """An injected bus fault, as an event on the recording's time (the sample time on
+        the lock-step clock: ``t`` there counts the bench's periods, which run ahead of it
+        while commands are lost)."""
+        if self.cfg.clock == "lockstep":
+            t = self.link.t_now
         self.events.append((t, f"bus fault {spec}: {text}", "WARN"))
 
     def _other(self, msg) -> None:
@@ -528,7 +533,7 @@ class Run:
                     "missed": len(faults) if self.has_obs else None}
         buslog = self.records.buslog if hasattr(self.records, "buslog") else None
         shapes = (buslog.shapes[False] + buslog.shapes[True]) if buslog is not None else None
-        dur = max(k, 1) * self.ts
+        dur = max(k, getattr(getattr(self, "link", None), "periods", 0), 1) * self.ts   # fallbacks take bus time too
         answered = np.isfinite(tr.latency[:k])
         lat = tr.latency[:k][answered] * 1e6
         u_done = tr.u[:k][np.isfinite(tr.u[:k])]
@@ -578,6 +583,7 @@ class Run:
                                        "max": float(lat.max())} if lat.size else None),
                        "hygiene": self.hygiene or None},
             "controller_stats": {"mpc_failures": mpc.failures if mpc else None,
+                                 "mpc_inaccurate": mpc.inaccurate if mpc else None,
                                  "mpc_solves": mpc.solves if mpc else None,
                                  "mpc_exact": mpc.exact if mpc else None},
             "truth": {"temperature_c": truth.get("temperature_c"), "psi": truth.get("psi"),

@@ -17,8 +17,9 @@ tests/test_reliability.py):
   Counter echoes that command's counter). The record of the channel voltages is that
   command, so a sample the bench did not answer in time shows what the node really held,
   not 0 V and not what was asked; the controller is told (``applied``) and corrects its
-  model. Reading k whose echo is not the bench's answer to sample k-1 (late, skipped or
-  lost) marks a deadline miss of sample k-1 (``missed[k]``, ``stats.not_applied``).
+  model. Reading k whose echo is not a command sent for sample k-1 (the answer came late,
+  never went out because the bench skipped k-1, or was lost) marks a miss of sample k-1
+  (``missed[k]``, ``stats.not_applied``; on the real-time clock a deadline miss).
 * The command for a sample is the controller's answer when its reading arrived; when no
   reading comes in time (lost, or the node is slow) the bench sends the fallback command
   instead, so the node's watchdog stays fed: ``hold`` (the last command again) or ``ramp``
@@ -133,6 +134,7 @@ class Period:
         self._cmd_u = [0.0] * 256    # per counter: the command's per-layer volts and channel row
         self._cmd_row: list = [self.open_row] * 256
         self._cmd_mask = [0] * 256
+        self._cmd_k = [-1] * 256     # per counter: the sample the command was sent for
         self._last = (0.0, self.open_row, 0)   # (u, row, enable) of the last command sent
         self._y_prev = math.nan
         self._prev_states = (False, False)
@@ -177,7 +179,7 @@ class Period:
         # late, never went out because the bench skipped k-1, or was lost) is a miss of k-1.
         echo = v[0]
         if k:
-            if echo == self.counter and self._answered_k == k - 1:
+            if self._cmd_k[echo] == k - 1:
                 if self._miss_start is not None:
                     self._close_miss(k)
             else:
@@ -223,7 +225,7 @@ class Period:
     def _frame(self, k: int, u: float, row, enable: int) -> P.Frame:
         c = (self.counter + 1) & 0xFF
         self.counter = c
-        self._cmd_u[c], self._cmd_row[c], self._cmd_mask[c] = u, row, enable
+        self._cmd_u[c], self._cmd_row[c], self._cmd_mask[c], self._cmd_k[c] = u, row, enable, k
         self._last = (u, row, enable)
         self._answered_k = k
         tr = self.trace

@@ -45,9 +45,13 @@ def _floats(spec: str, parts: list[str], names: list[str]) -> list[float]:
     if len(parts) != len(names):
         raise ConfigError(f"'{spec}': expected {':'.join(['kind'] + names)}, got {len(parts)} values")
     try:
-        return [float(p) for p in parts]
+        vals = [float(p) for p in parts]
     except ValueError:
         raise ConfigError(f"'{spec}': expected numbers for {', '.join(names)}") from None
+    for name, v in zip(names, vals):
+        if not math.isfinite(v):
+            raise ConfigError(f"'{spec}': {name}: expected a finite number, got {v}")
+    return vals
 
 
 def _time(n: int, ts: float) -> np.ndarray:

@@ -214,14 +214,25 @@ def test_mpc_tracks_its_own_model_at_100_hz_with_preview():
     assert np.sqrt(np.mean(np.square(err[1000:]))) < 0.1  # µm, 3.6 % of the 2.8 µm amplitude
 
 
-def test_mpc_holds_the_last_good_command_when_the_solver_fails():
+def _fallback(mpc, y, ref):
+    """The documented fallback of a failed solve: the unconstrained minimiser's first move
+    plus the integral, clipped to the bounds."""
+    from controllers.tracking import _mpc_unconstrained
+    _, z0 = _mpc_unconstrained(mpc._gain, mpc._w, mpc.x, y, np.asarray(ref, float), mpc.p, mpc.u_prev,
+                               -np.inf, np.inf)
+    return min(max(z0 + mpc.integral, mpc.u_min), mpc.u_max)
+
+
+def test_mpc_falls_back_to_the_clipped_unconstrained_move_when_the_solver_fails():
     mpc = MPC(ts=TS, exact_shortcut=False)   # OSQP on every step
     u_good = mpc.step(0.0, np.full(11, 2.0))
     mpc.applied(u_good)
     mpc.solver.update_settings(max_iter=1, check_termination=1)  # cannot converge now
-    u = mpc.step(0.0, np.full(11, 6.0))
-    assert mpc.failures == 1
-    assert u == pytest.approx(u_good)
+    ref = np.full(11, 6.0)
+    u = mpc.step(0.0, ref)
+    assert mpc.failures == 1 and mpc.last_status == 7      # OSQP_MAX_ITER_REACHED, counted
+    assert u == pytest.approx(_fallback(mpc, 0.0, ref)) and u != pytest.approx(u_good)
+    assert 0.0 <= u <= 100.0
 
 
 def test_pi_inverse_cancels_the_pi_model():
@@ -316,7 +327,7 @@ def test_mpc_hands_a_swallowed_ctrl_c_back_to_python(monkeypatch):
     finally:
         signal.signal(signal.SIGINT, prev)
     assert seen == [signal.SIGINT]
-    assert u == pytest.approx(u0) and mpc.failures == 1
+    assert u == pytest.approx(_fallback(mpc, 0.0, np.full(11, 3.0))) and mpc.failures == 1
 
 
 def test_compiled_pi_model_is_eq_4_operator_by_operator():

@@ -125,3 +125,17 @@ def test_realtime_run_against_a_separate_node_process(node_process, tmp_path):
     assert m["status"] == "completed", m["error"]
     link = m["link"]
     assert link["readings"] + link["lost"] == m["timing"]["steps"] == 500
+
+
+def test_bus_faults_over_socketcan_are_survived_and_counted(node_process, tmp_path):
+    # a duplicated and a lost command, and 2 % lost readings, against a node in another process
+    m = run(RunConfig(bus="socketcan:vcan0", node="external", sim=node_process, controller="pid",
+                      reference="sine:5:1:6", duration_s=0.4, faults=["3@0.25"], out=str(tmp_path), progress=False,
+                      node_timeout_s=20.0, answer_timeout_s=0.5,
+                      bus_faults=["dup:cmd@0.1", "drop:cmd@0.15", "drop:sensor:2%"]))
+    assert m["status"] == "completed", m["error"]
+    assert m["timing"]["steps"] == 1000
+    counts = {b["spec"]: b["count"] for b in m["bus_faults"]}
+    assert counts["dup:cmd@0.1"] == 1 and counts["drop:cmd@0.15"] == 1 and counts["drop:sensor:2%"] > 5
+    assert m["link"]["lost"] == counts["drop:sensor:2%"]
+    assert m["faults"][0]["t_detected_s"] is not None and m["diagnosis"]["false_alarms"] == 0

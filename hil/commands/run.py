@@ -26,9 +26,29 @@ def add_parser(sub) -> None:
                         "the default for the paper reference) or 'none'; repeatable")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=None, help="seconds (default: the reference's length)")
-    p.add_argument("--bus", default=os.environ.get("HIL_BUS", "virtual"),
-                   help="virtual (default), socketcan:vcan0 or any python-can interface:channel (env HIL_BUS)")
-    p.add_argument("--realtime", action="store_true", help="real-time clock instead of lock-step")
+    p.add_argument("--bus", default=os.environ.get("HIL_BUS"),
+                   help="hil-local (default on the lock-step clock: in this process), hil-ipc (default with "
+                        "--realtime: between processes of this machine), socketcan:vcan0, or any python-can "
+                        "interface:channel (env HIL_BUS)")
+    p.add_argument("--realtime", action="store_true",
+                   help="real-time clock: the node samples at 2.5 kHz on its own, in a process this run starts")
+    p.add_argument("--bus-fault", action="append", default=None, metavar="SPEC",
+                   help="inject a bus fault, KIND:DIRECTION[:PARAM][@START[-END]|:RATE%%] (repeatable); KIND: drop, "
+                        "dup, delay, reorder, corrupt, error-frame, silent, babble, bus-off; DIRECTION: cmd or sensor; "
+                        "e.g. 'dup:cmd@1.0', 'drop:sensor:1%%', 'silent:sensor@1.0-1.2'")
+    p.add_argument("--on-missing", default="hold", choices=("hold", "ramp"),
+                   help="command for a sample whose reading did not come in time: hold the last one (default) or "
+                        "ramp it towards 0 V")
+    p.add_argument("--node-timeout", type=float, default=2.0, metavar="S",
+                   help="seconds without any reading before the node counts as gone and the run fails (default 2)")
+    p.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
+                   help="lock-step: the node goes safe after this many wall seconds without a command (0.01-2.55, "
+                        "default 1)")
+    p.add_argument("--max-miss-rate", type=float, default=0.005, metavar="FRACTION",
+                   help="real time: a run missing more than this fraction of its samples fails its verdict "
+                        "(default 0.005)")
+    p.add_argument("--sched", default="fifo", choices=("fifo", "other"),
+                   help="real time: SCHED_FIFO for bench and node where permitted (default), or normal scheduling")
     p.add_argument("--node", default="inprocess", choices=("inprocess", "external"),
                    help="inprocess (default) or external (a 'hil node' process on --bus)")
     p.add_argument("--sim", default=None, help="HOST:PORT of an external node's simulation channel")
@@ -52,7 +72,9 @@ def main(args) -> int:
                     duration_s=args.duration, bus=args.bus, clock="realtime" if args.realtime else "lockstep",
                     out=args.out, node=args.node, sim=args.sim, model=args.model, log_format=args.log_format,
                     ki=args.ki, progress=not args.quiet, noise_um=args.noise,
-                    watchdog_periods=args.watchdog, setpoint_c=args.setpoint, warmup_s=args.warmup)
+                    watchdog_periods=args.watchdog, setpoint_c=args.setpoint, warmup_s=args.warmup,
+                    bus_faults=args.bus_fault, on_missing=args.on_missing, node_timeout_s=args.node_timeout,
+                    lockstep_timeout_s=args.lockstep_timeout, max_miss_rate=args.max_miss_rate, sched=args.sched)
     from ..loop import run  # the controllers, node and rerun: not needed for --help
     m = run(cfg)
     print(summary(m, args.out))
@@ -119,10 +141,13 @@ def summary(m: dict, out: str) -> str:
                  + (f", {rt:.1f}x faster than real time" if rt and r.get("clock") == "lockstep" else "")
                  + f"; {_f(ti.get('wall_s'), '{:.2f}')} s with set-up and records")
     link = m.get("link") or {}
-    trouble = {k: link.get(k) for k in ("lost", "duplicates", "stale", "blind", "bad_crc", "send_errors",
-                                        "error_frames") if link.get(k)}
+    names = {"lost": "readings lost", "duplicates": "duplicate readings", "stale": "stale readings",
+             "skipped": "readings skipped", "not_applied": "commands not held", "blind": "fallback commands",
+             "bad_crc": "CRC errors", "send_errors": "send errors", "error_frames": "error frames",
+             "foreign": "unknown frames"}
+    trouble = {names[k]: link.get(k) for k in names if link.get(k)}
     if trouble:
-        lines.append("  link: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in trouble.items()))
+        lines.append("  link: " + ", ".join(f"{k} {v}" for k, v in trouble.items()))
     for bf in m.get("bus_faults") or []:
         lines.append(f"  bus fault {bf['spec']}: {bf['count']} injected")
     lat = ti.get("latency_us") or {}
@@ -135,13 +160,15 @@ def summary(m: dict, out: str) -> str:
                      f"{node.get('clock_slips')} clock slips; latency p50 {_f(lat.get('p50'), '{:.0f}')} µs, "
                      f"p99 {_f(lat.get('p99'), '{:.0f}')} µs, max {_f(lat.get('max'), '{:.0f}')} µs")
     v = m.get("verdict") or {}
-    if v.get("checks"):
+    if v:
+        bad = [c for c in v.get("checks", []) if not c["passed"]]
         if v.get("passed"):
-            lines.append(f"  verdict: PASS ({len(v['checks'])} check(s))")
+            lines.append(f"  verdict: PASS ({len(v.get('checks', []))} check(s))")
         else:
-            bad = [c for c in v["checks"] if not c["passed"]]
-            lines.append("  verdict: FAIL: " + "; ".join(f"{c['name']} {_f(c['value'], '{:.4g}')} not {c['op']} "
-                                                        f"{c['limit']:g}" for c in bad))
+            why = [f"{c['name']} {_f(c['value'], '{:.4g}')} not {c['op']} {c['limit']:g}" for c in bad]
+            if m.get("status") != "completed":
+                why.insert(0, f"the run did not complete ({m.get('status')})")
+            lines.append("  verdict: FAIL: " + "; ".join(why))
     log = (m.get("records") or {}).get("bus_log", "bus.blf")
     lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/{log}   view: hil view {out}")
     return "\n".join(lines)

@@ -50,6 +50,7 @@ DIRECTIONS = ("cmd", "sensor")
 _EVENT_KINDS = ("drop", "dup", "delay", "reorder", "corrupt", "error-frame")   # @T: one frame
 _PERIODIC_ONLY = ("drop", "dup", "delay", "reorder", "corrupt")
 MAX_RATE_PCT = 100.0
+EVENTS_PER_SPEC = 20
 
 
 class BusFaultSpecError(ValueError):
@@ -191,9 +192,17 @@ class FaultyBus(BusABC):
         return True
 
     def _event(self, f: BusFault, t: float, text: str) -> None:
-        self.counts[f.spec] += 1
-        if self.on_event is not None:
-            self.on_event(t, f.spec, text)
+        """Count it; report the first EVENTS_PER_SPEC of each spec (a window kind only its
+        first frame), so a long silence or a high rate cannot flood the event log: the
+        counts in ``summary()`` are exact."""
+        n = self.counts[f.spec] = self.counts[f.spec] + 1
+        if self.on_event is None:
+            return
+        window_kind = f.kind in ("silent", "bus-off", "babble") and f.rate is None
+        if n == 1 or (not window_kind and n <= EVENTS_PER_SPEC):
+            self.on_event(t, f.spec, text if not window_kind else f"{text}; from here on (counted, not logged)")
+        elif n == EVENTS_PER_SPEC + 1 and not window_kind:
+            self.on_event(t, f.spec, "further occurrences are counted, not logged")
 
     def _junk(self, n: int) -> list:
         out = []
