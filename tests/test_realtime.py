@@ -52,7 +52,7 @@ def test_every_sample_is_answered_skipped_or_lost_and_the_records_agree(tmp_path
     assert s["/timing/missed"][1].sum() == m["timing"]["deadline_misses"]
     # the bus log is on the run's clock: the receive time from the first reading
     t_s = [f["_t"] for f in frames["NODE_SENSOR"] if f["State"] == 2]
-    assert t_s[0] == pytest.approx(0.0, abs=0.01) and t_s[-1] == pytest.approx(0.4, abs=0.2)
+    assert t_s[0] == 0.0 and np.all(np.diff(t_s) >= 0)        # the first reading is the origin
 
 
 def test_skipped_samples_are_recorded_as_what_the_node_held_never_as_zero_volts(tmp_path, monkeypatch):
