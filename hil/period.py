@@ -158,14 +158,14 @@ class Period:
                 else:
                     st.stale += 1          # an older one: reordered or delayed
                 return None
-            if k >= self.trace.n:      # past the run's end: its last samples' readings were lost
-                n = self.trace.n
-                if k_exp < n:
-                    y = v[4] * self.um_per_code + self.um_zero
-                    self._bridge(k_exp, n, y)
-                    self.k = n
-                self.past_end = True
-                return None
+        if k >= self.trace.n:              # past the run's end (its last readings may have been lost)
+            n = self.trace.n
+            if k_exp < n:
+                y = v[4] * self.um_per_code + self.um_zero
+                self._bridge(k_exp, n, y)
+                self.k = n
+            self.past_end = True
+            return None
         tr = self.trace
         y = v[4] * self.um_per_code + self.um_zero
         st = self.stats

@@ -161,3 +161,20 @@ def test_an_in_process_bus_cannot_carry_a_realtime_run(tmp_path):
     from hil.errors import ConfigError
     with pytest.raises(ConfigError, match="a process of its own"):
         Run(RunConfig(clock="realtime", bus="virtual", out=str(tmp_path)))
+
+
+def test_a_reading_past_the_end_closes_the_run_in_any_batch():
+    # readings n-2, n-1 and n in one batch (a slow bench); or the last ones lost
+    from firmware_model import protocol as P
+    from hil.calibration import Calibration
+    from hil.period import Period, Trace
+    pack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_pack
+    unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
+    for ks in ([0, 1, 2, 3, 4], [0, 1, 2, 5], [0, 1, 2, 4]):
+        p = Period(trace=Trace(4, 4e-4), ctrl=None, reference=None, drive=np.full(8, 10.0), cal=Calibration(),
+                   preview=0)
+        p.sample0 = 100
+        got = [p.reading(unpack(pack(0, P.STATE_RUNNING, 0, 0, 1000, 100 + k))) for k in ks]
+        assert p.past_end and p.k == 4, ks
+        assert [g for g in got if g is not None] == [k for k in ks if k < 4]
+        assert p.stats.readings + p.stats.lost == 4

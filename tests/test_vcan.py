@@ -27,8 +27,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def node_process():
+    """One node process for the module: every run resets it through the simulation channel
+    (its seed, clock and temperature), and each start costs ~30 s of imports in the VM."""
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "hil", "node", "--bus", "socketcan:vcan0", "--sim",
                              f"127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
