@@ -6,9 +6,13 @@ frames the simulation channel is served and the wall-clock watchdog is checked
 (``VirtualNode.poll``).
 
 Real-time clock, paced like a board's timer: the node waits for the next sample instant
-in ``select`` on the bus and the simulation channel, so a command is handled the moment
-it arrives (the receive interrupt), until ``SPIN_S`` before the instant; then it spins,
-still draining the bus, and samples at the instant (``VirtualNode.tick``). The sleep is
+serving the simulation channel, until ``SPIN_S`` before the instant; then it spins on the
+clock, and at the instant it takes every command that came since the last sample (the
+newest is held, as a DAC register latched at the sample) and samples
+(``VirtualNode.tick``). The bus is not watched while waiting: a command is needed at the
+instant, not before, and a node that polls or sleeps on its socket makes every send of the
+bench pay for its wake-up (sendto took 21-24 µs at the median against 7-12 µs to a
+receiver that is not waiting on the socket). The sleep is
 not trusted for the last ``SPIN_S`` because a wake-up here overshoots by about 40 µs at
 the median and 220-280 µs at the 99th percentile (measured with 1 ns timer slack).
 Measured against a bare echo (bench on the other CPU): a 150 µs spin left the ticks'
@@ -145,6 +149,23 @@ class NodeRunner:
             self._wait(0.05)
             node.poll()
 
+    def _sleep(self, timeout: float) -> None:
+        """Real time, between samples: serve the simulation channel for up to ``timeout`` s.
+        The bus is not watched here (see the module doc). ``select.select`` on the channel's
+        descriptor, not its selector's own wait: epoll rounds a timeout up to whole
+        milliseconds, which made every tick about a period late."""
+        server = self.server
+        if server is None:
+            if timeout > 0:
+                time.sleep(timeout)
+            return
+        try:
+            ready, _, _ = select.select([server.fileno()], [], [], max(timeout, 0.0))
+        except InterruptedError:
+            ready = []
+        if ready:
+            server.poll(0.0)
+
     def _run_realtime(self) -> None:
         node = self.node
         ts = node.el.ts
@@ -161,16 +182,16 @@ class NodeRunner:
                 time.sleep(YIELD_S)   # behind for 20 ms: let the rest of the machine run
                 slept = perf()
             while left > spin:
-                self._wait(left - spin)
+                self._sleep(left - spin)
                 if self.node is not node or self._stop:
                     return
                 left = nxt - perf()
             recv, handle = self.bus.recv, node.handle
-            while perf() < nxt:
+            while perf() < nxt:       # the last SPIN_S: on the clock, taking what comes
                 msg = recv(0.0)
                 if msg is not None:
                     handle(msg)
-            self._drain()
+            self._drain()             # every command that came since the last sample: the newest is held
             late_us = int((perf() - nxt) * 1e6)
             node.tick()
             hist[min(late_us, _HIST_US)] += 1

@@ -140,7 +140,11 @@ class RunConfig:
         if self.node not in ("inprocess", "external"):
             raise ConfigError(f"--node: expected inprocess or external, got {self.node!r}")
         if self.node == "external" and not self.sim:
-            raise ConfigError("--node external needs --sim HOST:PORT (the node's simulation channel)")
+            # a real board: no simulation channel, so nothing can be injected into it
+            if self.faults or self.noise_um is not None or self.warmup_s:
+                raise ConfigError("--fault, --noise and --warmup act through the virtual node's simulation channel: "
+                                  "with --node external they need --sim HOST:PORT (a real board has no such channel; "
+                                  "run it with --fault none)")
         if self.setpoint_c is not None and not 0.0 <= self.setpoint_c <= 150.0:
             raise ConfigError(f"--setpoint: expected 0-150 °C, got {self.setpoint_c}")
         if self.warmup_s < 0 or (self.warmup_s > 0 and self.clock != "lockstep"):

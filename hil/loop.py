@@ -163,7 +163,10 @@ class Run:
                   reference=self.profile.values if self.closed else None, ranges=ranges, log_format=cfg.log_format,
                   strict=cfg.strict_rerun, clock=cfg.clock, thresholds=thresholds)
         if cfg.clock == "realtime":
-            return RecordProcess(self.out, self.n_steps, self.ts, {**kw, "blf": "python-can"})
+            from firmware_model.rt import machine_cpus
+            cpus = machine_cpus()
+            return RecordProcess(self.out, self.n_steps, self.ts, {**kw, "blf": "python-can"},
+                                 cpu=cpus[-1] if cfg.pin_cpus and len(cpus) >= 2 else None)
         trace = Trace(self.n_steps, self.ts)
         return RecordWriter(self.out, trace, **kw)
 
@@ -220,6 +223,10 @@ class Run:
 
     def _sim_setup(self) -> None:
         cfg = self.cfg
+        if self.sim is None:     # a real board: only what goes over the bus
+            if cfg.setpoint_c is not None:
+                self._control(P.REQ_NONE, cfg.setpoint_c)
+            return
         self.sim.set_temperature(cfg.temperature_c)
         if cfg.noise_um is not None:
             self.sim.set_noise(noise_um=cfg.noise_um)
@@ -301,8 +308,9 @@ class Run:
     def _start_node(self) -> None:
         cfg = self.cfg
         if cfg.node == "external":
-            self.sim = TcpSim(cfg.sim)
-            self.sim.reset(seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c)
+            if cfg.sim:   # the virtual node in its own process; a real board has no simulation channel
+                self.sim = TcpSim(cfg.sim)
+                self.sim.reset(seed=cfg.seed, clock=cfg.clock, temperature_c=cfg.temperature_c)
         elif cfg.clock == "lockstep":
             self.node = InProcessNode(self.spec, seed=cfg.seed, temperature_c=cfg.temperature_c, plant=cfg.plant)
             self.sim, self.pump = self.node.sim, self.node.pump

@@ -195,7 +195,7 @@ class RecordProcess:
     spawn re-imports the caller's main module: a user's script without a main guard would
     run again in the child); bench and writer talk over a socket pair, pickled messages."""
 
-    def __init__(self, out: Path, n: int, ts: float, writer_kw: dict):
+    def __init__(self, out: Path, n: int, ts: float, writer_kw: dict, cpu: int | None = None):
         import socket
         import subprocess
         import sys
@@ -215,7 +215,7 @@ class RecordProcess:
                                      stdin=subprocess.DEVNULL)
         theirs.close()
         self._conn.send({"out": str(out), "n": n, "ts": ts, "names": {k: m.name for k, m in self._mem.items()},
-                         "ring": self._ring_mem.name, "kw": writer_kw})
+                         "ring": self._ring_mem.name, "kw": writer_kw, "cpu": cpu})
         self._started = False
 
     def wait_ready(self, timeout: float = 60.0) -> None:
@@ -284,6 +284,11 @@ def _writer_main(fd: int) -> None:
         os.nice(10)   # the records wait; the bench's control process and the node must not
     except OSError:
         pass
+    if setup.get("cpu") is not None and hasattr(os, "sched_setaffinity"):
+        try:   # off the bench's CPU: with the node, which under SCHED_FIFO leaves it the sleeps
+            os.sched_setaffinity(0, [setup["cpu"]])
+        except OSError:
+            pass
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *a: stop.update(now=True))
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the bench's to handle

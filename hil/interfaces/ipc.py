@@ -23,9 +23,10 @@ it missed 631 of 10^4 samples (issue 12).
 
 Frame encoding: ``<d I B B`` (timestamp, arbitration id, flags, dlc) then the data. The
 participants are the ``<pid>-<port>.udp`` files of the folder, re-read when the folder
-changes (its mtime, looked at with one ``stat`` at most every ``REFRESH_S``, so a process
-that joins is heard from within 5 ms); a file whose process is gone (a killed
-participant) is removed when the folder is read. A receiver whose queue is full loses
+changes (its mtime, looked at with one ``stat`` at most every ``REFRESH_S`` = 50 ms: a
+``stat`` took up to 22 µs at p99 here, too much for every frame), and at once when a frame
+arrives from a port not yet known, so a participant that sends is heard at once; a file
+whose process is gone (a killed participant) is removed when the folder is read. A receiver whose queue is full loses
 the frame, as a CAN controller with a full receive buffer does.
 """
 from __future__ import annotations
@@ -44,7 +45,7 @@ from can import BusABC, CanInitializationError, CanOperationError
 from firmware_model.protocol import Frame
 
 _HEAD = struct.Struct("<dIBB")
-REFRESH_S = 0.005
+REFRESH_S = 0.05
 _EXT, _RTR, _ERR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
 
 
@@ -128,6 +129,7 @@ class IpcBus(BusABC):
             raise CanInitializationError(f"hil-ipc: cannot announce {self._path}: {e}") from e
         self._own: list[Frame] = []
         self._peers: list = []
+        self._known: set = set()
         self._mtime = -1
         self._next_refresh = 0.0
         self._open = True
@@ -159,6 +161,7 @@ class IpcBus(BusABC):
                     continue
                 peers.append(("127.0.0.1", int(port)))
             self._peers = peers
+            self._known = {p[1] for p in peers}
 
     def _check_if_open(self) -> None:
         if not self._open:
@@ -193,7 +196,10 @@ class IpcBus(BusABC):
             return self._own.pop(0), False
         sock = self._sock
         try:
-            return decode(sock.recv(65536), self.channel_id), False
+            raw, addr = sock.recvfrom(65536)
+            if addr[1] not in self._known:
+                self._next_refresh = 0.0
+            return decode(raw, self.channel_id), False
         except (BlockingIOError, ConnectionRefusedError):
             pass
         if timeout is not None and timeout <= 0:
@@ -208,7 +214,10 @@ class IpcBus(BusABC):
         if not ready:
             return None, False
         try:
-            return decode(sock.recv(65536), self.channel_id), False
+            raw, addr = sock.recvfrom(65536)
+            if addr[1] not in self._known:
+                self._next_refresh = 0.0
+            return decode(raw, self.channel_id), False
         except (BlockingIOError, ConnectionRefusedError):
             return None, False
 
@@ -216,7 +225,10 @@ class IpcBus(BusABC):
         """BusABC.recv; without filters a waiting frame is returned directly."""
         if self._filters is None and self._open and not self._own:
             try:
-                return decode(self._sock.recv(65536), self.channel_id)
+                raw, addr = self._sock.recvfrom(65536)
+                if addr[1] not in self._known and addr[1] != self.port:
+                    self._next_refresh = 0.0     # someone new is talking: read the folder again
+                return decode(raw, self.channel_id)
             except BlockingIOError:
                 if timeout is not None and timeout <= 0:
                     return None
