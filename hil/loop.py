@@ -586,7 +586,7 @@ class Run:
                        "steps_per_s": k / self.loop_s if self.loop_s else None,
                        "realtime_factor": (k * self.ts) / self.loop_s if self.loop_s else None,
                        "deadline_misses": misses, "miss_rate": misses / k if realtime_clock and k else None,
-                       "late_frames": st.late_flags, "answered": int(answered.sum()),
+                       "late_frames": st.late_flags, "answered": st.answered,
                        "latency_us": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                        "max": float(lat.max())} if lat.size else None),
                        "hygiene": self.hygiene or None},

@@ -90,6 +90,7 @@ class LinkStats:
 
     def __init__(self):
         self.readings = 0           # readings used
+        self.answered = 0           # readings answered with the controller's command
         self.bad_crc = 0            # NODE_SENSOR frames dropped for a CRC mismatch
         self.duplicates = 0         # a reading of a sample already seen, arriving again at once
         self.stale = 0              # a reading of an older sample (reordered, delayed)
@@ -211,6 +212,7 @@ class Period:
 
     def command(self, k: int) -> P.Frame:
         """The BENCH_CMD answering sample k with the controller's command."""
+        self.stats.answered += 1
         u, row, enable = self._next
         return self._frame(k, u, row, enable)
 
