@@ -35,6 +35,11 @@ R1, R2 = -0.5, -0.6
 #: waits HOLDOFF samples (20 ms) for them to settle.
 GAP_RESTART = 25
 HOLDOFF = 50
+#: Bumpless hand-over (FaultTolerantController._hand_over): the fault is taken to have gone
+#: unanswered since the last sample at which f-hat was still above ONSET_F; HISTORY samples
+#: (0.2 s) of the tracking controller's integral are kept to go back to.
+ONSET_F = -0.1
+HISTORY = 512
 BACKUPS = (0, 7)
 OPERATIONAL = (1, 2, 3, 4, 5, 6)
 N_CHANNELS = 8
@@ -112,7 +117,7 @@ class FaultTolerantController:
     """
 
     def __init__(self, tracking, *, model: ModelDescription | None = None, ts: float, observer: str | None = "fdesmo",
-                 thresholds=(R1, R2), p0: float | None = None, reallocate: bool = True):
+                 thresholds=(R1, R2), p0: float | None = None, reallocate: bool = True, bumpless: bool = True):
         self.model = model or ModelDescription()
         self.tracking = tracking
         self._advance = getattr(tracking, "step_applied", None) or self._step_then_applied
@@ -121,6 +126,7 @@ class FaultTolerantController:
         self.observer = FaultObserver(self.model, ts=ts, kind=observer, **kw) if observer else None
         self.realloc = Reallocation(thresholds)
         self.reallocate = reallocate
+        self.bumpless = bumpless
         self.pi = PIModel(self.model.pi_weights, self.model.pi_thresholds)
         self.u_prev = 0.0
         self.h_prev = 0.0
@@ -128,6 +134,31 @@ class FaultTolerantController:
         self.f_hat = 0.0
         self._gap = 0        # consecutive steps without a measurement
         self._holdoff = 0    # steps left before backup switching may act again
+        self._k = 0          # steps taken; the histories of f-hat and the integral (_hand_over)
+        self._hist_f = np.zeros(HISTORY)
+        self._hist_i = np.zeros(HISTORY)
+        self.hand_overs: list = []   # (step, samples gone back) of each bumpless hand-over
+
+    def _hand_over(self) -> None:
+        """Bumpless hand-over (decision, issue 14). A backup switches on because a layer broke
+        and the breakdown went unanswered for a while (the detection delay). Meanwhile the
+        tracking controller's integral grew to make up for the missing layer; from this
+        sample on the backup makes it up, so that growth would now push the output past the
+        reference and be worked off only slowly (measured: 2.3 V of integral for the MPC at
+        23 °C, a -0.06 µm tail for 20 ms). So the integral goes back to its value at the
+        fault's onset: the last sample before the switch at which f-hat was still above
+        ONSET_F (the breakdown shows in f-hat within a few samples, while the integral's
+        growth follows it). A controller without an integral keeps its state."""
+        hist_f, hist_i, k = self._hist_f, self._hist_i, self._k
+        onset = None
+        for back in range(1, min(k, HISTORY - 1) + 1):
+            j = (k - back) % HISTORY
+            if hist_f[j] >= ONSET_F:
+                onset = j
+                break
+        if onset is not None and hasattr(self.tracking, "integral"):
+            self.tracking.integral = float(hist_i[onset])
+            self.hand_overs.append((k, (k - onset) % HISTORY))
 
     def _step_then_applied(self, y: float, ref) -> float:
         """For a tracking controller without ``step_applied``."""
@@ -196,7 +227,14 @@ class FaultTolerantController:
             if self._holdoff:
                 self._holdoff -= 1
             elif self.reallocate and measured:
+                before = realloc.n_switched
                 realloc.update(f_prev, self.ts)
+                if realloc.n_switched > before and self.bumpless:
+                    self._hand_over()
+        j = self._k % HISTORY
+        self._hist_f[j] = self.f_hat
+        self._hist_i[j] = getattr(self.tracking, "integral", 0.0)   # before this step's integration
+        self._k += 1
         if measured:
             u = self._advance(y, ref)   # tracking.step, then tracking.applied with that command
         else:

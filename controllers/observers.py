@@ -30,20 +30,38 @@ Decisions:
 * FDeSMO: L = diag(2, 1) as printed (eq. 17), C = I. Its A0 = A - L has eigenvalues
   -3036 ± 2663j, not the printed -6800 ± 5980j (trap 6); P solves A0' P + P A0 = -Q
   with the printed Q and reproduces the printed P (6708, -8.2e-4; 4.1e-4). F = D' P
-  (Assumption 4), rho = 1000, delta = 0.5 (Sec. VI-A). The state is propagated with
-  the exact ZOH of A0 with the injections held over the period; f-hat by eq. (24)
-  with forward Euler.
+  (Assumption 4), rho = 1000, delta = 0.5 (Sec. VI-A).
+* Integration of the sliding-mode observer (decision, issue 14). In the linear zone of
+  eq. (14) the injection has the gain rho F1 / delta = 1.34e7 s^-2, far beyond what one
+  400 µs step resolves: held over the whole sample and with f-hat by forward Euler (this
+  bench's first version) it chattered and biased f-hat by 0.2-0.4 toward zero (at 40 °C
+  +0.13 instead of +0.42 without a fault, -0.37 instead of -0.65 after a breakdown, on
+  constant drive). Now each sample is advanced in ``SMO_SUBSTEPS`` sub-steps, over the
+  period that just ended: its inputs (the HGO's x1, x2 and the TPO's p-hat) interpolated
+  linearly from the previous sample to this one, u and h held (the DAC's zero-order
+  hold); per sub-step the linear part A0 exactly (ZOH), the sliding term v implicitly at
+  the sub-step's end (s = F e solves s + g rho s / (|s| + delta) = s_free in closed form,
+  g = F Gamma D > 0: no chattering, the equivalent control emerges), and eq. (24) for
+  f-hat with that end error. Against an explicit integration of the same continuous
+  equations with 20000 steps a sample: steady states equal to 4 decimals with any number
+  of sub-steps; under 1-100 Hz drives at 40 and 60 °C at most 0.012-0.049 apart with 1
+  sub-step, 0.0015-0.0039 with 5, 0.0007-0.0016 with 10 (tests/test_observers.py). 5 it is.
+  The observer starts at the HGO's first estimate.
 * Trap 5 (P0). P0 is not given. It sets the adaptation speed of f-hat (units such
-  that P0^-1 G' P e is in 1/s with e in µm, G in µm/s^2). Swept on this bench over the
-  paper scenario (PID/MPC/FFFB x 19/23/40/60 °C, breakdowns at the 1 Hz maximum and the
-  100 Hz minimum): 3e4 fires both backups on the first fault; 1e5 still does with MPC at
-  23 °C (f-hat overshoots to -0.61); 1.3e5 switches exactly one backup per fault at
-  19, 23 and 40 °C for all three controllers, detection 11 ms after the breakdown at
-  19/23 °C and 90-320 ms at 40 °C; 2e5 starts missing the second fault at 40 °C.
-  ``DEFAULT_P0 = 1.3e5``. At 60 °C the first fault is missed for every P0: that is
-  trap 8 (the sign gate drops p-hat right after the breakdown), shown, not hidden.
+  that P0^-1 G' P e is in 1/s with e in µm, G in µm/s^2). Swept on this bench with the
+  sub-stepped observer and the bumpless hand-over (PID/MPC/FFFB x 19/23/40 °C, the paper
+  scenario, breakdowns at the 1 Hz maximum and the 100 Hz minimum): 5e4-8.5e4 fire both
+  backups on the first fault at 23 °C (f-hat overshoots past r2 before the first backup
+  shows); 1e5-2.8e5 switch exactly one backup per fault with no false alarm, the slowest
+  detection 31 ms at 1e5, 39 ms at 1.3e5, 51 ms at 1.7e5, 83 ms at 2.8e5; 4e5 misses the
+  40 °C faults. ``DEFAULT_P0 = 1.7e5``, the middle of the failing neighbours on a log scale
+  (2x to 8.5e4, 2.35x to 4e5): the margin counts more than 12 ms of delay. At 60 °C the
+  first fault is missed for every P0: that is trap 8 (the sign gate drops p-hat right
+  after the breakdown and f-hat settles near 5 psi - 6 = -0.25 > r1), shown, not hidden.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -58,15 +76,18 @@ SMO_L = np.diag([2.0, 1.0])
 SMO_Q = np.array([[2.0, -3.0], [-3.0, 5.0]])
 SMO_RHO = 1000.0
 SMO_DELTA = 0.5
-DEFAULT_P0 = 1.3e5
+DEFAULT_P0 = 1.7e5
 
 # Compiled steps (numba): the observers run every period, and at this size the
 # interpreter's per-operation cost was most of their time. Each kernel is the exact
 # arithmetic the docstrings below describe, on the objects' state vectors.
 # HGO state: x0, x1, x2, f_prev, y_prev, has_y_prev
-# SMO state: xa, xb, f_hat, v, e0, e1;  SMO constants: see SlidingModeFaultObserver
+# SMO state: xa, xb, f_hat, v, e0, e1, m0_prev, m1_prev, p_prev, has_prev
+# SMO constants: see SlidingModeFaultObserver (Phi, Gamma of one sub-step; g = F Gamma D)
 _SMO_F0, _SMO_F1, _SMO_P10, _SMO_P11, _SMO_RHO, _SMO_DELTA, _SMO_KD33, _SMO_N, _SMO_TS, _SMO_P0, _SMO_DEC = range(11)
 _SMO_L, _SMO_PHI, _SMO_GAM = 11, 15, 19   # 2x2 each, row-major
+_SMO_NSUB, _SMO_GD, _SMO_GD0, _SMO_GD1 = 23, 24, 25, 26   # sub-steps, F Gamma D, Gamma D
+SMO_SUBSTEPS = 5
 
 
 @njit("void(float64[::1], float64[:, ::1], float64[::1], float64[::1], float64, float64, float64, float64, float64)", cache=True, nogil=True)
@@ -87,26 +108,54 @@ def _hgo_step(s, ad, g0, g1, kd33, y, u, factor, h):  # pragma: no cover - compi
 
 @njit("float64(float64[::1], float64[::1], float64, float64, float64, float64, float64, float64)", cache=True, nogil=True)
 def _smo_step(s, c, m0, m1, p_hat, u, factor, h):  # pragma: no cover - compiled
-    xa, xb = s[0], s[1]
-    e0, e1 = xa - m0, xb - m1
-    s[4], s[5] = e0, e1
-    fe = c[_SMO_F0] * e0 + c[_SMO_F1] * e1
-    v = -c[_SMO_RHO] * fe / (abs(fe) + c[_SMO_DELTA]) if fe != 0.0 else 0.0
-    s[3] = v
+    """The sliding-mode observer (eq. 12-14, 24) over the period that just ended, in
+    ``SMO_SUBSTEPS`` sub-steps (see the module doc): m0, m1 (the HGO's x1, x2) and p_hat
+    are this sample's, interpolated from the previous sample's; u, h the held command.
+    Returns f-hat."""
+    if s[9] == 0.0:                    # the first sample: start at the HGO's estimate
+        s[0], s[1], s[6], s[7], s[8], s[9] = m0, m1, m0, m1, p_hat, 1.0
+    xa, xb, fh = s[0], s[1], s[2]
+    a0, a1, ap = s[6], s[7], s[8]
+    d0, d1, dp = m0 - a0, m1 - a1, p_hat - ap
+    nsub = int(c[_SMO_NSUB])
+    dt = c[_SMO_TS] / nsub
     g2 = c[_SMO_KD33] * (u - h) / c[_SMO_N]
-    # eq. (24): f_hat' = -P0^-1 G' P e, G = (0, g2)
-    f_hat = s[2] + c[_SMO_TS] * (-(g2 / c[_SMO_P0]) * (c[_SMO_P10] * e0 + c[_SMO_P11] * e1))
-    s[2] = f_hat
-    t_sgn = 0.0
-    if c[_SMO_DEC] != 0.0:
-        t_sgn = 1.0 if p_hat > 0 else (0.5 if p_hat == 0 else 0.0)
-    force = factor * c[_SMO_KD33] * (u - h) + g2 * f_hat + t_sgn * p_hat
-    i0 = c[_SMO_L] * m0 + c[_SMO_L + 1] * m1 + v
-    i1 = c[_SMO_L + 2] * m0 + c[_SMO_L + 3] * m1 + force + v
-    ph, ga = _SMO_PHI, _SMO_GAM
-    s[0] = c[ph] * xa + c[ph + 1] * xb + c[ga] * i0 + c[ga + 1] * i1
-    s[1] = c[ph + 2] * xa + c[ph + 3] * xb + c[ga + 2] * i0 + c[ga + 3] * i1
-    return f_hat
+    base = factor * c[_SMO_KD33] * (u - h)
+    k_f = -(g2 / c[_SMO_P0])
+    F0, F1, P10, P11 = c[_SMO_F0], c[_SMO_F1], c[_SMO_P10], c[_SMO_P11]
+    rho, delta, gd, gd0, gd1 = c[_SMO_RHO], c[_SMO_DELTA], c[_SMO_GD], c[_SMO_GD0], c[_SMO_GD1]
+    L, ph, ga = _SMO_L, _SMO_PHI, _SMO_GAM
+    v = 0.0
+    e0 = e1 = 0.0
+    for i in range(nsub):
+        am = (i + 0.5) / nsub          # inputs at the sub-step's middle
+        mi0, mi1, pi = a0 + am * d0, a1 + am * d1, ap + am * dp
+        t_sgn = 0.0
+        if c[_SMO_DEC] != 0.0:
+            t_sgn = 1.0 if pi > 0 else (0.5 if pi == 0 else 0.0)
+        force = base + g2 * fh + t_sgn * pi
+        i0 = c[L] * mi0 + c[L + 1] * mi1
+        i1 = c[L + 2] * mi0 + c[L + 3] * mi1 + force
+        xf0 = c[ph] * xa + c[ph + 1] * xb + c[ga] * i0 + c[ga + 1] * i1
+        xf1 = c[ph + 2] * xa + c[ph + 3] * xb + c[ga + 2] * i0 + c[ga + 3] * i1
+        ae = (i + 1.0) / nsub          # and at its end, where v is taken
+        me0, me1 = a0 + ae * d0, a1 + ae * d1
+        sf = F0 * (xf0 - me0) + F1 * (xf1 - me1)
+        mag = abs(sf)
+        if mag > 0.0:
+            q = delta + gd * rho - mag
+            sig = 2.0 * mag * delta / (q + math.sqrt(q * q + 4.0 * mag * delta))
+            se = sig if sf > 0.0 else -sig
+            v = -rho * se / (sig + delta)
+        else:
+            v = 0.0
+        xa = xf0 + gd0 * v
+        xb = xf1 + gd1 * v
+        e0, e1 = xa - me0, xb - me1
+        fh += dt * k_f * (P10 * e0 + P11 * e1)   # eq. (24)
+    s[0], s[1], s[2], s[3], s[4], s[5] = xa, xb, fh, v, e0, e1
+    s[6], s[7], s[8] = m0, m1, p_hat
+    return fh
 
 
 @njit("UniTuple(float64, 2)(float64[::1], float64[:, ::1], float64[::1], float64[::1], float64, float64, float64, float64[::1], float64[::1], float64, float64, float64, float64)", cache=True, nogil=True)
@@ -173,7 +222,8 @@ class SlidingModeFaultObserver:
     """
 
     def __init__(self, model: ModelDescription | None = None, *, ts: float, decouple: bool = True,
-                 p0: float = DEFAULT_P0, rho: float = SMO_RHO, delta: float = SMO_DELTA, L=SMO_L, Q=SMO_Q):
+                 p0: float = DEFAULT_P0, rho: float = SMO_RHO, delta: float = SMO_DELTA, L=SMO_L, Q=SMO_Q,
+                 substeps: int = SMO_SUBSTEPS):
         model = model or ModelDescription()
         if p0 <= 0:
             raise ValueError(f"p0: expected > 0, got {p0}")
@@ -183,12 +233,17 @@ class SlidingModeFaultObserver:
         self.L = np.asarray(L, float)
         self.P = solve_continuous_lyapunov(self.a0.T, -np.asarray(Q, float))
         self.F = np.array([1.0, 1.0]) @ self.P  # F = D' P (Assumption 4 with C = I)
-        self.phi, self.gam = zoh(self.a0, np.eye(2), ts)
+        if not (isinstance(substeps, int) and substeps >= 1):
+            raise ValueError(f"substeps: expected an integer >= 1, got {substeps!r}")
+        self.substeps = substeps
+        self.phi, self.gam = zoh(self.a0, np.eye(2), ts / substeps)   # one sub-step
+        gam_d = self.gam @ np.ones(2)
         self.kd33 = model.kd33_m * 1e6
         self.n = model.n_nominal
         self._c = np.array([self.F[0], self.F[1], self.P[1, 0], self.P[1, 1], rho, delta, self.kd33, self.n, ts,
-                            p0, float(decouple), *self.L.ravel(), *self.phi.ravel(), *self.gam.ravel()])
-        self._s = np.zeros(6)   # xa, xb, f_hat, v, e0, e1 (see _smo_step)
+                            p0, float(decouple), *self.L.ravel(), *self.phi.ravel(), *self.gam.ravel(),
+                            float(substeps), float(self.F @ gam_d), gam_d[0], gam_d[1]])
+        self._s = np.zeros(10)   # xa, xb, f_hat, v, e0, e1, m0_prev, m1_prev, p_prev, has_prev (see _smo_step)
 
     x = property(lambda self: (float(self._s[0]), float(self._s[1])), doc="(x1, x2) estimate")
     f_hat = property(lambda self: float(self._s[2]), doc="the fault estimate (lost layers, 0, -1, ...)")
@@ -232,8 +287,8 @@ class FaultObserver:
         at about 2200-3000 rad/s)."""
         g, smo = self.hgo, self.smo
         g._s[:] = (y, 0.0, 0.0, g._s[3], y, 1.0)
-        smo._s[0], smo._s[1] = y, 0.0
         smo._s[3:6] = 0.0
+        smo._s[9] = 0.0          # the next step starts the SMO at the HGO's estimate
 
     def step2(self, y: float, u: float, factor: float, h: float) -> tuple[float, float]:
         """``step`` returning (f-hat, p-hat)."""

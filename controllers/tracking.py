@@ -134,6 +134,7 @@ class PID:
     def hold(self, u: float, ref) -> None:
         """A sample without a measurement: the integral waits (nothing to integrate)."""
 
+
     def step_applied(self, y: float, ref) -> float:
         """``step`` then ``applied`` (a PID keeps nothing of the applied command)."""
         return self.step(y, ref)
@@ -446,6 +447,7 @@ class MPC:
         """A sample without a measurement: the model advances with the held command, the
         integral waits."""
         self.applied(u)
+
 
 
 class FFFB:

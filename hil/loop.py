@@ -371,7 +371,7 @@ class Run:
         items = []
         for k, i, f_prev in self.period.backup_events:
             t = k * self.ts
-            items.append(("event", t, f"backup {i + 1} ON: f̂a = {f_prev:.3f} < r{i + 1} = "
+            items.append(("event", t, f"backup {i + 1} ON: f̂a = {f_prev:.4f} < r{i + 1} = "
                                       f"{self.ctrl.realloc.thresholds[i]:g}", "WARN"))
             y = self.trace.y[k]
             items.append(("marker", "tracking/fault_detected", t, float(y) if math.isfinite(y) else 0.0))
