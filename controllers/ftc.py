@@ -132,6 +132,8 @@ class FaultTolerantController:
         self.h_prev = 0.0
         self.n = self.model.n_nominal
         self.f_hat = 0.0
+        self.psi_hat = 1.0     # the scheduled observer's temperature factor (set_temperature)
+        self.temperature_c: float | None = None
         self._gap = 0        # consecutive steps without a measurement
         self._holdoff = 0    # steps left before backup switching may act again
         self._k = 0          # steps taken; the histories of f-hat and the integral (_hand_over)
@@ -159,6 +161,13 @@ class FaultTolerantController:
         if onset is not None and hasattr(self.tracking, "integral"):
             self.tracking.integral = float(hist_i[onset])
             self.hand_overs.append((k, (k - onset) % HISTORY))
+
+    def set_temperature(self, temp_c: float) -> None:
+        """The measured (internal thermocouple) temperature: the scheduled observer takes
+        psi-hat from the model's identified table there; the others ignore it."""
+        self.temperature_c = float(temp_c)
+        if self.observer is not None and self.observer.kind == "scheduled":
+            self.psi_hat = self.model.psi_at(temp_c)
 
     def _step_then_applied(self, y: float, ref) -> float:
         """For a tracking controller without ``step_applied``."""
@@ -223,7 +232,7 @@ class FaultTolerantController:
         if observer is not None:
             factor = (self.n_on + self.f_ar) / self.n   # trap 4
             f_prev = self.f_hat
-            self.f_hat, p_hat = observer.step2(y, self.u_prev, factor, self.h_prev)
+            self.f_hat, p_hat = observer.step2(y, self.u_prev, factor, self.h_prev, self.psi_hat)
             if self._holdoff:
                 self._holdoff -= 1
             elif self.reallocate and measured:

@@ -254,15 +254,34 @@ class SlidingModeFaultObserver:
         return _smo_step(self._s, self._c, xh12[0], xh12[1], p_hat, u, factor, h)
 
 
+OBSERVER_KINDS = ("fdesmo", "smo", "scheduled")
+
+
 class FaultObserver:
-    """HGO + TPO + FDeSMO (or SMO): the whole diagnostic chain of Fig. 5."""
+    """HGO + TPO + FDeSMO (or SMO): the whole diagnostic chain of Fig. 5.
+
+    ``kind="scheduled"`` (this bench's diagnosis, beyond the paper; issue 14): the plain SMO
+    on the model scheduled on the measured temperature. The paper's FDeSMO compensates
+    temperature through the TPO's p-hat and a sign gate, which drops the compensation
+    right after a breakdown, so a hot breakdown (psi = 1.15 at 60 °C) reads 5 psi - 6 =
+    -0.25 and is missed (trap 8). Here the bench knows more than the paper's observer uses:
+    the internal thermocouple on the bus (NODE_TEMPS) and psi(T) identified by
+    ``hil identify``. Every force term of the chain takes psi-hat(T) u instead of u
+    (``step2``'s ``psi``), so the model's output matches the plant's at any temperature and
+    f-hat measures lost layers alone: -1 after a breakdown at 19-60 °C, 0 without, with no
+    gate and no retuning per temperature. psi-hat comes from the model's table
+    (``ModelDescription.psi_at``); a model without one cannot be scheduled (refused)."""
 
     def __init__(self, model: ModelDescription | None = None, *, ts: float, kind: str = "fdesmo",
                  p0: float = DEFAULT_P0):
-        if kind not in ("fdesmo", "smo"):
-            raise ValueError(f"observer: expected 'fdesmo' or 'smo', got {kind!r}")
+        if kind not in OBSERVER_KINDS:
+            raise ValueError(f"observer: expected one of {', '.join(OBSERVER_KINDS)}, got {kind!r}")
         model = model or ModelDescription()
+        if kind == "scheduled" and not model.psi:
+            raise ValueError("observer 'scheduled': the model has no psi(T) table to schedule on; identify one "
+                             "from sweeps at several temperatures (hil identify) or use models/node-psi.toml")
         self.kind = kind
+        self.model = model
         self.hgo = HGO(model, ts=ts)
         self.tpo = TPO(model)
         self.smo = SlidingModeFaultObserver(model, ts=ts, decouple=(kind == "fdesmo"), p0=p0)
@@ -290,9 +309,10 @@ class FaultObserver:
         smo._s[3:6] = 0.0
         smo._s[9] = 0.0          # the next step starts the SMO at the HGO's estimate
 
-    def step2(self, y: float, u: float, factor: float, h: float) -> tuple[float, float]:
-        """``step`` returning (f-hat, p-hat)."""
+    def step2(self, y: float, u: float, factor: float, h: float, psi: float = 1.0) -> tuple[float, float]:
+        """``step`` returning (f-hat, p-hat); ``psi``: the temperature factor the model is
+        scheduled on (``kind="scheduled"``; 1.0, the nominal model, for the others)."""
         g, t = self.hgo, self.tpo
         f_hat, t.p = _chain_step(g._s, g.ad, g._g0, g._g1, g.kd33, t.k_m, t.b_m, self.smo._s, self.smo._c,
-                                 y, u, factor, h)
+                                 y, psi * u, factor, h)
         return f_hat, t.p

@@ -240,6 +240,8 @@ class VirtualNode:
             self.bad.wrong_state += 1
         if changed:
             self.send_status()
+            if self.state == P.STATE_RUNNING:
+                self.send_temps()   # the bench has the temperatures from the run's first sample
             if self.state == P.STATE_RUNNING and self.clock == "lockstep":
                 # lock-step: sample 0 of the run, the bench's first measurement. In real time
                 # the next tick brings it (an extra frame here would repeat a sample number).

@@ -17,13 +17,15 @@ File format (every key is checked; unknown keys are rejected with file, step and
     controllers = ["pid", "mpc", "fffb"]
     observers = ["fdesmo", "smo"]
     faults = { none = [], paper = ["3@max>1.4", "5@min>3.1"] }
+    bus_faults = { clean = [], dup = ["dup:cmd@1.0"] }   # optional: swept like faults
     seeds = [0]
 
 Kinds:
 
 * ``run``: closed loop, the product temperatures x controllers x observers x fault
-  cases x seeds; optional reference, duration_s, model (a model file, or the name of
-  an ``identify`` step of this campaign), ki, noise_um.
+  cases x bus-fault cases x seeds; optional reference, duration_s, model (a model file,
+  or the name of an ``identify`` step of this campaign), ki, noise_um, bus_faults (named
+  lists of ``--bus-fault`` specs; a case id then carries the bus-fault case's name).
 * ``characterize``: open loop, temperatures x drives x seeds (drives as ``--drive``).
 * ``soak``: a chamber soak to each temperature through the heater's setpoint, the
   idle soak fast-forwarded on the lock-step clock; records the settling time.
@@ -31,7 +33,8 @@ Kinds:
   writes ``DIR/<name>/model.toml``.
 * ``montecarlo``: ``cases`` random breakdowns (time in ``fault_time_s`` = [lo, hi],
   layer from ``layers``, temperature in ``temperature_c`` = [lo, hi]), for each of the
-  ``observers``, drawn from the campaign seed: the same file gives the same cases.
+  ``observers`` (``scheduled`` needs ``model``, a file with a psi table), drawn from the
+  campaign seed: the same file gives the same cases.
 
 Running: every case writes its own folder ``DIR/cases/<case id>/``; each finished case
 (completed or failed, with its error) is appended to ``DIR/results.jsonl`` as one line
@@ -59,18 +62,19 @@ from pathlib import Path
 import numpy as np
 
 from .config import CONTROLLERS, OBSERVERS, PAPER_FAULTS, RunConfig, parse_faults
+from .references import reference
 from .errors import ConfigError, HilError
 
 KINDS = ("run", "characterize", "soak", "identify", "montecarlo")
 COMMON = {"name", "kind", "description"}
 KEYS = {
     "run": COMMON | {"temperatures", "controllers", "observers", "faults", "seeds", "reference", "duration_s",
-                     "model", "ki", "noise_um"},
+                     "model", "ki", "noise_um", "bus_faults"},
     "characterize": COMMON | {"temperatures", "drives", "seeds", "duration_s", "plant", "setpoint_c", "warmup_s"},
     "soak": COMMON | {"temperatures", "start_c", "tolerance_c", "max_hours"},
     "identify": COMMON | {"from", "thresholds"},
     "montecarlo": COMMON | {"cases", "observers", "controller", "temperature_c", "fault_time_s", "layers",
-                            "reference", "duration_s", "when"},
+                            "reference", "duration_s", "when", "model", "after_fault_s"},
 }
 CAMPAIGN_KEYS = {"name", "description", "seed"}
 DEFAULT_KEYS = {"reference", "duration_s", "ki", "noise_um", "seeds"}
@@ -197,6 +201,18 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
                 parse_faults(specs)
             except ConfigError as e:
                 raise _err(path, where, f"faults.{fname}: {e}") from None
+        bus_faults = st.get("bus_faults", {"clean": []})
+        if not isinstance(bus_faults, dict) or not bus_faults:
+            raise _err(path, where, "bus_faults: expected a table of named bus-fault cases, e.g. "
+                                    "{ clean = [], dup = [\"dup:cmd@1.0\"] }")
+        from .interfaces.faults import BusFaultSpecError, parse_bus_faults
+        for bname, specs in bus_faults.items():
+            if not isinstance(specs, list) or not all(isinstance(x, str) for x in specs):
+                raise _err(path, where, f"bus_faults.{bname}: expected a list of bus-fault specs")
+            try:
+                parse_bus_faults(specs)
+            except BusFaultSpecError as e:
+                raise _err(path, where, f"bus_faults.{bname}: {e}") from None
         model = st.get("model")
         needs = None
         if model is not None:
@@ -209,13 +225,17 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
                                         f"got {model!r}")
         base = {k: st.get(k, defaults.get(k)) for k in ("reference", "duration_s", "ki", "noise_um")}
         base["reference"] = base["reference"] or "paper"
-        for t, c, o, (fname, specs), s in product(temps, ctrls, obss, faults.items(), seeds):
+        for t, c, o, (fname, specs), (bname, bspecs), s in product(temps, ctrls, obss, faults.items(),
+                                                                    bus_faults.items(), seeds):
             params = {"controller": c, "observer": o, "temperature_c": t, "faults": list(specs), "seed": s,
                       **{k: v for k, v in base.items() if v is not None}}
+            if bspecs:
+                params["bus_faults"] = list(bspecs)
             if model is not None and needs is None:
                 params["model"] = str(model)
-            cid = f"{name}/{c}-{o}-{t:g}C-{_slug(fname)}-s{s}"
-            cases.append(Case(cid, name, kind, {**params, "fault_case": fname}, needs))
+            cid = f"{name}/{c}-{o}-{t:g}C-{_slug(fname)}" + (f"-{_slug(bname)}" if "bus_faults" in st else "") + f"-s{s}"
+            cases.append(Case(cid, name, kind, {**params, "fault_case": fname,
+                                                **({"bus_fault_case": bname} if "bus_faults" in st else {})}, needs))
     elif kind == "characterize":
         temps = _list(path, where, st, "temperatures")
         drives = _list(path, where, st, "drives", str)
@@ -254,7 +274,11 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
         n = st.get("cases")
         if not isinstance(n, int) or n < 1:
             raise _err(path, where, f"cases: expected a positive integer, got {n!r}")
-        obss = _list(path, where, st, "observers", str, ("fdesmo", "smo"), default=["fdesmo", "smo"])
+        obss = _list(path, where, st, "observers", str, [o for o in OBSERVERS if o != "none"],
+                     default=["fdesmo", "smo"])
+        mc_model = st.get("model")
+        if mc_model is not None and (not isinstance(mc_model, str) or not Path(mc_model).is_file()):
+            raise _err(path, where, f"model: expected a model file, got {mc_model!r}")
         ctrl = st.get("controller", "mpc")
         if ctrl not in CONTROLLERS or ctrl == "open-loop":
             raise _err(path, where, f"controller: expected pid, mpc or fffb, got {ctrl!r}")
@@ -267,6 +291,10 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
         rng = np.random.default_rng([seed0, 7919])
         ref = st.get("reference", defaults.get("reference", "paper"))
         dur = st.get("duration_s", defaults.get("duration_s"))
+        after = st.get("after_fault_s")
+        if after is not None and (isinstance(after, bool) or not isinstance(after, (int, float)) or not after > 0):
+            raise _err(path, where, f"after_fault_s: expected a number of seconds > 0, got {after!r}")
+        full = reference(ref, ts=4e-4, duration_s=dur).duration_s if after is not None else None
         for i in range(n):
             temp = round(float(rng.uniform(t_lo, t_hi)), 1)
             tf = round(float(rng.uniform(f_lo, f_hi)), 4)
@@ -276,7 +304,13 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
             for o in obss:
                 params = {"controller": ctrl, "observer": o, "temperature_c": temp, "faults": [spec], "seed": seed,
                           "reference": ref, "fault_case": f"mc{i:03d}"}
-                if dur is not None:
+                if mc_model is not None:
+                    params["model"] = mc_model
+                if after is not None:   # the case ends after_fault_s after its breakdown (the next
+                    # extremum for when = max/min can come up to a period later: 1 s more)
+                    end = tf + float(after) + (0.0 if when == "time" else 1.0)
+                    params["duration_s"] = round(min(full, end), 4)
+                elif dur is not None:
                     params["duration_s"] = float(dur)
                 cases.append(Case(f"{name}/{i:03d}-{o}-{temp:g}C-L{layer}-t{tf:g}", name, kind, params))
     # validate every run-like case now, so a bad reference fails before hours of work
@@ -284,7 +318,7 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
         if kind in ("run", "characterize", "montecarlo"):
             try:
                 _run_config(c.params, Path("/nonexistent")).validate()
-                from .references import drive, reference
+                from .references import drive
                 if kind == "characterize":
                     drive(c.params["drive"], ts=4e-4, duration_s=c.params.get("duration_s"))
                 else:
@@ -295,7 +329,7 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
 
 
 def _run_config(params: dict, out: Path, model: str | None = None) -> RunConfig:
-    p = {k: v for k, v in params.items() if k != "fault_case"}
+    p = {k: v for k, v in params.items() if k not in ("fault_case", "bus_fault_case")}
     if model is not None:
         p["model"] = model
     return RunConfig(out=str(out), progress=False, **p)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from .errors import ConfigError
 
 CONTROLLERS = ("pid", "mpc", "fffb", "open-loop")
-OBSERVERS = ("fdesmo", "smo", "none")
+OBSERVERS = ("fdesmo", "smo", "scheduled", "none")
 PAPER_FAULTS = ("3@max>1.4", "5@min>3.1")
 
 

@@ -107,7 +107,7 @@ class Run:
         except ModelFileError as e:   # controllers know nothing of the CLI: name the option here
             raise ConfigError(f"--model: {e}") from None
         except ValueError as e:       # a model that loads but cannot build the controller
-            where = f"--model {cfg.model}" if cfg.model else "the built-in model"
+            where = f"--model {cfg.model}" if cfg.model else "the built-in model (no --model)"
             raise ConfigError(f"{where}: cannot build the {cfg.controller} controller: {e}") from None
         self.preview = (getattr(self.ctrl.tracking, "p", 10) + 1) if self.ctrl else 0
         if cfg.controller == "open-loop":
@@ -510,14 +510,30 @@ class Run:
             self.sim.close()
 
     def _drift(self, k: int, valid: np.ndarray) -> dict:
-        """Open loop: displacement drift (µm/s, least-squares slope) and the internal
-        thermocouple's rise over the run (thermal expansion while heating)."""
+        """Open loop: the displacement's drift (least-squares slope, µm/s) and the internal
+        thermocouple's trend, each reported only where it means something (decision, issue
+        14): the displacement's slope only under a constant drive (a hold: under a sine or a
+        step the slope of the whole record is the drive's, not a drift), the thermocouple's
+        rate only when it stands out of its noise (more than 3 standard errors of the
+        fitted slope; at a constant temperature the fit is noise). ``note`` says why a
+        value is null."""
         temps = np.array(self.temps_seen) if self.temps_seen else np.zeros((0, 4))
         t = self.trace.t
-        return {"um_per_s": _drift_fit(t[:k][valid], self.trace.y[:k][valid]),
-                "internal_tc_rise_c": float(temps[-1, 3] - temps[0, 3]) if len(temps) > 1 else None,
-                "internal_tc_rate_c_per_min": (60 * _drift_fit(temps[:, 0], temps[:, 3]) if len(temps) > 10
-                                               else None)}
+        drv = self.profile.values[:k]
+        const = k > 10 and float(np.ptp(drv)) < 1e-9
+        out = {"um_per_s": _drift_fit(t[:k][valid], self.trace.y[:k][valid]) if const else None,
+               "internal_tc_rise_c": float(temps[-1, 3] - temps[0, 3]) if len(temps) > 1 else None,
+               "internal_tc_rate_c_per_min": None, "note": []}
+        if not const:
+            out["note"].append("no displacement drift: the drive is not constant")
+        if len(temps) > 10:
+            slope, se = _slope_se(temps[:, 0], temps[:, 3])
+            if abs(slope) > 3 * se:
+                out["internal_tc_rate_c_per_min"] = 60 * slope
+            else:
+                out["note"].append("no thermocouple rate: its trend is within its noise (3 standard errors)")
+        out["note"] = "; ".join(out["note"]) or None
+        return out
 
     def _metrics(self, truth: dict, wall: float) -> dict:
         cfg, k = self.cfg, self.period.k
@@ -533,7 +549,7 @@ class Run:
         thresholds = self.ctrl.realloc.thresholds if self.ctrl else (-0.5, -0.6)
         if self.has_obs and valid.any():
             faults, diag = M.fault_metrics(t[valid], e[valid], tr.f_hat[:k][valid], tr.backups[:k][valid] > 0.5,
-                                           truth.get("faults", []), thresholds, self.ts)
+                                           truth.get("faults", []), thresholds, self.ts, u=tr.u[:k][valid])
         else:
             faults = [{"layer": f["layer"], "t_fault_s": f["t_fault_s"], "t_detected_s": None, "t_backup_on_s": None,
                        "backup_layer": None, "convergence_s": None} for f in truth.get("faults", [])]
@@ -627,6 +643,16 @@ def _iso(t: float | None) -> str | None:
 
 def _drift_fit(t: np.ndarray, y: np.ndarray) -> float | None:
     return float(np.polyfit(t, y, 1)[0]) if len(t) > 10 else None
+
+
+def _slope_se(t: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope of y(t) and its standard error."""
+    tc = t - t.mean()
+    sxx = float(np.sum(tc * tc))
+    slope = float(np.sum(tc * (y - y.mean())) / sxx)
+    resid = y - (y.mean() + slope * tc)
+    se = float(np.sqrt(np.sum(resid * resid) / max(len(t) - 2, 1) / sxx))
+    return slope, se
 
 
 def run(cfg: RunConfig) -> dict:

@@ -13,12 +13,20 @@ Definitions (decisions where the paper is silent):
   alarm.
 * Convergence (Table IV): from backup activation until |e| stays below
   max(0.05 µm, 1.2 x max|e| over the 20 ms before the fault) for 10 ms.
+* Observability (decision, issue 14): a breakdown at a low drive changes the output by
+  little (one layer of d33 (u - h) / n: 0.28 µm at 25 V) and the fault signal of eq. (5),
+  G = kd33 (u - h) / n, shrinks with the drive, so no observer can see it before the drive
+  returns. ``observable_at_s`` is the first sample at or after the breakdown at which the
+  command on the operational layers is at least U_OBSERVABLE = 25 V (a quarter of full
+  scale: G at a quarter of its mid-stroke value); ``observable_delay_s`` is the detection
+  counted from there. ``detection_delay_s`` stays counted from the breakdown itself.
 """
 from __future__ import annotations
 
 import numpy as np
 
 SCHEMA = 1
+U_OBSERVABLE = 25.0
 
 
 def json_safe(obj):
@@ -78,7 +86,7 @@ def convergence_time(t: np.ndarray, e: np.ndarray, t_fault: float, t_on: float, 
 
 
 def fault_metrics(t: np.ndarray, e: np.ndarray, f_hat: np.ndarray, backups: np.ndarray, truth_faults: list,
-                  thresholds, ts: float) -> tuple[list, dict]:
+                  thresholds, ts: float, u: np.ndarray | None = None) -> tuple[list, dict]:
     faults = sorted(truth_faults, key=lambda f: f["t_fault_s"])
     on_times = []
     for k in range(backups.shape[1] if backups.size else 0):
@@ -89,7 +97,12 @@ def fault_metrics(t: np.ndarray, e: np.ndarray, f_hat: np.ndarray, backups: np.n
         tf = f["t_fault_s"]
         t_next = faults[i + 1]["t_fault_s"] if i + 1 < len(faults) else np.inf
         row = {"layer": f["layer"], "t_fault_s": tf, "t_detected_s": None, "t_backup_on_s": None,
-               "backup_layer": None, "convergence_s": None, "detection_delay_s": None}
+               "backup_layer": None, "convergence_s": None, "detection_delay_s": None,
+               "observable_at_s": None, "observable_delay_s": None}
+        if u is not None:
+            k0 = int(np.searchsorted(t, tf - 1e-12))
+            above = np.flatnonzero(u[k0:] >= U_OBSERVABLE)
+            row["observable_at_s"] = float(t[k0 + above[0]]) if above.size else None
         # the first backup not yet used that switched on after this fault, before the next one
         for k, t_on in enumerate(on_times):
             if k in used or t_on is None or not tf <= t_on < t_next + 1e-9:
@@ -101,6 +114,8 @@ def fault_metrics(t: np.ndarray, e: np.ndarray, f_hat: np.ndarray, backups: np.n
             row.update(t_detected_s=t_det, t_backup_on_s=t_on, backup_layer=1 if k == 0 else 8,
                        detection_delay_s=t_det - tf,
                        convergence_s=convergence_time(t, e, tf, t_on, ts) if e.size else None)
+            if row["observable_at_s"] is not None:
+                row["observable_delay_s"] = max(t_det - row["observable_at_s"], 0.0)
             break
         out.append(row)
     false_alarms = sum(1 for k, t_on in enumerate(on_times) if t_on is not None and k not in used)

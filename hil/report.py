@@ -80,18 +80,23 @@ def tables(cases: list[dict]) -> dict:
                        "false_alarms": sum(c["metrics"]["diagnosis"]["false_alarms"] for c in fl)})
     mc = []
     mcs = [c for c in cases if c["status"] == "completed" and c["kind"] == "montecarlo" and c.get("metrics")]
-    for obs in ("fdesmo", "smo"):
+    for obs in ("fdesmo", "smo", "scheduled"):
         sel = [c for c in mcs if c["params"]["observer"] == obs]
         if not sel:
             continue
         faults = [f for c in sel for f in c["metrics"]["faults"]]
-        delays = np.array([f["detection_delay_s"] for f in faults if f.get("detection_delay_s") is not None])
+        raw = np.array([f["detection_delay_s"] for f in faults if f.get("detection_delay_s") is not None])
+        # delays from observability (metrics.py: the command at >= 25 V), else from the breakdown
+        delays = np.array([f["observable_delay_s"] if f.get("observable_delay_s") is not None
+                           else f["detection_delay_s"] for f in faults if f.get("detection_delay_s") is not None])
         mc.append({"observer": obs, "cases": len(sel), "faults": len(faults),
                    "detected": int(len(delays)), "detection_rate": len(delays) / max(len(faults), 1),
                    "false_alarms": sum(c["metrics"]["diagnosis"]["false_alarms"] for c in sel),
                    "delay_p50_ms": 1e3 * float(np.percentile(delays, 50)) if len(delays) else None,
                    "delay_p90_ms": 1e3 * float(np.percentile(delays, 90)) if len(delays) else None,
                    "delay_max_ms": 1e3 * float(delays.max()) if len(delays) else None,
+                   "delay_from_breakdown_p50_ms": 1e3 * float(np.percentile(raw, 50)) if len(raw) else None,
+                   "delay_from_breakdown_p90_ms": 1e3 * float(np.percentile(raw, 90)) if len(raw) else None,
                    "delays_ms": (1e3 * delays).round(2).tolist()})
     expansion = [{"case": c["id"], "temperature_c": c["params"]["temperature_c"],
                   "setpoint_c": c["params"].get("setpoint_c"), **(c["metrics"].get("drift") or {})}
@@ -135,10 +140,15 @@ def write_report(out: Path, camp, done: dict) -> dict:
     if tab["montecarlo"]:
         lines += ["## Monte Carlo breakdowns", "",
                   _md(["observer", "faults", "detected", "rate", "false alarms", "delay p50 (ms)", "p90 (ms)",
-                       "max (ms)"],
-                      [(r["observer"], r["faults"], r["detected"], f"{100 * r['detection_rate']:.0f} %",
+                       "max (ms)", "from the breakdown: p50 (ms)", "p90 (ms)"],
+                      [(r["observer"], r["faults"], r["detected"], f"{100 * r['detection_rate']:.1f} %",
                         r["false_alarms"], _f(r["delay_p50_ms"], "{:.1f}"), _f(r["delay_p90_ms"], "{:.1f}"),
-                        _f(r["delay_max_ms"], "{:.1f}")) for r in tab["montecarlo"]]), ""]
+                        _f(r["delay_max_ms"], "{:.1f}"), _f(r.get("delay_from_breakdown_p50_ms"), "{:.1f}"),
+                        _f(r.get("delay_from_breakdown_p90_ms"), "{:.1f}")) for r in tab["montecarlo"]]),
+                  "", "Delays are counted from when the breakdown is observable: the first sample at or after it "
+                      "with the command at 25 V or more (below that a lost layer moves the output by less than "
+                      "0.28 µm and the fault signal of eq. 5 is a quarter of its mid-stroke value); the last two "
+                      "columns count from the breakdown itself.", ""]
     for ident in tab["identification"]:
         lines += ["## Identified model", "",
                   f"k/m = {ident['k_m']:.4g} 1/s², b/m = {ident['b_m']:.4g} 1/s "

@@ -74,8 +74,14 @@ def test_shipped_campaigns_are_valid():
     counts = {f: len(load(os.path.join(root, f)).cases) for f in sorted(os.listdir(root)) if f.endswith(".toml")}
     assert counts["paper.toml"] == 4 + 24 + 4
     assert counts["characterize.toml"] == 2 + 8 + 1 + 1
-    assert counts["montecarlo.toml"] == 120
-    assert set(counts) >= {"paper.toml", "characterize.toml", "identify.toml", "montecarlo.toml"}
+    assert counts["montecarlo.toml"] == 3000            # 1000 breakdowns x 3 observers
+    assert counts["psi.toml"] == 7 * 2 + 1
+    assert set(counts) >= {"paper.toml", "characterize.toml", "identify.toml", "montecarlo.toml", "psi.toml"}
+    mc = load(os.path.join(root, "montecarlo.toml")).cases
+    # each case ends 0.4 s after its breakdown, within the paper reference's 3.21 s
+    for c in mc[:30]:
+        t = float(c.params["faults"][0].split("@")[1])
+        assert c.params["duration_s"] == pytest.approx(min(3.21, t + 0.4))
 
 
 def test_montecarlo_cases_are_drawn_from_the_campaign_seed(tmp_path):
