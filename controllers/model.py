@@ -11,6 +11,7 @@ the same voltage) to µm.
 """
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -51,21 +52,44 @@ class ModelDescription:
         return self.g_num[-1] / self.g_den[-1]
 
     def validate(self, where: str = "model") -> None:
+        """Every value finite and in a range a DPSA can have (one line naming the key): a
+        model that validates can build every controller and observer without overflow."""
+        def bad(key, want, got):
+            raise ModelFileError(f"{where}: {key}: expected {want}, got {got!r}")
+
+        def finite(x):
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+        for name, hi in (("k_m", 1e12), ("b_m", 1e8), ("kd33_m", 1e6), ("u_max", 1000.0)):
+            v = getattr(self, name)
+            if not (finite(v) and 0 < v <= hi):
+                bad(name, f"a finite number > 0 and <= {hi:g}", v)
+        if isinstance(self.n_nominal, bool) or not isinstance(self.n_nominal, int) or not 1 <= self.n_nominal <= 8:
+            bad("n_nominal", "an integer 1-8 (operational layers)", self.n_nominal)
         if len(self.pi_weights) != len(self.pi_thresholds):
             raise ModelFileError(f"{where}: pi_weights and pi_thresholds: expected equal lengths, got "
                                  f"{len(self.pi_weights)} and {len(self.pi_thresholds)}")
-        if any(not r >= 0 for r in self.pi_thresholds):
-            raise ModelFileError(f"{where}: pi_thresholds: expected every threshold >= 0 (eq. 4), "
-                                 f"got {list(self.pi_thresholds)}")
-        for name in ("k_m", "b_m", "kd33_m", "u_max"):
-            if not getattr(self, name) > 0:
-                raise ModelFileError(f"{where}: {name}: expected > 0, got {getattr(self, name)}")
+        for key, vals, lo, hi in (("pi_weights", self.pi_weights, -10.0, 10.0),
+                                  ("pi_thresholds", self.pi_thresholds, 0.0, self.u_max)):
+            for i, x in enumerate(vals):
+                if not (finite(x) and lo <= x <= hi):
+                    bad(f"{key}[{i}]", f"a finite number {lo:g}..{hi:g}" + (" (eq. 4: >= 0)" if lo == 0 else ""), x)
+        for key, vals in (("g_num", self.g_num), ("g_den", self.g_den)):
+            if not vals or not all(finite(x) for x in vals):
+                bad(key, "a list of finite numbers", list(vals))
+        if not any(x != 0 for x in self.g_num):
+            bad("g_num", "a non-zero numerator (G(s) = 0 cannot be controlled or inverted)", list(self.g_num))
         if len(self.g_den) < 2 or self.g_den[0] == 0:
             raise ModelFileError(f"{where}: g_den: expected a polynomial with a non-zero leading coefficient")
         if len(self.g_num) > len(self.g_den):
             raise ModelFileError(f"{where}: g_num: expected a proper transfer function (degree <= g_den)")
         if not np.all(np.real(np.roots(self.g_den)) < 0):
             raise ModelFileError(f"{where}: g_den: expected a stable denominator")
+        for t, v in self.psi.items():
+            if not (finite(t) and -100 <= t <= 300):
+                bad("psi", "temperatures as finite numbers -100..300 °C", t)
+            if not (finite(v) and 0.1 <= v <= 10):
+                bad(f"psi.{t:g}", "a finite factor 0.1..10", v)
 
     def to_toml(self) -> str:
         d = asdict(self)
@@ -91,6 +115,12 @@ class ModelDescription:
             data = tomllib.loads(path.read_text())
         except FileNotFoundError:
             raise ModelFileError(f"{path}: no such model file") from None
+        except IsADirectoryError:
+            raise ModelFileError(f"{path}: is a folder; expected a model file (TOML)") from None
+        except UnicodeDecodeError:
+            raise ModelFileError(f"{path}: not a text file; expected a model file (TOML)") from None
+        except OSError as e:
+            raise ModelFileError(f"{path}: cannot read it: {e.strerror}") from None
         except tomllib.TOMLDecodeError as e:
             raise ModelFileError(f"{path}: not valid TOML: {e}") from None
         return cls.from_dict(data, where=str(path))
@@ -103,8 +133,9 @@ class ModelDescription:
             if k not in known:
                 raise ModelFileError(f"{where}: unknown key '{k}'; expected one of {sorted(known)}")
             if k in ("pi_weights", "pi_thresholds", "g_num", "g_den"):
-                if not isinstance(v, list) or not all(isinstance(x, (int, float)) for x in v):
-                    raise ModelFileError(f"{where}: {k}: expected a list of numbers")
+                if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                      for x in v):
+                    raise ModelFileError(f"{where}: {k}: expected a list of numbers, got {v!r}")
                 v = tuple(float(x) for x in v)
             elif k == "psi":
                 if not isinstance(v, dict):
@@ -116,9 +147,9 @@ class ModelDescription:
             elif k == "source":
                 v = str(v)
             elif k == "n_nominal":
-                if not isinstance(v, int):
-                    raise ModelFileError(f"{where}: n_nominal: expected an integer")
-            elif not isinstance(v, (int, float)):
+                if isinstance(v, bool) or not isinstance(v, int):
+                    raise ModelFileError(f"{where}: n_nominal: expected an integer 1-8, got {v!r}")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ModelFileError(f"{where}: {k}: expected a number, got {v!r}")
             kw[k] = v
         m = cls(**kw)

@@ -47,6 +47,7 @@ Dask cluster. Results do not depend on the executor: every case is seeded.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import sys
@@ -61,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import CONTROLLERS, OBSERVERS, PAPER_FAULTS, RunConfig, parse_faults
+from .config import CONTROLLERS, OBSERVERS, PAPER_FAULTS, RunConfig, parse_faults, prepare
 from .references import reference
 from .errors import ConfigError, HilError
 
@@ -118,8 +119,8 @@ def _list(path, where, step, key, kind=float, allowed=None, default=None):
         raise _err(path, where, f"{key}: expected a non-empty list, got {v!r}")
     out = []
     for x in v:
-        if kind is float and (isinstance(x, bool) or not isinstance(x, (int, float))):
-            raise _err(path, where, f"{key}: expected numbers, got {x!r}")
+        if kind is float and (isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)):
+            raise _err(path, where, f"{key}: expected finite numbers, got {x!r}")
         if kind is int and (isinstance(x, bool) or not isinstance(x, int)):
             raise _err(path, where, f"{key}: expected integers, got {x!r}")
         if kind is str and not isinstance(x, str):
@@ -132,9 +133,10 @@ def _list(path, where, step, key, kind=float, allowed=None, default=None):
 
 def _range(path, where, step, key, default):
     v = step.get(key, default)
-    if (not isinstance(v, list) or len(v) != 2 or not all(isinstance(x, (int, float)) for x in v)
+    if (not isinstance(v, list) or len(v) != 2
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
             or v[0] > v[1]):
-        raise _err(path, where, f"{key}: expected [low, high], got {v!r}")
+        raise _err(path, where, f"{key}: expected [low, high] of finite numbers, low <= high, got {v!r}")
     return float(v[0]), float(v[1])
 
 
@@ -144,6 +146,12 @@ def load(path: str | Path) -> Campaign:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such campaign file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder; expected a campaign file (TOML)") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file; expected a campaign file (TOML)") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read it: {e.strerror}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
     for k in data:
@@ -162,7 +170,9 @@ def load(path: str | Path) -> Campaign:
     steps = data.get("steps")
     if not isinstance(steps, list) or not steps:
         raise _err(path, "steps", "expected at least one [[steps]] table")
-    camp = Campaign(path, str(head["name"]), str(head.get("description", "")), int(head.get("seed", 0)))
+    from . import validate as V
+    seed = V.number("seed", head.get("seed", 0), lo=0, hi=V.SEED_MAX, integer=True, where=f"{path}: [campaign]: ")
+    camp = Campaign(path, str(head["name"]), str(head.get("description", "")), seed)
     names: dict[str, str] = {}
     for i, st in enumerate(steps):
         name = st.get("name")
@@ -180,6 +190,9 @@ def load(path: str | Path) -> Campaign:
         cases = _expand(path, where, name, kind, st, defaults, names, camp.seed)
         names[name] = kind
         camp.steps.append((name, kind, cases))
+        if sum(len(c) for _n, _k, c in camp.steps) > V.MAX_CASES:
+            raise _err(path, where, f"the campaign would have more than {V.MAX_CASES} cases; expected a smaller "
+                                    "matrix (or split it into several campaigns)")
     return camp
 
 
@@ -255,25 +268,31 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
                 params["plant"] = dict(st["plant"])
             cases.append(Case(f"{name}/{_slug(d)}-{t:g}C-s{s}", name, kind, params))
     elif kind == "soak":
+        from . import validate as V
         temps = _list(path, where, st, "temperatures")
+        w = f"{path}: {where}: "
+        start = V.number("start_c", st.get("start_c", 22.0), lo=-40.0, hi=150.0, unit="°C", where=w)
+        tol = V.number("tolerance_c", st.get("tolerance_c", 0.2), lo=0, lo_open=True, hi=10.0, unit="°C", where=w)
+        hours = V.number("max_hours", st.get("max_hours", 6.0), lo=0, lo_open=True, hi=V.MAX_SOAK_HOURS, unit="h",
+                         where=w)
         for t in temps:
-            cases.append(Case(f"{name}/{t:g}C", name, kind, {"temperature_c": t,
-                                                            "start_c": float(st.get("start_c", 22.0)),
-                                                            "tolerance_c": float(st.get("tolerance_c", 0.2)),
-                                                            "max_hours": float(st.get("max_hours", 6.0))}))
+            V.number("temperatures", t, lo=0.0, hi=150.0, unit="°C (the heater's setpoint range)", where=w)
+            cases.append(Case(f"{name}/{t:g}C", name, kind, {"temperature_c": t, "start_c": start,
+                                                            "tolerance_c": tol, "max_hours": hours}))
     elif kind == "identify":
         src = st.get("from")
         if src not in names or names[src] != "characterize":
             raise _err(path, where, f"from: expected the name of an earlier characterize step, got {src!r}")
-        from .identify import THRESHOLD_CHOICES
+        from .config import THRESHOLD_CHOICES
         thr = st.get("thresholds", "eq3")
         if thr not in THRESHOLD_CHOICES:
             raise _err(path, where, f"thresholds: expected one of {', '.join(THRESHOLD_CHOICES)}, got {thr!r}")
         cases.append(Case(f"{name}/model", name, kind, {"from": src, "thresholds": thr}))
     elif kind == "montecarlo":
         n = st.get("cases")
-        if not isinstance(n, int) or n < 1:
-            raise _err(path, where, f"cases: expected a positive integer, got {n!r}")
+        from . import validate as V
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= V.MAX_CASES:
+            raise _err(path, where, f"cases: expected an integer 1-{V.MAX_CASES}, got {n!r}")
         obss = _list(path, where, st, "observers", str, [o for o in OBSERVERS if o != "none"],
                      default=["fdesmo", "smo"])
         mc_model = st.get("model")
@@ -313,19 +332,34 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
                 elif dur is not None:
                     params["duration_s"] = float(dur)
                 cases.append(Case(f"{name}/{i:03d}-{o}-{temp:g}C-L{layer}-t{tf:g}", name, kind, params))
-    # validate every run-like case now, so a bad reference fails before hours of work
+    # validate every run-like case now, exactly as the run will (hil.config.prepare), so a
+    # file that checks runs, and a bad value fails before hours of work
     for c in cases:
         if kind in ("run", "characterize", "montecarlo"):
             try:
-                _run_config(c.params, Path("/nonexistent")).validate()
-                from .references import drive
-                if kind == "characterize":
-                    drive(c.params["drive"], ts=4e-4, duration_s=c.params.get("duration_s"))
-                else:
-                    reference(c.params.get("reference", "paper"), ts=4e-4, duration_s=c.params.get("duration_s"))
+                p = dict(c.params)
+                if c.needs:            # the model of an identify step is made later: the paper's stands in
+                    p.pop("model", None)
+                prepare(_run_config(p, Path("/nonexistent")))
             except ConfigError as e:
+                raise _err(path, where, f"case {c.id}: {_campaign_names(str(e))}") from None
+            except TypeError as e:
                 raise _err(path, where, f"case {c.id}: {e}") from None
     return cases
+
+
+_KEY_OF_OPTION = {"--ki": "ki", "--noise": "noise_um", "--seed": "seeds", "--duration": "duration_s",
+                  "--temperature": "temperatures", "--fault": "faults", "--reference": "reference", "--model": "model",
+                  "--bus-fault": "bus_faults", "--drive": "drives", "--setpoint": "setpoint_c", "--warmup": "warmup_s",
+                  "--observer": "observers", "--controller": "controllers"}
+
+
+def _campaign_names(msg: str) -> str:
+    """A run's message names its command-line option; in a campaign the key is named."""
+    for opt, key in _KEY_OF_OPTION.items():
+        if msg.startswith(opt + ":") or msg.startswith(opt + " "):
+            return key + msg[len(opt):]
+    return msg
 
 
 def _run_config(params: dict, out: Path, model: str | None = None) -> RunConfig:
@@ -471,19 +505,76 @@ def make_executor(jobs: int, executor: str | None):
         try:
             client = Client(addr, timeout=10)
         except OSError as e:
-            raise HilError(f"cannot reach the Dask scheduler at {addr}: {e}") from e
+            raise HilError(f"cannot reach the Dask scheduler at {addr}: {e}") from None
+        except Exception as e:   # something answered, but not a Dask scheduler
+            raise HilError(f"--executor {executor}: {addr} did not answer as a Dask scheduler "
+                           f"({type(e).__name__}: {str(e)[:120]})") from None
         return client.get_executor(pure=False), client.close
     if jobs <= 1:
         return None, lambda: None
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"))
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_worker_init)
     return pool, lambda: pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _worker_init() -> None:
+    """A campaign's worker process: it dies with the campaign (Linux: the kernel sends it
+    SIGTERM when its parent dies, so kill -9 of the campaign leaves no worker, and then no
+    resource tracker, which lives as long as a worker holds its pipe), and leaves Ctrl-C to
+    the campaign, which stops them."""
+    import signal
+    from firmware_model.rt import die_with_parent
+    die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class FolderLock:
+    """One campaign per folder at a time: an exclusive lock on DIR/.campaign.lock for as
+    long as the campaign runs, and in the file who holds it (pid, start time, campaign), so
+    a second one is refused with the owner named. The lock is the kernel's (flock), so a
+    campaign killed with kill -9 releases it."""
+
+    def __init__(self, folder: Path, name: str):
+        import fcntl
+        self.path = folder / ".campaign.lock"
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                owner = json.loads(os.pread(self.fd, 4096, 0) or b"{}")
+            except (OSError, ValueError):
+                owner = {}
+            os.close(self.fd)
+            raise ConfigError(f"{folder}: in use by campaign '{owner.get('campaign', '?')}' (pid {owner.get('pid', '?')}, "
+                              f"started {owner.get('started', '?')}); expected a folder no other campaign is "
+                              "running in") from None
+        os.ftruncate(self.fd, 0)
+        os.pwrite(self.fd, json.dumps({"campaign": name, "pid": os.getpid(),
+                                       "started": time.strftime("%Y-%m-%d %H:%M:%S")}).encode(), 0)
+
+    def release(self) -> None:
+        try:
+            os.close(self.fd)
+        except OSError:
+            pass
 
 
 def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: str | None = None,
                  progress: bool = True, retry_failed: bool = False) -> dict:
     camp = load(path)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    from . import validate as V
+    V.writable_folder("--out", out)
+    lock = FolderLock(out, camp.name)
+    try:
+        return _run_campaign(camp, path, out, jobs=jobs, executor=executor, progress=progress,
+                             retry_failed=retry_failed)
+    finally:
+        lock.release()
+
+
+def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, progress: bool,
+                  retry_failed: bool) -> dict:
     stored = out / "campaign.toml"
     if stored.exists() and (out / "results.jsonl").exists():
         try:
@@ -554,9 +645,9 @@ def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: 
         close()
     from .report import write_report
     summary = write_report(out, camp, results.done)
+    failed = summary["failed_cases"]
     if progress:
-        failed = sum(1 for c in camp.cases if results.done.get(c.id, {}).get("status") != "completed")
-        print(f"campaign {camp.name}: {len(camp.cases) - failed} completed, {failed} failed; "
+        print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed; "
               f"report: {out / 'report.md'}", file=sys.stderr, flush=True)
     return summary
 

@@ -22,7 +22,7 @@ import argparse  # noqa: E402
 import importlib  # noqa: E402
 import sys  # noqa: E402
 
-from .errors import HilError  # noqa: E402
+from .errors import ConfigError, HilError  # noqa: E402
 
 SUBCOMMANDS = ("run", "node", "view", "campaign", "identify")
 
@@ -55,18 +55,25 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
+    except ConfigError as e:      # a usage error: a bad option, file or key (exit 2, as argparse)
+        print(f"hil {args.command}: error: {e}", file=sys.stderr)
+        return 2
     except HilError as e:
         print(f"hil {args.command}: error: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"hil {args.command}: interrupted", file=sys.stderr)
-        return 130
     except BrokenPipeError:
         # `hil run | head`: the reader went away. The records are already on disk (the
         # summary is printed after they close); leave quietly, as a piped Unix tool does,
         # instead of a traceback, and keep Python's exit-time flush from failing again.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except OSError as e:          # the machine refused (disk full, read-only): one line, not a traceback
+        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+        print(f"hil {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"hil {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from .errors import ConfigError
 
 CONTROLLERS = ("pid", "mpc", "fffb", "open-loop")
+THRESHOLD_CHOICES = ("eq3", "table", "refined")   # hil identify --thresholds
 OBSERVERS = ("fdesmo", "smo", "scheduled", "none")
 PAPER_FAULTS = ("3@max>1.4", "5@min>3.1")
 
@@ -24,6 +25,8 @@ class FaultSpec:
     @classmethod
     def parse(cls, text: str) -> "FaultSpec":
         """``L@T`` (layer L at T s), ``L@max>T`` / ``L@min>T`` (next max/min after T)."""
+        if not isinstance(text, str):
+            raise ConfigError(f"--fault {text!r}: expected a fault spec string such as 3@max>1.4")
         layer_s, sep, rest = text.partition("@")
         err = ConfigError(f"--fault {text!r}: expected LAYER@TIME, LAYER@max>TIME or LAYER@min>TIME "
                           f"(layer 1-8, time in s), e.g. 3@max>1.4")
@@ -33,11 +36,12 @@ class FaultSpec:
         if not 1 <= layer <= 8:
             raise ConfigError(f"--fault {text!r}: layer: expected 1-8, got {layer}")
         try:
-            if rest.startswith(("max>", "min>")):
-                return cls(layer, rest[:3], float(rest[4:]))
-            return cls(layer, "time", float(rest))
+            when, t = (rest[:3], float(rest[4:])) if rest.startswith(("max>", "min>")) else ("time", float(rest))
         except ValueError:
             raise err from None
+        if not (t >= 0 and t < 1e6):   # NaN, inf and negative times never happen
+            raise ConfigError(f"--fault {text!r}: time: expected a finite number of seconds >= 0, got {t}")
+        return cls(layer, when, t)
 
 
 def parse_faults(items) -> list[FaultSpec]:
@@ -92,6 +96,8 @@ class RunConfig:
     #: Sec. II-C: heat at 1 °C/min, then measure the drift while heating goes on).
     setpoint_c: float | None = None
     warmup_s: float = 0.0
+    #: The longest run accepted (hil.validate: a run keeps its record in memory).
+    max_duration_s: float = 600.0
     #: Bus faults to inject (hil.interfaces.faults: KIND:DIRECTION[:PARAM][@START[-END]|:RATE%]).
     bus_faults: list | None = None
     #: What the bench sends for a sample whose reading did not come in time: "hold" the last
@@ -112,49 +118,71 @@ class RunConfig:
     pin_cpus: bool = True
 
     def validate(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ConfigError(f"--controller: expected one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
-        if self.observer not in OBSERVERS:
-            raise ConfigError(f"--observer: expected one of {', '.join(OBSERVERS)}, got {self.observer!r}")
-        if self.clock not in ("lockstep", "realtime"):
-            raise ConfigError(f"--clock: expected lockstep or realtime, got {self.clock!r}")
-        if self.on_missing not in ("hold", "ramp"):
-            raise ConfigError(f"--on-missing: expected hold or ramp, got {self.on_missing!r}")
-        if self.sched not in ("fifo", "other"):
-            raise ConfigError(f"--sched: expected fifo or other, got {self.sched!r}")
-        if not 0.01 <= self.lockstep_timeout_s <= 2.55:
-            raise ConfigError(f"--lockstep-timeout: expected 0.01-2.55 s, got {self.lockstep_timeout_s}")
-        if not 0.0 <= self.max_miss_rate <= 1.0:
-            raise ConfigError(f"--max-miss-rate: expected a fraction 0-1, got {self.max_miss_rate}")
+        """Every field: type, finiteness, range (hil.validate), and the combinations; one
+        line naming the option. Used by ``hil run`` and, per case, by campaigns (``hil
+        campaign check`` runs exactly this)."""
+        from . import validate as V
         from .interfaces.faults import BusFaultSpecError, parse_bus_faults
+        V.text("--controller", self.controller, choices=CONTROLLERS)
+        V.text("--observer", self.observer, choices=OBSERVERS)
+        V.text("--clock", self.clock, choices=("lockstep", "realtime"))
+        V.text("--on-missing", self.on_missing, choices=("hold", "ramp"))
+        V.text("--sched", self.sched, choices=("fifo", "other"))
+        V.text("--log-format", self.log_format, choices=("asc", "blf"))
+        V.text("--node", self.node, choices=("inprocess", "external"))
+        V.text("--reference", self.reference)
+        V.text("--out", self.out)
+        V.number("--temperature", self.temperature_c, lo=-40.0, hi=150.0, unit="°C")
+        V.number("--seed", self.seed, lo=0, hi=V.SEED_MAX, integer=True)
+        V.number("--max-duration", self.max_duration_s, lo=0, lo_open=True, hi=V.HARD_MAX_DURATION_S, unit="s")
+        if self.duration_s is not None:
+            V.number("--duration", self.duration_s, lo=0, lo_open=True, hi=self.max_duration_s, unit="s (raise "
+                     "--max-duration for a longer run)" if self.max_duration_s < V.HARD_MAX_DURATION_S else "s")
+        V.number("--lockstep-timeout", self.lockstep_timeout_s, lo=0.01, hi=2.55, unit="s")
+        V.number("--max-miss-rate", self.max_miss_rate, lo=0.0, hi=1.0)
+        V.number("--node-timeout", self.node_timeout_s, lo=0, lo_open=True, hi=3600.0, unit="s")
+        V.number("answer_timeout_s", self.answer_timeout_s, lo=0, lo_open=True, hi=60.0, unit="s")
+        V.number("ramp_v_per_s", self.ramp_v_per_s, lo=0, lo_open=True, hi=1e6, unit="V/s")
+        V.number("--warmup", self.warmup_s, lo=0.0, hi=V.MAX_WARMUP_S, unit="s")
+        if self.warmup_s > 0 and self.clock != "lockstep":
+            raise ConfigError(f"--warmup: fast-forwarding needs the lock-step clock, got {self.warmup_s:g} s with "
+                              "--realtime")
+        if self.setpoint_c is not None:
+            V.number("--setpoint", self.setpoint_c, lo=0.0, hi=150.0, unit="°C")
+        if self.watchdog_periods is not None:
+            V.number("--watchdog", self.watchdog_periods, lo=1, hi=255, integer=True, unit="periods")
+        if self.ki is not None:
+            V.number("--ki", self.ki, lo=0.0, hi=1e6, unit="V/(µm s)")
+        if self.p0 is not None:
+            V.number("p0", self.p0, lo=0, lo_open=True, hi=1e12)
+        if self.noise_um is not None:
+            V.number("--noise", self.noise_um, lo=0.0, hi=1.0, unit="µm RMS")
+        for name in ("sim", "model", "drive"):
+            v = getattr(self, name)
+            if v is not None:
+                V.text(f"--{name}", v)
+        if self.bus is not None:
+            V.text("--bus", self.bus)
+        if self.bus_faults is not None and not isinstance(self.bus_faults, (list, tuple)):
+            raise ConfigError(f"--bus-fault: expected a list of specs, got {self.bus_faults!r}")
         try:
             parse_bus_faults(self.bus_faults)
         except BusFaultSpecError as e:
             raise ConfigError(str(e)) from None
+        if self.faults is not None and not isinstance(self.faults, (list, tuple)):
+            raise ConfigError(f"--fault: expected a list of fault specs, got {self.faults!r}")
         if self.controller == "open-loop" and not self.drive:
             raise ConfigError("--controller open-loop needs --drive (sine:F:VLO:VHI, step:T:V0:V1, chirp:..., csv:PATH)")
         if self.drive and self.controller != "open-loop":
             raise ConfigError("--drive is for --controller open-loop; closed-loop runs take --reference")
-        if self.log_format not in ("asc", "blf"):
-            raise ConfigError(f"--log-format: expected asc or blf, got {self.log_format!r}")
-        if self.node not in ("inprocess", "external"):
-            raise ConfigError(f"--node: expected inprocess or external, got {self.node!r}")
         if self.node == "external" and not self.sim:
             # a real board: no simulation channel, so nothing can be injected into it
             if self.faults or self.noise_um is not None or self.warmup_s:
                 raise ConfigError("--fault, --noise and --warmup act through the virtual node's simulation channel: "
                                   "with --node external they need --sim HOST:PORT (a real board has no such channel; "
                                   "run it with --fault none)")
-        if self.setpoint_c is not None and not 0.0 <= self.setpoint_c <= 150.0:
-            raise ConfigError(f"--setpoint: expected 0-150 °C, got {self.setpoint_c}")
-        if self.warmup_s < 0 or (self.warmup_s > 0 and self.clock != "lockstep"):
-            raise ConfigError(f"--warmup: expected >= 0 s on the lock-step clock, got {self.warmup_s}")
-        if self.watchdog_periods is not None and not 1 <= self.watchdog_periods <= 255:
-            raise ConfigError(f"--watchdog: expected 1-255 periods, got {self.watchdog_periods}")
-        if self.duration_s is not None and self.duration_s <= 0:
-            raise ConfigError(f"--duration: expected > 0 s, got {self.duration_s}")
-        if not -40.0 <= self.temperature_c <= 150.0:
-            raise ConfigError(f"--temperature: expected -40..150 °C, got {self.temperature_c}")
+        if self.plant is not None:
+            plant_params(self.plant)
         parse_faults(self.faults)
 
     def fault_specs(self, duration_s: float) -> tuple[list[str], bool]:
@@ -164,3 +192,110 @@ class RunConfig:
         if self.reference != "paper" or self.controller == "open-loop":
             return [], False
         return [f for f in PAPER_FAULTS if FaultSpec.parse(f).at_s < duration_s], False
+
+
+def plant_params(plant: dict, where: str = "plant"):
+    """A node plant override table -> PlantParams, every key and value checked (unknown
+    keys refused by name, numbers finite and in range, the PI table consistent)."""
+    from firmware_model.params import PlantParams
+    from . import validate as V
+    if not isinstance(plant, dict):
+        raise ConfigError(f"{where}: expected a table of node plant parameters, got {plant!r}")
+    known = set(PlantParams.__dataclass_fields__)
+    bad = sorted(set(plant) - known)
+    if bad:
+        raise ConfigError(f"{where}: unknown parameter(s) {bad}; expected some of {sorted(known)}")
+    bounds = {"k_m": (0, 1e12), "b_m": (0, 1e8), "kd33_m": (0, 1e6), "cold_hysteresis_per_c": (0, 1),
+              "expansion_um_per_c": (0, 100), "disturbance_um": (0, 1), "noise_um": (0, 1)}
+    kw = {}
+    for k, v in plant.items():
+        if k in bounds:
+            lo, hi = bounds[k]
+            kw[k] = V.number(k, v, lo=lo, hi=hi, lo_open=k in ("k_m", "b_m", "kd33_m"), where=f"{where}.")
+        elif k == "n_nominal":
+            kw[k] = V.number(k, v, lo=1, hi=8, integer=True, where=f"{where}.")
+        elif k == "expansion_tau_s":
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0):
+                raise ConfigError(f"{where}.{k}: expected a number > 0 (inf: no relaxation), got {v!r}")
+            kw[k] = float(v)
+        elif k in ("pi_weights", "pi_thresholds"):
+            if not isinstance(v, (list, tuple)) or not v:
+                raise ConfigError(f"{where}.{k}: expected a list of numbers, got {v!r}")
+            kw[k] = tuple(V.number(f"{k}[{i}]", x, lo=-10 if k == "pi_weights" else 0, hi=10 if k == "pi_weights"
+                                   else 100, where=f"{where}.") for i, x in enumerate(v))
+        elif k == "psi_points":
+            if not isinstance(v, (list, tuple)) or len(v) < 2 or not all(isinstance(p, (list, tuple)) and len(p) == 2
+                                                                           for p in v):
+                raise ConfigError(f"{where}.psi_points: expected [[temperature, psi], ...] with at least two points, "
+                                  f"got {v!r}")
+            kw[k] = tuple((V.number("psi_points temperature", a, lo=-100, hi=300, where=f"{where}."),
+                           V.number("psi_points psi", b, lo=0.1, hi=10, where=f"{where}.")) for a, b in v)
+        else:
+            kw[k] = v
+    try:
+        p = PlantParams(**kw)
+        p.validate()
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from None
+    return p
+
+
+@dataclass
+class Prepared:
+    """What ``prepare`` checked and built: the model, the profile, the samples, the faults."""
+    model: object
+    profile: object
+    n_steps: int
+    faults: list
+    preview: int
+
+
+def prepare(cfg: RunConfig) -> Prepared:
+    """Every check a run makes before it starts, and nothing heavy (no numba, no rerun):
+    ``hil run`` calls it through ``Run``, ``hil campaign check`` and ``run`` for every case,
+    so a file that checks runs. The configuration (``validate``), the model file (it
+    loads, every value in range; the scheduled observer needs a psi table), the reference
+    or drive, the run's length (``--max-duration``, the memory its record needs), the
+    reference within the sensor's range, and the fault schedule inside the run."""
+    from controllers.model import ModelDescription, ModelFileError
+    from . import validate as V
+    from .calibration import Calibration
+    from .references import drive, reference
+    cfg.validate()
+    try:
+        model = ModelDescription.load(cfg.model) if cfg.model else ModelDescription()
+    except ModelFileError as e:   # controllers know nothing of the CLI: name the option here
+        raise ConfigError(f"--model: {e}") from None
+    if cfg.observer == "scheduled" and cfg.controller != "open-loop" and not model.psi:
+        where = f"--model {cfg.model}" if cfg.model else "the built-in model (no --model)"
+        raise ConfigError(f"--observer scheduled: {where} has no psi(T) table to schedule on; expected a model "
+                          "identified from sweeps at several temperatures (hil identify), e.g. --model "
+                          "models/node-psi.toml")
+    cal = Calibration()
+    ts = cal.ts
+    closed = cfg.controller != "open-loop"
+    preview = 11 if cfg.controller == "mpc" else (1 if closed else 0)
+    if closed:
+        profile = reference(cfg.reference, ts=ts, duration_s=cfg.duration_s, preview=max(preview, 11))
+    else:
+        profile = drive(cfg.drive, ts=ts, duration_s=cfg.duration_s)
+    if profile.duration_s > cfg.max_duration_s:
+        raise ConfigError(f"--duration: the run would last {profile.duration_s:g} s, more than the "
+                          f"{cfg.max_duration_s:g} s --max-duration allows")
+    n_steps = int(round(profile.duration_s / ts))
+    V.memory_for(n_steps, "--duration")
+    if closed:
+        lo_um, hi_um = cal.sensor_zero_um, cal.sensor_zero_um + cal.adc_full_scale_v / cal.sensor_v_per_um
+        lo_v, hi_v = float(profile.values.min()), float(profile.values.max())
+        if lo_v < lo_um or hi_v > hi_um:
+            raise ConfigError(f"--reference {cfg.reference}: expected values the sensor can read, {lo_um:g} to "
+                              f"{hi_um:.2f} µm, got {lo_v:.3g} to {hi_v:.3g} µm")
+    specs, explicit = cfg.fault_specs(profile.duration_s)
+    faults = parse_faults(specs)
+    for f in faults if explicit else ():   # a breakdown the node would never see is a mistake
+        if f.at_s >= profile.duration_s:
+            what = f"at {f.at_s:g} s" if f.when == "time" else f"at the next {f.when} after {f.at_s:g} s"
+            raise ConfigError(f"--fault {f.layer}@{'' if f.when == 'time' else f.when + '>'}{f.at_s:g}: {what}, "
+                              f"not before the run ends ({profile.duration_s:g} s); expected a time inside "
+                              "the run, or a longer --duration")
+    return Prepared(model, profile, n_steps, faults, preview)

@@ -20,3 +20,12 @@ class BusTimeoutError(HilError, TimeoutError):
 
 class NodeStateError(HilError, RuntimeError):
     """The node reported a state the bench did not expect (e.g. safe)."""
+
+
+class RecordsError(HilError, OSError):
+    """A record could not be written (full or read-only disk); ``metrics`` holds what the
+    run measured."""
+
+    def __init__(self, message: str, metrics: dict | None = None):
+        super().__init__(message)
+        self.metrics = metrics

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers.ftc import FaultTolerantController
-from controllers.model import ModelDescription, ModelFileError
+from controllers.model import ModelDescription
 from controllers.tracking import FFFB, MPC, PID
 from firmware_model import protocol as P
 
@@ -41,12 +41,13 @@ from .config import (  # noqa: F401 (API)
     FaultSpec,
     RunConfig,
     parse_faults,
+    prepare,
 )
-from .errors import ConfigError, HilError
+from .errors import ConfigError, HilError, RecordsError
 from .nodes import InProcessNode, NodeProcess
 from .period import Period, Trace
 from .recorder import write_json_atomic
-from .references import Profile, drive, reference
+from .references import Profile
 from .simlink import TcpSim
 from .writer import CHUNK, RecordProcess, RecordWriter
 
@@ -97,33 +98,20 @@ class Run:
     """Everything of one run; ``execute()`` returns the metrics dict."""
 
     def __init__(self, cfg: RunConfig):
-        cfg.validate()
+        prep = prepare(cfg)     # every check, the same as hil campaign check's (hil.config)
         self.cfg = cfg
         self.cal = Calibration()
         self.ts = self.cal.ts
+        self.model = prep.model
         try:
-            self.model = ModelDescription.load(cfg.model) if cfg.model else ModelDescription()
             self.ctrl = build_controller(cfg, self.model, self.ts)
-        except ModelFileError as e:   # controllers know nothing of the CLI: name the option here
-            raise ConfigError(f"--model: {e}") from None
         except ValueError as e:       # a model that loads but cannot build the controller
             where = f"--model {cfg.model}" if cfg.model else "the built-in model (no --model)"
             raise ConfigError(f"{where}: cannot build the {cfg.controller} controller: {e}") from None
         self.preview = (getattr(self.ctrl.tracking, "p", 10) + 1) if self.ctrl else 0
-        if cfg.controller == "open-loop":
-            self.profile: Profile = drive(cfg.drive, ts=self.ts, duration_s=cfg.duration_s)
-        else:
-            self.profile = reference(cfg.reference, ts=self.ts, duration_s=cfg.duration_s,
-                                     preview=self.preview or 11)
-        self.n_steps = int(round(self.profile.duration_s / self.ts))
-        specs, explicit = cfg.fault_specs(self.profile.duration_s)
-        self.faults = parse_faults(specs)
-        for f in self.faults if explicit else ():   # a breakdown the node would never see is a mistake
-            if f.at_s >= self.profile.duration_s:
-                what = f"at {f.at_s:g} s" if f.when == "time" else f"at the next {f.when} after {f.at_s:g} s"
-                raise ConfigError(f"--fault {f.layer}@{'' if f.when == 'time' else f.when + '>'}{f.at_s:g}: {what}, "
-                                  f"not before the run ends ({self.profile.duration_s:g} s); expected a time inside "
-                                  "the run, or a longer --duration")
+        self.profile: Profile = prep.profile
+        self.n_steps = prep.n_steps
+        self.faults = prep.faults
         self.bus_spec = cfg.bus or default_bus(cfg.clock)
         self.spec = parse_bus(self.bus_spec)
         if cfg.clock == "realtime" and cfg.node == "inprocess" and self.spec.is_virtual:
@@ -175,11 +163,15 @@ class Run:
         that this run has it (status running), so a run killed at any moment never leaves
         another run's metrics beside its recording. A bus log of the other format left by
         an earlier run would pass for this run's: it goes."""
-        self.out.mkdir(parents=True, exist_ok=True)
+        from . import validate as V
+        V.writable_folder("--out", self.out)
         self.started_at = time.time()
-        write_json_atomic(self.out / "metrics.json", {"schema": M.SCHEMA, "status": "running",
-                                                      "run": {**asdict(self.cfg), "bus": self.bus_spec,
-                                                              "run_id": self.run_id}})
+        try:
+            write_json_atomic(self.out / "metrics.json", {"schema": M.SCHEMA, "status": "running",
+                                                          "run": {**asdict(self.cfg), "bus": self.bus_spec,
+                                                                  "run_id": self.run_id}})
+        except OSError as e:
+            raise ConfigError(f"--out {self.out}: cannot write metrics.json there: {e.strerror}") from None
         for other in ("blf", "asc"):
             if other != self.cfg.log_format:
                 (self.out / f"bus.{other}").unlink(missing_ok=True)
@@ -295,6 +287,9 @@ class Run:
         except HilError as e:
             self.status = "failed"
             self.error = str(e)
+        except OSError as e:    # a record that cannot be written (disk full, read-only): not a bug
+            self.status = "failed"
+            self.error = f"records: {e.strerror or e}" + (f" ({e.filename})" if getattr(e, "filename", None) else "")
         except Exception as e:  # record what we have, then re-raise for the CLI
             self.status = "failed"
             self.error = f"{type(e).__name__}: {e}"
@@ -463,7 +458,13 @@ class Run:
             self.error = (self.error or "") + f"; scoring failed: {type(e).__name__}: {e}"
             metrics = M.json_safe({"schema": M.SCHEMA, "status": self.status, "error": self.error,
                                    "run": {**asdict(self.cfg), "run_id": self.run_id}})
-        write_json_atomic(self.out / "metrics.json", metrics)
+        try:
+            write_json_atomic(self.out / "metrics.json", metrics)
+        except OSError as e:   # a full or read-only disk: the caller learns it in one line
+            metrics["status"] = "failed"
+            metrics["error"] = ((metrics.get("error") or "") + f"; metrics.json not written: {e.strerror}").lstrip("; ")
+            raise RecordsError(f"{self.out}/metrics.json could not be written ({e.strerror}); the records before it "
+                               f"are in {self.out}", metrics) from None
         return metrics
 
     def _writer_counts(self):

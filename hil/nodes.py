@@ -29,20 +29,9 @@ class InProcessNode:
 
     def __init__(self, spec: BusSpec, *, seed: int, temperature_c: float, plant: dict | None = None):
         from firmware_model.node import VirtualNode
-        from firmware_model.params import NodeConfig, PlantParams
-        config = None
-        if plant:
-            known = set(PlantParams.__dataclass_fields__)
-            bad = sorted(set(plant) - known)
-            if bad:
-                raise ConfigError(f"plant: unknown parameter(s) {bad}; expected some of {sorted(known)}")
-            try:
-                config = NodeConfig(plant=PlantParams(**{k: tuple(map(tuple, v)) if k == "psi_points" else
-                                                          (tuple(v) if isinstance(v, list) else v)
-                                                          for k, v in plant.items()}))
-                config.plant.validate()
-            except (TypeError, ValueError) as e:
-                raise ConfigError(f"plant: {e}") from None
+        from firmware_model.params import NodeConfig
+        from .config import plant_params
+        config = NodeConfig(plant=plant_params(plant)) if plant else None
         self.bus = open_bus(spec)
         self.node = VirtualNode(self.bus, config=config, seed=seed, clock="lockstep", temperature_c=temperature_c)
         self.sim = self.node.sim()

@@ -34,7 +34,7 @@ import numpy as np
 
 from firmware_model import protocol as P
 
-from .calibration import command_codes
+from .dac import command_codes
 
 
 class Trace:

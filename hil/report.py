@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .metrics import json_safe
+
 
 def _f(v, fmt="{:.3f}"):
     return "—" if v is None else fmt.format(v)
@@ -112,7 +114,9 @@ def tables(cases: list[dict]) -> dict:
 def write_report(out: Path, camp, done: dict) -> dict:
     cases = [done[c.id] for c in camp.cases if c.id in done]
     tab = tables(cases)
-    (out / "tables.json").write_text(json.dumps(tab, indent=1))
+    tab["cases"] = len(camp.cases)
+    tab["failed_cases"] = [c.id for c in camp.cases if done.get(c.id, {}).get("status") != "completed"]
+    (out / "tables.json").write_text(json.dumps(json_safe(tab), indent=1, allow_nan=False))
     plots = _plots(out, cases, tab)
     failed = [c for c in cases if c["status"] != "completed"]
     lines = [f"# Campaign report: {camp.name}", "", camp.description, "",

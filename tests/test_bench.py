@@ -199,7 +199,7 @@ def test_bad_arguments_get_clear_errors(tmp_path):
     with pytest.raises(ConfigError, match=r"--model: .*missing.toml: no such model file"):
         run(RunConfig(model=str(tmp_path / "missing.toml"), out=str(tmp_path)))
     (tmp_path / "neg.toml").write_text("k_m = -5\n")
-    with pytest.raises(ConfigError, match=r"--model: .*neg.toml: k_m: expected > 0, got -5"):
+    with pytest.raises(ConfigError, match=r"--model: .*neg.toml: k_m: expected a finite number > 0 .*, got -5"):
         run(RunConfig(model=str(tmp_path / "neg.toml"), out=str(tmp_path)))
 
 
@@ -273,7 +273,7 @@ def test_hil_view_finds_recordings_and_says_what_to_run_without_a_display(paper_
     monkeypatch.setenv("PATH", f"{fake}{os.pathsep}{os.environ['PATH']}")
     assert cli_main(["view", str(out)]) == 3
     assert "the rerun viewer exited with code 3" in capsys.readouterr().err
-    assert cli_main(["view", str(tmp_path / "nothing.txt")]) == 1
+    assert cli_main(["view", str(tmp_path / "nothing.txt")]) == 2
     assert "expected a .rrd file or a folder with recordings" in capsys.readouterr().err
     # a recording cut inside a message (kill -9): the viewer gets a salvaged copy, and the
     # advice says how to make one
@@ -295,7 +295,7 @@ def test_hil_view_finds_recordings_and_says_what_to_run_without_a_display(paper_
 
 def test_hil_node_refuses_a_bad_or_taken_simulation_port(capsys):
     import socket
-    assert cli_main(["node", "--sim", "127.0.0.1:99999"]) == 1
+    assert cli_main(["node", "--sim", "127.0.0.1:99999"]) == 2
     assert "--sim: expected HOST:PORT with a port 0-65535" in capsys.readouterr().err
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
@@ -311,7 +311,7 @@ def test_cli_shortened_paper_run_keeps_the_default_faults_inside_it(tmp_path, ca
     assert cli_main(["run", "--duration", "1.2", "--out", str(tmp_path), "--quiet", "--controller", "pid"]) == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["run"]["faults_scheduled"] == [] and m["faults"] == []      # both paper faults come later
-    assert cli_main(["run", "--fault", "3@1.5", "--duration", "1.2", "--out", str(tmp_path / "b"), "--quiet"]) == 1
+    assert cli_main(["run", "--fault", "3@1.5", "--duration", "1.2", "--out", str(tmp_path / "b"), "--quiet"]) == 2
     assert "not before the run ends" in capsys.readouterr().err
     # the library's default is the same schedule: a 2 s paper run keeps the first breakdown only
     m = run(RunConfig(controller="pid", duration_s=2.0, out=str(tmp_path / "c"), progress=False))
@@ -320,7 +320,7 @@ def test_cli_shortened_paper_run_keeps_the_default_faults_inside_it(tmp_path, ca
 
 
 def test_cli_reports_a_bad_model_file_and_a_run_that_never_started(tmp_path, capsys):
-    assert cli_main(["run", "--model", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "a"), "--quiet"]) == 1
+    assert cli_main(["run", "--model", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "a"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "hil run: error: --model: " in err and "no such model file" in err and "Traceback" not in err
     # a bus that does not open: the run is recorded as failed, the summary does not pretend it ran
@@ -475,7 +475,8 @@ def test_heating_run_measures_the_papers_thermal_expansion(tmp_path):
 def test_compiled_channel_codes_equal_the_calibrations_per_value_conversion():
     # the loop converts the eight channel volts to DAC codes in one compiled call; each code
     # must be Calibration.volts_to_code of its value, clamps at 0 and 100 V included
-    from hil.calibration import Calibration, channel_codes
+    from hil.calibration import Calibration
+    from hil.dac import channel_codes
     cal = Calibration()
     per_v = cal.volts_to_code(100.0) / 100.0
     rng = np.random.default_rng(3)
@@ -488,7 +489,8 @@ def test_compiled_channel_codes_equal_the_calibrations_per_value_conversion():
 def test_command_codes_record_row_times_u_and_convert_it():
     # the loop's per-period command: volts[k] = row * u (eq. 16), and their DAC codes
     from controllers.ftc import _CHANNEL_ROWS
-    from hil.calibration import Calibration, channel_codes, command_codes
+    from hil.calibration import Calibration
+    from hil.dac import channel_codes, command_codes
     cal = Calibration()
     per_v = cal.volts_to_code(100.0) / 100.0
     volts = np.full((4, 8), -7.0)

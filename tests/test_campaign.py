@@ -47,7 +47,7 @@ def comparable(res):
     ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="run"\ntemperatures=[23]\ncontrollers=["lqr"]\n',
      r"controllers: expected values in"),
     ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="run"\ntemperatures=["hot"]\ncontrollers=["pid"]\n',
-     r"temperatures: expected numbers"),
+     r"temperatures: expected finite numbers, got 'hot'"),
     ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="dance"\n', r"kind: expected one of"),
     ('[campaign]\nname="x"\n[[steps]]\nname="a"\nkind="identify"\nfrom="nothing"\n',
      r"from: expected the name of an earlier characterize step"),
@@ -190,7 +190,7 @@ def test_torn_last_line_is_dropped_and_its_case_reruns(tmp_path):
     assert len(again) == 2 and {x["id"] for x in again} == {json.loads(lines[1])["id"], json.loads(lines[0])["id"]}
 
 
-def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path):
+def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path, monkeypatch):
     text = SMALL.replace('temperatures = [23, 40]', 'temperatures = [23]') + """
 [[steps]]
 name = "broken"
@@ -204,13 +204,28 @@ reference = "sine:5:1:6"
     bad_model = tmp_path / "bad.toml"
     bad_model.write_text("k_m = 1e7\n")
     camp = write(tmp_path, text.replace("MODEL", str(bad_model)))
-    bad_model.write_text("k_m = -5\n")                 # valid when loaded, broken when the case runs
     out = tmp_path / "out"
-    run_campaign(camp, out, progress=False)
+    # a model broken before the campaign starts: refused whole, with the case named, nothing run
+    bad_model.write_text("k_m = -5\n")
+    with pytest.raises(ConfigError, match=r"case broken/mpc-fdesmo-23C-none-s0: model: .*k_m: expected a finite"):
+        run_campaign(camp, out, progress=False)
+    assert not (out / "results.jsonl").exists()
+    # broken while the campaign runs (after the check, before its case): that case fails, the rest runs
+    bad_model.write_text("k_m = 1e7\n")
+    from hil import campaign as C
+    orig = C.run_case
+
+    def breaking(case, out_dir, model=None):
+        if case["step"] == "broken":
+            bad_model.write_text("k_m = -5\n")
+        return orig(case, out_dir, model)
+    monkeypatch.setattr(C, "run_case", breaking)
+    summary = run_campaign(camp, out, progress=False)
+    assert summary["failed_cases"] == ["broken/mpc-fdesmo-23C-none-s0"] and summary["cases"] == 2
     res = {json.loads(x)["id"]: json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()}
     assert res["runs/pid-fdesmo-23C-one-s0"]["status"] == "completed"
     broken = res["broken/mpc-fdesmo-23C-none-s0"]
-    assert broken["status"] == "failed" and "k_m: expected > 0" in broken["error"]
+    assert broken["status"] == "failed" and "k_m: expected a finite number > 0" in broken["error"]
     assert "broken/mpc-fdesmo-23C-none-s0" in (out / "report.md").read_text()
 
 

@@ -306,7 +306,7 @@ def test_model_file_round_trip_and_clear_errors(tmp_path):
     with pytest.raises(ModelFileError, match="k_m: expected a number"):
         ModelDescription.load(p)
     p.write_text('pi_weights = [0.5, 0.1]\npi_thresholds = [0.0, -3.0]\n')
-    with pytest.raises(ModelFileError, match="pi_thresholds: expected every threshold >= 0"):
+    with pytest.raises(ModelFileError, match=r"pi_thresholds\[1\]: expected a finite number 0..100 \(eq. 4: >= 0\), got -3.0"):
         ModelDescription.load(p)
     p.write_text('g_num = [1.0]\ng_den = [1.0, -5.0, 6.0]\n')
     with pytest.raises(ModelFileError, match="stable"):

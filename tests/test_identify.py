@@ -164,7 +164,7 @@ def test_cli_identify_writes_a_model_and_prints_the_fit(sweeps, tmp_path, capsys
     rc = cli_main(["identify", str(sweeps[0] / "bus.blf"), "--out", str(tmp_path / "n.toml"), "--no-plot"])
     assert rc == 0 and not (tmp_path / "n.png").exists() and (tmp_path / "n.toml").exists()
     rc = cli_main(["identify", str(tmp_path / "nothing.blf"), "--out", str(tmp_path / "x.toml")])
-    assert rc == 1
+    assert rc == 2
     capsys.readouterr()
     rc = cli_main(["identify", *(str(d / "bus.blf") for d in sweeps[:3]), "--out", str(tmp_path / "r.toml"),
                    "--thresholds", "refined"])

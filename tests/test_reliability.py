@@ -288,7 +288,7 @@ def test_the_simulation_channel_is_loopback_only_unless_asked_and_bounds_a_line(
 
 def test_hil_node_refuses_a_remote_simulation_channel_without_the_flag(capsys):
     from hil.cli import main
-    assert main(["node", "--bus", "hil-ipc:t-remote", "--sim", "0.0.0.0:0"]) == 1
+    assert main(["node", "--bus", "hil-ipc:t-remote", "--sim", "0.0.0.0:0"]) == 2
     assert "loopback only" in capsys.readouterr().err
 
 

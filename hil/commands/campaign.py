@@ -15,7 +15,8 @@ def add_parser(sub) -> None:
     r.add_argument("--retry-failed", action="store_true", help="run failed cases again")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=main)
-    c = csub.add_parser("check", help="validate a campaign file and list its cases")
+    c = csub.add_parser("check", help="validate a campaign file, every case as its run would, and count its cases "
+                                      "per step")
     c.add_argument("file")
     c.set_defaults(func=check)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -26,9 +27,14 @@ def main(args) -> int:
     if args.jobs < 1:
         print("hil campaign: --jobs: expected >= 1", file=sys.stderr)
         return 2
-    run_campaign(args.file, args.out, jobs=args.jobs, executor=args.executor, progress=not args.quiet,
-                 retry_failed=args.retry_failed)
+    summary = run_campaign(args.file, args.out, jobs=args.jobs, executor=args.executor, progress=not args.quiet,
+                           retry_failed=args.retry_failed)
     print(f"report: {args.out}/report.md   tables: {args.out}/tables.json   results: {args.out}/results.jsonl")
+    failed = summary.get("failed_cases") or []
+    if failed:
+        print(f"hil campaign: {len(failed)} of {summary['cases']} case(s) failed (e.g. {failed[0]}); see "
+              f"{args.out}/results.jsonl; --retry-failed runs them again", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -20,6 +20,10 @@ def add_parser(sub) -> None:
 
 
 def main(args) -> int:
+    from .. import validate as V
+    V.writable_file("--out", args.out)          # before the fit, not after it
+    if args.plot and not args.no_plot:
+        V.writable_file("--plot", args.plot)
     from ..identify import identify_logs
     progress = None if args.quiet else (lambda msg: print(f"hil identify: {msg}", file=sys.stderr, flush=True))
     rep = identify_logs(args.logs, out=args.out, thresholds=args.thresholds,

@@ -25,7 +25,11 @@ def add_parser(sub) -> None:
                    help="breakdown: LAYER@TIME, LAYER@max>TIME, LAYER@min>TIME, 'paper' (3@max>1.4 and 5@min>3.1, "
                         "the default for the paper reference) or 'none'; repeatable")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=None, help="seconds (default: the reference's length)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="seconds (default: the reference's length; at most --max-duration)")
+    p.add_argument("--max-duration", type=float, default=600.0, metavar="S",
+                   help="the longest run accepted, s (default 600; up to 10800: the record is kept in memory, about "
+                        "130 bytes a sample)")
     p.add_argument("--bus", default=os.environ.get("HIL_BUS"),
                    help="hil-local (default on the lock-step clock: in this process), hil-ipc (default with "
                         "--realtime: between processes of this machine), socketcan:vcan0, or any python-can "
@@ -74,9 +78,17 @@ def main(args) -> int:
                     ki=args.ki, progress=not args.quiet, noise_um=args.noise,
                     watchdog_periods=args.watchdog, setpoint_c=args.setpoint, warmup_s=args.warmup,
                     bus_faults=args.bus_fault, on_missing=args.on_missing, node_timeout_s=args.node_timeout,
-                    lockstep_timeout_s=args.lockstep_timeout, max_miss_rate=args.max_miss_rate, sched=args.sched)
+                    lockstep_timeout_s=args.lockstep_timeout, max_miss_rate=args.max_miss_rate, sched=args.sched,
+                    max_duration_s=args.max_duration)
+    from ..errors import RecordsError
     from ..loop import run  # the controllers, node and rerun: not needed for --help
-    m = run(cfg)
+    try:
+        m = run(cfg)
+    except RecordsError as e:       # metrics.json itself could not be written
+        if e.metrics:
+            print(summary(e.metrics, args.out))
+        print(f"hil run: error: {e}", file=sys.stderr)
+        return 1
     print(summary(m, args.out))
     if m["status"] == "failed":
         print(f"hil run: error: {m['error']} (records so far are in {args.out})", file=sys.stderr)
