@@ -28,6 +28,9 @@ class ModelFileError(ValueError):
     """A model file is unreadable or has a wrong key/value (names the file and key)."""
 
 
+PSI_MARGIN_C = 2.0   # psi is trusted this far outside the identified temperatures (°C)
+
+
 @dataclass(frozen=True, kw_only=True)
 class ModelDescription:
     k_m: float = 1.63e7
@@ -99,7 +102,11 @@ class ModelDescription:
         for k, v in d.items():
             lines.append(f"{k} = {_toml(v)}")
         if psi:
+            ts = sorted(float(t) for t in psi)
             lines.append("")
+            lines.append(f"# psi identified at {', '.join(f'{t:g}' for t in ts)} °C: between them interpolated, "
+                         f"outside {ts[0] - PSI_MARGIN_C:g}..{ts[-1] + PSI_MARGIN_C:g} °C")
+            lines.append("# held at the nearest end and flagged (a run there warns: metrics.json 'warnings')")
             lines.append("[psi]")
             for t, v in sorted(psi.items(), key=lambda kv: float(kv[0])):
                 lines.append(f'"{float(t):g}" = {float(v)!r}')
@@ -156,8 +163,26 @@ class ModelDescription:
         m.validate(where)
         return m
 
+    def psi_range(self) -> tuple[float, float] | None:
+        """The temperatures psi was identified at, lowest and highest (None: no schedule)."""
+        if not self.psi:
+            return None
+        ts = [float(t) for t in self.psi]
+        return min(ts), max(ts)
+
+    def psi_extrapolated(self, temp_c: float) -> bool:
+        """True where psi_at(temp_c) is not backed by identification: more than
+        PSI_MARGIN_C outside the identified temperatures (a model without a schedule
+        claims none, so nothing is flagged)."""
+        r = self.psi_range()
+        return r is not None and not r[0] - PSI_MARGIN_C <= temp_c <= r[1] + PSI_MARGIN_C
+
     def psi_at(self, temp_c: float) -> float:
-        """psi from the identified schedule (linear in between, 1.0 if none)."""
+        """psi from the identified schedule (linear in between, 1.0 if none).
+
+        Decision: outside the identified temperatures psi is held at the nearest end (no
+        extrapolation: psi(T) is not known to be linear beyond the data); psi_extrapolated
+        says when a temperature is that far out, and the bench warns then."""
         if not self.psi:
             return 1.0
         t = np.array(sorted(self.psi))

@@ -198,6 +198,8 @@ def lockstep(period, link: Link, *, n: int, node_timeout_s: float, answer_timeou
             vs = _first_running(period, vs)
         newest = _through(period, vs)
         if period.past_end:
+            if newest is not None:
+                period.stats.skipped += 1   # taken with a reading past the end: the run is over, not answered
             return
         if newest is not None:
             k, v = newest
@@ -265,6 +267,8 @@ def realtime(period, link: Link, *, n: int, node_timeout_s: float, periodic, lat
                 continue
         newest = _through(period, vs)
         if period.past_end:
+            if newest is not None:
+                period.stats.skipped += 1   # taken with a reading past the end: the run is over, not answered
             return
         if newest is not None:
             k, v = newest

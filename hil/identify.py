@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +51,7 @@ from scipy.optimize import least_squares, lsq_linear
 from scipy.signal import lfilter
 
 from controllers.lti import tf2ss, zoh
-from controllers.model import PI_THRESHOLDS, ModelDescription
+from controllers.model import PSI_MARGIN_C, PI_THRESHOLDS, ModelDescription
 from firmware_model import protocol as P
 
 from .calibration import Calibration
@@ -71,12 +71,31 @@ class IdentificationError(ConfigError):
 class Sweep:
     path: str
     u: np.ndarray        # per-layer volts held over [k, k+1)
-    y: np.ndarray        # sensor µm at sample k+1 (the response to u[k])
+    y: np.ndarray        # sensor µm at sample k+1 (the response to u[k]); NaN: no reading (left out of the fit)
     temperature_c: float
     ts: float
+    first_sample: int = 0                              # the node's Sample number of u[0]'s period start
+    notes: dict = field(default_factory=dict)          # what the log held and what was done about it
+
+    @property
+    def measured(self) -> np.ndarray:
+        return np.isfinite(self.y)
 
 
-def load_sweep(path: str | Path, cal: Calibration | None = None) -> Sweep:
+# What a log must hold, and what is done when it does not (decisions; README "Logs for
+# identification" says the same for users):
+MAX_BRIDGE = 3          # consecutive periods whose command is unknown, bridged by interpolation
+MAX_BRIDGED = 0.01      # ... and at most this share of the samples; more: refused with the counts
+BRIDGE_SETTLE = 8       # readings after a bridged period left out of the fit (see _assemble)
+MAX_START_V = 1.0       # a log that does not show the node at rest first must start below this
+CLOSED_LOOP_RHO = 0.2   # |partial correlation| of the command's innovation with the reading's
+CLOSED_LOOP_Z = 5.0     # ... and its z score (rho sqrt(n)) from which a log is closed-loop
+CLOSED_LOOP_LAGS = 8
+
+
+def load_sweep(path: str | Path, cal: Calibration | None = None, temperature_c: float | None = None) -> Sweep:
+    """One log as a sweep. ``temperature_c``: for logs without a temperature (no
+    NODE_TEMPS frames, no /temperature/internal_tc); such a log is refused without it."""
     cal = cal or Calibration()
     path = Path(path)
     if path.is_dir():   # a run folder: its bus log (or, failing that, its recording)
@@ -88,61 +107,237 @@ def load_sweep(path: str | Path, cal: Calibration | None = None) -> Sweep:
     if not path.is_file():
         raise IdentificationError(f"{path}: no such file")
     if path.suffix == ".rrd":
-        return _from_rrd(path, cal)
-    if path.suffix not in (".blf", ".asc"):
+        sw = _from_rrd(path, cal, temperature_c)
+    elif path.suffix in (".blf", ".asc"):
+        sw = _from_bus_log(path, cal, temperature_c)
+    else:
         raise IdentificationError(f"{path}: expected a bus log (.blf, .asc) or a recording (.rrd)")
+    _refuse_closed_loop(sw)
+    return sw
+
+
+def _from_bus_log(path: Path, cal: Calibration, temperature_c: float | None) -> Sweep:
+    """A bus log as a board writes it, read by the DBC alone.
+
+    Alignment (decision): every NODE_SENSOR frame carries the node's Sample number s and
+    the alive counter of the BENCH_CMD the node held over the period that ended at s. The
+    held voltage is that command's, found as the last BENCH_CMD with that counter logged
+    before the reading (after the last START, if the log has one); outside the running
+    state the node drives 0 V, and so it does running after a START until its first
+    command arrives (a real-time node samples from the START on). So nothing depends on where the Sample counter starts, on
+    commands the node refused or never received, or on the order of the bench's
+    retries. Duplicated readings (the same Sample twice, same content) are dropped and
+    counted; two different readings for one Sample are refused. A lost reading leaves a
+    hole in the data (left out of the fit) and its period's command unknown: see
+    _assemble."""
     import can
     cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)         # raw DAC codes, CRC checked
     sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)  # raw ADC code
+    control = P.codec("NODE_CONTROL")
     temps = P.codec("NODE_TEMPS")
-    us, ys, tcs = [], {}, []
+    held_by: dict[int, tuple] = {}      # unwrapped counter -> (per-layer volts or None if unequal, backups on)
+    rows: dict[int, tuple] = {}         # unwrapped Sample -> (u held over the period ending there, ADC code)
+    tcs: list[float] = []
+    notes = {"duplicate_readings": 0, "bad_crc": 0, "commands_missing_by_counter": 0, "repeated_commands": 0,
+             "readings_after_stop": 0}
+    rest = False                        # the log shows the node at rest before its first command
+    started = False                     # a START is logged and no BENCH_CMD after it yet
+    ran = stopped = False               # running readings seen; then one outside running: the end
+    last = None                         # the last command's unwrapped counter
+    prev_raw, base = None, 0
+    unequal = backups = 0
     try:
         for msg in can.LogReader(str(path)):
             if msg.is_error_frame:
                 continue
             fid = msg.arbitration_id
+            data = bytes(msg.data)
             try:
                 if fid == P.ID_CMD:
-                    v = cmd.unpack(bytes(msg.data))
+                    v = cmd.unpack(data)
                     if v is None:
-                        continue     # a frame with a bad CRC carries nothing
-                    codes = v[2:10]
-                    if v[1] & 0x81:
-                        raise IdentificationError(f"{path}: a backup channel is enabled; expected open-loop "
-                                                  "sweeps on the six operational layers only")
-                    op = [codes[c] for c in OPERATIONAL]
-                    if max(op) - min(op) > 1:
-                        raise IdentificationError(f"{path}: the operational channels are not driven equally; "
-                                                  "expected the same voltage on channels 2-7")
-                    us.append(cal.code_to_volts(op[0]))
-                elif fid == P.ID_SENSOR:
-                    v = sensor.unpack(bytes(msg.data))
-                    if v is None:
+                        notes["bad_crc"] += 1
                         continue
-                    ys[v[5]] = v[4]
+                    c = v[0]
+                    d = 1 if last is None else (c - last) & 0xFF
+                    if d == 0:
+                        notes["repeated_commands"] += 1     # the node refuses a repeat: the first holds
+                        continue
+                    if last is not None and d <= 15:
+                        notes["commands_missing_by_counter"] += d - 1
+                    last = c if last is None else last + d
+                    started = False
+                    op = [v[2 + ch] for ch in OPERATIONAL]
+                    volts = cal.code_to_volts(op[0]) if max(op) - min(op) <= 1 else None
+                    held_by[last] = (volts, bool(v[1] & 0x81))
+                    held_by.pop(last - 256, None)
+                elif fid == P.ID_SENSOR:
+                    v = sensor.unpack(data)
+                    if v is None:
+                        notes["bad_crc"] += 1
+                        continue
+                    raw = v[5]
+                    if prev_raw is not None:
+                        d = (raw - prev_raw) & 0xFFFFFFFF
+                        base += d - (1 << 32) if d >= 1 << 31 else d
+                    else:
+                        base = raw
+                    prev_raw = raw
+                    if stopped:
+                        notes["readings_after_stop"] += 1
+                        continue
+                    if v[1] == P.STATE_RUNNING:
+                        ran = True
+                        # the echo names a command at most 127 behind the last logged one; one
+                        # "ahead" of it was not logged (yet): unknown
+                        back = None if last is None else (last - v[0]) & 0xFF
+                        held = held_by.get(last - back) if back is not None and back < 128 else None
+                        if held is None and started:
+                            u = 0.0          # running before the first command: the codes READY zeroed
+                        elif held is None:
+                            u = np.nan
+                        elif held[1]:
+                            backups += 1
+                            u = np.nan
+                        elif held[0] is None:
+                            unequal += 1
+                            u = np.nan
+                        else:
+                            u = held[0]
+                    elif ran:
+                        # stopped (STOP or SAFE): the node went to 0 V inside the period before
+                        # this reading, at a moment no frame tells; the sweep ends before it
+                        stopped = True
+                        notes["readings_after_stop"] += 1
+                        continue
+                    else:
+                        u = 0.0
+                        if not held_by:
+                            rest = True
+                    row = (u, v[4])
+                    old = rows.get(base)
+                    if old is not None:
+                        if old[1] != row[1]:
+                            raise IdentificationError(
+                                f"{path}: NODE_SENSOR Sample {raw} appears twice with different readings "
+                                f"(ADC {old[1]} and {row[1]}); expected one reading per sample")
+                        notes["duplicate_readings"] += 1
+                        continue
+                    rows[base] = row
                 elif fid == P.ID_TEMPS:
-                    tcs.append(temps.decode(bytes(msg.data))["InternalTc"])
+                    if temps.crc_ok(data):
+                        tcs.append(temps.decode(data)["InternalTc"])
+                elif fid == P.ID_CONTROL and len(data) == control.length and control.crc_ok(data):
+                    if control.decode(data)["Request"] == P.REQ_START:
+                        held_by.clear()      # commands from before the START were never held in this run
+                        last = None
+                        rest = started = True   # a node STARTs from READY, at 0 V
             except P.ProtocolError as e:
                 raise IdentificationError(f"{path}: frame 0x{fid:03x} does not match the DBC: {e}") from None
     except IdentificationError:
         raise
     except Exception as e:
         raise IdentificationError(f"{path}: not a readable bus log: {type(e).__name__}: {e}") from None
-    if not ys or not us:
+    if backups:
+        raise IdentificationError(f"{path}: a backup channel is enabled in {backups} held command(s); expected "
+                                  "open-loop sweeps on the six operational layers only")
+    if unequal:
+        raise IdentificationError(f"{path}: the operational channels are not driven equally in {unequal} held "
+                                  "command(s); expected the same voltage on channels 2-7")
+    if not rows:
         raise IdentificationError(f"{path}: no BENCH_CMD/NODE_SENSOR frames; expected a bench bus log")
-    n = min(len(us), max(ys))   # u[k] answered sample k; its response is sample k+1
-    codes = np.array([ys.get(k + 1, -1) for k in range(n)], dtype=float)
-    ok = codes >= 0
+    s = np.array(sorted(rows))
+    u_s = np.array([rows[k][0] for k in s], dtype=float)
+    codes = np.array([rows[k][1] for k in s], dtype=float)
+    y_s = np.array([cal.adc_to_um(int(c)) for c in codes])
     adc_max = (1 << cal.adc_bits) - 1
-    sat = np.mean((codes[ok] <= 0) | (codes[ok] >= adc_max)) if ok.any() else 1.0
-    u = np.array(us[:n])[ok]
-    y = np.array([cal.adc_to_um(c) for c in codes[ok]])
-    sw = Sweep(str(path), u, y, float(np.median(tcs)) if tcs else 22.0, cal.ts)
+    sat = float(np.mean((codes <= 0) | (codes >= adc_max)))
+    temp = _temperature(path, float(np.median(tcs)) if tcs else None, temperature_c, "NODE_TEMPS frames")
+    return _assemble(path, s, u_s, y_s, rest=rest, sat=sat, temperature_c=temp, ts=cal.ts, notes=notes)
+
+
+def _temperature(path, found: float | None, given: float | None, what: str) -> float:
+    if found is not None:
+        return found
+    if given is None:
+        raise IdentificationError(f"{path}: no {what}, so the log's temperature is unknown; pass --temperature T "
+                                  "(°C, used for the logs that carry none)")
+    return float(given)
+
+
+def _assemble(path, s: np.ndarray, u_s: np.ndarray, y_s: np.ndarray, *, rest: bool, sat: float,
+              temperature_c: float, ts: float, notes: dict) -> Sweep:
+    """The sweep from per-sample data: ``u_s[i]`` the voltage held over the period that
+    ended at sample ``s[i]`` (NaN: unknown), ``y_s[i]`` the reading at ``s[i]`` (NaN:
+    none). Samples absent from ``s`` are lost readings.
+
+    Decisions: the sweep runs from the first period whose command is known to the last;
+    the model starts from rest with the hysteresis memory empty there, so a log must
+    show the node at rest first (a START, or readings outside the running state) or
+    begin below MAX_START_V. Inside, a missing reading is left out of the fit (exact);
+    a period whose command is unknown (its reading, which named the command, was lost,
+    or the command is not in the log) is bridged by linear interpolation between its
+    neighbours when at most MAX_BRIDGE periods in a row and MAX_BRIDGED of the sweep
+    are, and refused with the counts otherwise. The bridge is a guess (at a step, such as
+    the run's end, the midpoint is far from either side), so the readings it can move,
+    from the bridged period to BRIDGE_SETTLE samples after it, are left out of the fit
+    too: one period's voltage is forgotten by then (the stack's impulse response at 643 Hz,
+    damping 0.75, has decayed to 1e-4 after 8 samples), and the interpolated value, lying
+    between its neighbours, adds no extremum to the hysteresis memory."""
+    lo, hi = int(s[0]), int(s[-1])
+    n = hi - lo
+    if n > 50_000_000:
+        raise IdentificationError(f"{path}: the Sample numbers span {n} samples; expected one run's log")
+    big_u = np.full(n + 1, np.nan)
+    big_y = np.full(n + 1, np.nan)
+    big_u[s - lo] = u_s
+    big_y[s - lo] = y_s
+    u, y = big_u[1:], big_y[1:]          # k: the period [lo + k, lo + k + 1) and the reading at its end
+    known = np.isfinite(u)
+    if not known.any():
+        raise IdentificationError(f"{path}: no reading names a command that is in the log; expected the bench's "
+                                  "BENCH_CMD frames and the node's NODE_SENSOR frames of one run")
+    a, b = int(np.argmax(known)), int(len(known) - np.argmax(known[::-1]))
+    u, y, known = u[a:b].copy(), y[a:b], known[a:b]
+    first = lo + a
+    if not rest and u[0] > MAX_START_V:
+        raise IdentificationError(
+            f"{path}: begins in the middle of a drive ({u[0]:.1f} V at Sample {first}): the actuator's motion and "
+            f"hysteresis there are unknown; expected a log that starts at rest (from the run's START, or below "
+            f"{MAX_START_V:g} V)")
+    gaps = _runs(~known)
+    bridged = int((~known).sum())
+    longest = max((r[1] - r[0] for r in gaps), default=0)
+    if longest > MAX_BRIDGE or bridged > MAX_BRIDGED * len(u):
+        raise IdentificationError(
+            f"{path}: {bridged} of {len(u)} periods have an unknown command ({len(gaps)} gap(s), the longest "
+            f"{longest} samples); expected at most {MAX_BRIDGE} in a row and {100 * MAX_BRIDGED:g} % of the log "
+            "(lost NODE_SENSOR frames or BENCH_CMD frames missing from the log): record the sweep again")
+    missing = int((~np.isfinite(y)).sum())
+    y = y.copy()
+    if bridged:
+        k = np.arange(len(u))
+        u[~known] = np.interp(k[~known], k[known], u[known])
+        for g0, g1 in gaps:
+            y[g0:g1 + BRIDGE_SETTLE] = np.nan
+    notes = {**notes, "first_sample": first, "samples": len(u), "missing_readings": missing,
+             "bridged_commands": bridged, "bridged_gaps": len(gaps),
+             "left_out_after_bridges": int((~np.isfinite(y)).sum()) - missing}
+    sw = Sweep(str(path), u, y, float(temperature_c), ts, first, notes)
     _check(sw, sat)
     return sw
 
 
-def _from_rrd(path: Path, cal: Calibration) -> Sweep:
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) of every run of True."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def _from_rrd(path: Path, cal: Calibration, temperature_c: float | None) -> Sweep:
+    """A run.rrd of ``hil run``: samples placed by their time on the ``time`` timeline
+    (k = t / ts); the voltages recorded are what the node held (NaN where that is
+    unknown), the sensor NaN where the reading was missed."""
     from .readback import rrd_series
     try:
         s = rrd_series(path)
@@ -152,18 +347,81 @@ def _from_rrd(path: Path, cal: Calibration) -> Sweep:
     for k in need:
         if k not in s:
             raise IdentificationError(f"{path}: recording has no {k}; expected a run.rrd of 'hil run'")
-    if "/voltages/ch1" in s and np.any(s["/voltages/ch1"][1] > 0):
+    if "/voltages/ch1" in s and np.any(np.nan_to_num(s["/voltages/ch1"][1]) > 0):
         raise IdentificationError(f"{path}: a backup channel is driven; expected open-loop sweeps on the six "
                                   "operational layers only")
+    if "/tracking/reference" in s:
+        raise IdentificationError(f"{path}: a closed-loop run (it tracks a reference): the command follows the "
+                                  "sensor's noise, which biases the fit; " + CLOSED_LOOP_HINT)
     t_u, u = s["/voltages/ch2"]
     t_y, y = s["/tracking/sensor"]
-    n = min(len(u), len(y)) - 1
-    temp = float(np.median(s["/temperature/internal_tc"][1])) if "/temperature/internal_tc" in s else 22.0
+    ku, ky = np.rint(np.asarray(t_u) / cal.ts).astype(np.int64), np.rint(np.asarray(t_y) / cal.ts).astype(np.int64)
+    ku, iu = np.unique(ku, return_index=True)
+    ky, iy = np.unique(ky, return_index=True)
+    u, y = np.asarray(u, float)[iu], np.asarray(y, float)[iy]
+    # sample-s form: the voltage held over the period that ended at s is volts[s - 1]
+    ks = np.union1d(ku + 1, ky)
+    u_s = np.full(len(ks), np.nan)
+    y_s = np.full(len(ks), np.nan)
+    u_s[np.searchsorted(ks, ku + 1)] = u
+    y_s[np.searchsorted(ks, ky)] = y
+    tc = s.get("/temperature/internal_tc")
+    temp = _temperature(path, float(np.nanmedian(tc[1])) if tc is not None and len(tc[1]) else None, temperature_c,
+                        "/temperature/internal_tc")
     lo, hi = cal.adc_to_um(0), cal.adc_to_um((1 << cal.adc_bits) - 1)
-    sat = float(np.mean((y <= lo + 1e-6) | (y >= hi - 1e-6)))
-    sw = Sweep(str(path), u[:n], y[1:n + 1], temp, cal.ts)
-    _check(sw, sat)
-    return sw
+    yy = y[np.isfinite(y)]
+    sat = float(np.mean((yy <= lo + 1e-6) | (yy >= hi - 1e-6))) if len(yy) else 1.0
+    return _assemble(path, ks, u_s, y_s, rest=True, sat=sat, temperature_c=temp, ts=cal.ts,
+                     notes={"duplicate_readings": int(len(t_y) - len(ky))})
+
+
+CLOSED_LOOP_HINT = ("expected open-loop drives: hil run --controller open-loop --drive chirp:1:100:0:100 "
+                    "(or sine:1:0:100, step:0.05:0:60)")
+
+
+def closed_loop_statistic(sw: Sweep, lags: int = CLOSED_LOOP_LAGS) -> tuple[float, float]:
+    """How much the command follows the sensor: the partial correlation rho of u[k] with
+    the reading the controller had when it computed it (the sensor at sample k, y[k-1]),
+    both regressed on the last ``lags`` commands and readings before (so the sweep's own
+    shape and the plant's response to it drop out), and its z score rho sqrt(n).
+
+    An open-loop drive does not depend on the sensor: |rho| < 0.03 on the bench's sine,
+    chirp and step drives; a closed loop feeds the reading's noise into the command:
+    |rho| > 0.99 for PID, MPC and FFFB at the default noise, 0.27 for PID with no sensor
+    noise at all (the ADC's steps alone). Decision: closed-loop from |rho| >=
+    CLOSED_LOOP_RHO with |z| >= CLOSED_LOOP_Z (tested on both kinds of logs)."""
+    u, y = sw.u, sw.y
+    n = len(u)
+    if n <= 2 * lags + 10:
+        return 0.0, 0.0
+    k = np.arange(lags + 1, n)
+    cols = [u[k - i] for i in range(1, lags + 1)] + [y[k - 1 - i] for i in range(1, lags + 1)]
+    reg = np.column_stack(cols + [np.ones(len(k))])
+    target_u, target_y = u[k], y[k - 1]
+    ok = np.all(np.isfinite(reg), axis=1) & np.isfinite(target_y)
+    if ok.sum() <= 4 * lags:
+        return 0.0, 0.0
+    reg, target_u, target_y = reg[ok], target_u[ok], target_y[ok]
+
+    def resid(t):
+        th, *_ = np.linalg.lstsq(reg, t, rcond=None)
+        return t - reg @ th
+    eu, ey = resid(target_u), resid(target_y)
+    su, sy = float(np.std(eu)), float(np.std(ey))
+    if su < 1e-9 or sy < 1e-12:          # nothing left to correlate (a constant drive)
+        return 0.0, 0.0
+    rho = float(np.mean((eu - eu.mean()) * (ey - ey.mean())) / (su * sy))
+    return rho, rho * float(np.sqrt(len(eu)))
+
+
+def _refuse_closed_loop(sw: Sweep) -> None:
+    rho, z = closed_loop_statistic(sw)
+    sw.notes["closed_loop_rho"] = rho
+    if abs(rho) >= CLOSED_LOOP_RHO and abs(z) >= CLOSED_LOOP_Z:
+        raise IdentificationError(
+            f"{sw.path}: a closed-loop log: the command follows the sensor's noise (partial correlation "
+            f"{rho:+.2f}, z {z:+.0f}), which biases a fit of the plant; this identification is for open-loop "
+            "logs only; " + CLOSED_LOOP_HINT)
 
 
 def _check(sw: Sweep, sat: float) -> None:
@@ -177,6 +435,9 @@ def _check(sw: Sweep, sat: float) -> None:
     if sat > 0.005:
         raise IdentificationError(f"{sw.path}: saturated: the sensor sits at the end of its range in "
                                   f"{100 * sat:.1f} % of the samples; expected a sweep inside the sensor range")
+    if sw.measured.sum() < 0.5 * len(sw.y):
+        raise IdentificationError(f"{sw.path}: readings for only {sw.measured.sum()} of {len(sw.y)} samples; "
+                                  "expected a log with most of its NODE_SENSOR frames")
 
 
 def backlash_outputs(u: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
@@ -256,7 +517,8 @@ def _variable_projection(ref: list[Sweep], ts: float):
     The regressors depend on the thresholds only: they are kept for the last thresholds
     seen (the dynamics fit never changes them; the refinement's steps in k/m and b/m
     reuse them)."""
-    y = np.concatenate([sw.y for sw in ref])
+    y = np.concatenate([sw.y[sw.measured] for sw in ref])
+    masks = [sw.measured for sw in ref]
     last: dict = {}
 
     def regressors(thr):
@@ -269,7 +531,7 @@ def _variable_projection(ref: list[Sweep], ts: float):
     def residual(p, thr, want_theta=False):
         k_m, b_m = np.exp(p)
         num, den = _filter_coeffs(k_m, b_m, ts)
-        phi = np.vstack([lfilter(num, den, r, axis=0) for r in regressors(thr)])
+        phi = np.vstack([lfilter(num, den, r, axis=0)[m] for r, m in zip(regressors(thr), masks)])
         theta = _fit_linear(phi, y)
         res = phi @ theta[:-1] + theta[-1] - y
         return (res, theta) if want_theta else res
@@ -368,8 +630,8 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
     if slope >= 0.95:
         constrained = True
         num, den = _filter_coeffs(k_m, b_m, ts)
-        phi = np.vstack([lfilter(num, den, r, axis=0) for r in regs])
-        y = np.concatenate([sw.y for sw in ref])
+        phi = np.vstack([lfilter(num, den, r, axis=0)[sw.measured] for r, sw in zip(regs, ref)])
+        y = np.concatenate([sw.y[sw.measured] for sw in ref])
         a = np.column_stack([phi, np.ones(len(y))])
         n = phi.shape[1]
         # bounds on c = -gain w: |w| <= 0.9 with gain from the unconstrained fit
@@ -388,17 +650,17 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
             continue
         phi_u, phi_h, ys = [], [], []
         for sw in sws:
-            r = lfilter(num, den, _regressors(sw, thr), axis=0)
+            r = lfilter(num, den, _regressors(sw, thr), axis=0)[sw.measured]
             phi_u.append(r[:, 0])
             phi_h.append(r[:, 1:] @ (-d33 * weights[live]))
-            ys.append(sw.y)
+            ys.append(sw.y[sw.measured])
         pu, ph, yy = np.concatenate(phi_u), np.concatenate(phi_h), np.concatenate(ys)
         a = np.column_stack([pu, np.ones(len(yy))])
         th, *_ = np.linalg.lstsq(a, yy - ph, rcond=None)
         psi[float(t)] = float(th[0] / d33)
     # a second-order G(s) with the least-squares linear gain from u to y
-    y_lin = np.concatenate([lfilter(num, den, sw.u) for sw in ref])
-    y_all = np.concatenate([sw.y for sw in ref])
+    y_lin = np.concatenate([lfilter(num, den, sw.u)[sw.measured] for sw in ref])
+    y_all = np.concatenate([sw.y[sw.measured] for sw in ref])
     g0 = float(np.linalg.lstsq(np.column_stack([y_lin, np.ones(len(y_lin))]), y_all, rcond=None)[0][0])
     model = ModelDescription(k_m=k_m, b_m=b_m, kd33_m=d33 * 1e-6 * k_m, pi_weights=tuple(float(w) for w in weights),
                              pi_thresholds=tuple(float(r) for r in thr), g_num=(g0 * k_m,), g_den=(1.0, b_m, k_m),
@@ -409,10 +671,11 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
     stroke = float(simulate_model(model, np.linspace(0, 100, 2001), ts, settle=True)[-1])
     fits = []
     for sw in sweeps:
-        yhat = simulate_model(model, sw.u, ts, psi=model.psi_at(sw.temperature_c))
-        off = float(np.mean(sw.y - yhat))
-        e = sw.y - yhat - off
-        fits.append({"log": sw.path, "temperature_c": sw.temperature_c, "samples": len(sw.u),
+        m = sw.measured
+        yhat = simulate_model(model, sw.u, ts, psi=model.psi_at(sw.temperature_c))[m]
+        off = float(np.mean(sw.y[m] - yhat))
+        e = sw.y[m] - yhat - off
+        fits.append({"log": sw.path, "temperature_c": sw.temperature_c, "samples": len(sw.u), **sw.notes,
                      "rmse_um": float(np.sqrt(np.mean(e ** 2))), "maxe_um": float(np.max(np.abs(e))),
                      "rmse_pct_stroke": float(100 * np.sqrt(np.mean(e ** 2)) / stroke),
                      "maxe_pct_stroke": float(100 * np.max(np.abs(e)) / stroke)})
@@ -421,6 +684,7 @@ def identify(sweeps: list[Sweep], *, thresholds: str = "eq3", u_max: float = 100
               "pi_weights": list(model.pi_weights), "pi_thresholds": list(model.pi_thresholds),
               "weights_constrained": constrained, "thresholds": thresholds, "threshold_refinement": refinement,
               "psi": {str(k): v for k, v in psi.items()},
+              "psi_valid_c": [min(psi) - PSI_MARGIN_C, max(psi) + PSI_MARGIN_C],
               "reference_temperature_c": float(t_ref), "stroke_um": stroke, "fits": fits}
     return model, report
 
@@ -455,8 +719,8 @@ def plot_fit(model: ModelDescription, sweeps: list[Sweep], path: str | Path) -> 
     _plot_transfer_functions(axes[-1], model, shown[0].ts)
     for row, sw in zip(axes, shown):
         yhat = simulate_model(model, sw.u, sw.ts, psi=model.psi_at(sw.temperature_c))
-        yhat = yhat + float(np.mean(sw.y - yhat))
-        e = sw.y - yhat
+        yhat = yhat + float(np.nanmean(sw.y - yhat))
+        e = sw.y - yhat          # NaN where a reading was lost: a gap in the lines
         t = np.arange(1, len(sw.u) + 1) * sw.ts
         name = Path(sw.path).parent.name or Path(sw.path).name
         row[0].plot(t, sw.y, color="tab:blue", lw=1.0, label="measured")
@@ -464,11 +728,12 @@ def plot_fit(model: ModelDescription, sweeps: list[Sweep], path: str | Path) -> 
         row[0].set_title(f"{name}  ({sw.temperature_c:.1f} °C)", fontsize=9, loc="left")
         row[0].set_ylabel("µm")
         row[1].plot(t, 1e3 * e, color="tab:red", lw=0.6)
-        row[1].set_title(f"model error: RMSE {np.sqrt(np.mean(e ** 2)):.4f} µm, MAXE {np.max(np.abs(e)):.4f} µm",
+        row[1].set_title(f"model error: RMSE {np.sqrt(np.nanmean(e ** 2)):.4f} µm, MAXE {np.nanmax(np.abs(e)):.4f} µm",
                          fontsize=9, loc="left")
         row[1].set_ylabel("nm")
         # the loop is ~2 % of the stroke wide: show it against the best straight line
-        line = np.polyfit(sw.u, sw.y, 1)
+        m = sw.measured
+        line = np.polyfit(sw.u[m], sw.y[m], 1)
         row[2].plot(sw.u, sw.y - np.polyval(line, sw.u), color="tab:blue", lw=0.8)
         row[2].plot(sw.u, yhat - np.polyval(line, sw.u), color="tab:orange", lw=0.6, ls="--")
         row[2].set_title("hysteresis: y − best line in u", fontsize=9, loc="left")
@@ -519,15 +784,19 @@ def _plot_transfer_functions(row, model: ModelDescription, ts: float) -> None:
 
 
 def identify_logs(paths, *, out: str | Path | None = None, thresholds: str = "eq3",
-                  plot: str | Path | bool | None = None, progress: Callable[[str], None] | None = None) -> dict:
+                  plot: str | Path | bool | None = None, progress: Callable[[str], None] | None = None,
+                  temperature_c: float | None = None) -> dict:
     """Identify from log files. ``plot``: where to draw the fit (plot_fit); by default
     next to the model file (model.toml -> model.png) when ``out`` is given, ``False``
-    for none. ``progress``: see identify()."""
+    for none. ``progress``: see identify(). ``temperature_c``: for logs that carry no
+    temperature (refused without it)."""
     say = progress or (lambda _msg: None)
     sweeps = []
     for p in paths:
-        sweeps.append(load_sweep(p))
-        say(f"read {p}: {len(sweeps[-1].u):,} samples at {sweeps[-1].temperature_c:.1f} °C")
+        sw = load_sweep(p, temperature_c=temperature_c)
+        sweeps.append(sw)
+        say(f"read {p}: {len(sw.u):,} samples from Sample {sw.first_sample} at {sw.temperature_c:.1f} °C"
+            + _repairs(sw.notes))
     model, report = identify(sweeps, thresholds=thresholds, progress=progress)
     if out is not None:
         model.save(out)
@@ -537,3 +806,14 @@ def identify_logs(paths, *, out: str | Path | None = None, thresholds: str = "eq
     if plot:
         report["plot"] = str(plot_fit(model, sweeps, plot))
     return report
+
+
+def _repairs(notes: dict) -> str:
+    """What was found in a log and done about it, for the progress line ('' if nothing)."""
+    said = [(notes.get("duplicate_readings"), "duplicated reading(s) dropped"),
+            (notes.get("missing_readings"), "lost reading(s) left out"),
+            (notes.get("bridged_commands"), "period(s) with an unknown command bridged"),
+            (notes.get("commands_missing_by_counter"), "command(s) missing by the alive counter"),
+            (notes.get("bad_crc"), "frame(s) with a bad CRC ignored")]
+    parts = [f"{n} {what}" for n, what in said if n]
+    return f" ({'; '.join(parts)})" if parts else ""

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers.ftc import FaultTolerantController
-from controllers.model import ModelDescription
+from controllers.model import PSI_MARGIN_C, ModelDescription
 from controllers.tracking import FFFB, MPC, PID
 from firmware_model import protocol as P
 
@@ -125,7 +125,9 @@ class Run:
         self.closed = cfg.controller != "open-loop"
         self.has_obs = self.closed and cfg.observer != "none"
         self.events: list = []          # (t, text, level) not yet recorded
+        self.warnings: list[str] = []   # said once each: metrics.json "warnings", stderr, a WARN event
         self.loop_s: float | None = None
+        self._psi_warned = False
         self.hygiene: dict = {}
         self.node_status: dict | None = None
         self.temps_seen: list = []
@@ -185,6 +187,12 @@ class Run:
                                                "LockstepTimeout": cfg.lockstep_timeout_s})
         self.link.send_control(P.fd_frame(P.ID_CONTROL, data))
 
+    def _warn(self, t: float, text: str) -> None:
+        self.warnings.append(text)
+        self.events.append((t, text, "WARN"))
+        if self.cfg.progress:
+            print(f"hil run: warning: {text}", file=sys.stderr, flush=True)
+
     def _on_bus_fault(self, t: float, spec: str, text: str) -> None:
         """An injected bus fault, as an event on the recording's time (the sample time on
         the lock-step clock: ``t`` there counts the bench's periods, which run ahead of it
@@ -206,6 +214,14 @@ class Run:
             self.temps_seen.append((t, v["ChamberTc1"], v["ChamberTc2"], v["InternalTc"]))
             if self.ctrl is not None and hasattr(self.ctrl, "set_temperature"):
                 self.ctrl.set_temperature(v["InternalTc"])
+                if self.has_obs and self.cfg.observer == "scheduled" and not self._psi_warned and \
+                        self.model.psi_extrapolated(v["InternalTc"]):
+                    self._psi_warned = True
+                    lo, hi = self.model.psi_range()
+                    at = f"{lo:g} °C" if lo == hi else f"{lo:g}..{hi:g} °C"
+                    self._warn(t, f"the scheduled observer's psi at {v['InternalTc']:.1f} °C is outside the "
+                                  f"model's identified {at} (±{PSI_MARGIN_C:g}): held at "
+                                  f"{self.model.psi_at(v['InternalTc']):.4f}; identify at this temperature")
         else:
             self.node_status = v
             if v["State"] == P.STATE_SAFE and not self.safe_seen:
@@ -611,6 +627,7 @@ class Run:
                                  "mpc_inaccurate": mpc.inaccurate if mpc else None,
                                  "mpc_solves": mpc.solves if mpc else None,
                                  "mpc_exact": mpc.exact if mpc else None},
+            "warnings": list(self.warnings),
             "truth": {"temperature_c": truth.get("temperature_c"), "psi": truth.get("psi"),
                       "alive": truth.get("alive"), "bad_frames": truth.get("bad_frames")},
         }

@@ -218,11 +218,22 @@ class RecordProcess:
                          "ring": self._ring_mem.name, "kw": writer_kw, "cpu": cpu})
         self._started = False
 
-    def wait_ready(self, timeout: float = 60.0) -> None:
+    def _wait(self, timeout: float, what: str) -> None:
+        """Wait for the writer's answer while it lives: a slow machine (importing rerun takes
+        a minute in an emulated VM) waits, a dead writer is reported at once."""
+        import time
+        end = time.monotonic() + timeout
+        while not self._conn.poll(0.25):
+            code = self.proc.poll()
+            if code is not None and not self._conn.poll(0):
+                raise RuntimeError(f"the records writer process exited (code {code}) before it {what}")
+            if time.monotonic() > end:
+                raise RuntimeError(f"the records writer process has not {what} after {timeout:g} s")
+
+    def wait_ready(self, timeout: float = 600.0) -> None:
         if self._started:
             return
-        if not self._conn.poll(timeout):
-            raise RuntimeError("the records writer process did not start")
+        self._wait(timeout, "started")
         try:
             msg = self._conn.recv()
         except EOFError:
@@ -248,8 +259,7 @@ class RecordProcess:
             self.trace.progress[0] = k
             self._conn.send(("close", self._items, k))
             self._items = []
-            if not self._conn.poll(60.0):
-                raise RuntimeError("the records writer process did not close its files within 60 s")
+            self._wait(600.0, "closed its files")
             try:
                 ans = self._conn.recv()
             except EOFError:
@@ -353,3 +363,9 @@ def _writer_main(fd: int) -> None:
 if __name__ == "__main__":
     import sys
     _writer_main(int(sys.argv[1]))
+    # Every file is closed and the bench has its answer. The interpreter's own teardown
+    # took 3 s here (measured: atexit reached 2 ms after the answer, the process gone 3.1 s
+    # later), all of it time the bench waits in close(): skip it.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)

@@ -178,3 +178,77 @@ def test_a_reading_past_the_end_closes_the_run_in_any_batch():
         assert p.past_end and p.k == 4, ks
         assert [g for g in got if g is not None] == [k for k in ks if k < 4]
         assert p.stats.readings + p.stats.lost == 4
+
+
+def test_every_reading_is_answered_or_skipped_when_the_last_batch_runs_past_the_end():
+    # the VM's slow bench took the last readings and one past the end in one batch: the
+    # reading it could not answer any more counts as skipped (answered + skipped = readings)
+    from firmware_model import protocol as P
+    from hil.calibration import Calibration
+    from hil.clocks import lockstep, realtime
+    from hil.period import Period, Trace
+    unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
+    pack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_pack
+
+    class FakeLink:
+        ts = 4e-4
+        pump = None
+        periods = 0
+        t_now = 0.0
+        bus = type("B", (), {"channel_info": "fake"})()
+
+        def __init__(self, batches):
+            self.batches = list(batches)
+            self.sent = 0
+
+        def take(self, *a):
+            # each reading echoes the last command sent (counters run 1, 2, ...)
+            return [unpack(pack(self.sent & 0xFF, P.STATE_RUNNING, 0, 0, 1000, k)) for k in self.batches.pop(0)] \
+                if self.batches else []
+
+        def send(self, frame, t):
+            self.sent += 1
+            self.periods += 1
+
+    for clock in (realtime, lockstep):
+        p = Period(trace=Trace(6, 4e-4), ctrl=None, reference=None, drive=np.full(8, 10.0), cal=Calibration(),
+                   preview=0)
+        link = FakeLink([[0], [1], [2, 3], [4, 5, 6]])
+        kw = dict(n=6, node_timeout_s=1.0, periodic=lambda k: False, restart=lambda: None)
+        if clock is realtime:
+            clock(p, link, latency=np.zeros(6), **kw)
+        else:
+            clock(p, link, answer_timeout_s=0.01, **kw)
+        st = p.stats
+        assert st.readings == 6 and st.answered == link.sent == 3
+        assert st.answered + st.skipped == st.readings, clock.__name__
+
+
+def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and_its_log(tmp_path, monkeypatch):
+    # issue 15: a real-time run.rrd with missed samples (NaN) crashed inside least_squares.
+    # Stall the bench so that samples are skipped; both records must identify the node.
+    from hil.identify import identify_logs
+    from hil.loop import run
+    orig = period_mod.Period.reading
+
+    def slow(self, v):
+        k = orig(self, v)
+        if k in (700, 1500, 1501):
+            time.sleep(0.003)
+        return k
+    run(RunConfig(controller="open-loop", drive="chirp:1:100:0:100", duration_s=1.0, faults=[],
+                  out=str(tmp_path / "ls"), progress=False))
+    ref = identify_logs([tmp_path / "ls" / "bus.blf"])          # the same sweep on the lock-step clock
+    monkeypatch.setattr(period_mod.Period, "reading", slow)
+    # ... and lose 1 % of the readings, which the recording keeps as NaN
+    r, m = rt(tmp_path / "rt", controller="open-loop", drive="chirp:1:100:0:100", duration_s=1.0,
+              bus_faults=["drop:sensor:1%"])
+    assert m["status"] == "completed", m["error"]
+    assert m["link"]["skipped"] + m["timing"]["deadline_misses"] > 0 and m["link"]["lost"] > 5
+    s = rrd_series(tmp_path / "rt" / "run.rrd")
+    assert np.isnan(s["/tracking/sensor"][1]).sum() >= m["link"]["lost"]
+    for path in (tmp_path / "rt" / "run.rrd", tmp_path / "rt" / "bus.blf"):
+        rep = identify_logs([path])
+        assert rep["k_m"] == pytest.approx(ref["k_m"], rel=0.03), path
+        assert rep["fits"][0]["rmse_um"] < 0.02
+        assert rep["fits"][0]["missing_readings"] >= m["link"]["lost"]

@@ -72,25 +72,8 @@ def test_node_answers_over_socketcan_back_to_back():
         nbus.shutdown()
 
 
-def test_lockstep_run_against_a_separate_node_process(node_process, tmp_path):
-    m = run(RunConfig(bus="socketcan:vcan0", node="external", sim=node_process, controller="pid",
-                      reference="sine:5:1:6", duration_s=0.6, faults=["3@max>0.3"], out=str(tmp_path),
-                      progress=False, node_timeout_s=20.0))
-    assert m["status"] == "completed", m["error"]
-    assert m["run"]["bus"] == "socketcan:vcan0"
-    assert m["timing"]["steps"] == 1500
-    f = m["faults"][0]
-    assert f["layer"] == 3 and f["backup_layer"] == 1
-    assert 0 < f["t_detected_s"] - f["t_fault_s"] < 0.05
-    assert m["diagnosis"]["false_alarms"] == 0
-    assert m["tracking"]["segments"][0]["rmse_um"] < 0.2
-    frames = bus_frames(tmp_path / "bus.blf")
-    assert len(frames["BENCH_CMD"]) == 1500 and len(frames["NODE_SENSOR"]) == 1501   # + the answer to the last
-    assert "/tracking/sensor" in rrd_series(tmp_path / "run.rrd")
-    saved = json.loads((tmp_path / "metrics.json").read_text())
-    assert saved["faults"][0]["t_fault_s"] == pytest.approx(f["t_fault_s"])
-
-
+# The tests with the node in the bench's process (or one the run starts) come before the first
+# use of node_process: once that node listens on vcan0 it would answer their commands too.
 def test_in_process_node_on_socketcan(tmp_path):
     m = run(RunConfig(bus="socketcan:vcan0", controller="mpc", reference="step:0.05:1:4", duration_s=0.2,
                       faults=[], out=str(tmp_path), progress=False, node_timeout_s=20.0))
@@ -117,6 +100,25 @@ def test_realtime_run_over_vcan_with_the_node_process_the_run_starts(tmp_path):
     assert len(frames["BENCH_CMD"]) == m["timing"]["answered"] + link["blind"] - link["send_errors"]
     assert m["node"]["late_commands"] is not None
     assert r.node.proc.poll() is not None          # the node process ended with the run
+
+
+def test_lockstep_run_against_a_separate_node_process(node_process, tmp_path):
+    m = run(RunConfig(bus="socketcan:vcan0", node="external", sim=node_process, controller="pid",
+                      reference="sine:5:1:6", duration_s=0.6, faults=["3@max>0.3"], out=str(tmp_path),
+                      progress=False, node_timeout_s=20.0))
+    assert m["status"] == "completed", m["error"]
+    assert m["run"]["bus"] == "socketcan:vcan0"
+    assert m["timing"]["steps"] == 1500
+    f = m["faults"][0]
+    assert f["layer"] == 3 and f["backup_layer"] == 1
+    assert 0 < f["t_detected_s"] - f["t_fault_s"] < 0.05
+    assert m["diagnosis"]["false_alarms"] == 0
+    assert m["tracking"]["segments"][0]["rmse_um"] < 0.2
+    frames = bus_frames(tmp_path / "bus.blf")
+    assert len(frames["BENCH_CMD"]) == 1500 and len(frames["NODE_SENSOR"]) == 1501   # + the answer to the last
+    assert "/tracking/sensor" in rrd_series(tmp_path / "run.rrd")
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["faults"][0]["t_fault_s"] == pytest.approx(f["t_fault_s"])
 
 
 def test_realtime_run_against_a_separate_node_process(node_process, tmp_path):
