@@ -24,7 +24,7 @@ Kinds:
 
 * ``run``: closed loop, the product temperatures x controllers x observers x fault
   cases x bus-fault cases x seeds; optional reference, duration_s, model (a model file,
-  or the name of an ``identify`` step of this campaign), ki, noise_um, bus_faults (named
+  or the name of an ``identify`` step of this campaign), ki, du_weight (MPC), noise_um, bus_faults (named
   lists of ``--bus-fault`` specs; a case id then carries the bus-fault case's name).
 * ``characterize``: open loop, temperatures x drives x seeds (drives as ``--drive``).
 * ``soak``: a chamber soak to each temperature through the heater's setpoint, the
@@ -70,7 +70,7 @@ KINDS = ("run", "characterize", "soak", "identify", "montecarlo")
 COMMON = {"name", "kind", "description"}
 KEYS = {
     "run": COMMON | {"temperatures", "controllers", "observers", "faults", "seeds", "reference", "duration_s",
-                     "model", "ki", "noise_um", "bus_faults"},
+                     "model", "ki", "du_weight", "noise_um", "bus_faults"},
     "characterize": COMMON | {"temperatures", "drives", "seeds", "duration_s", "plant", "setpoint_c", "warmup_s"},
     "soak": COMMON | {"temperatures", "start_c", "tolerance_c", "max_hours"},
     "identify": COMMON | {"from", "thresholds"},
@@ -78,7 +78,7 @@ KEYS = {
                             "reference", "duration_s", "when", "model", "after_fault_s"},
 }
 CAMPAIGN_KEYS = {"name", "description", "seed"}
-DEFAULT_KEYS = {"reference", "duration_s", "ki", "noise_um", "seeds"}
+DEFAULT_KEYS = {"reference", "duration_s", "ki", "du_weight", "noise_um", "seeds"}
 
 
 @dataclass
@@ -236,7 +236,8 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
             elif not Path(model).is_file():
                 raise _err(path, where, f"model: expected a model file or the name of an earlier identify step, "
                                         f"got {model!r}")
-        base = {k: st.get(k, defaults.get(k)) for k in ("reference", "duration_s", "ki", "noise_um")}
+        base = {k: st.get(k, defaults.get(k))
+                for k in ("reference", "duration_s", "ki", "du_weight", "noise_um")}
         base["reference"] = base["reference"] or "paper"
         for t, c, o, (fname, specs), (bname, bspecs), s in product(temps, ctrls, obss, faults.items(),
                                                                     bus_faults.items(), seeds):
@@ -348,7 +349,8 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
     return cases
 
 
-_KEY_OF_OPTION = {"--ki": "ki", "--noise": "noise_um", "--seed": "seeds", "--duration": "duration_s",
+_KEY_OF_OPTION = {"--ki": "ki", "--du-weight": "du_weight", "--noise": "noise_um", "--seed": "seeds",
+                  "--duration": "duration_s",
                   "--temperature": "temperatures", "--fault": "faults", "--reference": "reference", "--model": "model",
                   "--bus-fault": "bus_faults", "--drive": "drives", "--setpoint": "setpoint_c", "--warmup": "warmup_s",
                   "--observer": "observers", "--controller": "controllers"}
@@ -492,8 +494,17 @@ class _Progress:
               file=sys.stderr, flush=True)
 
 
-def make_executor(jobs: int, executor: str | None):
-    """A concurrent.futures-like executor: local processes, or a Dask cluster."""
+#: Cases a local worker process runs before it is replaced by a fresh one. rerun-sdk 0.41
+#: keeps about 1.6 MB of native memory per recording after the stream is closed (measured:
+#: 49.5 MB over 30 closed recordings, untouched by gc and malloc_trim), which over 3000
+#: Monte Carlo cases grew a worker to 2.5 GB. A fresh worker costs about 1 s, 1-2 % of 200
+#: cases. So a campaign with more cases than this also runs in a worker with --jobs 1.
+WORKER_CASES = 200
+
+
+def make_executor(jobs: int, executor: str | None, n_cases: int = 0):
+    """A concurrent.futures-like executor: local processes, or a Dask cluster (None: run
+    the cases in this process)."""
     if executor:
         if not executor.startswith("dask://"):
             raise ConfigError(f"--executor: expected dask://HOST:PORT, got {executor!r}")
@@ -510,9 +521,10 @@ def make_executor(jobs: int, executor: str | None):
             raise HilError(f"--executor {executor}: {addr} did not answer as a Dask scheduler "
                            f"({type(e).__name__}: {str(e)[:120]})") from None
         return client.get_executor(pure=False), client.close
-    if jobs <= 1:
+    if jobs <= 1 and n_cases <= WORKER_CASES:
         return None, lambda: None
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_worker_init)
+    pool = ProcessPoolExecutor(max_workers=max(jobs, 1), mp_context=get_context("spawn"), initializer=_worker_init,
+                               max_tasks_per_child=WORKER_CASES)
     return pool, lambda: pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -608,7 +620,7 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
         if stale:
             print(f"campaign {camp.name}: {len(stale)} finished case(s) changed in the file since they ran "
                   f"(e.g. {stale[0].id}); running them again", file=sys.stderr, flush=True)
-    pool, close = make_executor(jobs, executor)
+    pool, close = make_executor(jobs, executor, len(todo_all))
     try:
         for name, kind, cases in camp.steps:
             todo = [c for c in cases if c in todo_all]

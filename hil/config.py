@@ -79,6 +79,8 @@ class RunConfig:
     model: str | None = None
     log_format: str = "blf"
     ki: float | None = None
+    #: MPC: the weight r_du on command changes (1/V^2; default 2e-5, the paper's 0.01).
+    du_weight: float | None = None
     p0: float | None = None
     progress: bool = True
     strict_rerun: bool = False
@@ -153,6 +155,8 @@ class RunConfig:
             V.number("--watchdog", self.watchdog_periods, lo=1, hi=255, integer=True, unit="periods")
         if self.ki is not None:
             V.number("--ki", self.ki, lo=0.0, hi=1e6, unit="V/(µm s)")
+        if self.du_weight is not None:
+            V.number("--du-weight", self.du_weight, lo=0.0, hi=1e3, unit="1/V²")
         if self.p0 is not None:
             V.number("p0", self.p0, lo=0, lo_open=True, hi=1e12)
         if self.noise_um is not None:

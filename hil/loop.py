@@ -59,7 +59,7 @@ def build_controller(cfg: RunConfig, model: ModelDescription, ts: float):
     if cfg.controller == "pid":
         tracking = PID(ts=ts, **kw)
     elif cfg.controller == "mpc":
-        tracking = MPC(model, ts=ts, **kw)
+        tracking = MPC(model, ts=ts, **kw, **({} if cfg.du_weight is None else {"r_du": cfg.du_weight}))
     elif cfg.controller == "fffb":
         tracking = FFFB(model, ts=ts, **kw)
     else:
@@ -600,7 +600,7 @@ class Run:
                     "drive": cfg.drive, "seed": cfg.seed, "clock": cfg.clock, "bus": self.bus_spec,
                     "duration_s": k * self.ts, "planned_duration_s": self.profile.duration_s,
                     "faults_scheduled": [asdict(f) for f in self.faults], "bus_faults": list(cfg.bus_faults or []),
-                    "on_missing": cfg.on_missing, "run_id": self.run_id, "name": self.name(),
+                    "on_missing": cfg.on_missing, "ki": cfg.ki, "du_weight": cfg.du_weight, "run_id": self.run_id, "name": self.name(),
                     "started_at": _iso(self.started_at), "model": self.model.source},
             "records": {"rrd": "run.rrd", "bus_log": f"bus.{cfg.log_format}", "metrics": "metrics.json",
                         "time_base": "sample time (sample index / 2.5 kHz from the run's start)" if not realtime_clock

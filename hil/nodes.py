@@ -45,7 +45,9 @@ class InProcessNode:
 class NodeProcess:
     """``hil node`` as a child process of this run (see module doc)."""
 
-    READY_TIMEOUT_S = 60.0
+    #: waited while the process lives (a dead one is reported at once): a node starts in
+    #: about a second here, in minutes in an emulated VM (imports at 1/15 of the speed)
+    READY_TIMEOUT_S = 600.0
 
     def __init__(self, spec: BusSpec, *, clock: str, temperature_c: float, rt_priority: int | None = None,
                  cpu: int | None = None, spin_us: float | None = None):

@@ -37,6 +37,9 @@ def _seg(m, name, key):
     return None
 
 
+FAULT_WINDOW_S = 0.25   # the fault-estimate plot: 20 ms before to this long after each breakdown
+
+
 def _md(headers, rows) -> str:
     out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
     out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
@@ -67,7 +70,7 @@ def tables(cases: list[dict]) -> dict:
                 t4.append({"step": step, "temperature_c": t, "controller": ctrl, "fault_case": fl[0]["params"]["fault_case"],
                            "convergence_1hz_s": conv[0], "convergence_100hz_s": conv[1]})
     for t in temps:
-        for obs in ("smo", "fdesmo"):
+        for obs in ("smo", "fdesmo", "scheduled"):
             fl = [c for c in runs if c["params"]["temperature_c"] == t and c["params"]["observer"] == obs
                   and c["params"].get("fault_case") != "none"]
             if not fl:
@@ -230,7 +233,7 @@ def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
         ctrl = "mpc" if any(c["params"]["controller"] == "mpc" for c in pairs) else pairs[0]["params"]["controller"]
         fig, axes = plt.subplots(len(temps), 2, figsize=(10, 2.2 * len(temps)), squeeze=False, sharey=True)
         for i, t in enumerate(temps):
-            for obs, style in (("smo", "tab:orange"), ("fdesmo", "tab:green")):
+            for obs, style in (("smo", "tab:orange"), ("fdesmo", "tab:green"), ("scheduled", "tab:blue")):
                 sel = [c for c in pairs if c["params"]["temperature_c"] == t and c["params"]["observer"] == obs
                        and c["params"]["controller"] == ctrl]
                 if not sel:
@@ -241,7 +244,7 @@ def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
                 except Exception:
                     continue
                 for j, f in enumerate(c["metrics"]["faults"][:2]):
-                    m = (tt >= f["t_fault_s"] - 0.02) & (tt <= f["t_fault_s"] + 0.12)
+                    m = (tt >= f["t_fault_s"] - 0.02) & (tt <= f["t_fault_s"] + FAULT_WINDOW_S)
                     axes[i, j].plot(1e3 * (tt[m] - f["t_fault_s"]), fh[m], color=style, label=obs)
                     axes[i, j].set_title(f"{t:g} °C, fault {j + 1} (layer {f['layer']})", fontsize=9)
             for j in range(2):
@@ -249,13 +252,16 @@ def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
                 axes[i, j].axhline(-0.6, color="grey", lw=0.7, ls=":")
                 axes[i, j].axvline(0, color="red", lw=0.7)
         axes[0, 0].legend(fontsize=8)
+        for i in range(len(temps)):
+            axes[i, 0].set_ylabel("f̂a")
         axes[-1, 0].set_xlabel("ms after the breakdown")
         axes[-1, 1].set_xlabel("ms after the breakdown")
         fig.suptitle(f"fault estimate around each breakdown ({ctrl}); dashed r1, dotted r2", fontsize=10)
         fig.tight_layout()
         fig.savefig(out / "fault_estimate.png", dpi=110)
         plt.close(fig)
-        made.append(("Fault estimate around each breakdown, SMO vs FDeSMO", "fault_estimate.png"))
+        made.append(("Fault estimate around each breakdown, SMO vs FDeSMO (and the scheduled observer)",
+                     "fault_estimate.png"))
     if tab["montecarlo"]:
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for r in tab["montecarlo"]:

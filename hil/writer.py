@@ -259,11 +259,14 @@ class RecordProcess:
             self.trace.progress[0] = k
             self._conn.send(("close", self._items, k))
             self._items = []
-            self._wait(600.0, "closed its files")
-            try:
-                ans = self._conn.recv()
-            except EOFError:
-                raise RuntimeError(f"the records writer process died (code {self.proc.poll()})") from None
+            while True:      # (a run that failed before wait_ready finds "ready" first)
+                self._wait(600.0, "closed its files")
+                try:
+                    ans = self._conn.recv()
+                except EOFError:
+                    raise RuntimeError(f"the records writer process died (code {self.proc.poll()})") from None
+                if ans != "ready":
+                    break
             if not (isinstance(ans, tuple) and ans[0] == "closed"):
                 raise RuntimeError(f"the records writer process failed: {ans}")
             return ans[1]

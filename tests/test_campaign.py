@@ -72,7 +72,7 @@ def test_bad_campaign_files_name_the_file_step_and_key(tmp_path, bad, match):
 def test_shipped_campaigns_are_valid():
     root = os.path.join(os.path.dirname(__file__), "..", "campaigns")
     counts = {f: len(load(os.path.join(root, f)).cases) for f in sorted(os.listdir(root)) if f.endswith(".toml")}
-    assert counts["paper.toml"] == 4 + 24 + 4
+    assert counts["paper.toml"] == 4 + 24 + 4 + 4 + 4     # soaks, tracking, SMO, paper Δu weight, scheduled
     assert counts["characterize.toml"] == 2 + 8 + 1 + 1
     assert counts["montecarlo.toml"] == 3000            # 1000 breakdowns x 3 observers
     assert counts["psi.toml"] == 7 * 2 + 1
@@ -229,13 +229,22 @@ reference = "sine:5:1:6"
     assert "broken/mpc-fdesmo-23C-none-s0" in (out / "report.md").read_text()
 
 
-def test_results_do_not_depend_on_the_executor(tmp_path):
+def test_results_do_not_depend_on_the_executor(tmp_path, monkeypatch):
+    from hil import campaign as C
     camp = write(tmp_path, SMALL)
     run_campaign(camp, tmp_path / "serial", progress=False)
     run_campaign(camp, tmp_path / "jobs2", jobs=2, progress=False)
+    # more cases than a worker runs (rerun's per-recording memory): --jobs 1 goes to a worker
+    # process too, replaced after every WORKER_CASES cases
+    monkeypatch.setattr(C, "WORKER_CASES", 1)
+    pool, close = C.make_executor(1, None, n_cases=2)
+    assert pool is not None and pool._max_workers == 1 and pool._max_tasks_per_child == 1
+    close()
+    assert C.make_executor(1, None, n_cases=1)[0] is None
+    run_campaign(camp, tmp_path / "recycled", jobs=1, progress=False)
     load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
                              .splitlines())
-    assert load_("serial") == load_("jobs2")
+    assert load_("serial") == load_("jobs2") == load_("recycled")
 
 
 def test_dask_executor_on_a_local_cluster_gives_the_same_results(tmp_path):

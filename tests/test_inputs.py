@@ -29,7 +29,8 @@ RUN_BAD = [
     (["--noise", "-1"], "--noise"), (["--noise", "5"], "--noise"), (["--warmup", "nan"], "--warmup"),
     (["--warmup", "1e9"], "--warmup"), (["--temperature", "nan"], "--temperature"),
     (["--temperature", "500"], "--temperature"), (["--setpoint", "nan"], "--setpoint"),
-    (["--ki", "nan"], "--ki"), (["--ki", "-5"], "--ki"), (["--watchdog", "0"], "--watchdog"),
+    (["--ki", "nan"], "--ki"), (["--ki", "-5"], "--ki"), (["--du-weight", "-1"], "--du-weight"),
+    (["--du-weight", "inf"], "--du-weight"), (["--watchdog", "0"], "--watchdog"),
     (["--watchdog", "300"], "--watchdog"), (["--node-timeout", "0"], "--node-timeout"),
     (["--lockstep-timeout", "9"], "--lockstep-timeout"), (["--max-miss-rate", "nan"], "--max-miss-rate"),
     (["--max-duration", "1e9"], "--max-duration"),
@@ -117,7 +118,8 @@ def test_bad_model_files_get_one_line_naming_the_key(capsys, tmp_path, line, key
 CAMPAIGN_HEAD = '[campaign]\nname="x"\n'
 RUN_STEP = '[[steps]]\nname="a"\nkind="run"\ntemperatures=[23]\ncontrollers=["pid"]\n'
 CAMPAIGN_BAD = [
-    (RUN_STEP + 'ki = "abc"\n', "ki"), (RUN_STEP + "noise_um = -1.0\n", "noise_um"),
+    (RUN_STEP + 'ki = "abc"\n', "ki"), (RUN_STEP + "du_weight = -0.5\n", "du_weight"),
+    (RUN_STEP + "noise_um = -1.0\n", "noise_um"),
     (RUN_STEP + "noise_um = nan\n", "noise_um"), (RUN_STEP + "seeds = [-1]\n", "seeds"),
     (RUN_STEP + 'duration_s = "x"\n', "duration_s"), (RUN_STEP + 'model = "m.toml"\n', "model"),
     (RUN_STEP.replace("temperatures=[23]", "temperatures=[nan]"), "temperatures"), (RUN_STEP + "bus_faults = { a = [\"spill\"] }\n",

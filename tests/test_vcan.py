@@ -20,6 +20,11 @@ from hil.readback import bus_frames, rrd_series
 
 pytestmark = pytest.mark.vcan
 
+# Real-time runs here use normal scheduling, unpinned: in the emulated VM a node cannot keep
+# 2.5 kHz, and under SCHED_FIFO it then spins its CPU and starves the records writer and the
+# bench pinned beside it (a 0.2 s run took minutes). SCHED_FIFO is tested on the host.
+VM_SCHED = {"sched": "other", "pin_cpus": False}
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -89,7 +94,7 @@ def test_realtime_run_over_vcan_with_the_node_process_the_run_starts(tmp_path):
     from hil.loop import Run
     r = Run(RunConfig(bus="socketcan:vcan0", clock="realtime", controller="pid", reference="sine:5:1:6",
                       duration_s=0.2, faults=[], out=str(tmp_path), progress=False, node_timeout_s=20.0,
-                      watchdog_periods=255, max_miss_rate=1.0))
+                      watchdog_periods=255, max_miss_rate=1.0, **VM_SCHED))
     m = r.execute()
     assert m["status"] == "completed", m["error"]
     assert m["run"]["bus"] == "socketcan:vcan0"
@@ -125,7 +130,7 @@ def test_realtime_run_against_a_separate_node_process(node_process, tmp_path):
     # a node the user started (--node external) on its own real-time clock
     m = run(RunConfig(bus="socketcan:vcan0", node="external", sim=node_process, clock="realtime", controller="pid",
                       reference="sine:5:1:6", duration_s=0.2, faults=[], out=str(tmp_path), progress=False,
-                      node_timeout_s=20.0, watchdog_periods=255, max_miss_rate=1.0))
+                      node_timeout_s=20.0, watchdog_periods=255, max_miss_rate=1.0, **VM_SCHED))
     assert m["status"] == "completed", m["error"]
     link = m["link"]
     assert link["readings"] + link["lost"] == m["timing"]["steps"] == 500

@@ -60,6 +60,8 @@ def add_parser(sub) -> None:
     p.add_argument("--log-format", default="blf", choices=("blf", "asc"), help="bus log format (default blf)")
     p.add_argument("--ki", type=float, default=None, help="integral gain, V/(µm s) (default 7000 = paper's 1000 "
                                                           "on bench signals)")
+    p.add_argument("--du-weight", type=float, default=None, metavar="W",
+                   help="MPC: weight on command changes, 1/V² (default 2e-5; the paper's is 0.01)")
     p.add_argument("--noise", type=float, default=None, help="sensor noise, µm RMS (node default 0.003)")
     p.add_argument("--setpoint", type=float, default=None, help="heater setpoint, °C, sent before the run")
     p.add_argument("--warmup", type=float, default=0.0, help="idle warm-up to fast-forward first, s (lock-step)")
@@ -75,7 +77,7 @@ def main(args) -> int:
                     reference=args.reference, drive=args.drive, faults=faults, seed=args.seed,
                     duration_s=args.duration, bus=args.bus, clock="realtime" if args.realtime else "lockstep",
                     out=args.out, node=args.node, sim=args.sim, model=args.model, log_format=args.log_format,
-                    ki=args.ki, progress=not args.quiet, noise_um=args.noise,
+                    ki=args.ki, du_weight=args.du_weight, progress=not args.quiet, noise_um=args.noise,
                     watchdog_periods=args.watchdog, setpoint_c=args.setpoint, warmup_s=args.warmup,
                     bus_faults=args.bus_fault, on_missing=args.on_missing, node_timeout_s=args.node_timeout,
                     lockstep_timeout_s=args.lockstep_timeout, max_miss_rate=args.max_miss_rate, sched=args.sched,
