@@ -26,7 +26,6 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy.interpolate import PchipInterpolator
 from scipy.linalg import expm
 
 from .params import N_CHANNELS, PlantParams
@@ -34,23 +33,58 @@ from .params import N_CHANNELS, PlantParams
 NOISE_BLOCK = 4096   # sensor noise samples drawn from the generator at a time
 
 
+def pchip_slopes(t: list[float], v: list[float]) -> list[float]:
+    """The slopes of the monotone cubic (PCHIP) through (t, v), by the rules scipy's
+    PchipInterpolator uses (Fritsch-Butland: 0 at a local extremum or flat piece, else the
+    weighted harmonic mean of the neighbouring secants; one-sided three-point ends, kept
+    shape-preserving). Written here so the node does not load scipy.interpolate (0.37 s of
+    its start-up); tests/test_physics.py checks it against scipy's."""
+    n = len(t)
+    h = [t[i + 1] - t[i] for i in range(n - 1)]
+    m = [(v[i + 1] - v[i]) / h[i] for i in range(n - 1)]
+    if n == 2:
+        return [m[0], m[0]]
+    d = [0.0] * n
+    for k in range(1, n - 1):
+        if m[k - 1] * m[k] <= 0:
+            continue
+        w1, w2 = 2 * h[k] + h[k - 1], h[k] + 2 * h[k - 1]
+        d[k] = (w1 + w2) / (w1 / m[k - 1] + w2 / m[k])
+
+    def edge(h0, h1, m0, m1):
+        e = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
+        if math.copysign(1, e) != math.copysign(1, m0) or e == 0 or m0 == 0:
+            return 0.0
+        if math.copysign(1, m0) != math.copysign(1, m1) and abs(e) > abs(3 * m0):
+            return 3 * m0
+        return e
+    d[0] = edge(h[0], h[1], m[0], m[1])
+    d[-1] = edge(h[-1], h[-2], m[-1], m[-2])
+    return d
+
+
 class PsiCurve:
     """psi(T): PCHIP through the support points, linear outside (trap 8)."""
 
     def __init__(self, points: tuple[tuple[float, float], ...]):
-        t = np.array([p[0] for p in points], dtype=float)
-        v = np.array([p[1] for p in points], dtype=float)
+        t = [float(p[0]) for p in points]
+        v = [float(p[1]) for p in points]
         if len(t) < 2:
             raise ValueError("psi_points: expected at least two (temperature, psi) points")
+        if any(b <= a for a, b in zip(t, t[1:])):
+            raise ValueError("psi_points: expected strictly increasing temperatures")
+        d = pchip_slopes(t, v)
         self._lo, self._hi = t[0], t[-1]
-        self._f = PchipInterpolator(t, v, extrapolate=False)
-        self._dlo = float(self._f.derivative()(t[0]))
-        self._dhi = float(self._f.derivative()(t[-1]))
-        self._vlo, self._vhi = float(v[0]), float(v[-1])
-        # the PCHIP's cubic pieces as plain floats: the chamber sets the temperature every
-        # 10 ms, and scipy's evaluation costs ~20 µs a call against ~1 µs for this
-        self._breaks = t.tolist()
-        self._coef = self._f.c.T.tolist()   # per interval: c0 dt^3 + c1 dt^2 + c2 dt + c3
+        self._dlo, self._dhi = d[0], d[-1]
+        self._vlo, self._vhi = v[0], v[-1]
+        # per interval, the cubic Hermite piece c0 dt^3 + c1 dt^2 + c2 dt + c3 (plain floats:
+        # the chamber sets the temperature every 10 ms)
+        self._breaks = t
+        self._coef = []
+        for i in range(len(t) - 1):
+            hi = t[i + 1] - t[i]
+            mi = (v[i + 1] - v[i]) / hi
+            self._coef.append(((d[i] + d[i + 1] - 2 * mi) / hi ** 2, (3 * mi - 2 * d[i] - d[i + 1]) / hi, d[i], v[i]))
 
     def __call__(self, temp_c: float) -> float:
         if temp_c < self._lo:

@@ -30,6 +30,9 @@ SUBCOMMANDS = ("run", "node", "view", "campaign", "identify")
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="piezo-hil: HIL bench for fault-tolerant control of "
                                      "distributed piezoelectric stack actuators")
+    from . import versions
+    v = versions()
+    parser.add_argument("--version", action="version", version=f"hil {v['hil']} (protocol: DBC {v['dbc']})")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMANDS:
         try:

@@ -30,6 +30,7 @@ from controllers.tracking import FFFB, MPC, PID
 from firmware_model import protocol as P
 
 from . import metrics as M
+from . import versions
 from . import verdict as V
 from .bus import default_bus, open_bus, parse_bus
 from .calibration import Calibration
@@ -452,8 +453,10 @@ class Run:
         what = f"{cfg.controller}+{cfg.observer}, {cfg.reference}" if self.closed else f"open loop, {cfg.drive}"
         sched = ", ".join(f"{f.layer}@{'' if f.when == 'time' else f.when + '>'}{f.at_s:g}" for f in self.faults)
         extra = f", bus faults {', '.join(cfg.bus_faults)}" if cfg.bus_faults else ""
+        v = versions()
         return (f"run {self.run_id[:8]}: {what}, {cfg.temperature_c:g} °C, seed {cfg.seed}, "
-                f"{self.profile.duration_s:g} s, faults {sched or 'none'}{extra}, {cfg.clock} on {self.bus_spec}")
+                f"{self.profile.duration_s:g} s, faults {sched or 'none'}{extra}, {cfg.clock} on {self.bus_spec}; "
+                f"hil {v['hil']}, DBC {v['dbc']}")
 
     # -- the end ------------------------------------------------------------------------------
     def _finish(self, wall0: float) -> dict:
@@ -601,7 +604,8 @@ class Run:
                     "duration_s": k * self.ts, "planned_duration_s": self.profile.duration_s,
                     "faults_scheduled": [asdict(f) for f in self.faults], "bus_faults": list(cfg.bus_faults or []),
                     "on_missing": cfg.on_missing, "ki": cfg.ki, "du_weight": cfg.du_weight, "run_id": self.run_id, "name": self.name(),
-                    "started_at": _iso(self.started_at), "model": self.model.source},
+                    "started_at": _iso(self.started_at), "model": self.model.source,
+                    "versions": versions()},
             "records": {"rrd": "run.rrd", "bus_log": f"bus.{cfg.log_format}", "metrics": "metrics.json",
                         "time_base": "sample time (sample index / 2.5 kHz from the run's start)" if not realtime_clock
                         else "receive time, seconds from the first reading"},

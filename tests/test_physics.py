@@ -115,13 +115,6 @@ def test_psi_default_points_and_minimum_at_22c():
     assert np.all(vals >= 1.0 - 1e-12)
 
 
-def test_psi_float_evaluation_equals_scipys_pchip():
-    psi = PsiCurve(PlantParams().psi_points)
-    temps = np.linspace(19.0, 60.0, 997)   # breakpoints included
-    temps = np.concatenate([temps, [19.0, 22.0, 23.0, 40.0, 60.0]])
-    assert np.max(np.abs([psi(t) - float(psi._f(t)) for t in temps])) < 1e-12
-
-
 def test_psi_scales_the_output():
     outs = {}
     for temp in (22.0, 60.0):
@@ -266,3 +259,26 @@ def test_disturbance_can_be_changed_and_reaches_the_physics():
     assert abs(x) < 1e-9 and plant.disturbance(1.0) == 0.0
     with pytest.raises(ValueError, match="disturbance_um: expected >= 0"):
         plant.set_disturbance(-1.0)
+
+
+def test_psi_curve_is_scipys_pchip_inside_and_linear_outside():
+    # the node's own PCHIP (no scipy.interpolate at start-up) against scipy's, on the
+    # default points and on random monotone and non-monotone ones
+    from scipy.interpolate import PchipInterpolator
+    from firmware_model.params import PlantParams
+    from firmware_model.physics import PsiCurve
+    rng = np.random.default_rng(3)
+    sets = [PlantParams().psi_points]
+    for i in range(200):
+        t = np.sort(rng.choice(np.arange(0, 120, 0.5), size=int(rng.integers(2, 8)), replace=False))
+        v = rng.normal(1.0, 0.1, len(t)) if i % 2 else 1.0 + np.cumsum(rng.uniform(0, 0.05, len(t)))
+        sets.append(tuple(zip(t, v)))
+    for pts in sets:
+        t = np.array([p[0] for p in pts])
+        v = np.array([p[1] for p in pts])
+        c, ref = PsiCurve(pts), PchipInterpolator(t, v)
+        x = np.concatenate([np.linspace(t[0], t[-1], 97), t])      # the breakpoints too
+        np.testing.assert_allclose([c(xx) for xx in x], ref(x), rtol=0, atol=1e-12)
+        d = ref.derivative()
+        assert c(t[0] - 5) == pytest.approx(v[0] - 5 * d(t[0]), abs=1e-12)
+        assert c(t[-1] + 5) == pytest.approx(v[-1] + 5 * d(t[-1]), abs=1e-12)

@@ -22,3 +22,45 @@ def test_from_python_section_runs(tmp_path, monkeypatch, capsys):
     assert "RMSE" in out and "sensor frames" in out and "on the identified model" in out
     assert "run completed after 8025 samples" in out
     assert (tmp_path / "model.toml").exists() and (tmp_path / "model.png").exists()
+
+
+def _parsers():
+    """Every (command, argparse parser) of ``hil``, nested subcommands included."""
+    import argparse
+    from hil.cli import build_parser
+    out, todo = [], [("hil", build_parser())]
+    while todo:
+        name, p = todo.pop()
+        out.append((name, p))
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                todo += [(f"{name} {n}", sp) for n, sp in a.choices.items()]
+    return out
+
+
+def test_the_readme_cli_section_matches_the_parser():
+    # every option of every command is in the README's CLI section, and every option the
+    # section names exists: a renamed or new option fails here until the README follows
+    text = README.read_text()
+    start = text.index("## The CLI\n")
+    section = text[start:text.index("\n## ", start + 1)]
+    options = {}
+    for name, p in _parsers():
+        for a in p._actions:
+            for s in a.option_strings:
+                if s.startswith("--") and s not in ("--help",):
+                    options.setdefault(s, set()).add(name)
+    named = set(re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", section))
+    missing = sorted(o for o in options if o not in named)
+    unknown = sorted(o for o in named if o not in options)
+    assert not missing, f"options of hil not in README's CLI section: {missing}"
+    assert not unknown, f"options in README's CLI section that hil does not have: {unknown}"
+
+
+def test_hil_version_names_the_bench_and_the_protocol(capsys):
+    import pytest
+    from hil.cli import main
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert re.fullmatch(r"hil \d+\.\d+\.\d+ \(protocol: DBC piezo-hil \d+\)\n", capsys.readouterr().out)

@@ -39,13 +39,9 @@ def add_parser(sub) -> None:
     p.add_argument("--cpu", type=int, default=None, help="pin the process to this CPU")
     p.add_argument("--spin-us", type=float, default=300.0,
                    help="real time: poll (instead of sleeping) this long before each sample instant (default 300)")
-    p.add_argument("--die-with-parent", action="store_true", help=argparse_suppress())
+    p.add_argument("--die-with-parent", action="store_true",
+                   help="end when the process that started this one ends (hil run --realtime starts it so)")
     p.set_defaults(func=main)
-
-
-def argparse_suppress():
-    import argparse
-    return argparse.SUPPRESS
 
 
 def main(args) -> int:
