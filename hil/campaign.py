@@ -27,6 +27,9 @@ Kinds:
   or the name of an ``identify`` step of this campaign), ki, du_weight (MPC), noise_um, bus_faults (named
   lists of ``--bus-fault`` specs; a case id then carries the bus-fault case's name).
 * ``characterize``: open loop, temperatures x drives x seeds (drives as ``--drive``).
+* ``limits`` (run, characterize, montecarlo steps, and [defaults], which every such step
+  adds its own to): a list of limit expressions as ``hil run --limit`` takes them, checked into
+  every case's verdict; ``hil campaign run --limit`` adds to them.
 * ``soak``: a chamber soak to each temperature through the heater's setpoint, the
   idle soak fast-forwarded on the lock-step clock; records the settling time.
 * ``identify``: ``from`` = a characterize step; identifies a model from its bus logs,
@@ -70,15 +73,17 @@ KINDS = ("run", "characterize", "soak", "identify", "montecarlo")
 COMMON = {"name", "kind", "description"}
 KEYS = {
     "run": COMMON | {"temperatures", "controllers", "observers", "faults", "seeds", "reference", "duration_s",
-                     "model", "ki", "du_weight", "noise_um", "bus_faults"},
-    "characterize": COMMON | {"temperatures", "drives", "seeds", "duration_s", "plant", "setpoint_c", "warmup_s"},
+                     "model", "ki", "du_weight", "noise_um", "bus_faults", "limits"},
+    "characterize": COMMON | {"temperatures", "drives", "seeds", "duration_s", "plant", "setpoint_c", "warmup_s",
+                              "limits"},
     "soak": COMMON | {"temperatures", "start_c", "tolerance_c", "max_hours"},
     "identify": COMMON | {"from", "thresholds"},
     "montecarlo": COMMON | {"cases", "observers", "controller", "temperature_c", "fault_time_s", "layers",
-                            "reference", "duration_s", "when", "model", "after_fault_s"},
+                            "reference", "duration_s", "when", "model", "after_fault_s", "limits"},
 }
 CAMPAIGN_KEYS = {"name", "description", "seed"}
-DEFAULT_KEYS = {"reference", "duration_s", "ki", "du_weight", "noise_um", "seeds"}
+DEFAULT_KEYS = {"reference", "duration_s", "ki", "du_weight", "noise_um", "seeds", "limits"}
+LIMITED = ("run", "characterize", "montecarlo")   # kinds whose cases are runs with a verdict
 
 
 @dataclass
@@ -140,7 +145,7 @@ def _range(path, where, step, key, default):
     return float(v[0]), float(v[1])
 
 
-def load(path: str | Path) -> Campaign:
+def load(path: str | Path, limits: list[str] | None = None) -> Campaign:
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -188,12 +193,34 @@ def load(path: str | Path) -> Campaign:
             if k not in KEYS[kind]:
                 raise _err(path, where, f"unknown key '{k}' for kind '{kind}'; expected one of {sorted(KEYS[kind])}")
         cases = _expand(path, where, name, kind, st, defaults, names, camp.seed)
+        if kind in LIMITED:
+            lims = (_limits(path, "[defaults]", defaults.get("limits")) + _limits(path, where, st.get("limits"))
+                    + list(limits or []))
+            if lims:
+                for c in cases:
+                    c.params["limits"] = lims
         names[name] = kind
         camp.steps.append((name, kind, cases))
         if sum(len(c) for _n, _k, c in camp.steps) > V.MAX_CASES:
             raise _err(path, where, f"the campaign would have more than {V.MAX_CASES} cases; expected a smaller "
                                     "matrix (or split it into several campaigns)")
     return camp
+
+
+def _limits(path, where, value) -> list[str]:
+    """A step's (or [defaults]') ``limits``: a list of limit expressions (hil.verdict)."""
+    if value is None:
+        return []
+    from .verdict import parse_limit
+    if isinstance(value, str) or not isinstance(value, list) or not all(isinstance(x, str) for x in value):
+        raise _err(path, where, f"limits: expected a list of strings such as [\"diagnosis.missed == 0\"], "
+                                f"got {value!r}")
+    for x in value:
+        try:
+            parse_limit(x)
+        except ValueError as e:
+            raise _err(path, where, f"limits: {e}") from None
+    return list(value)
 
 
 def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
@@ -572,8 +599,8 @@ class FolderLock:
 
 
 def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: str | None = None,
-                 progress: bool = True, retry_failed: bool = False) -> dict:
-    camp = load(path)
+                 progress: bool = True, retry_failed: bool = False, limits: list[str] | None = None) -> dict:
+    camp = load(path, limits)
     out = Path(out)
     from . import validate as V
     V.writable_folder("--out", out)
@@ -657,6 +684,8 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
         close()
     from .report import write_report
     summary = write_report(out, camp, results.done)
+    summary = {**summary, "name": camp.name,
+               "results": [results.done[c.id] for c in camp.cases if c.id in results.done]}
     failed = summary["failed_cases"]
     if progress:
         print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed; "

@@ -114,6 +114,9 @@ class RunConfig:
     #: Real time: a run whose deadline misses exceed this fraction of its samples ends with
     #: a failed verdict (hil.verdict).
     max_miss_rate: float = 0.005
+    #: Limits on any metric (hil.verdict.Limit: "tracking.segments.100Hz.rmse_um < 0.2"), checked
+    #: into the verdict with the built-in ones.
+    limits: list | None = None
     #: Real time: the scheduling policy asked for (SCHED_FIFO where permitted, else normal)
     #: and whether the bench and the node are pinned to CPUs of their own.
     sched: str = "fifo"
@@ -155,6 +158,15 @@ class RunConfig:
             V.number("--watchdog", self.watchdog_periods, lo=1, hi=255, integer=True, unit="periods")
         if self.ki is not None:
             V.number("--ki", self.ki, lo=0.0, hi=1e6, unit="V/(µm s)")
+        if self.limits is not None:
+            if isinstance(self.limits, str) or not isinstance(self.limits, (list, tuple)):
+                raise ConfigError(f"--limit: expected a list of limits, got {self.limits!r}")
+            from .verdict import parse_limit
+            for text in self.limits:
+                try:
+                    parse_limit(text)
+                except ValueError as e:
+                    raise ConfigError(f"--limit: {e}") from None
         if self.du_weight is not None:
             V.number("--du-weight", self.du_weight, lo=0.0, hi=1e3, unit="1/V²")
         if self.p0 is not None:

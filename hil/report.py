@@ -114,11 +114,31 @@ def tables(cases: list[dict]) -> dict:
             "soak": [{k: v for k, v in s.items() if k != "trace"} for s in soaks], "expansion": expansion}
 
 
+def _verdicts(cases: list[dict]) -> list[dict]:
+    """Per completed run case: its verdict (passed, and the failed checks with value and limit)."""
+    out = []
+    for c in cases:
+        v = (c.get("metrics") or {}).get("verdict")
+        if c["status"] != "completed" or not v:
+            continue
+        failed = []
+        for ch in v.get("checks", []):
+            if not ch["passed"]:
+                val = ch.get("value")
+                val = "null" if val is None else (f"{val:.4g}" if isinstance(val, (int, float)) else str(val))
+                failed.append(f"{ch['name']}: {val} not {ch['op']} {ch['limit']:g}")
+        out.append({"case": c["id"], "passed": bool(v.get("passed")), "checks": len(v.get("checks", [])),
+                    "failed": failed})
+    return out
+
+
 def write_report(out: Path, camp, done: dict) -> dict:
     cases = [done[c.id] for c in camp.cases if c.id in done]
     tab = tables(cases)
     tab["cases"] = len(camp.cases)
     tab["failed_cases"] = [c.id for c in camp.cases if done.get(c.id, {}).get("status") != "completed"]
+    tab["verdicts"] = _verdicts(cases)
+    tab["verdict_failed"] = [r["case"] for r in tab["verdicts"] if not r["passed"]]
     (out / "tables.json").write_text(json.dumps(json_safe(tab), indent=1, allow_nan=False))
     plots = _plots(out, cases, tab)
     failed = [c for c in cases if c["status"] != "completed"]
@@ -177,6 +197,15 @@ def write_report(out: Path, camp, done: dict) -> dict:
                       [(r["case"], r["setpoint_c"], _f(r.get("um_per_s"), "{:.4f}"),
                         _f(r.get("internal_tc_rate_c_per_min"), "{:.2f}")) for r in tab["expansion"]]),
                   "", "The paper measures about 0.04 µm/s while heating at 1 °C/min.", ""]
+    if tab["verdicts"]:
+        v = tab["verdicts"]
+        bad = [r for r in v if not r["passed"]]
+        lines += ["## Verdicts", "", f"{len(v) - len(bad)} of {len(v)} run cases passed their verdict "
+                  "(the built-in checks and the limits: `limits` in the file, `--limit`).", ""]
+        if bad:
+            lines += [_md(["case", "failed checks", "folder"],
+                          [(r["case"], "; ".join(r["failed"]), f"[cases/{r['case']}](cases/{r['case']})")
+                           for r in bad]), ""]
     if tab["soak"]:
         lines += ["## Soaks", "", _md(["to (°C)", "from (°C)", "settled", "soak time (min)"],
                                       [(s["temperature_c"], s["start_c"], s["settled"], f"{s['soak_s'] / 60:.1f}")

@@ -12,7 +12,114 @@ fails a check keeps status ``completed`` (it ran to its end) and gets
 """
 from __future__ import annotations
 
+import math
+import re
+from dataclasses import dataclass
+
 MAX_SOLVER_FAILURE_RATE = 0.01
+
+OPS = ("<=", ">=", "==", "!=", "<", ">")
+_LIMIT = re.compile(r"^\s*(?:(?P<name>[^:]+?)\s*:\s*)?(?P<path>[A-Za-z_][\w.\[\]*-]*)\s*"
+                    r"(?P<op><=|>=|==|!=|<|>)\s*(?P<value>[-+0-9.eEinfa]+)\s*(?P<unit>\S+)?\s*$")
+LIMIT_HELP = ("[NAME:] METRIC OP NUMBER [UNIT], METRIC a dotted path into metrics.json: list items by "
+              "their name (tracking.segments.100Hz.rmse_um), by index (faults[0]) or all of them "
+              "(faults[*].detection_delay_s); OP one of < <= > >= == !=")
+
+
+@dataclass(frozen=True)
+class Limit:
+    """A user's limit on any metric (``--limit``, campaign ``limits``): see LIMIT_HELP.
+
+    Decisions: a metric that is null (a fault never detected has no delay) fails its
+    limit, and so does a path that names nothing in metrics.json (a typo must not pass);
+    ``[*]`` over an empty list (no faults) passes: there is nothing that breaks it."""
+    name: str
+    path: str
+    op: str
+    value: float
+    unit: str = ""
+
+    @property
+    def text(self) -> str:
+        return f"{self.path} {self.op} {self.value:g}" + (f" {self.unit}" if self.unit else "")
+
+
+def parse_limit(expr: str) -> Limit:
+    """A limit from its text; ValueError (one line: what was expected) if it is not one."""
+    m = _LIMIT.match(str(expr))
+    if not m:
+        raise ValueError(f"expected {LIMIT_HELP}; got {expr!r}")
+    try:
+        value = float(m["value"])
+    except ValueError:
+        raise ValueError(f"expected a number after {m['op']}, got {m['value']!r} in {expr!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"expected a finite number after {m['op']}, got {m['value']!r} in {expr!r}")
+    path = m["path"]
+    for part in _parts(path):
+        if part == "":
+            raise ValueError(f"expected a dotted metric path, got {path!r} in {expr!r}")
+    return Limit(name=(m["name"] or "").strip() or f"{path} {m['op']} {value:g}", path=path, op=m["op"],
+                 value=value, unit=m["unit"] or "")
+
+
+def _parts(path: str) -> list[str]:
+    """'faults[*].detection_delay_s' -> ['faults', '[*]', 'detection_delay_s']."""
+    out = []
+    for seg in path.split("."):
+        while "[" in seg:
+            head, rest = seg.split("[", 1)
+            if head:
+                out.append(head)
+            idx, seg = rest.split("]", 1) if "]" in rest else (rest, "")
+            out.append(f"[{idx}]")
+        if seg:
+            out.append(seg)
+        elif not out or not out[-1].startswith("["):
+            out.append("")
+    return out
+
+
+def resolve(m: dict, path: str) -> list | None:
+    """The values a path names in a metrics document ([*] gives several), None if it
+    names nothing."""
+    vals = [m]
+    for part in _parts(path):
+        nxt = []
+        for v in vals:
+            if part.startswith("["):
+                if not isinstance(v, list):
+                    return None
+                idx = part[1:-1]
+                if idx == "*":
+                    nxt.extend(v)
+                elif idx.lstrip("-").isdigit() and -len(v) <= int(idx) < len(v):
+                    nxt.append(v[int(idx)])
+                else:
+                    return None
+            elif isinstance(v, dict) and part in v:
+                nxt.append(v[part])
+            elif isinstance(v, list):      # an item by its name (segments)
+                hit = [x for x in v if isinstance(x, dict) and str(x.get("name")) == part]
+                if not hit:
+                    return None
+                nxt.append(hit[0])
+            else:
+                return None
+        vals = nxt
+    return vals
+
+
+def check_limit(m: dict, lim: Limit) -> dict:
+    vals = resolve(m, lim.path)
+    if vals is None:
+        c = check(lim.name, None, lim.value, lim.op, lim.unit)
+        c["error"] = f"metrics.json has no {lim.path}"
+        return c
+    nums = [float(v) if isinstance(v, (bool, int, float)) else None for v in vals]
+    passed = all(check(lim.name, v, lim.value, lim.op)["passed"] for v in nums)
+    return {"name": lim.name, "value": nums if "[*]" in lim.path else nums[0], "op": lim.op, "limit": lim.value,
+            "unit": lim.unit, "passed": passed, "metric": lim.path}
 
 
 def check(name: str, value, limit: float, op: str, unit: str = "") -> dict:
@@ -28,8 +135,10 @@ def check(name: str, value, limit: float, op: str, unit: str = "") -> dict:
         ok = value > limit
     elif op == "==":
         ok = value == limit
+    elif op == "!=":
+        ok = value != limit
     else:
-        raise ValueError(f"op: expected <=, <, >=, >, ==, got {op!r}")
+        raise ValueError(f"op: expected one of {', '.join(OPS)}, got {op!r}")
     return {"name": name, "value": value, "op": op, "limit": limit, "unit": unit, "passed": bool(ok)}
 
 
@@ -42,6 +151,8 @@ def verdict(m: dict, cfg) -> dict:
     if cs.get("mpc_failures") is not None and ti.get("steps"):
         checks.append(check("MPC solver failure rate", cs["mpc_failures"] / ti["steps"], MAX_SOLVER_FAILURE_RATE,
                             "<=", "fraction"))
+    for text in getattr(cfg, "limits", None) or []:
+        checks.append(check_limit(m, parse_limit(text)))
     failed = [c for c in checks if not c["passed"]]
     return {"passed": not failed and m.get("status") == "completed", "checks": checks,
             "failed": [c["name"] for c in failed]}

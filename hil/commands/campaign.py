@@ -13,7 +13,12 @@ def add_parser(sub) -> None:
     r.add_argument("--jobs", type=int, default=1, help="parallel cases on local processes (default 1)")
     r.add_argument("--executor", default=None, help="dask://HOST:PORT to run the cases on a Dask cluster")
     r.add_argument("--retry-failed", action="store_true", help="run failed cases again")
-    r.add_argument("--quiet", action="store_true")
+    r.add_argument("--limit", action="append", default=None, metavar="EXPR",
+                   help="a limit checked into every run case's verdict (repeatable; as hil run --limit, added to "
+                        "the file's limits). A case that fails one: exit 3")
+    r.add_argument("--junit", default=None, metavar="FILE",
+                   help="write the cases' verdicts as JUnit XML (one test case per case) for CI servers")
+    r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.set_defaults(func=main)
     c = csub.add_parser("check", help="validate a campaign file, every case as its run would, and count its cases "
                                       "per step")
@@ -28,13 +33,25 @@ def main(args) -> int:
         print("hil campaign: --jobs: expected >= 1", file=sys.stderr)
         return 2
     summary = run_campaign(args.file, args.out, jobs=args.jobs, executor=args.executor, progress=not args.quiet,
-                           retry_failed=args.retry_failed)
+                           retry_failed=args.retry_failed, limits=args.limit)
     print(f"report: {args.out}/report.md   tables: {args.out}/tables.json   results: {args.out}/results.jsonl")
+    if args.junit:
+        from ..junit import campaign_junit
+        try:
+            campaign_junit(args.junit, summary["name"], summary["results"])
+        except OSError as e:
+            print(f"hil campaign: error: --junit {args.junit}: {e.strerror or e}", file=sys.stderr)
+            return 1
     failed = summary.get("failed_cases") or []
     if failed:
         print(f"hil campaign: {len(failed)} of {summary['cases']} case(s) failed (e.g. {failed[0]}); see "
               f"{args.out}/results.jsonl; --retry-failed runs them again", file=sys.stderr)
         return 1
+    verdicts = summary.get("verdict_failed") or []
+    if verdicts:
+        print(f"hil campaign: {len(verdicts)} of {summary['cases']} case(s) failed their verdict (e.g. "
+              f"{verdicts[0]}); see the Verdicts table in {args.out}/report.md", file=sys.stderr)
+        return 3
     return 0
 
 

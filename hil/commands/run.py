@@ -5,6 +5,7 @@ import os
 import sys
 
 from ..config import CONTROLLERS, OBSERVERS, RunConfig
+from ..verdict import LIMIT_HELP
 
 
 def add_parser(sub) -> None:
@@ -67,6 +68,11 @@ def add_parser(sub) -> None:
     p.add_argument("--warmup", type=float, default=0.0, help="idle warm-up to fast-forward first, s (lock-step)")
     p.add_argument("--watchdog", type=int, default=None, metavar="PERIODS",
                    help="node watchdog in periods (default 25 lock-step, 250 real time)")
+    p.add_argument("--limit", action="append", default=None, metavar="EXPR",
+                   help="a limit on any metric, checked into the verdict (repeatable): " + LIMIT_HELP
+                        + "; for example 'tracking.segments.100Hz.rmse_um < 0.2 µm'. A failed limit: exit 3")
+    p.add_argument("--junit", default=None, metavar="FILE",
+                   help="write the verdict as JUnit XML (one test case per check) for CI servers")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=main)
 
@@ -77,7 +83,8 @@ def main(args) -> int:
                     reference=args.reference, drive=args.drive, faults=faults, seed=args.seed,
                     duration_s=args.duration, bus=args.bus, clock="realtime" if args.realtime else "lockstep",
                     out=args.out, node=args.node, sim=args.sim, model=args.model, log_format=args.log_format,
-                    ki=args.ki, du_weight=args.du_weight, progress=not args.quiet, noise_um=args.noise,
+                    ki=args.ki, du_weight=args.du_weight, limits=args.limit, progress=not args.quiet,
+                    noise_um=args.noise,
                     watchdog_periods=args.watchdog, setpoint_c=args.setpoint, warmup_s=args.warmup,
                     bus_faults=args.bus_fault, on_missing=args.on_missing, node_timeout_s=args.node_timeout,
                     lockstep_timeout_s=args.lockstep_timeout, max_miss_rate=args.max_miss_rate, sched=args.sched,
@@ -92,6 +99,13 @@ def main(args) -> int:
         print(f"hil run: error: {e}", file=sys.stderr)
         return 1
     print(summary(m, args.out))
+    if args.junit:
+        from ..junit import run_junit
+        try:
+            run_junit(args.junit, m)
+        except OSError as e:
+            print(f"hil run: error: --junit {args.junit}: {e.strerror or e}", file=sys.stderr)
+            return 1
     if m["status"] == "failed":
         print(f"hil run: error: {m['error']} (records so far are in {args.out})", file=sys.stderr)
         return 1
@@ -107,6 +121,13 @@ def main(args) -> int:
 
 def _f(v, fmt="{:.3f}"):
     return "-" if v is None else fmt.format(v)
+
+
+def _value(c: dict) -> str:
+    v = c.get("value")
+    if isinstance(v, list):
+        return "[" + ", ".join(_f(x, "{:.4g}") for x in v) + "]"
+    return _f(v, "{:.4g}")
 
 
 def summary(m: dict, out: str) -> str:
@@ -179,7 +200,8 @@ def summary(m: dict, out: str) -> str:
         if v.get("passed"):
             lines.append(f"  verdict: PASS ({len(v.get('checks', []))} check(s))")
         else:
-            why = [f"{c['name']} {_f(c['value'], '{:.4g}')} not {c['op']} {c['limit']:g}" for c in bad]
+            why = [f"{c['name']}: {_value(c)} not {c['op']} {c['limit']:g}{(' ' + c['unit']) if c.get('unit') else ''}"
+                   + (f" ({c['error']})" if c.get("error") else "") for c in bad]
             if m.get("status") != "completed":
                 why.insert(0, f"the run did not complete ({m.get('status')})")
             lines.append("  verdict: FAIL: " + "; ".join(why))
