@@ -24,7 +24,7 @@ import sys  # noqa: E402
 
 from .errors import ConfigError, HilError  # noqa: E402
 
-SUBCOMMANDS = ("run", "node", "view", "campaign", "identify")
+SUBCOMMANDS = ("run", "node", "view", "campaign", "identify", "export")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -64,3 +64,20 @@ def test_hil_version_names_the_bench_and_the_protocol(capsys):
         main(["--version"])
     assert e.value.code == 0
     assert re.fullmatch(r"hil \d+\.\d+\.\d+ \(protocol: DBC piezo-hil \d+\)\n", capsys.readouterr().out)
+
+
+def test_the_pytest_example_runs_with_the_plugin(tmp_path):
+    # the README's bench sequence, run by pytest in a process of its own: the plugin comes in
+    # through the pytest11 entry point of the installed package, not through this suite
+    import subprocess
+    import sys
+    code = _python_blocks("Bench sequences as pytest tests")
+    assert len(code) == 1
+    (tmp_path / "test_bench_sequence.py").write_text(code[0])
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "test_bench_sequence.py",
+                        "--junitxml=report.xml"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "4 passed" in r.stdout
+    import xml.etree.ElementTree as ET
+    suite = ET.parse(tmp_path / "report.xml").getroot().find("testsuite")
+    assert suite.get("tests") == "4" and suite.get("failures") == "0"

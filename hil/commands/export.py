@@ -1,0 +1,21 @@
+"""``hil export RUN --format csv|parquet``: a run's series, events and decoded frames as tables."""
+from __future__ import annotations
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("export", help="a run's series, events and decoded bus frames as CSV or Parquet tables",
+                       description="Write a run's records as tables: samples (every series on the sample "
+                                   "clock), slower series (temperatures), events, and one table per bus "
+                                   "message decoded with the DBC in physical units.")
+    p.add_argument("run", help="a run folder of 'hil run' (or its run.rrd)")
+    p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="table format (default csv)")
+    p.add_argument("--out", default=None, help="folder for the tables (default RUN/export)")
+    p.set_defaults(func=main)
+
+
+def main(args) -> int:
+    from ..export import export
+    files = export(args.run, args.format, args.out)
+    for f in files:
+        print(f)
+    return 0

@@ -1,0 +1,141 @@
+"""``hil export``: a run's records as tables for the tools people analyse in.
+
+From a run folder (or a run.rrd and its bus log beside it):
+
+* ``samples``: every series of the recording on the sample clock (time_s, then one column
+  per series: tracking_sensor, voltages_ch1, diagnosis_fault_f_hat, ...), one row a sample;
+  a value the run never had (a lost reading) stays empty/NaN.
+* ``temperature`` (and any other slower series, grouped by their common time): the same,
+  one row per logged time.
+* ``events``: time_s, level, text of the event log.
+* ``bus_<MESSAGE>``: every frame of the bus log, decoded with the DBC in physical units
+  (time_s on the run's clock, rx, then the signals), one table per message.
+
+Formats: CSV (one file per table) or Parquet (pyarrow comes with rerun)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError
+
+FORMATS = ("csv", "parquet")
+
+
+def _column(entity: str) -> str:
+    return entity.strip("/").replace("/", "_")
+
+
+def _sources(run: Path) -> tuple[Path, Path | None]:
+    if run.is_dir():
+        rrd = run / "run.rrd"
+        logs = [run / n for n in ("bus.blf", "bus.asc") if (run / n).is_file()]
+    else:
+        rrd, logs = run, [p for p in (run.with_name("bus.blf"), run.with_name("bus.asc")) if p.is_file()]
+    if not rrd.is_file():
+        raise ConfigError(f"{run}: no run.rrd; expected a run folder of 'hil run' or a run.rrd")
+    return rrd, (logs[0] if logs else None)
+
+
+def tables(run: str | Path) -> dict[str, dict[str, np.ndarray | list]]:
+    """name -> {column: values} for every table of a run (see the module doc)."""
+    from .readback import recording_problem, rrd_events, rrd_series
+    rrd, log = _sources(Path(run))
+    problem = recording_problem(rrd)
+    if problem:
+        raise ConfigError(f"{rrd}: {problem}")
+    series = rrd_series(rrd)
+    groups: dict[bytes, list[str]] = {}
+    for name, (t, _v) in series.items():
+        groups.setdefault(np.ascontiguousarray(t).tobytes(), []).append(name)
+    out: dict[str, dict] = {}
+    ordered = sorted(groups.values(), key=lambda names: -len(series[names[0]][0]))
+    for i, names in enumerate(ordered):
+        t = series[names[0]][0]
+        if len(t) < 2 and i:
+            continue        # a threshold drawn as a line, not a series
+        top = "samples" if i == 0 else _column(names[0]).split("_")[0]
+        while top in out:
+            top += "_"
+        out[top] = {"time_s": t, **{_column(n): series[n][1] for n in names}}
+    ev = rrd_events(rrd)
+    out["events"] = {"time_s": np.array([e[0] for e in ev]), "level": [e[1] for e in ev], "text": [e[2] for e in ev]}
+    if log is not None:
+        out.update(_bus_tables(log))
+    return out
+
+
+def _bus_tables(log: Path) -> dict[str, dict]:
+    import can
+
+    from firmware_model import protocol as P
+    db = P.load_database()
+    rows: dict[str, list] = {}
+    for msg in can.LogReader(str(log)):
+        if msg.is_error_frame:
+            continue
+        try:
+            m = db.get_message_by_frame_id(msg.arbitration_id)
+        except KeyError:
+            continue
+        try:
+            d = m.decode(bytes(msg.data), decode_choices=False)
+        except Exception:
+            continue
+        rows.setdefault(m.name, []).append((msg.timestamp, msg.is_rx, d))
+    out = {}
+    for name, lst in rows.items():
+        cols = list(lst[0][2])
+        table = {"time_s": np.array([r[0] for r in lst]), "rx": np.array([r[1] for r in lst])}
+        for c in cols:
+            a = np.array([r[2].get(c, np.nan) for r in lst], dtype=float)
+            table[c] = a.astype(np.int64) if np.all(np.isfinite(a)) and np.all(a == np.round(a)) else a
+        out[f"bus_{name}"] = table
+    return out
+
+
+def export(run: str | Path, fmt: str = "csv", out: str | Path | None = None) -> list[Path]:
+    """Write the run's tables into ``out`` (default RUN/export); returns the files."""
+    if fmt not in FORMATS:
+        raise ConfigError(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
+    run = Path(run)
+    if not run.exists():
+        raise ConfigError(f"{run}: no such run folder or recording")
+    tabs = tables(run)
+    dest = Path(out) if out is not None else (run if run.is_dir() else run.parent) / "export"
+    dest.mkdir(parents=True, exist_ok=True)
+    files = []
+    for name, cols in tabs.items():
+        if fmt == "csv":
+            path = dest / f"{name}.csv"
+            _write_csv(path, cols)
+        else:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+            path = dest / f"{name}.parquet"
+            pq.write_table(pa.table({k: (np.asarray(v) if not isinstance(v, list) else v) for k, v in cols.items()}),
+                           path)
+        files.append(path)
+    return files
+
+
+def _write_csv(path: Path, cols: dict) -> None:
+    import csv
+    names = list(cols)
+    n = len(cols[names[0]])
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(names)
+        data = [cols[c] for c in names]
+        for i in range(n):
+            row = []
+            for c in data:
+                v = c[i]
+                if isinstance(v, (float, np.floating)):
+                    row.append("" if not np.isfinite(v) else repr(float(v)))
+                elif isinstance(v, (bool, np.bool_)):
+                    row.append(int(v))
+                else:
+                    row.append(v)
+            w.writerow(row)

@@ -1,0 +1,51 @@
+"""hil export: the recording's series, events and the decoded bus log as CSV and Parquet."""
+import csv
+
+import numpy as np
+import pytest
+
+from hil.cli import main as cli_main
+from hil.loop import RunConfig, run
+from hil.readback import bus_frames, rrd_series
+
+
+@pytest.fixture(scope="module")
+def a_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    m = run(RunConfig(controller="mpc", reference="sine:5:1:5", duration_s=0.4, faults=["3@0.2"], out=str(d),
+                      progress=False))
+    return d, m
+
+
+def test_csv_and_parquet_hold_the_recording_and_the_decoded_log(a_run, tmp_path, capsys):
+    d, m = a_run
+    assert cli_main(["export", str(d), "--out", str(tmp_path / "csv")]) == 0
+    printed = capsys.readouterr().out.split()
+    assert str(tmp_path / "csv" / "samples.csv") in printed and str(tmp_path / "csv" / "events.csv") in printed
+    with (tmp_path / "csv" / "samples.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    s = rrd_series(d / "run.rrd")
+    assert len(rows) == m["timing"]["steps"] == len(s["/tracking/sensor"][0])
+    np.testing.assert_array_equal([float(r["tracking_sensor"]) for r in rows], s["/tracking/sensor"][1])
+    np.testing.assert_array_equal([float(r["voltages_ch3"]) for r in rows], s["/voltages/ch3"][1])
+    with (tmp_path / "csv" / "bus_NODE_SENSOR.csv").open() as f:
+        sensor = list(csv.DictReader(f))
+    ref = bus_frames(d / "bus.blf")["NODE_SENSOR"]
+    assert [int(r["Sample"]) for r in sensor] == [x["Sample"] for x in ref]          # integers stay integers
+    assert [float(r["Sensor"]) for r in sensor] == pytest.approx([x["Sensor"] for x in ref])   # volts
+    with (tmp_path / "csv" / "events.csv").open() as f:
+        ev = list(csv.DictReader(f))
+    assert any("breakdown of layer 3" in e["text"] for e in ev)
+    assert cli_main(["export", str(d), "--format", "parquet", "--out", str(tmp_path / "pq")]) == 0
+    import pyarrow.parquet as pq
+    t = pq.read_table(tmp_path / "pq" / "samples.parquet")
+    np.testing.assert_array_equal(t.column("tracking_sensor").to_numpy(), s["/tracking/sensor"][1])
+    assert pq.read_table(tmp_path / "pq" / "bus_BENCH_CMD.parquet").num_rows == m["timing"]["steps"]
+
+
+def test_export_of_something_that_is_not_a_run_is_one_line(tmp_path, capsys):
+    assert cli_main(["export", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such run folder" in err[0]
+    assert cli_main(["export", str(tmp_path)]) == 2
+    assert "no run.rrd" in capsys.readouterr().err
