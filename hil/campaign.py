@@ -526,6 +526,9 @@ class _Progress:
 #: 49.5 MB over 30 closed recordings, untouched by gc and malloc_trim), which over 3000
 #: Monte Carlo cases grew a worker to 2.5 GB. A fresh worker costs about 1 s, 1-2 % of 200
 #: cases. So a campaign with more cases than this also runs in a worker with --jobs 1.
+#: The pool is replaced as a whole after every jobs x WORKER_CASES cases (Python 3.11's
+#: own max_tasks_per_child hung here once its first workers had exited: 400 of 3000 cases
+#: done, no worker left).
 WORKER_CASES = 200
 
 
@@ -550,9 +553,40 @@ def make_executor(jobs: int, executor: str | None, n_cases: int = 0):
         return client.get_executor(pure=False), client.close
     if jobs <= 1 and n_cases <= WORKER_CASES:
         return None, lambda: None
-    pool = ProcessPoolExecutor(max_workers=max(jobs, 1), mp_context=get_context("spawn"), initializer=_worker_init,
-                               max_tasks_per_child=WORKER_CASES)
-    return pool, lambda: pool.shutdown(wait=True, cancel_futures=True)
+    return LocalPool(max(jobs, 1)), None
+
+
+class LocalPool:
+    """Local worker processes, replaced by fresh ones after every ``jobs`` x WORKER_CASES
+    cases (see WORKER_CASES): ``map_unordered(fn, payloads)`` yields results as they come."""
+
+    def __init__(self, jobs: int):
+        self.jobs = jobs
+        self.pool = None
+        self.pools = 0          # how many pools were started (tests)
+
+    def _new(self):
+        self.close()
+        self.pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=get_context("spawn"),
+                                        initializer=_worker_init)
+        self.pools += 1
+
+    def map_unordered(self, fn, payloads):
+        per = self.jobs * WORKER_CASES
+        for i in range(0, len(payloads), per):
+            if self.pool is None or i:
+                self._new()
+            futs = [self.pool.submit(fn, *p) for p in payloads[i:i + per]]
+            for f in as_completed(futs):
+                yield f.result()
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+
+    def __call__(self):        # as the close() of make_executor
+        self.close()
 
 
 def _worker_init() -> None:
@@ -648,6 +682,7 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
             print(f"campaign {camp.name}: {len(stale)} finished case(s) changed in the file since they ran "
                   f"(e.g. {stale[0].id}); running them again", file=sys.stderr, flush=True)
     pool, close = make_executor(jobs, executor, len(todo_all))
+    close = close or pool
     try:
         for name, kind, cases in camp.steps:
             todo = [c for c in cases if c in todo_all]
@@ -675,9 +710,9 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
                     results.append(res)
                     prog.case(res)
             else:
-                futs = [pool.submit(run_case, *p) for p in payloads]
-                for f in as_completed(futs):
-                    res = f.result()
+                done_iter = pool.map_unordered(run_case, payloads) if isinstance(pool, LocalPool) else \
+                    (f.result() for f in as_completed([pool.submit(run_case, *p) for p in payloads]))
+                for res in done_iter:
                     results.append(res)
                     prog.case(res)
     finally:

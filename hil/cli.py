@@ -24,7 +24,7 @@ import sys  # noqa: E402
 
 from .errors import ConfigError, HilError  # noqa: E402
 
-SUBCOMMANDS = ("run", "node", "view", "campaign", "identify", "export")
+SUBCOMMANDS = ("run", "node", "view", "campaign", "identify", "export", "compare")
 
 
 def build_parser() -> argparse.ArgumentParser:

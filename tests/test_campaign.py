@@ -237,11 +237,19 @@ def test_results_do_not_depend_on_the_executor(tmp_path, monkeypatch):
     # more cases than a worker runs (rerun's per-recording memory): --jobs 1 goes to a worker
     # process too, replaced after every WORKER_CASES cases
     monkeypatch.setattr(C, "WORKER_CASES", 1)
-    pool, close = C.make_executor(1, None, n_cases=2)
-    assert pool is not None and pool._max_workers == 1 and pool._max_tasks_per_child == 1
-    close()
     assert C.make_executor(1, None, n_cases=1)[0] is None
+    pools = []
+    orig = C.LocalPool.close
+
+    def counting_close(self):
+        if self.pool is not None:
+            pools.append(self.pool._processes and set(self.pool._processes))
+        orig(self)
+    monkeypatch.setattr(C.LocalPool, "close", counting_close)
     run_campaign(camp, tmp_path / "recycled", jobs=1, progress=False)
+    n = len(load(camp).cases)
+    assert len(pools) == n and n >= 2                      # a fresh worker for every case
+    assert len(set().union(*pools)) == n                   # each its own process
     load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
                              .splitlines())
     assert load_("serial") == load_("jobs2") == load_("recycled")
