@@ -114,6 +114,13 @@ def tables(cases: list[dict]) -> dict:
             "soak": [{k: v for k, v in s.items() if k != "trace"} for s in soaks], "expansion": expansion}
 
 
+def _case_row(out: Path, c: dict) -> tuple:
+    v = (c.get("metrics") or {}).get("verdict") if c.get("status") == "completed" else None
+    rel = f"cases/{c['id']}"
+    rrd = f"[run.rrd]({rel}/run.rrd)" if (out / rel / "run.rrd").is_file() else "-"
+    return (c["id"], c["status"], "-" if not v else ("PASS" if v.get("passed") else "FAIL"), f"[{rel}]({rel})", rrd)
+
+
 def _verdicts(cases: list[dict]) -> list[dict]:
     """Per completed run case: its verdict (passed, and the failed checks with value and limit)."""
     out = []
@@ -214,6 +221,9 @@ def write_report(out: Path, camp, done: dict) -> dict:
         lines += [f"## {title}", "", f"![{title}]({name})", ""]
     if failed:
         lines += ["## Failed cases", "", _md(["case", "error"], [(c["id"], c["error"]) for c in failed]), ""]
+    lines += ["## Cases", "", "Every case's folder and recording (`hil view` opens a recording; "
+              "`hil compare` two folders).", "", _md(["case", "status", "verdict", "folder", "recording"],
+                                                      [_case_row(out, c) for c in cases]), ""]
     (out / "report.md").write_text("\n".join(lines))
     return tab
 

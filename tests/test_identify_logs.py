@@ -233,3 +233,23 @@ def test_identify_reports_where_psi_is_trusted(chirp, tmp_path, capsys):
     assert cli_main(["identify", str(log), "--no-plot", "--json", "--out", str(tmp_path / "m.toml")]) == 0
     out = capsys.readouterr().out
     assert json.loads(out[out.index("{"):])["psi_valid_c"] == [20.0, 24.0]
+
+
+def test_the_measured_frequency_response_agrees_with_the_identified_model(chirp):
+    # issue 16: the plot draws H1 from the chirp (with its coherence) against G(s)
+    from hil.identify import _first_loops, identify, load_sweep, measured_frf
+    log, _ = chirp
+    sw = load_sweep(log)
+    f, h, coh = measured_frf(sw)
+    band = (f >= 5) & (f <= 90)                 # inside the chirp's 1-100 Hz
+    assert np.all(coh[band] > 0.9)
+    assert np.median(coh[f > 300]) < 0.5         # nothing driven there
+    model, _rep = identify([sw])
+    s = 2j * np.pi * f[band]
+    g = np.polyval(model.g_num, s) / np.polyval(model.g_den, s)
+    assert np.max(np.abs(np.abs(h[band]) / np.abs(g) - 1)) < 0.1
+    # the hysteresis panel draws a chirp's first two loops only, a slow sine whole
+    end, loops = _first_loops(sw.u, 2)
+    assert loops == 2 and end < len(sw.u) // 4
+    t = np.arange(5000) * 4e-4
+    assert _first_loops(50 - 50 * np.cos(2 * np.pi * t), 2) == (5000, 0)

@@ -104,6 +104,10 @@ def test_campaign_limits_reach_every_case_the_report_junit_and_exit_code(tmp_pat
     report = (tmp_path / "out" / "report.md").read_text()
     assert "## Verdicts" in report and "1 of 2 run cases passed" in report
     assert "runs/pid-fdesmo-23C-none-s0" in report and "tracking.rmse_um < 0.05" in report
+    # every case linked: its folder and its recording
+    for cid in res:
+        assert f"[cases/{cid}](cases/{cid})" in report and f"[run.rrd](cases/{cid}/run.rrd)" in report
+        assert (tmp_path / "out" / "cases" / cid / "run.rrd").is_file()
     suite = ET.parse(tmp_path / "c.xml").getroot().find("testsuite")
     assert suite.get("tests") == "2" and suite.get("failures") == "1" and suite.get("errors") == "0"
     # a bad limit in the file: one line naming the file, the step and the key
