@@ -1,10 +1,11 @@
-"""Lock-step steps per second of the whole bench loop (node, codec, python-can virtual
-bus, recording and bus log in the loop) next to the same computation called directly
-(hil.offline.simulate: physics + controller, no bus), measured in the same run.
+"""Lock-step steps per second of the whole bench loop (node, codec, the default in-process
+bus hil-local through python-can's Bus API, recording and bus log in the loop) next to the
+same computation called directly (hil.offline.simulate: physics + controller, no bus),
+measured in the same run.
 
 A last row measures the transport floor: only the two frames of a period (BENCH_CMD
-out, NODE_SENSOR back) through python-can's virtual bus and into the BLF log, with no
-node firmware, physics, controller or recording. No loop on this bus can beat it.
+out, NODE_SENSOR back) through the same bus and into the BLF log, with no node firmware,
+physics, controller or recording. No loop on this bus can beat it.
 
     .venv/bin/python benchmarks/bench_loop.py [--duration 2.0] [--repeats 5]
 """
@@ -34,9 +35,9 @@ TS = 1 / 2500
 
 def transport_floor(steps: int, repeats: int) -> float:
     """Periods per second of the bare frame exchange plus its BLF log."""
-    cmd, sensor = P.codec("BENCH_CMD"), P.codec("NODE_SENSOR")
-    bench = can.Bus(interface="virtual", channel="bench-floor")
-    node = can.Bus(interface="virtual", channel="bench-floor")
+    cmd, sensor = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS), P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
+    bench = can.Bus(interface="hil-local", channel="bench-floor")
+    node = can.Bus(interface="hil-local", channel="bench-floor")
     best = 0.0
     try:
         with tempfile.TemporaryDirectory() as d:
@@ -129,12 +130,12 @@ def main() -> None:
     print(table(rows, ["controller", "bus loop steps/s", "vs real time", "median", "direct steps/s",
                        "vs real time", "bus/direct"]))
     print(f"\nbest of {args.repeats} runs of {args.duration:g} s (median: the middle run). bus loop = hil run "
-          "lock-step on python-can's virtual bus with the in-process node, rerun recording "
+          "lock-step on the in-process bus (hil-local) with the in-process node, rerun recording "
           "and BLF log (loop time, set-up excluded); direct = the same physics and controller without bus, "
           "codec, firmware or records; open-loop = the loop with no controller (a 10 Hz drive), so its bus "
           "loop figure bounds what any controller can reach; no physics, no controller = the same with the "
           "plant's step replaced by a constant (firmware, codec, bus, loop and records alone); transport "
-          "floor = the period's two frames through the virtual bus and the BLF log, nothing else.")
+          "floor = the period's two frames through the same bus and the BLF log, nothing else.")
 
 
 if __name__ == "__main__":

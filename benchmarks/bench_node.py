@@ -32,23 +32,25 @@ def main() -> None:
     node = VirtualNode(NullBus(), seed=0)
     node.boot()
     ctrl = P.codec("NODE_CONTROL").encode({"Request": 1, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
-                                           "SetpointValid": 0})
+                                           "SetpointValid": 0, "LockstepTimeout": 2.0})
     node.handle(can.Message(arbitration_id=P.ID_CONTROL, is_fd=True, is_extended_id=False, data=ctrl))
-    cmd = P.codec("BENCH_CMD")
-    sensor = P.codec("NODE_SENSOR")
-    sensor_vals = {"Counter": 1, "State": 2, "Clamped": 0, "Late": 0, "Sensor": 100000 * 10 / 262143, "Sample": 12345}
-    sensor_raw = tuple(sensor_vals[n] for n in sensor.names)
+    cmd_t = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)          # the hot path: raw tuples, CRC sealed
+    cmd = P.codec("BENCH_CMD")                                 # the dict path, as cantools
+    sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
+    sensor_vals = {"Counter": 1, "State": 2, "Clamped": 0, "Late": 0, "Sensor": 100000 * 10 / 262143, "Sample": 12345,
+                   "Crc": 0}
+    sensor_raw = (1, 2, 0, 0, 100000, 12345)
     state = {"k": 0}
 
     def node_step():
         state["k"] += 1
-        data = cmd.pack(state["k"] & 0xFF, 0x7E, *([32768] * 8))
+        data = cmd_t.pack(state["k"] & 0xFF, 0x7E, *([32768] * 8))
         node.handle(P.fd_frame(P.ID_CMD, data))
 
     t_node = best_per_call(node_step, 20000)
     db = P.load_database()
     m = db.get_message_by_name("BENCH_CMD")
-    vals = {"Counter": 1, **P.enable_bits(0x7E), **{f"Ch{i}": 50.0 for i in range(1, 9)}}
+    vals = {"Counter": 1, **P.enable_bits(0x7E), **{f"Ch{i}": 50.0 for i in range(1, 9)}, "Crc": 0}
     t_cantools = best_per_call(lambda: m.decode(m.encode(vals)), 20000)
     t_fast = best_per_call(lambda: cmd.decode(cmd.encode(vals)), 20000)
     ms = db.get_message_by_name("NODE_SENSOR")
