@@ -719,8 +719,6 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
         close()
     from .report import write_report
     summary = write_report(out, camp, results.done)
-    summary = {**summary, "name": camp.name,
-               "results": [results.done[c.id] for c in camp.cases if c.id in results.done]}
     failed = summary["failed_cases"]
     if progress:
         print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed; "

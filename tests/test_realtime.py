@@ -249,6 +249,8 @@ def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and
     assert np.isnan(s["/tracking/sensor"][1]).sum() >= m["link"]["lost"]
     for path in (tmp_path / "rt" / "run.rrd", tmp_path / "rt" / "bus.blf"):
         rep = identify_logs([path])
-        assert rep["k_m"] == pytest.approx(ref["k_m"], rel=0.03), path
+        # real time is not repeatable: 0.96-1.02 of the lock-step k/m over 7 runs here, with
+        # 1 % of the readings lost and up to 13 % of the samples not held in time
+        assert rep["k_m"] == pytest.approx(ref["k_m"], rel=0.06), path
         assert rep["fits"][0]["rmse_um"] < 0.02
         assert rep["fits"][0]["missing_readings"] >= m["link"]["lost"]

@@ -36,9 +36,14 @@ def main(args) -> int:
                            retry_failed=args.retry_failed, limits=args.limit)
     print(f"report: {args.out}/report.md   tables: {args.out}/tables.json   results: {args.out}/results.jsonl")
     if args.junit:
+        from pathlib import Path
+
+        from ..campaign import Results, load
         from ..junit import campaign_junit
+        camp = load(args.file, args.limit)
+        done = Results(Path(args.out) / "results.jsonl").done
         try:
-            campaign_junit(args.junit, summary["name"], summary["results"])
+            campaign_junit(args.junit, camp.name, [done[c.id] for c in camp.cases if c.id in done])
         except OSError as e:
             print(f"hil campaign: error: --junit {args.junit}: {e.strerror or e}", file=sys.stderr)
             return 1
