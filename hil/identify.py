@@ -139,10 +139,11 @@ def _from_bus_log(path: Path, cal: Calibration, temperature_c: float | None) -> 
     rows: dict[int, tuple] = {}         # unwrapped Sample -> (u held over the period ending there, ADC code)
     tcs: list[float] = []
     notes = {"duplicate_readings": 0, "bad_crc": 0, "commands_missing_by_counter": 0, "repeated_commands": 0,
-             "readings_after_stop": 0}
+             "readings_after_stop": 0, "repeated_starts": 0}
     rest = False                        # the log shows the node at rest before its first command
     started = False                     # a START is logged and no BENCH_CMD after it yet
     ran = stopped = False               # running readings seen; then one outside running: the end
+    state = None                        # the node's state in its last reading
     last = None                         # the last command's unwrapped counter
     prev_raw, base = None, 0
     unequal = backups = 0
@@ -183,6 +184,7 @@ def _from_bus_log(path: Path, cal: Calibration, temperature_c: float | None) -> 
                     else:
                         base = raw
                     prev_raw = raw
+                    state = v[1]
                     if stopped:
                         notes["readings_after_stop"] += 1
                         continue
@@ -228,7 +230,9 @@ def _from_bus_log(path: Path, cal: Calibration, temperature_c: float | None) -> 
                     if temps.crc_ok(data):
                         tcs.append(temps.decode(data)["InternalTc"])
                 elif fid == P.ID_CONTROL and len(data) == control.length and control.crc_ok(data):
-                    if control.decode(data)["Request"] == P.REQ_START:
+                    if control.decode(data)["Request"] == P.REQ_START and state == P.STATE_RUNNING:
+                        notes["repeated_starts"] += 1   # the node refuses START while running
+                    elif control.decode(data)["Request"] == P.REQ_START:
                         held_by.clear()      # commands from before the START were never held in this run
                         last = None
                         rest = started = True   # a node STARTs from READY, at 0 V

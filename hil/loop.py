@@ -607,6 +607,8 @@ class Run:
                     "started_at": _iso(self.started_at), "model": self.model.source,
                     "versions": versions()},
             "records": {"rrd": "run.rrd", "bus_log": f"bus.{cfg.log_format}", "metrics": "metrics.json",
+                        # real time: frames the writer fell a whole ring (65536 frames) behind on
+                        "bus_log_frames_lost": getattr(getattr(self.records, "ring", None), "lost", 0),
                         "time_base": "sample time (sample index / 2.5 kHz from the run's start)" if not realtime_clock
                         else "receive time, seconds from the first reading"},
             "tracking": tracking,

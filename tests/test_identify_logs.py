@@ -253,3 +253,17 @@ def test_the_measured_frequency_response_agrees_with_the_identified_model(chirp)
     assert loops == 2 and end < len(sw.u) // 4
     t = np.arange(5000) * 4e-4
     assert _first_loops(50 - 50 * np.cos(2 * np.pi * t), 2) == (5000, 0)
+
+
+def test_a_start_repeated_while_the_node_runs_changes_nothing(chirp, tmp_path):
+    # a bench that asks again for START (it does while it waits for the first reading) logs
+    # START frames the running node refuses: the commands before them stay known
+    log, ref = chirp
+    msgs = frames(log)
+    start = next(m for m in msgs if m.arbitration_id == P.ID_CONTROL)
+    at = [i for i, m in enumerate(msgs) if is_cmd(m)][300]
+    again = msgs[:at] + [start] + msgs[at:]
+    rep = identify_logs([write(tmp_path / "again.blf", again)])
+    f = rep["fits"][0]
+    assert f["repeated_starts"] == 1 and f["bridged_commands"] == 0
+    assert rep["k_m"] == pytest.approx(ref["k_m"], rel=1e-12)
