@@ -144,6 +144,7 @@ def _from_bus_log(path: Path, cal: Calibration, temperature_c: float | None) -> 
     started = False                     # a START is logged and no BENCH_CMD after it yet
     ran = stopped = False               # running readings seen; then one outside running: the end
     state = None                        # the node's state in its last reading
+    holding = False                     # a reading since the START has named a logged command
     last = None                         # the last command's unwrapped counter
     prev_raw, base = None, 0
     unequal = backups = 0
@@ -194,7 +195,11 @@ def _from_bus_log(path: Path, cal: Calibration, temperature_c: float | None) -> 
                         # "ahead" of it was not logged (yet): unknown
                         back = None if last is None else (last - v[0]) & 0xFF
                         held = held_by.get(last - back) if back is not None and back < 128 else None
-                        if held is None and started:
+                        if held is not None:
+                            holding = True
+                        if held is None and (started or (rest and not holding and v[0] == 0)):
+                            # before the node holds its first command (its echo is still the
+                            # initial 0, though the bench's first one may be logged already)
                             u = 0.0          # running before the first command: the codes READY zeroed
                         elif held is None:
                             u = np.nan
@@ -235,6 +240,7 @@ def _from_bus_log(path: Path, cal: Calibration, temperature_c: float | None) -> 
                     elif control.decode(data)["Request"] == P.REQ_START:
                         held_by.clear()      # commands from before the START were never held in this run
                         last = None
+                        holding = False
                         rest = started = True   # a node STARTs from READY, at 0 V
             except P.ProtocolError as e:
                 raise IdentificationError(f"{path}: frame 0x{fid:03x} does not match the DBC: {e}") from None

@@ -136,6 +136,7 @@ class Period:
         self._cmd_row: list = [self.open_row] * 256
         self._cmd_mask = [0] * 256
         self._cmd_k = [-1] * 256     # per counter: the sample the command was sent for
+        self._k_cmd: dict[int, int] = {}   # sample -> counter of the last command sent for it (recent ones)
         self._last = (0.0, self.open_row, 0)   # (u, row, enable) of the last command sent
         self._y_prev = math.nan
         self._prev_states = (False, False)
@@ -180,7 +181,10 @@ class Period:
         # late, never went out because the bench skipped k-1, or was lost) is a miss of k-1.
         echo = v[0]
         if k:
-            if self._cmd_k[echo] == k - 1:
+            # on time: the node held the last command sent for k-1. A real-time fallback sent
+            # for k-1 before the answer to k-1 also carries k-1, but if that is what the node
+            # held, the record (which shows the answer) must say so
+            if self._cmd_k[echo] == k - 1 and self._k_cmd.get(k - 1, echo) == echo:
                 if self._miss_start is not None:
                     self._close_miss(k)
             else:
@@ -228,6 +232,11 @@ class Period:
         c = (self.counter + 1) & 0xFF
         self.counter = c
         self._cmd_u[c], self._cmd_row[c], self._cmd_mask[c], self._cmd_k[c] = u, row, enable, k
+        kc = self._k_cmd
+        kc[k] = c
+        if len(kc) > 512:
+            for old in [j for j in kc if j < k - 256]:
+                del kc[old]
         self._last = (u, row, enable)
         self._answered_k = k
         tr = self.trace

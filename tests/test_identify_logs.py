@@ -137,6 +137,13 @@ def test_a_realtime_nodes_readings_before_the_first_command_are_at_rest(chirp, t
     f = rep["fits"][0]
     assert f["samples"] == 2530 and f["bridged_commands"] == 0 and f["first_sample"] == 0
     assert rep["k_m"] == pytest.approx(ref["k_m"], rel=0.005)
+    # the bench's first command logged before readings that still echo 0 (it was sent
+    # late, after those readings came in): those periods are at rest too
+    c1 = next(i for i, m in enumerate(later) if is_cmd(m))
+    early_cmd = msgs[:k + 1] + [later[c1]] + early + later[:c1] + later[c1 + 1:]
+    rep2 = identify_logs([write(tmp_path / "rt-late.blf", early_cmd)])
+    assert rep2["fits"][0]["bridged_commands"] == 0 and rep2["fits"][0]["samples"] == 2530
+    assert rep2["k_m"] == pytest.approx(rep["k_m"], rel=1e-12)
     # without the START frame nothing says the node was at rest: the first periods are unknown
     no_start = [m for m in msgs[:k + 1] + early + later if m.arbitration_id != P.ID_CONTROL]
     rep = identify_logs([write(tmp_path / "rt2.blf", no_start)])

@@ -249,9 +249,9 @@ def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and
     assert np.isnan(s["/tracking/sensor"][1]).sum() >= m["link"]["lost"]
     # Real time is not repeatable, so this asserts what must hold in every run: each record
     # is identified or refused with its counts, never a crash, and an identified one has
-    # every lost reading left out. (Accuracy: 0.96-1.02 of the lock-step k/m in most runs
-    # here; one of 8 runs read 0.84 from run.rrd, whose samples were then one period
-    # off against the bus log's: a real-time records defect under investigation, issue 12.)
+    # every lost reading left out. (Accuracy: 0.96-1.02 of the lock-step k/m here; the
+    # recording once read 0.84 when it showed an answer where the node held a fallback:
+    # test_a_fallback_the_node_held_is_recorded_... covers that.)
     from hil.identify import IdentificationError
     outcomes = []
     for path in (tmp_path / "rt" / "run.rrd", tmp_path / "rt" / "bus.blf"):
@@ -265,3 +265,31 @@ def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and
         assert 0.5 * ref["k_m"] < rep["k_m"] < 2.0 * ref["k_m"]
         outcomes.append("identified")
     assert outcomes[0] == "identified"        # the recording keeps every sample's command
+
+
+def test_a_fallback_the_node_held_is_recorded_even_when_the_answer_carried_the_same_sample():
+    # real time: the reading of sample 2 came late, so the bench sent a fallback for 2 and then
+    # its answer to 2; the node held the fallback over [2, 3). Both carry sample 2: the record
+    # must show the fallback (it showed the answer: one real-time run.rrd in eight was off)
+    from firmware_model import protocol as P
+    from hil.calibration import Calibration
+    from hil.period import Period, Trace
+    pack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_pack
+    unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
+    p = Period(trace=Trace(6, 4e-4), ctrl=None, reference=None, drive=np.array([10.0, 20, 30, 40, 50, 60]),
+               cal=Calibration(), preview=0)
+    p.sample0 = 0
+    reading = lambda k, echo: p.reading(unpack(pack(echo, P.STATE_RUNNING, 0, 0, 1000, k)))  # noqa: E731
+    reading(0, 0)
+    p.command(0)                      # counter 1: 10 V
+    reading(1, 1)
+    p.command(1)                      # counter 2: 20 V
+    p.fallback(2)                     # counter 3: holds 20 V, for sample 2
+    reading(2, 2)
+    p.command(2)                      # counter 4: 30 V, for sample 2 too
+    reading(3, 3)                     # the node held counter 3, the fallback
+    assert p.trace.u[2] == 20.0 and p.stats.not_applied == 1
+    assert p.trace.volts[2, 1] == pytest.approx(20.0, abs=2e-3)
+    p.command(3)                      # counter 5
+    reading(4, 5)                     # on time again
+    assert p.trace.u[3] == 40.0 and p.stats.not_applied == 1
