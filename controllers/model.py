@@ -28,6 +28,24 @@ class ModelFileError(ValueError):
     """A model file is unreadable or has a wrong key/value (names the file and key)."""
 
 
+def read_toml(path: Path, what: str, error: type[Exception]) -> dict:
+    """A TOML file's content, or ``error`` with one line saying what is wrong with the file
+    (missing, a folder, not text, unreadable, not TOML); ``what`` names the kind of file.
+    Model and campaign files are read by it."""
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a folder; expected a {what} (TOML)") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file; expected a {what} (TOML)") from None
+    except OSError as e:
+        raise error(f"{path}: cannot read it: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"{path}: not valid TOML: {e}") from None
+
+
 PSI_MARGIN_C = 2.0   # psi is trusted this far outside the identified temperatures (°C)
 
 
@@ -118,19 +136,7 @@ class ModelDescription:
     @classmethod
     def load(cls, path: str | Path) -> "ModelDescription":
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise ModelFileError(f"{path}: no such model file") from None
-        except IsADirectoryError:
-            raise ModelFileError(f"{path}: is a folder; expected a model file (TOML)") from None
-        except UnicodeDecodeError:
-            raise ModelFileError(f"{path}: not a text file; expected a model file (TOML)") from None
-        except OSError as e:
-            raise ModelFileError(f"{path}: cannot read it: {e.strerror}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ModelFileError(f"{path}: not valid TOML: {e}") from None
-        return cls.from_dict(data, where=str(path))
+        return cls.from_dict(read_toml(path, "model file", ModelFileError), where=str(path))
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "model") -> "ModelDescription":

@@ -146,19 +146,9 @@ def _range(path, where, step, key, default):
 
 
 def load(path: str | Path, limits: list[str] | None = None) -> Campaign:
+    from controllers.model import read_toml
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such campaign file") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path}: is a folder; expected a campaign file (TOML)") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not a text file; expected a campaign file (TOML)") from None
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read it: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    data = read_toml(path, "campaign file", ConfigError)
     for k in data:
         if k not in ("campaign", "defaults", "steps"):
             raise _err(path, "top level", f"unknown table '{k}'; expected campaign, defaults, steps")

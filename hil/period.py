@@ -136,7 +136,7 @@ class Period:
         self._cmd_row: list = [self.open_row] * 256
         self._cmd_mask = [0] * 256
         self._cmd_k = [-1] * 256     # per counter: the sample the command was sent for
-        self._k_cmd: dict[int, int] = {}   # sample -> counter of the last command sent for it (recent ones)
+        self._k_cmd = [-1] * 256     # per sample (mod 256): the counter of the last command sent for it
         self._last = (0.0, self.open_row, 0)   # (u, row, enable) of the last command sent
         self._y_prev = math.nan
         self._prev_states = (False, False)
@@ -184,7 +184,7 @@ class Period:
             # on time: the node held the last command sent for k-1. A real-time fallback sent
             # for k-1 before the answer to k-1 also carries k-1, but if that is what the node
             # held, the record (which shows the answer) must say so
-            if self._cmd_k[echo] == k - 1 and self._k_cmd.get(k - 1, echo) == echo:
+            if self._cmd_k[echo] == k - 1 and self._k_cmd[(k - 1) & 0xFF] == echo:
                 if self._miss_start is not None:
                     self._close_miss(k)
             else:
@@ -232,11 +232,7 @@ class Period:
         c = (self.counter + 1) & 0xFF
         self.counter = c
         self._cmd_u[c], self._cmd_row[c], self._cmd_mask[c], self._cmd_k[c] = u, row, enable, k
-        kc = self._k_cmd
-        kc[k] = c
-        if len(kc) > 512:
-            for old in [j for j in kc if j < k - 256]:
-                del kc[old]
+        self._k_cmd[k & 0xFF] = c
         self._last = (u, row, enable)
         self._answered_k = k
         tr = self.trace
