@@ -55,7 +55,6 @@ import os
 import re
 import sys
 import time
-import tomllib
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
