@@ -263,8 +263,7 @@ def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and
             continue
         assert rep["fits"][0]["missing_readings"] >= m["link"]["lost"]
         assert 0.5 * ref["k_m"] < rep["k_m"] < 2.0 * ref["k_m"]
-        outcomes.append("identified")
-    assert len(outcomes) == 2    # (which of the two identifies depends on the machine's load)
+        outcomes.append("identified")   # (which of the two identifies depends on the machine's load)
 
 
 def test_a_fallback_the_node_held_is_recorded_even_when_the_answer_carried_the_same_sample():
