@@ -11,7 +11,10 @@ From a run folder (or a run.rrd and its bus log beside it):
 * ``bus_<MESSAGE>``: every frame of the bus log, decoded with the DBC in physical units
   (time_s on the run's clock, rx, then the signals), one table per message.
 
-Formats: CSV (one file per table) or Parquet (pyarrow comes with rerun)."""
+Formats: CSV (one file per table), Parquet (pyarrow comes with rerun), or MDF4 (``mdf``:
+one ``run.mf4`` with a channel group per table, named after it, every channel with its
+unit; needs asammdf, ``pip install -e '.[mdf]'``), which automotive measurement tools
+(CANape, INCA, asammdfgui, MDF viewers) open."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -20,7 +23,27 @@ import numpy as np
 
 from .errors import ConfigError
 
-FORMATS = ("csv", "parquet")
+FORMATS = ("csv", "parquet", "mdf")
+
+# the recording's series by entity prefix -> unit (the bus tables take theirs from the DBC)
+SERIES_UNITS = (("tracking_fault", ""), ("tracking_", "µm"), ("error_", "µm"), ("voltages_", "V"),
+                ("backups_", ""), ("diagnosis_p_hat", "µm/s²"), ("diagnosis_", ""), ("temperature_", "°C"),
+                ("timing_latency", "µs"), ("time_s", "s"))
+
+
+def unit_of(table: str, column: str) -> str:
+    """The unit of one exported column: from the DBC for ``bus_*`` tables, else by the
+    series' entity (f̂a, r1, r2, the backups and the markers are dimensionless)."""
+    if column == "time_s":
+        return "s"
+    if table.startswith("bus_"):
+        from firmware_model import protocol as P
+        try:
+            sig = P.load_database().get_message_by_name(table[4:]).get_signal_by_name(column)
+        except KeyError:
+            return ""
+        return sig.unit or ""
+    return next((u for prefix, u in SERIES_UNITS if column.startswith(prefix)), "")
 
 
 def _column(entity: str) -> str:
@@ -97,6 +120,8 @@ def _bus_tables(log: Path) -> dict[str, dict]:
 
 def export(run: str | Path, fmt: str = "csv", out: str | Path | None = None) -> list[Path]:
     """Write the run's tables into ``out`` (default RUN/export); returns the files."""
+    if fmt == "mdf":
+        _asammdf()      # a missing extra is said before the run is read
     if fmt not in FORMATS:
         raise ConfigError(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
     run = Path(run)
@@ -105,6 +130,8 @@ def export(run: str | Path, fmt: str = "csv", out: str | Path | None = None) -> 
     tabs = tables(run)
     dest = Path(out) if out is not None else (run if run.is_dir() else run.parent) / "export"
     dest.mkdir(parents=True, exist_ok=True)
+    if fmt == "mdf":
+        return [_write_mdf(dest / "run.mf4", tabs)]
     files = []
     for name, cols in tabs.items():
         if fmt == "csv":
@@ -139,3 +166,38 @@ def _write_csv(path: Path, cols: dict) -> None:
                 else:
                     row.append(v)
             w.writerow(row)
+
+
+def _asammdf():
+    try:
+        import asammdf
+    except ImportError:
+        raise ConfigError("--format mdf: needs the 'asammdf' package (pip install -e '.[mdf]')") from None
+    return asammdf
+
+
+def _write_mdf(path: Path, tabs: dict) -> Path:
+    """One MDF 4.10 file: a channel group per table (acquisition name = the table's name),
+    its time_s the group's master channel, text columns as UTF-8 strings, booleans as 0/1."""
+    asammdf = _asammdf()
+    mdf = asammdf.MDF(version="4.10")
+    for name, cols in tabs.items():
+        t = np.asarray(cols["time_s"], dtype=float)
+        if len(t) == 0:
+            continue
+        signals = []
+        for col, v in cols.items():
+            if col == "time_s":
+                continue
+            if isinstance(v, list):   # text
+                a = np.array([str(x).encode("utf-8") for x in v])
+                signals.append(asammdf.Signal(a, t, name=col, encoding="utf-8"))
+                continue
+            a = np.asarray(v)
+            if a.dtype == bool:
+                a = a.astype(np.uint8)
+            signals.append(asammdf.Signal(a, t, name=col, unit=unit_of(name, col)))
+        mdf.append(signals, acq_name=name, comment=f"piezo-hil {name}")
+    mdf.save(path, overwrite=True)
+    mdf.close()
+    return path

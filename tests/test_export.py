@@ -49,3 +49,35 @@ def test_export_of_something_that_is_not_a_run_is_one_line(tmp_path, capsys):
     assert len(err) == 1 and "no such run folder" in err[0]
     assert cli_main(["export", str(tmp_path)]) == 2
     assert "no run.rrd" in capsys.readouterr().err
+
+
+def test_mdf4_holds_the_tables_with_units(a_run, tmp_path, capsys):
+    asammdf = pytest.importorskip("asammdf", reason="MDF4 export needs the mdf extra")
+    d, m = a_run
+    assert cli_main(["export", str(d), "--format", "mdf", "--out", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.split() == [str(tmp_path / "run.mf4")]
+    mdf = asammdf.MDF(str(tmp_path / "run.mf4"))
+    groups = [g.channel_group.acq_name for g in mdf.groups]
+    assert {"samples", "temperature", "events", "bus_NODE_SENSOR", "bus_BENCH_CMD"} <= set(groups)
+    s = rrd_series(d / "run.rrd")
+    y = mdf.get("tracking_sensor", group=groups.index("samples"))
+    assert y.unit == "µm" and len(y.samples) == m["timing"]["steps"]
+    np.testing.assert_array_equal(y.samples, s["/tracking/sensor"][1])
+    np.testing.assert_array_equal(y.timestamps, s["/tracking/sensor"][0])
+    assert mdf.get("voltages_ch3", group=groups.index("samples")).unit == "V"
+    assert mdf.get("temperature_chamber_tc1", group=groups.index("temperature")).unit == "°C"
+    sensor = mdf.get("Sensor", group=groups.index("bus_NODE_SENSOR"))
+    ref = bus_frames(d / "bus.blf")["NODE_SENSOR"]
+    assert sensor.unit == "V" and sensor.samples.tolist() == pytest.approx([x["Sensor"] for x in ref])
+    text = mdf.get("text", group=groups.index("events")).samples
+    assert any("breakdown of layer 3" in t.decode("utf-8") for t in text)
+    mdf.close()
+
+
+def test_mdf_without_asammdf_says_which_extra(a_run, tmp_path, capsys, monkeypatch):
+    import sys
+    monkeypatch.setitem(sys.modules, "asammdf", None)     # import fails as if not installed
+    d, _ = a_run
+    assert cli_main(["export", str(d), "--format", "mdf", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "asammdf" in err and ".[mdf]" in err and not list(tmp_path.iterdir())

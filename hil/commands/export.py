@@ -1,14 +1,15 @@
-"""``hil export RUN --format csv|parquet``: a run's series, events and decoded frames as tables."""
+"""``hil export RUN --format csv|parquet|mdf``: a run's series, events and decoded frames as tables."""
 from __future__ import annotations
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("export", help="a run's series, events and decoded bus frames as CSV or Parquet tables",
+    p = sub.add_parser("export", help="a run's series, events and decoded bus frames as CSV, Parquet or MDF4",
                        description="Write a run's records as tables: samples (every series on the sample "
                                    "clock), slower series (temperatures), events, and one table per bus "
                                    "message decoded with the DBC in physical units.")
     p.add_argument("run", help="a run folder of 'hil run' (or its run.rrd)")
-    p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="table format (default csv)")
+    p.add_argument("--format", default="csv", choices=("csv", "parquet", "mdf"),
+                   help="csv or parquet (a file per table) or mdf (one MDF4 run.mf4, needs asammdf; default csv)")
     p.add_argument("--out", default=None, help="folder for the tables (default RUN/export)")
     p.set_defaults(func=main)
 
