@@ -399,7 +399,9 @@ def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         if case["kind"] in ("run", "characterize", "montecarlo"):
             from .loop import run
-            m = run(_run_config(case["params"], out, model))
+            cfg = _run_config(case["params"], out, model)
+            cfg.label = case["id"]
+            m = run(cfg)
             res["metrics"] = m
             res["status"] = "completed" if m["status"] == "completed" else "failed"
             res["error"] = m.get("error")

@@ -121,6 +121,9 @@ class RunConfig:
     #: and whether the bench and the node are pinned to CPUs of their own.
     sched: str = "fifo"
     pin_cpus: bool = True
+    #: A name put before the recording's own (controller, observer, temperature, seed):
+    #: campaigns give each case its id (step/case), so a viewer holding all cases lists them by it.
+    label: str | None = None
 
     def validate(self) -> None:
         """Every field: type, finiteness, range (hil.validate), and the combinations; one

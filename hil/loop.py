@@ -140,7 +140,8 @@ class Run:
         """The recording's name in the viewer: what the run is, at a glance."""
         c = self.cfg
         what = f"{c.controller}+{c.observer}" if self.closed else f"open-loop {c.drive}"
-        return f"{what} {c.temperature_c:g}°C seed {c.seed} {c.clock} [{self.run_id[:8]}]"
+        name = f"{what} {c.temperature_c:g}°C seed {c.seed} {c.clock} [{self.run_id[:8]}]"
+        return f"{c.label}: {name}" if c.label else name
 
     def _records(self):
         cfg = self.cfg

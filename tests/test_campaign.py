@@ -108,6 +108,36 @@ def test_campaign_runs_records_and_resumes_without_rerunning(tmp_path):
     assert (out / "results.jsonl").read_text().splitlines() == lines
 
 
+def _recording_names(path):
+    from rerun.chunk import RrdReader
+    reader = RrdReader(str(path))
+    names = []
+    for store in reader.recordings():
+        for chunk in reader.stream(store=store).to_chunks():
+            batch = chunk.to_record_batch().to_pydict() if "propert" in str(chunk.entity_path) else {}
+            names += [n[0] for n in batch.get("RecordingInfo:name", [])]
+    return names
+
+
+def test_hil_view_of_a_campaign_opens_one_file_with_every_case_named(tmp_path, capsys):
+    from hil.cli import main as cli_main
+    out = tmp_path / "out"
+    run_campaign(write(tmp_path, SMALL), out, progress=False)
+    assert cli_main(["view", "--print-only", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == f"rerun {out / 'cases.rrd'}"     # one path, not one per case
+    names = _recording_names(out / "cases.rrd")
+    assert [n.split(":")[0] for n in names] == ["runs/pid-fdesmo-23C-one-s0", "runs/pid-fdesmo-40C-one-s0"]
+    assert "pid+fdesmo 40°C seed 0" in names[1]
+    before = (out / "cases.rrd").stat().st_mtime_ns
+    assert cli_main(["view", "--print-only", str(out)]) == 0          # up to date: not merged again
+    assert "merging" not in capsys.readouterr().err and (out / "cases.rrd").stat().st_mtime_ns == before
+    case = out / "cases" / "runs" / "pid-fdesmo-23C-one-s0" / "run.rrd"
+    os.utime(case, ns=(before + 10**9, before + 10**9))                  # a case rerun after the merge
+    assert cli_main(["view", "--print-only", str(out)]) == 0
+    assert "merging 2 case recordings" in capsys.readouterr().err
+    assert len(_recording_names(out / "cases.rrd")) == 2
+
+
 def test_identify_then_control_in_one_campaign_file(tmp_path):
     # sweeps -> refined model -> an MPC run built on that model, as campaigns/identify.toml does
     text = """

@@ -1,4 +1,9 @@
-"""``hil view PATH...``: open run recordings in the rerun viewer."""
+"""``hil view PATH...``: open run recordings in the rerun viewer.
+
+A campaign folder (one with results.jsonl) opens as one file, ``CAMPAIGN/cases.rrd``:
+its cases' recordings merged with ``rerun rrd merge`` in the campaign's order, each still
+its own recording, listed in the viewer by its case id. It is written on first view and
+again whenever a case's recording is newer."""
 from __future__ import annotations
 
 import os
@@ -18,11 +23,62 @@ def add_parser(sub) -> None:
     p.set_defaults(func=main)
 
 
+MERGED = "cases.rrd"
+
+
+def campaign_cases(folder: Path) -> list[Path]:
+    """A campaign's case recordings in its results' order (cases without one skipped)."""
+    import json
+    files = []
+    for line in (folder / "results.jsonl").read_text(encoding="utf-8").splitlines():
+        try:
+            case = json.loads(line)
+        except json.JSONDecodeError:
+            continue          # a torn last line (the campaign was killed): resume reruns it
+        rrd = folder / "cases" / case.get("id", "") / "run.rrd"
+        if case.get("id") and rrd.is_file() and rrd not in files:
+            files.append(rrd)
+    return files
+
+
+def campaign_recording(folder: Path, rerun: str) -> Path:
+    """``folder/cases.rrd``, (re)written from the cases' recordings when missing or older
+    than one of them. Cases cut by a kill are merged up to their last complete message."""
+    from ..readback import recording_problem
+    cases = campaign_cases(folder)
+    if not cases:
+        raise ConfigError(f"{folder}: a campaign folder without case recordings (results.jsonl lists none "
+                          f"with a run.rrd)")
+    merged = folder / MERGED
+    if merged.is_file() and merged.stat().st_mtime >= max(c.stat().st_mtime for c in cases):
+        return merged
+    print(f"hil view: merging {len(cases)} case recordings of {folder} into {merged}", file=sys.stderr)
+    tmp = merged.with_suffix(".rrd.part")
+    cmd = [rerun, "rrd", "merge", *(["--continue-on-error"] if any(recording_problem(c) for c in cases) else []),
+           *map(str, cases), "-o", str(tmp)]
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "RERUN_LOG": "warn"})
+    except OSError as e:
+        raise ConfigError(f"{folder}: could not run 'rerun rrd merge' ({e})") from None
+    if res.returncode != 0 or not tmp.is_file():
+        tmp.unlink(missing_ok=True)
+        raise ConfigError(f"{folder}: 'rerun rrd merge' of the case recordings failed: "
+                          f"{(res.stderr or res.stdout).strip().splitlines()[-1:] or res.returncode}")
+    tmp.replace(merged)
+    return merged
+
+
+def _rerun() -> str:
+    return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+
+
 def collect(paths) -> list[Path]:
     files = []
     for p in map(Path, paths):
-        if p.is_dir():
-            found = sorted(p.rglob("*.rrd"))
+        if p.is_dir() and (p / "results.jsonl").is_file():
+            files.append(campaign_recording(p, _rerun()))
+        elif p.is_dir():
+            found = sorted(f for f in p.rglob("*.rrd") if f.name != MERGED)
             if not found:
                 raise ConfigError(f"{p}: no .rrd recordings in this folder")
             files += found
@@ -40,7 +96,7 @@ def main(args) -> int:
     # the whole file: open a copy of its complete messages instead (in a folder that
     # lives as long as the viewer), and say so
     cut = [f for f in files if recording_problem(f)]
-    rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    rerun = _rerun()
     advice = "\n  ".join([f"rerun rrd merge --continue-on-error {f} -o {f.with_suffix('.salvaged.rrd')}" for f in cut]
                          + ["rerun " + " ".join(str(f.with_suffix(".salvaged.rrd") if f in cut else f)
                                                 for f in files)])
