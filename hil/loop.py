@@ -47,7 +47,7 @@ from .config import (  # noqa: F401 (API)
 from .errors import ConfigError, HilError, RecordsError
 from .nodes import InProcessNode, NodeProcess
 from .period import Period, Trace
-from .recorder import write_json_atomic
+from .recorder import nice_range, write_json_atomic
 from .references import Profile
 from .simlink import TcpSim
 from .writer import CHUNK, RecordProcess, RecordWriter
@@ -143,17 +143,37 @@ class Run:
         name = f"{what} {c.temperature_c:g}°C seed {c.seed} {c.clock} [{self.run_id[:8]}]"
         return f"{c.label}: {name}" if c.label else name
 
+    def _zoom(self):
+        """(t0, t1, title) of the reference's short segments at the end of the run (each
+        under 10 % of it: the paper's 50 and 100 Hz), which the recording also shows on
+        their own; None when there are none."""
+        if not self.closed:
+            return None
+        segs = self.profile.segments
+        dur = self.n_steps * self.ts
+        short = []
+        for name, t0, t1 in reversed(segs):
+            if t1 - t0 >= 0.1 * dur or t0 >= dur:
+                break
+            short.insert(0, (name, t0, min(t1, dur)))
+        if not short or short[-1][2] - short[0][1] > 0.25 * dur:
+            return None
+        return short[0][1], short[-1][2], " and ".join(n for n, _, _ in short)
+
     def _records(self):
         cfg = self.cfg
         peak = self.profile.peak if self.closed else 8.0
         t_c = cfg.temperature_c
-        ranges = {"/tracking": (-0.3, 1.15 * peak + 0.2), "/error": (-0.12 * peak, 0.12 * peak),
+        # set before the run from the reference, on ranges the viewer labels (recorder.nice_range);
+        # p̂'s spikes at a breakdown (to -1e7 µm/s²) leave its range: its band is what is read
+        ranges = {"/tracking": (-0.3, 1.15 * peak + 0.2), "/error": nice_range(-0.12 * peak, 0.12 * peak, pad=0),
                   "/diagnosis/fault": (-1.3, 0.6), "/temperature": (t_c - 3.0, t_c + 3.0),
-                  "/diagnosis/p_hat": (-3e6, 6e6)}
+                  "/diagnosis/p_hat": nice_range(-1.2e6, 1.2e6, pad=0)}
+        ranges["zoom/error"] = ranges["/error"]
         thresholds = self.ctrl.realloc.thresholds if self.ctrl else (-0.5, -0.6)
         kw = dict(run_id=self.run_id, name=self.name(), closed=self.closed, observer=self.has_obs,
                   reference=self.profile.values if self.closed else None, ranges=ranges, log_format=cfg.log_format,
-                  strict=cfg.strict_rerun, clock=cfg.clock, thresholds=thresholds)
+                  strict=cfg.strict_rerun, clock=cfg.clock, thresholds=thresholds, zoom=self._zoom())
         if cfg.clock == "realtime":
             from firmware_model.rt import machine_cpus
             cpus = machine_cpus()

@@ -24,43 +24,111 @@ from firmware_model.protocol import frame_shape
 
 from .blf import FastBLFWriter
 
+EVENT_LINES = 40     # events the events table shows (the last ones; the text log keeps all)
 FLUSH_EVERY_S = 1.0  # wall seconds between flushes of the rerun stream to disk
 BLF_COMPRESSION = 1  # zlib level of the BLF containers (level 6, the default, cost 1 µs more a frame)
 
+CHANNEL_WIDTHS = [5.0, 4.4, 3.8, 3.2, 2.6, 2.0, 1.4, 1.0]
 CHANNEL_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
                   (140, 86, 75), (227, 119, 194), (127, 127, 127)]
 
 
-def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | None = None, timing: bool = False):
+def nice_range(lo: float, hi: float, pad: float = 0.08) -> tuple[float, float] | None:
+    """A y range around [lo, hi] on which rerun's plot labels several ticks.
+
+    The viewer labels grid lines only at powers of ten, and only where they are about 20
+    px or more apart, which in a panel of 150-250 px is the largest power of ten that fits
+    the range. A range holding one such tick (the paper run's tracking error, ±0.76 µm)
+    showed one label, "0": it is widened to the next multiples of that power (±1 µm: -1,
+    0, 1). More than MAX_TICKS of them are too close to label (p̂'s -3e6..6e6 µm/s²
+    showed "0" only), and the next power of ten is used. ``pad`` is room on each side, as
+    a fraction of the span."""
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return None
+    span = max(hi - lo, 1e-3 * max(abs(lo), abs(hi)), 1e-9)
+    mid = 0.5 * (lo + hi)
+    lo, hi = min(lo, mid - span / 2) - pad * span, max(hi, mid + span / 2) + pad * span
+    step = 10.0 ** np.floor(np.log10(hi - lo))
+    if labelled_ticks(lo, hi) > MAX_TICKS:     # too close to be labelled: the next power of ten
+        step *= 10.0
+    if np.floor(hi / step) - np.ceil(lo / step) < 1:      # fewer than two labelled ticks
+        lo, hi = min(lo, np.floor(lo / step) * step), max(hi, np.ceil(hi / step) * step)
+        lo, hi = lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo)
+    return float(lo), float(hi)
+
+
+MAX_TICKS = 8   # labelled ticks a 150-250 px plot shows (about 20 px apart)
+
+
+def labelled_ticks(lo: float, hi: float) -> int:
+    """How many grid lines in [lo, hi] sit at multiples of the largest power of ten that
+    fits the range (the ones the viewer labels)."""
+    step = 10.0 ** np.floor(np.log10(hi - lo))
+    return int(np.floor(hi / step + 1e-9) - np.ceil(lo / step - 1e-9) + 1)
+
+
+def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | None = None, timing: bool = False,
+              zoom: tuple[float, float, str] | None = None):
     """The run's default blueprint. ``ranges`` maps view origin -> (lo, hi) so every
-    plot opens on its data (the viewer's auto-fit does not always catch up)."""
+    plot opens on its data (the viewer's auto-fit does not always catch up). ``zoom``
+    (t0, t1, title) adds the reference and the error over that span on their own, for the
+    short fast segments (the paper's 50 and 100 Hz, 6 % of the run) that the full-run
+    plots squeeze into a few pixels."""
     import rerun.blueprint as rrb
     ranges = ranges or {}
 
-    def ts_view(origin, name, contents=None, y_range=None):
+    def ts_view(origin, name, contents=None, y_range=None, legend=None, window=None):
         kw = {}
         y_range = y_range or ranges.get(origin)
         if y_range is not None:
             kw["axis_y"] = rrb.ScalarAxis(range=y_range, zoom_lock=False)
+        if legend is not None:
+            kw["plot_legend"] = legend
+        if window is not None:
+            kw["time_ranges"] = rrb.VisibleTimeRange("time", start=rrb.TimeRangeBoundary.absolute(seconds=window[0]),
+                                                     end=rrb.TimeRangeBoundary.absolute(seconds=window[1]))
         return rrb.TimeSeriesView(origin=origin, name=name, contents=contents or f"{origin}/**", **kw)
 
-    left = [ts_view("/tracking", "Reference vs displacement (µm)"), ts_view("/error", "Tracking error (µm)")]
-    if not closed_loop:
-        left = [ts_view("/tracking", "Displacement (µm)")]
-    right = [ts_view("/voltages", "Channel voltages (V)", y_range=(-5.0, 105.0))]
+    voltages = ts_view("/voltages", "Channel voltages (V); coinciding channels drawn narrower on top",
+                       y_range=(-5.0, 105.0), legend=rrb.PlotLegend(corner="LeftTop", visible=True))
+    if closed_loop:
+        left = [ts_view("/tracking", "Reference vs displacement (µm)", legend=rrb.PlotLegend(corner="LeftTop"))]
+        shares = [1.3]
+        if zoom is not None:
+            t0, t1, title = zoom
+            left.append(rrb.Horizontal(
+                ts_view("/tracking", f"{title}: reference vs displacement (µm)", window=(t0, t1),
+                        contents=["/tracking/reference", "/tracking/sensor"], y_range=ranges.get("zoom/tracking"),
+                        legend=rrb.PlotLegend(visible=False)),
+                ts_view("/error", f"{title}: tracking error (µm)", window=(t0, t1),
+                        y_range=ranges.get("zoom/error"), legend=rrb.PlotLegend(visible=False))))
+            shares.append(1.0)
+        left += [ts_view("/error", "Tracking error (µm)", legend=rrb.PlotLegend(visible=False)), voltages]
+        shares += [1.0, 1.4]
+    else:
+        left, shares = [ts_view("/tracking", "Displacement (µm)"), voltages], [1.0, 1.0]
+    right, rshares = [], []
     if observer:
         right += [ts_view("/diagnosis/fault", "Fault estimate f̂a with r1, r2"),
                   ts_view("/backups", "Backup layers ON/OFF", y_range=(-0.1, 1.1)),
-                  ts_view("/diagnosis/p_hat", "Temperature perturbation p̂ (µm/s²)")]
-    right += [ts_view("/temperature", "Temperatures (°C)")]
+                  ts_view("/diagnosis/p_hat", "Temperature perturbation p̂ (µm/s²)",
+                          legend=rrb.PlotLegend(visible=False))]
+        rshares += [1.2, 0.8, 1.0]
+    right.append(ts_view("/temperature", "Temperatures (°C)", legend=rrb.PlotLegend(corner="RightTop")))
+    rshares.append(1.0)
     if timing:   # the real-time clock: loop latency per sample and the samples the node held
-        right += [ts_view("/timing", "Real time: latency (µs), missed samples")]
+        right.append(ts_view("/timing", "Real time: latency (µs), missed samples"))
+        rshares.append(1.0)
+    right.append(rrb.Tabs(rrb.TextDocumentView(origin="/events_table", name="Events"),
+                          rrb.TextLogView(origin="/events", name="Event log",
+                                          # one entity: no path column, room for the text
+                                          columns=rrb.TextLogColumns(timeline_columns=["time"],
+                                                                     text_log_columns=["loglevel", "body"])),
+                          active_tab=0))
+    rshares.append(1.4)
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(*left, rrb.TextLogView(origin="/events", name="Events",
-                                                  # one entity: no path column, room for the text
-                                                  columns=rrb.TextLogColumns(timeline_columns=["time"],
-                                                                             text_log_columns=["loglevel", "body"]))),
-                       rrb.Vertical(*right), column_shares=[3, 2]),
+        rrb.Horizontal(rrb.Vertical(*left, row_shares=shares), rrb.Vertical(*right, row_shares=rshares),
+                       column_shares=[3, 2]),
         rrb.TimePanel(timeline="time", play_state="following", expanded=False),
         collapse_panels=True,
     )
@@ -71,19 +139,20 @@ class RerunRecorder:
 
     def __init__(self, path: Path, *, run_id: str, closed_loop: bool, observer: bool,
                  thresholds=(-0.5, -0.6), strict: bool = False, ranges: dict | None = None, name: str | None = None,
-                 timing: bool = False):
+                 timing: bool = False, zoom: tuple | None = None):
         import rerun as rr
         self.rr = rr
         self.path = Path(path)
         self.rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
         if strict:
             rr.set_strict_mode(True)
-        self.rec.save(str(self.path), default_blueprint=blueprint(closed_loop, observer, ranges, timing))
+        self.rec.save(str(self.path), default_blueprint=blueprint(closed_loop, observer, ranges, timing, zoom))
         if name:
             self.rec.send_recording_name(name)   # the viewer lists the run by it
         self.closed_loop, self.observer, self.thresholds = closed_loop, observer, thresholds
         self._styles()
         self._temps: list[tuple[float, float, float, float]] = []
+        self._events: list[tuple[float, int, str, str]] = []
         self._flushed_at = time.monotonic()
 
     def _styles(self) -> None:
@@ -98,8 +167,9 @@ class RerunRecorder:
         style("diagnosis/p_hat", colors=[(148, 103, 189)], names=["p̂"])
         style("backups/backup1", colors=[(255, 127, 14)], names=["backup 1 (ch1)"])
         style("backups/backup2", colors=[(214, 39, 40)], names=["backup 2 (ch8)"])
-        for i in range(8):
-            style(f"voltages/ch{i + 1}", colors=[CHANNEL_COLORS[i]], names=[f"ch{i + 1}"])
+        for i in range(8):   # later channels narrower: channels on the same command show as nested bands
+            style(f"voltages/ch{i + 1}", colors=[CHANNEL_COLORS[i]], names=[f"ch{i + 1}"],
+                  widths=[CHANNEL_WIDTHS[i]])
         for name, color in (("chamber_tc1", (255, 127, 14)), ("chamber_tc2", (214, 39, 40)),
                             ("internal_tc", (31, 119, 180))):
             style(f"temperature/{name}", colors=[color], names=[name])
@@ -129,8 +199,23 @@ class RerunRecorder:
         self._temps.append((t, tc1, tc2, internal))
 
     def event(self, t: float, text: str, level: str = "INFO") -> None:
-        self.rec.set_time("time", duration=t)
-        self.rec.log("events", self.rr.TextLog(text, level=level))
+        """An event at run time ``t``: a TextLog at ``events``, and the run's events as a
+        markdown table at ``events_table`` (static, rewritten with each event, in time
+        order: the ground-truth breakdowns are logged after the run). The viewer sized the
+        text log's columns on its first, still empty frame, which cut every time to
+        "+1…" and every text to a few letters; the document has no columns to size. It
+        lists the last EVENT_LINES events; the log keeps all."""
+        rr, rec = self.rr, self.rec
+        rec.set_time("time", duration=t)
+        rec.log("events", rr.TextLog(text, level=level))
+        self._events.append((t, len(self._events), level, text.replace("|", "/")))
+        rows = sorted(self._events)[-EVENT_LINES:]
+        more = len(self._events) - len(rows)
+        rec.log("events_table", rr.TextDocument(
+            "| time (s) | level | event |\n|---:|---|---|\n"
+            + "\n".join(f"| {t_:.4f} | {lv} | {tx} |" for t_, _, lv, tx in rows)
+            + (f"\n\n{more} earlier events: see the Event log tab" if more else ""), media_type="text/markdown"),
+            static=True)
 
     def marker(self, path: str, t: float, value: float) -> None:
         self.rec.set_time("time", duration=t)

@@ -43,14 +43,14 @@ class RecordWriter:
 
     def __init__(self, out: Path, trace: Trace, *, run_id: str, name: str, closed: bool, observer: bool,
                  reference: np.ndarray | None, ranges: dict, log_format: str, strict: bool, clock: str,
-                 thresholds=(-0.5, -0.6), blf: str = "fast"):
+                 thresholds=(-0.5, -0.6), blf: str = "fast", zoom: tuple | None = None):
         self.out = Path(out)
         self.trace = trace
         self.closed, self.observer, self.clock = closed, observer, clock
         self.reference = reference
         self.rec = RerunRecorder(self.out / "run.rrd", run_id=run_id, name=name, closed_loop=closed,
                                  observer=observer, strict=strict, ranges=ranges, timing=clock == "realtime",
-                                 thresholds=thresholds)
+                                 thresholds=thresholds, zoom=zoom)
         self.buslog = BusLog(self.out / f"bus.{log_format}", blf=blf)
         self.flushed = 0
 

@@ -502,3 +502,51 @@ def test_command_codes_record_row_times_u_and_convert_it():
     assert codes[0] == 0 and codes[1:] == (cal.volts_to_code(12.25),) * 7
     assert command_codes(volts, 2, _CHANNEL_ROWS[3], 120.0, per_v) == (cal.volts_to_code(100.0),) * 8
     assert volts[2, 0] == 120.0   # the record keeps what was asked; the codes are clamped
+
+
+@pytest.mark.parametrize("lo, hi", [(-0.76, 0.76), (-1.2e6, 1.2e6), (-3e6, 6e6), (20.0, 26.0), (0.0, 1.0),
+                                    (-0.19, 0.44), (3.0, 3.0), (-1e-7, 4e-7), (97.0, 101.0)])
+def test_plot_ranges_hold_the_data_and_two_to_eight_labelled_ticks(lo, hi):
+    from hil.recorder import MAX_TICKS, labelled_ticks, nice_range
+    a, b = nice_range(lo, hi)
+    assert a <= lo and b >= hi
+    assert 2 <= labelled_ticks(a, b) <= MAX_TICKS
+    assert b - a <= 25 * max(hi - lo, 1e-3 * max(abs(lo), abs(hi)), 1e-9)    # not blown up
+
+
+def _blueprint_rows(rrd):
+    from rerun.chunk import RrdReader
+    reader = RrdReader(str(rrd))
+    rows = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]).to_chunks():
+        rows.setdefault(str(chunk.entity_path), {}).update(chunk.to_record_batch().to_pydict())
+    return rows
+
+
+def test_recording_opens_on_labelled_axes_a_zoom_of_the_fast_part_and_a_readable_event_list(paper_run):
+    from hil.readback import _chunks, rrd_events
+    from hil.recorder import labelled_ticks
+    out, m = paper_run
+    rows = _blueprint_rows(out / "run.rrd")
+    views = {path: r["ViewBlueprint:display_name"][0][0] for path, r in rows.items()
+             if "ViewBlueprint:display_name" in r}
+    axes = {path.rsplit("/", 1)[0]: r["ScalarAxis:range"][0][0] for path, r in rows.items()
+            if "ScalarAxis:range" in r}
+    assert axes and all(2 <= labelled_ticks(*rng) <= 8 for rng in axes.values()), axes
+    error = next(p for p, n in views.items() if n == "Tracking error (µm)")
+    assert labelled_ticks(*axes[error]) >= 3            # was one ("0") on ±0.76 µm
+    # the 50 and 100 Hz segments (6 % of the run) also on their own, over exactly their span
+    seg = {s["name"]: s for s in m["tracking"]["segments"]}
+    zoomed = [p for p, n in views.items() if n.startswith("50Hz and 100Hz:")]
+    assert len(zoomed) == 2
+    for p in zoomed:
+        (r,) = rows[p + "/VisibleTimeRanges"]["VisibleTimeRanges:ranges"][0]
+        assert r["range"]["start"] == round(seg["50Hz"]["t0_s"] * 1e9)
+        assert r["range"]["end"] == round(seg["100Hz"]["t1_s"] * 1e9)
+    # every event, in time order, in the document the Events tab shows
+    table = [c.to_record_batch().to_pydict()["TextDocument:text"][-1][0] for c in _chunks(out / "run.rrd")
+             if str(c.entity_path) == "/events_table"][-1]
+    lines = [ln for ln in table.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
+    events = rrd_events(out / "run.rrd")
+    assert [float(ln.split("|")[1]) for ln in lines] == pytest.approx([e[0] for e in events], abs=1e-4)
+    assert [ln.split("|")[3].strip() for ln in lines] == [e[2].replace("|", "/") for e in events]

@@ -125,7 +125,7 @@ def test_hil_view_of_a_campaign_opens_one_file_with_every_case_named(tmp_path, c
     run_campaign(write(tmp_path, SMALL), out, progress=False)
     assert cli_main(["view", "--print-only", str(out)]) == 0
     assert capsys.readouterr().out.strip() == f"rerun {out / 'cases.rrd'}"     # one path, not one per case
-    names = _recording_names(out / "cases.rrd")
+    names = sorted(_recording_names(out / "cases.rrd"))
     assert [n.split(":")[0] for n in names] == ["runs/pid-fdesmo-23C-one-s0", "runs/pid-fdesmo-40C-one-s0"]
     assert "pid+fdesmo 40°C seed 0" in names[1]
     before = (out / "cases.rrd").stat().st_mtime_ns

@@ -245,9 +245,20 @@ def test_a_run_killed_at_any_moment_never_leaves_another_runs_metrics_beside_its
     done = {json.loads((out / "metrics.json").read_text())["run"]["run_id"]: digest()}
     rng = random.Random(7)
     seen = set()
-    for _ in range(8):
+    for i in range(8):
         p = subprocess.Popen(args, env=env)
-        time.sleep(rng.uniform(0.05, 2.0))
+        if i % 2:
+            time.sleep(rng.uniform(0.05, 2.0))      # any moment, claimed or not
+        else:
+            # right after the claim, whatever the machine's speed: these kills land inside a run
+            while p.poll() is None:
+                try:
+                    now = json.loads((out / "metrics.json").read_text())
+                except (OSError, ValueError):
+                    now = {}
+                if now.get("status") == "running" and now["run"]["run_id"] not in done:
+                    break
+                time.sleep(0.002)
         p.kill()
         p.wait()
         m = json.loads((out / "metrics.json").read_text())
@@ -262,4 +273,4 @@ def test_a_run_killed_at_any_moment_never_leaves_another_runs_metrics_beside_its
         else:
             assert m["status"] == "running" and rid not in done
             seen.add("claimed")
-    assert "claimed" in seen           # at least one kill landed inside a new run
+    assert "claimed" in seen           # the kills right after a claim found it

@@ -1,8 +1,8 @@
 """``hil view PATH...``: open run recordings in the rerun viewer.
 
 A campaign folder (one with results.jsonl) opens as one file, ``CAMPAIGN/cases.rrd``:
-its cases' recordings merged with ``rerun rrd merge`` in the campaign's order, each still
-its own recording, listed in the viewer by its case id. It is written on first view and
+its cases' recordings merged with ``rerun rrd merge``, each still its own recording,
+listed in the viewer by its case id. It is written on first view and
 again whenever a case's recording is newer."""
 from __future__ import annotations
 
