@@ -149,6 +149,9 @@ class VirtualNode:
         self.watchdog_trips = 0
         self.bad = BadFrameCounters()
         self.sample = 0
+        #: the Sample number of the run's first reading (run time 0): fault times, armed and
+        #: reported, are run times, (sample - run_origin) / 2.5 kHz, as the bench counts them
+        self.run_origin = 0
         self.codes = np.zeros(N_CHANNELS, dtype=np.int64)
         self.enable = 0
         self.volts = np.zeros(N_CHANNELS)
@@ -226,6 +229,10 @@ class VirtualNode:
         changed = False
         if req == P.REQ_START and self.state == P.STATE_READY:
             self.state, changed = P.STATE_RUNNING, True
+            # the run's first reading: in lock-step the one sent now, in real time the next
+            # tick's. A real-time node samples from boot, so counting fault times from its
+            # boot put a run's breakdowns (and their ground truth) seconds early (issue 12)
+            self.run_origin = self.sample + (1 if self.clock == "realtime" else 0)
             self.since_valid = 0
             self._valid_at = self.wall()
             self.last_counter = None
@@ -359,14 +366,20 @@ class VirtualNode:
     def _fault_triggers(self) -> None:
         if not self.pending_faults:
             return
-        t = self.sample * self.el.ts
+        t = (self.sample - self.run_origin) * self.el.ts    # run time (see run_origin)
         if t < self._arm_t:   # no pending fault is armed yet: nothing to watch
             return
+        # timed and extremum faults count run time, so they wait for the run; "now" does not
+        running = self.state == P.STATE_RUNNING
         xf = self._x_filt
         keep = []
         for f in self.pending_faults:
             fire = False
-            if f.mode == "now" or (f.mode == "time" and t >= f.t_s - 1e-12):
+            if f.mode == "now":
+                fire = True
+            elif not running:
+                pass
+            elif f.mode == "time" and t >= f.t_s - 1e-12:
                 fire = True
             elif f.mode in ("max", "min") and t >= f.t_s:
                 # peak detector with hysteresis on the low-passed true displacement: fire

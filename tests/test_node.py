@@ -289,6 +289,30 @@ def test_fault_at_time_and_at_next_maximum():
         sim.break_layer(9)
 
 
+def test_a_real_time_node_counts_fault_times_from_the_run_not_from_its_boot():
+    # a real-time node samples from boot; the bench starts its run seconds later. Counting
+    # fault times from boot fired "3@0.01" before the run and put the paper run's two
+    # breakdowns both at 1.05 s of the run, reported at 3.41 s (after its end)
+    node = VirtualNode(None, seed=1, clock="realtime")
+    node.boot()
+    sim = node.sim()
+    sim.break_layer(2, when="time", at_s=0.01)
+    sim.break_layer(4, when="max", at_s=0.0)
+    for _ in range(5000):            # 2 s in READY, as while the bench sets up
+        node.tick()
+    assert sim.truth()["faults"] == [] and all(sim.truth()["alive"])
+    node.handle(control(P.REQ_START))
+    first = node.sample + 1          # the Sample of the run's first reading: run time 0
+    for k in range(1, 2501):         # 1 s of a 2 Hz sine, one command a tick
+        code = int(65535 * (1 - np.cos(2 * np.pi * 2 * k / 2500)) / 2)
+        node.handle(cmd(k, [code] * 8, enable=0b01111110))
+        node.tick()
+    f = {x["layer"]: x for x in sim.truth()["faults"]}
+    assert f[2]["t_fault_s"] == pytest.approx(0.01, abs=1 / 2500)
+    assert f[2]["t_fault_s"] == pytest.approx((f[2]["sample"] - first) / 2500)
+    assert 0.25 < f[4]["t_fault_s"] < 0.28      # the sine's first maximum, as in lock-step
+
+
 def test_set_temperature_and_fast_forward_soak():
     node = VirtualNode(None, seed=0)
     node.boot()

@@ -55,6 +55,17 @@ def test_every_sample_is_answered_skipped_or_lost_and_the_records_agree(tmp_path
     assert t_s[0] == 0.0 and np.all(np.diff(t_s) >= 0)        # the first reading is the origin
 
 
+def test_a_real_time_breakdown_happens_and_is_scored_at_its_run_time(tmp_path):
+    # the node process samples for a second or more before the run starts; fault times
+    # were counted from its boot, so "3@0.2" broke the layer at once and was scored later
+    r, m = rt(tmp_path, faults=["3@0.2"])
+    assert m["status"] == "completed", m["error"]
+    (f,) = m["faults"]
+    assert f["layer"] == 3 and f["t_fault_s"] == pytest.approx(0.2, abs=1.5 / 2500)
+    assert any(e[0] == pytest.approx(f["t_fault_s"]) and "breakdown of layer 3" in e[2]
+               for e in rrd_events(tmp_path / "run.rrd"))
+
+
 def test_skipped_samples_are_recorded_as_what_the_node_held_never_as_zero_volts(tmp_path, monkeypatch):
     # stall the bench on a few samples so that the node holds its previous command there
     orig = period_mod.Period.reading
