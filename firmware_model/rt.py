@@ -115,11 +115,26 @@ def machine_cpus() -> list[int]:
     return list(range(os.cpu_count() or 1))
 
 
-def die_with_parent() -> bool:
+PARENT_ENV = "HIL_PARENT_PID"
+
+
+def die_with_parent(parent: int | None = None) -> bool:
     """Linux: ask the kernel to send SIGTERM to this process when its parent dies, so a
-    child the bench started never outlives it (also after kill -9 of the bench)."""
+    child the bench started never outlives it (also after kill -9 of the bench).
+
+    The request covers only a death after it: a parent killed while this process was
+    still starting (its imports take most of a second) left it running, orphaned (two
+    campaign workers outlived a kill -9 at 0.7 s, seen by benchmarks/kill_campaign.py).
+    So ``parent``, the pid that started this process (default: $HIL_PARENT_PID, which
+    the bench sets for its children), is checked after the request, and a process whose
+    parent is already gone sends itself the same SIGTERM."""
     libc = _libc()
     if libc is None or not sys.platform.startswith("linux"):
         return False
     import signal
-    return libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) == 0
+    ok = libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) == 0
+    if parent is None and os.environ.get(PARENT_ENV, "").isdigit():
+        parent = int(os.environ[PARENT_ENV])
+    if ok and parent is not None and os.getppid() != parent:
+        os.kill(os.getpid(), signal.SIGTERM)
+    return ok

@@ -559,7 +559,7 @@ class LocalPool:
     def _new(self):
         self.close()
         self.pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=get_context("spawn"),
-                                        initializer=_worker_init)
+                                        initializer=_worker_init, initargs=(os.getpid(),))
         self.pools += 1
 
     def map_unordered(self, fn, payloads):
@@ -580,14 +580,14 @@ class LocalPool:
         self.close()
 
 
-def _worker_init() -> None:
+def _worker_init(parent: int) -> None:
     """A campaign's worker process: it dies with the campaign (Linux: the kernel sends it
     SIGTERM when its parent dies, so kill -9 of the campaign leaves no worker, and then no
     resource tracker, which lives as long as a worker holds its pipe), and leaves Ctrl-C to
     the campaign, which stops them."""
     import signal
     from firmware_model.rt import die_with_parent
-    die_with_parent()
+    die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 

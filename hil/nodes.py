@@ -19,6 +19,8 @@ import subprocess
 import sys
 import time
 
+from firmware_model.rt import PARENT_ENV
+
 from .bus import BusSpec, open_bus
 from .errors import ConfigError, HilError
 from .simlink import TcpSim
@@ -59,7 +61,8 @@ class NodeProcess:
             cmd += ["--cpu", str(cpu)]
         if spin_us is not None:
             cmd += ["--spin-us", repr(float(spin_us))]
-        env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1"),
+               PARENT_ENV: str(os.getpid())}    # --die-with-parent: also if this process dies first
         try:
             self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
         except OSError as e:

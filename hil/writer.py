@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_model.protocol import Frame
+from firmware_model.rt import PARENT_ENV
 
 from .period import Trace
 from .recorder import BusLog, RerunRecorder
@@ -212,7 +213,7 @@ class RecordProcess:
         self._conn = Connection(mine.detach())
         fd = theirs.fileno()
         self.proc = subprocess.Popen([sys.executable, "-m", "hil.writer", str(fd)], pass_fds=(fd,),
-                                     stdin=subprocess.DEVNULL)
+                                     stdin=subprocess.DEVNULL, env={**os.environ, PARENT_ENV: str(os.getpid())})
         theirs.close()
         self._conn.send({"out": str(out), "n": n, "ts": ts, "names": {k: m.name for k, m in self._mem.items()},
                          "ring": self._ring_mem.name, "kw": writer_kw, "cpu": cpu})
