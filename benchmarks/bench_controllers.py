@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import best_per_call, table  # noqa: E402
+from _util import best_per_call, figures, quick, table  # noqa: E402
 
 from controllers.ftc import FaultTolerantController  # noqa: E402
 from controllers.lti import tf_zoh  # noqa: E402
@@ -56,17 +56,20 @@ def model_stepper(obj, ref):
     return step
 
 
+CALLS = quick(5000, 300)
+
+
 def main() -> None:
     ref = reference()
     rows = []
     for name, make in (("PID (integral)", lambda: PID(ts=TS)), ("MPC, first-order stand-in plant (bounds bind often)", lambda: MPC(ts=TS)),
                        ("FFFB", lambda: FFFB(ts=TS))):
-        t = best_per_call(stepper(make(), ref), 5000)
+        t = best_per_call(stepper(make(), ref), CALLS)
         rows.append((name, f"{t * 1e6:.1f} µs"))
     # the MPC on its own model at 50 Hz: closed form where no bound binds vs OSQP on every step
     for label, shortcut in (("closed form + OSQP when a bound binds", True), ("OSQP on every step", False)):
         mpc = MPC(ts=TS, exact_shortcut=shortcut)
-        t = best_per_call(model_stepper(mpc, ref), 5000)
+        t = best_per_call(model_stepper(mpc, ref), CALLS)
         share = mpc.solves / max(mpc.solves + mpc.exact, 1)
         rows.append((f"MPC on G(s), {label}", f"{t * 1e6:.1f} µs ({share:.0%} OSQP)"))
     for kind in ("fdesmo", "smo"):
@@ -76,7 +79,7 @@ def main() -> None:
         def obs_step(obs=obs, st=st):
             st["k"] += 1
             obs.step(3.0 + 0.01 * np.sin(st["k"] / 10), 45.0, 1.0, 0.1)
-        rows.append((f"observer HGO+TPO+{kind.upper()}", f"{best_per_call(obs_step, 5000) * 1e6:.1f} µs"))
+        rows.append((f"observer HGO+TPO+{kind.upper()}", f"{best_per_call(obs_step, CALLS) * 1e6:.1f} µs"))
     ftc = FaultTolerantController(MPC(ts=TS), ts=TS, observer="fdesmo")
     st2 = {"k": 0}
 
@@ -84,8 +87,11 @@ def main() -> None:
         k = st2["k"] % 6000
         ftc.step(3.0, ref[k:k + 11])
         st2["k"] += 1
-    rows.append(("complete FTC: MPC + FDeSMO + reallocation (y held at 3 µm)", f"{best_per_call(ftc_step, 5000) * 1e6:.1f} µs"))
+    best_ftc = best_per_call(ftc_step, CALLS)
+    rows.append(("complete FTC: MPC + FDeSMO + reallocation (y held at 3 µm)", f"{best_ftc * 1e6:.1f} µs"))
     print(table(rows, ["per-step cost", "time"]))
+    figures("controllers", [{"figure": "complete FTC step: MPC + FDeSMO + reallocation", "value": best_ftc * 1e6,
+                             "unit": "µs"}])
 
     # -- MPC: OSQP update + solve vs daqp on the same QPs ---------------------------------------
     try:
@@ -116,8 +122,8 @@ def main() -> None:
         it["i"] += 1
         daqp.solve(h, qv, a0, hi, lo)
 
-    t_osqp = best_per_call(osqp_solve, 2000)
-    t_daqp = best_per_call(daqp_solve, 2000)
+    t_osqp = best_per_call(osqp_solve, CALLS)
+    t_daqp = best_per_call(daqp_solve, CALLS)
     worst = 0.0
     active = 0
     for qv, lo, hi in qps[::10]:

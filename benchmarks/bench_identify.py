@@ -17,7 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import table  # noqa: E402
+from _util import figures, quick, table  # noqa: E402
 
 from hil.loop import RunConfig, run  # noqa: E402
 
@@ -37,17 +37,22 @@ def main() -> None:
     cores = str(os.cpu_count() or 2)
     with tempfile.TemporaryDirectory() as d:
         logs = []
-        for drv, dur in (("sine:1:0:100", 2.0), ("chirp:1:100:0:100", 1.5)):
+        for drv, dur in (("sine:1:0:100", quick(2.0, 1.0)), ("chirp:1:100:0:100", quick(1.5, 0.5))):
             out = Path(d) / drv.split(":")[0]
             run(RunConfig(controller="open-loop", drive=drv, duration_s=dur, faults=[], out=str(out), progress=False))
             logs.append(str(out / "bus.blf"))
-        rows = []
+        rows, got = [], {}
         for mode in ("eq3", "refined"):
-            best = {t: min(timed(t, mode, logs) for _ in range(2)) for t in ("1", cores)}
+            best = {t: min(timed(t, mode, logs) for _ in range(quick(2, 1))) for t in ("1", cores)}
+            got[mode] = best
             rows.append((mode, f"{best['1']:.2f}", f"{best[cores]:.2f}", f"{best[cores] / best['1']:.2f}"))
     print(table(rows, ["thresholds", "1 BLAS thread (s)", f"{cores} BLAS threads (s)", "ratio"]))
     print("\nidentification of a 2 s sine and a 1.5 s chirp (8,750 samples), best of 2 runs each; "
           "ratio > 1: the extra threads cost time.")
+    figures("identify", [{"figure": f"hil identify, {mode} thresholds, 1 BLAS thread", "value": b["1"], "unit": "s"}
+                         for mode, b in got.items()]
+            + [{"figure": f"refined: {cores} BLAS threads / 1", "value": got["refined"][cores] / got["refined"]["1"],
+                "unit": "x"}])
 
 
 if __name__ == "__main__":

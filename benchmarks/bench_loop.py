@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import table  # noqa: E402
+from _util import figures, quick, table  # noqa: E402
 
 import can  # noqa: E402
 
@@ -106,27 +106,55 @@ def without_physics(duration: float, repeats: int) -> float:
     return best
 
 
+def records_off(duration: float) -> float:
+    """Steps/s of the MPC lock-step loop with the records' writing taken out (the recording
+    chunks and the bus log's batches are dropped instead of written): what the records
+    cost the loop."""
+    from hil import writer
+    saved = writer.RecordWriter.samples, BusLog.flush
+
+    def no_samples(self, k):
+        self.flushed = k
+
+    def no_flush(self):
+        self._batch.clear()
+    writer.RecordWriter.samples, BusLog.flush = no_samples, no_flush
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            m = run(RunConfig(controller="mpc", duration_s=duration, out=d, progress=False))
+    finally:
+        writer.RecordWriter.samples, BusLog.flush = saved
+    return m["timing"]["steps"] / m["timing"]["loop_s"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--duration", type=float, default=2.0)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--duration", type=float, default=quick(2.0, 0.2))
+    ap.add_argument("--repeats", type=int, default=quick(5, 1))
     args = ap.parse_args()
     rows = []
+    speeds = {}
     for ctrl in ("pid", "mpc", "fffb", "open-loop"):
-        bus, dirs = [], []
+        bus, dirs, off = [], [], []
         for _ in range(args.repeats):   # alternated, so a noisy phase of the machine hits both
             kw = {"drive": "sine:10:10:90"} if ctrl == "open-loop" else {}
             with tempfile.TemporaryDirectory() as d:
                 m = run(RunConfig(controller=ctrl, duration_s=args.duration, out=d, progress=False, **kw))
             bus.append(m["timing"]["steps"] / m["timing"]["loop_s"])
             dirs.append(direct(ctrl, args.duration))
+            if ctrl == "mpc":
+                off.append(records_off(args.duration))
         best_bus, best_direct = max(bus), max(dirs)
+        speeds[ctrl] = (bus, dirs, off)
         rows.append((ctrl, f"{best_bus:,.0f}", f"{best_bus * TS:.2f}x", f"{statistics.median(bus) * TS:.2f}x",
                      f"{best_direct:,.0f}", f"{best_direct * TS:.2f}x", f"{best_bus / best_direct:.2f}"))
     glue = without_physics(args.duration, args.repeats)
     rows.append(("(no physics, no controller)", f"{glue:,.0f}", f"{glue * TS:.2f}x", "", "", "", ""))
     floor = transport_floor(int(args.duration * 2500), args.repeats + 1)
     rows.append(("(transport floor)", f"{floor:,.0f}", f"{floor * TS:.2f}x", "", "", "", ""))
+    bus, dirs, off = speeds["mpc"]
+    rows.append(("mpc, records not written", f"{max(off):,.0f}", f"{max(off) * TS:.2f}x",
+                 f"{statistics.median(off) * TS:.2f}x", "", "", ""))
     print(table(rows, ["controller", "bus loop steps/s", "vs real time", "median", "direct steps/s",
                        "vs real time", "bus/direct"]))
     print(f"\nbest of {args.repeats} runs of {args.duration:g} s (median: the middle run). bus loop = hil run "
@@ -135,7 +163,18 @@ def main() -> None:
           "codec, firmware or records; open-loop = the loop with no controller (a 10 Hz drive), so its bus "
           "loop figure bounds what any controller can reach; no physics, no controller = the same with the "
           "plant's step replaced by a constant (firmware, codec, bus, loop and records alone); transport "
-          "floor = the period's two frames through the same bus and the BLF log, nothing else.")
+          "floor = the period's two frames through the same bus and the BLF log, nothing else; records not written = "
+          "the MPC loop with the recording chunks and bus-log batches dropped instead of written.")
+    figures("loop", [
+        {"figure": "MPC lock-step loop, median", "value": statistics.median(bus) * TS, "unit": "x real time",
+         "target": ">= 20"},
+        {"figure": "MPC lock-step loop, best", "value": max(bus) * TS, "unit": "x real time"},
+        {"figure": "MPC loop over its no-bus floor (direct / bus, best)", "value": max(dirs) / max(bus), "unit": "x",
+         "target": "<= 2.5"},
+        {"figure": "MPC loop, records written / not written (best)", "value": max(off) / max(bus), "unit": "x",
+         "target": "<= 1.2"},
+        {"figure": "open loop (no controller), best", "value": max(speeds["open-loop"][0]) * TS,
+         "unit": "x real time"}])
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ import can
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import best_per_call, table  # noqa: E402
+from _util import best_per_call, figures, quick, table  # noqa: E402
 
 from firmware_model import protocol as P  # noqa: E402
 from firmware_model.node import VirtualNode  # noqa: E402
@@ -23,7 +23,8 @@ def main() -> None:
     ts = 1 / 2500
     plant = DPSAPlant(PlantParams(), ts, np.random.default_rng(0))
     volts = np.array([0, 50, 50, 50, 50, 50, 50, 0], float)
-    t_phys = best_per_call(lambda: plant.step_measure(volts), 20000)   # what the node calls every sample
+    calls = quick(20000, 1000)
+    t_phys = best_per_call(lambda: plant.step_measure(volts), calls)   # what the node calls every sample
 
     class NullBus:  # takes the node's frames and drops them: firmware + encode, no transport
         def send(self, msg, timeout=None):
@@ -47,15 +48,15 @@ def main() -> None:
         data = cmd_t.pack(state["k"] & 0xFF, 0x7E, *([32768] * 8))
         node.handle(P.fd_frame(P.ID_CMD, data))
 
-    t_node = best_per_call(node_step, 20000)
+    t_node = best_per_call(node_step, calls)
     db = P.load_database()
     m = db.get_message_by_name("BENCH_CMD")
     vals = {"Counter": 1, **P.enable_bits(0x7E), **{f"Ch{i}": 50.0 for i in range(1, 9)}, "Crc": 0}
-    t_cantools = best_per_call(lambda: m.decode(m.encode(vals)), 20000)
-    t_fast = best_per_call(lambda: cmd.decode(cmd.encode(vals)), 20000)
+    t_cantools = best_per_call(lambda: m.decode(m.encode(vals)), calls)
+    t_fast = best_per_call(lambda: cmd.decode(cmd.encode(vals)), calls)
     ms = db.get_message_by_name("NODE_SENSOR")
-    t_s_cantools = best_per_call(lambda: ms.decode(ms.encode(sensor_vals)), 20000)
-    t_s_tuple = best_per_call(lambda: sensor.unpack(sensor.pack(*sensor_raw)), 20000)
+    t_s_cantools = best_per_call(lambda: ms.decode(ms.encode(sensor_vals)), calls)
+    t_s_tuple = best_per_call(lambda: sensor.unpack(sensor.pack(*sensor_raw)), calls)
     period = ts
     rows = [("physics step + sensor sample", f"{t_phys * 1e6:.1f} µs", f"{t_phys / period:.1%}"),
             ("node step: decode CMD, firmware, physics, encode SENSOR", f"{t_node * 1e6:.1f} µs",
@@ -68,6 +69,10 @@ def main() -> None:
     print(table(rows, ["node cost per step", "time", "of a 400 µs period"]))
     print(f"\nFastCodec / cantools: BENCH_CMD dict path {t_fast / t_cantools:.2f}, NODE_SENSOR tuple path "
           f"{t_s_tuple / t_s_cantools:.2f} (same run)")
+    figures("node", [{"figure": "node step (decode CMD, firmware, physics, encode SENSOR)", "value": t_node * 1e6,
+                      "unit": "µs"},
+                     {"figure": "physics step + sensor sample", "value": t_phys * 1e6, "unit": "µs"},
+                     {"figure": "NODE_SENSOR tuple path / cantools", "value": t_s_tuple / t_s_cantools, "unit": "x"}])
     bits = {n: P.frame_bits(db.get_message_by_name(n).length) for n in ("BENCH_CMD", "NODE_SENSOR")}
     print(f"\nbus load per period at 2.5 kHz, 1 Mbit/s nominal / 5 Mbit/s data, worst-case stuffing: "
           f"{P.period_load():.1%}")

@@ -32,7 +32,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-from _util import table  # noqa: E402
+from _util import figures, quick, table  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -124,8 +124,8 @@ def _pct(us: np.ndarray) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=10.0, help="seconds per side and round (default 10)")
-    ap.add_argument("--rounds", type=int, default=2, help="alternated rounds per mode (default 2)")
+    ap.add_argument("--duration", type=float, default=quick(10.0, 0.5), help="seconds per side and round (default 10)")
+    ap.add_argument("--rounds", type=int, default=quick(2, 1), help="alternated rounds per mode (default 2)")
     ap.add_argument("--modes", default="other,fifo", help="scheduling modes (default other,fifo)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     a = ap.parse_args()
@@ -162,6 +162,14 @@ def main() -> None:
     print(f"\n{a.rounds} alternated rounds of {a.duration:g} s per side and mode; misses: the node's count of samples "
           "with no new command; latency: reading received -> command sent in the bench process; the ratio uses the "
           "medians (a bare median of 0 counts as 0.5). Targets: bench/bare <= 2, bench p99 < 150 µs.")
+    rows = []
+    for mode, s in summary.items():
+        sched = s["bench"]["sched"] or mode
+        rows += [{"figure": f"{sched}: bench misses / bare loop's", "value": s["ratio"], "unit": "x",
+                  "target": "<= 2"},
+                 {"figure": f"{sched}: bench misses", "value": s["bench"]["misses_per_1e4"], "unit": "per 1e4"},
+                 {"figure": f"{sched}: bench latency p99", "value": s["bench"]["p99"], "unit": "µs", "target": "<= 150"}]
+    figures("realtime", rows)
     if a.json:
         Path(a.json).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "duration_s": a.duration,
                                             "rounds": a.rounds, "results": results, "summary": summary}, indent=1))

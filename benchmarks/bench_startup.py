@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import table  # noqa: E402
+from _util import figures, quick, table  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -35,7 +35,7 @@ def wall(cmd) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=quick(5, 1))
     args = ap.parse_args()
     hil = [PY, "-m", "hil"]
     with tempfile.TemporaryDirectory() as d:
@@ -57,6 +57,14 @@ def main() -> None:
         rows.append((k, f"{m:.2f} s", f"{m / f:.2f}"))
     print(table(rows, ["command (whole process)", "median", "x floor"]))
     print(f"\nmedians of {args.repeats} runs each, alternated with {len(floor)} runs of the floor in the same minutes")
+    med = {k: statistics.median(v) for k, v in times.items()}
+    figures("startup", [
+        {"figure": "bare import of the dependencies (the floor)", "value": f, "unit": "s"},
+        {"figure": "hil run of the paper scenario, whole process / floor", "value": med["hil run (paper scenario)"] / f,
+         "unit": "x", "target": "<= 1.8"},
+        {"figure": "hil --help / floor", "value": med["hil --help"] / f, "unit": "x"},
+        {"figure": "hil campaign check / floor", "value": med["hil campaign check campaigns/paper.toml"] / f,
+         "unit": "x"}])
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import uuid
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import table  # noqa: E402
+from _util import figures, quick, table  # noqa: E402
 
 import can  # noqa: E402
 import numpy as np  # noqa: E402
@@ -111,8 +111,8 @@ def _await(bus) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--exchanges", type=int, default=20000)
-    ap.add_argument("--round-trips", type=int, default=5000)
+    ap.add_argument("--exchanges", type=int, default=quick(20000, 2000))
+    ap.add_argument("--round-trips", type=int, default=quick(5000, 300))
     a = ap.parse_args()
     rows = []
     local = {i: in_process(i, a.exchanges) for i in ("virtual", "hil-local")}
@@ -134,6 +134,13 @@ def main() -> None:
     print("\nin process: one 20-byte frame out and one 12-byte frame back, best of 3 runs; ratio against python-can's "
           "virtual bus. Two processes: round trip to an echo process (the bench's send to its receive of the "
           "answer), CPU of the sending process per trip; ratio of the p50 against python-can's udp_multicast.")
+    rows = [{"figure": "hil-local exchange (in process)", "value": local["hil-local"] * 1e6, "unit": "µs"},
+            {"figure": "hil-local / python-can virtual, per exchange", "value": local["hil-local"] / local["virtual"],
+             "unit": "x"}]
+    if "hil-ipc" in cross:
+        rows += [{"figure": "hil-ipc round trip p50 (2 processes)", "value": cross["hil-ipc"]["p50"], "unit": "µs"},
+                 {"figure": "hil-ipc round trip p99 (2 processes)", "value": cross["hil-ipc"]["p99"], "unit": "µs"}]
+    figures("transport", rows)
 
 
 if __name__ == "__main__":

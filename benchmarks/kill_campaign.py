@@ -141,9 +141,11 @@ def trial(work: Path, *, kills: int, jobs: int, cases: int, seed: int, log=print
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--kills", type=int, default=10)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _util import figures, quick
+    ap.add_argument("--kills", type=int, default=quick(10, 2))
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--cases", type=int, default=24)
+    ap.add_argument("--cases", type=int, default=quick(24, 4))
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--work", help="folder to work in (default: a temporary one)")
     a = ap.parse_args(argv)
@@ -154,6 +156,12 @@ def main(argv=None) -> int:
     print(f"{r['kills']} kills of a {r['cases']}-case campaign with --jobs {a.jobs}: {r['survivors']} process(es) "
           f"survived; resumed: {r['resumed_lines']} results, {r['duplicates']} duplicated, "
           f"{'equal to' if r['equal'] else 'DIFFERENT from'} the uninterrupted run's")
+    figures("kill_campaign", [{"figure": f"kill -9 of a {r['cases']}-case campaign, {r['kills']} times: processes left",
+                                "value": r["survivors"], "unit": "", "target": "<= 0"},
+                               {"figure": "duplicated results after resume", "value": r["duplicates"], "unit": "",
+                                "target": "<= 0"},
+                               {"figure": "resumed results equal to an uninterrupted run's", "value": int(r["equal"]),
+                                "unit": "", "target": ">= 1"}])
     return 0 if r["ok"] else 1
 
 

@@ -1,0 +1,58 @@
+"""Every benchmark still runs and reports its figures (a quick pass on tiny sizes).
+
+No speed is asserted here: speed lives in the benchmarks' own figures. This catches the
+rot that broke bench_node and bench_loop's floor once (an API change the benchmarks
+were not run against)."""
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from run_all import BENCHMARKS  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def quick_pass(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run_all.py"), "--quick", "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=900)
+    return out, r
+
+
+def test_every_benchmark_runs_and_hands_over_its_figures(quick_pass):
+    out, r = quick_pass
+    results = json.loads((out / "results.json").read_text())["results"]
+    failed = {x["benchmark"]: (out / f"{x['benchmark']}.txt").read_text()[-2000:] for x in results
+              if x["status"] != "ok"}
+    assert not failed, failed
+    assert r.returncode == 0, r.stdout[-2000:]
+    assert [x["benchmark"] for x in results] == list(BENCHMARKS)
+    for x in results:
+        assert x["figures"], x["benchmark"]
+        for f in x["figures"]:
+            assert f["figure"] and isinstance(f["value"], (int, float)) and math.isfinite(f["value"]), (x, f)
+            if f.get("target"):
+                assert f["target"].split()[0] in ("<=", ">=") and isinstance(f["met"], bool), f
+
+
+def test_the_table_lists_every_figure_with_its_target(quick_pass):
+    out, _ = quick_pass
+    results = json.loads((out / "results.json").read_text())["results"]
+    md = (out / "results.md").read_text()
+    assert "quick pass" in md
+    rows = [ln for ln in md.splitlines() if ln.startswith("| ") and not ln.startswith("| benchmark")]
+    assert len(rows) == sum(len(x["figures"]) for x in results)
+    loop = next(x for x in results if x["benchmark"] == "loop")
+    target = next(f for f in loop["figures"] if f.get("target") == ">= 20")
+    assert any(target["figure"] in ln and ">= 20" in ln for ln in rows)
+
+
+def test_an_unknown_benchmark_name_is_one_line(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run_all.py"), "--only", "loop,warp",
+                        "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2 and "unknown benchmark(s) warp" in r.stderr and not list(tmp_path.iterdir())
