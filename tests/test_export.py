@@ -52,7 +52,7 @@ def test_export_of_something_that_is_not_a_run_is_one_line(tmp_path, capsys):
 
 
 def test_mdf4_holds_the_tables_with_units(a_run, tmp_path, capsys):
-    asammdf = pytest.importorskip("asammdf", reason="MDF4 export needs the mdf extra")
+    asammdf = pytest.importorskip("asammdf", reason="MDF4 export needs the mdf extra (pip install -e '.[mdf]'); .ci/run tests it")
     d, m = a_run
     assert cli_main(["export", str(d), "--format", "mdf", "--out", str(tmp_path)]) == 0
     assert capsys.readouterr().out.split() == [str(tmp_path / "run.mf4")]
