@@ -79,5 +79,24 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``hil`` command (and ``python -m hil``): ``main()``, then out without the
+    interpreter's teardown. Every command has closed its files and stopped its processes
+    when it returns; what the teardown still does is free the objects of numba, rerun,
+    scipy and the rest, which took 0.3-0.35 s of every ``hil run`` (1.86-1.93 s against
+    1.50-1.61 s with os._exit, three runs each). The output streams and logging are
+    flushed first. A crash (an exception main() does not turn into an exit code) still
+    leaves through Python's normal path, with its traceback."""
+    rc = main()
+    try:
+        if "logging" in sys.modules:
+            sys.modules["logging"].shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (BrokenPipeError, OSError, ValueError):
+        pass
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

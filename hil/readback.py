@@ -70,11 +70,12 @@ def _chunks(path: str | Path) -> list:
             return RrdReader(str(fixed)).stream().to_chunks()
 
 
-def _timed_batches(path: str | Path):
+def _timed_batches(path: str | Path, entities=None):
     """(entity path, record batch, time s) of every temporal chunk on the ``time``
-    timeline (see ``_chunks`` for footerless and truncated files)."""
+    timeline (see ``_chunks`` for footerless and truncated files); with ``entities``,
+    of those entity paths only."""
     for chunk in _chunks(path):
-        if chunk.is_static:
+        if chunk.is_static or (entities is not None and str(chunk.entity_path) not in entities):
             continue
         rb = chunk.to_record_batch()
         if "time" not in rb.schema.names:
@@ -83,15 +84,24 @@ def _timed_batches(path: str | Path):
         yield str(chunk.entity_path), rb, t
 
 
-def rrd_series(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """entity path -> (time s, value) of every scalar series in a recording, sorted by time."""
+def _scalars(arr) -> np.ndarray:
+    """One float a row from a Scalars column (a list array): NaN where a row has none."""
+    import pyarrow.compute as pc
+    lengths = pc.list_value_length(arr)
+    if arr.null_count == 0 and pc.all(pc.equal(lengths, 1)).as_py():     # the usual case: one value a row
+        return np.asarray(arr.flatten().to_numpy(zero_copy_only=False), dtype=float)
+    return np.array([x[0] if x else np.nan for x in arr.to_pylist()], dtype=float)
+
+
+def rrd_series(path: str | Path, entities=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """entity path -> (time s, value) of every scalar series in a recording (or of the
+    ``entities`` given, e.g. ``{"/diagnosis/fault/f_hat"}``), sorted by time."""
     parts: dict[str, list] = {}
-    for entity, rb, t in _timed_batches(path):
+    for entity, rb, t in _timed_batches(path, entities):
         col = next((n for n in rb.schema.names if n.endswith("Scalars:scalars")), None)
         if col is None:
             continue
-        vals = rb.column(col).to_pylist()
-        v = np.array([x[0] if x else np.nan for x in vals], dtype=float)
+        v = _scalars(rb.column(col))
         parts.setdefault(entity, []).append((t, v))
     out = {}
     for k, lst in parts.items():

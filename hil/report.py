@@ -279,7 +279,7 @@ def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
                     continue
                 c = sel[0]
                 try:
-                    tt, fh = rrd_series(Path(c["dir"]) / "run.rrd")["/diagnosis/fault/f_hat"]
+                    tt, fh = rrd_series(Path(c["dir"]) / "run.rrd", {"/diagnosis/fault/f_hat"})["/diagnosis/fault/f_hat"]
                 except Exception:
                     continue
                 for j, f in enumerate(c["metrics"]["faults"][:2]):

@@ -550,3 +550,13 @@ def test_recording_opens_on_labelled_axes_a_zoom_of_the_fast_part_and_a_readable
     events = rrd_events(out / "run.rrd")
     assert [float(ln.split("|")[1]) for ln in lines] == pytest.approx([e[0] for e in events], abs=1e-4)
     assert [ln.split("|")[3].strip() for ln in lines] == [e[2].replace("|", "/") for e in events]
+
+
+def test_reading_one_series_back_gives_what_reading_all_gives(paper_run):
+    from hil.readback import rrd_series
+    out, _ = paper_run
+    every = rrd_series(out / "run.rrd")
+    one = rrd_series(out / "run.rrd", {"/diagnosis/fault/f_hat"})
+    assert list(one) == ["/diagnosis/fault/f_hat"]
+    np.testing.assert_array_equal(one["/diagnosis/fault/f_hat"][0], every["/diagnosis/fault/f_hat"][0])
+    np.testing.assert_array_equal(one["/diagnosis/fault/f_hat"][1], every["/diagnosis/fault/f_hat"][1])
