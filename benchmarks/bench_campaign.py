@@ -1,9 +1,14 @@
-"""Wall time of campaigns/paper.toml with 1 and 2 local jobs, measured in the same run.
+"""Wall time of campaigns/paper.toml with 1 and 2 local jobs, and on a Dask LocalCluster of
+2 worker processes (when distributed is installed: the test and dask extras), measured in
+the same run. The cluster is started before its timing starts: its start-up is not the
+campaign's.
 
     .venv/bin/python benchmarks/bench_campaign.py
 """
 from __future__ import annotations
 
+import json
+import statistics
 import sys
 import tempfile
 import time
@@ -41,18 +46,50 @@ def main() -> None:
     if not path.exists():
         path.write_text(QUICK)
     n = len(load(path).cases)
-    times = {}
-    for jobs in (1, 2):
-        with tempfile.TemporaryDirectory() as d:
+    rounds = quick(3, 1)
+    runs = {1: [], 2: []}
+    overhead = []     # a run case's wall time in the campaign beyond its loop, in % of the loop
+    for _ in range(rounds):       # interleaved pairs: a noisy phase of the shared machine hits both
+        for jobs in (1, 2):
+            with tempfile.TemporaryDirectory() as d:
+                t0 = time.perf_counter()
+                run_campaign(path, d, jobs=jobs, progress=False)
+                runs[jobs].append(time.perf_counter() - t0)
+                if jobs == 1:
+                    for line in (Path(d) / "results.jsonl").read_text().splitlines():
+                        r = json.loads(line)
+                        if r["kind"] == "run" and r["status"] == "completed":
+                            loop = r["metrics"]["timing"]["loop_s"]
+                            overhead.append(100.0 * (r["wall_s"] - loop) / loop)
+    times = {jobs: statistics.median(v) for jobs, v in runs.items()}
+    for jobs, v in runs.items():
+        print(f"{path.name}, {n} cases, jobs {jobs}: median {times[jobs]:.1f} s ({', '.join(f'{x:.1f}' for x in v)})")
+    print(f"speed-up with 2 jobs: {times[1] / times[2]:.2f}x (medians of {rounds} interleaved pairs; 2 cores, "
+          "shared machine)")
+    print(f"per-case overhead (1 job): median {statistics.median(overhead):.1f} % of the case's loop time (set-up, "
+          "records, metrics and the campaign's own work)")
+    rows = []
+    try:
+        import distributed
+    except ImportError:
+        print("(distributed not installed: pip install -e '.[dask]' for the Dask LocalCluster figure)")
+    else:
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                      dashboard_address=None) as cluster, tempfile.TemporaryDirectory() as d:
+            addr = cluster.scheduler_address.replace("tcp://", "dask://")
             t0 = time.perf_counter()
-            run_campaign(path, d, jobs=jobs, progress=False)
-            times[jobs] = time.perf_counter() - t0
-        print(f"campaigns/paper.toml, {n} cases, jobs {jobs}: {times[jobs]:.1f} s")
-    print(f"speed-up with 2 jobs: {times[1] / times[2]:.2f}x (2 cores, shared machine)")
+            run_campaign(path, d, executor=addr, progress=False)
+            times["dask"] = time.perf_counter() - t0
+        print(f"{path.name}, {n} cases, Dask LocalCluster of 2 workers: {times['dask']:.1f} s "
+              f"({times[1] / times['dask']:.2f}x the 1-job time)")
+        rows = [{"figure": "Dask LocalCluster of 2 workers / 1 job, speed-up", "value": times[1] / times["dask"],
+                 "unit": "x"}]
     figures("campaign", [{"figure": f"{path.name} ({n} cases), 1 job", "value": times[1], "unit": "s"},
                          {"figure": f"{path.name} ({n} cases), 2 jobs", "value": times[2], "unit": "s"},
                          {"figure": "speed-up with 2 jobs", "value": times[1] / times[2], "unit": "x",
-                          "target": ">= 1.7"}])
+                          "target": ">= 1.7"},
+                         {"figure": "per-case overhead beyond the loop (1 job, median)",
+                          "value": statistics.median(overhead), "unit": "% of loop", "target": "<= 5"}] + rows)
     tmp.cleanup()
 
 
