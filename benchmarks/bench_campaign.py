@@ -1,6 +1,9 @@
 """Wall time of campaigns/paper.toml with 1 and 2 local jobs, and on a Dask LocalCluster of
 2 worker processes (when distributed is installed: the test and dask extras), measured in
-the same run. The cluster is started before its timing starts: its start-up is not the
+the same run: each a whole ``hil campaign run`` process, as a user waits for it (timed in
+this process, a 1-job campaign after the first would find its imports and kernels
+loaded, while 2 jobs start fresh workers: the speed-up read 1.29x so, and 1.53x as whole
+processes, in the same hour). The cluster is started before its timing starts: its start-up is not the
 campaign's.
 
     .venv/bin/python benchmarks/bench_campaign.py
@@ -8,7 +11,9 @@ campaign's.
 from __future__ import annotations
 
 import json
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -20,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _util import figures, quick  # noqa: E402
 
-from hil.campaign import load, run_campaign  # noqa: E402
+from hil.campaign import load  # noqa: E402
 
 # the quick pass (run_all.py --quick): two short cases, so the benchmark is checked to run
 QUICK = """
@@ -40,6 +45,14 @@ duration_s = 0.2
 """
 
 
+def campaign_process(path: Path, out: str, *args: str) -> float:
+    """Seconds of one whole ``hil campaign run`` process."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "hil", "campaign", "run", str(path), "--out", out, "--quiet", *args],
+                   cwd=ROOT, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "CI": "1"})
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     tmp = tempfile.TemporaryDirectory()
     path = quick(ROOT / "campaigns" / "paper.toml", Path(tmp.name) / "quick.toml")
@@ -52,9 +65,7 @@ def main() -> None:
     for _ in range(rounds):       # interleaved pairs: a noisy phase of the shared machine hits both
         for jobs in (1, 2):
             with tempfile.TemporaryDirectory() as d:
-                t0 = time.perf_counter()
-                run_campaign(path, d, jobs=jobs, progress=False)
-                runs[jobs].append(time.perf_counter() - t0)
+                runs[jobs].append(campaign_process(path, d, "--jobs", str(jobs)))
                 if jobs == 1:
                     for line in (Path(d) / "results.jsonl").read_text().splitlines():
                         r = json.loads(line)
@@ -77,9 +88,7 @@ def main() -> None:
         with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                       dashboard_address=None) as cluster, tempfile.TemporaryDirectory() as d:
             addr = cluster.scheduler_address.replace("tcp://", "dask://")
-            t0 = time.perf_counter()
-            run_campaign(path, d, executor=addr, progress=False)
-            times["dask"] = time.perf_counter() - t0
+            times["dask"] = campaign_process(path, d, "--executor", addr)
         print(f"{path.name}, {n} cases, Dask LocalCluster of 2 workers: {times['dask']:.1f} s "
               f"({times[1] / times['dask']:.2f}x the 1-job time)")
         rows = [{"figure": "Dask LocalCluster of 2 workers / 1 job, speed-up", "value": times[1] / times["dask"],
