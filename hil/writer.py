@@ -284,6 +284,50 @@ class RecordProcess:
                 m.unlink()
 
 
+class _Backlog:
+    """The writer's scheduling: SCHED_IDLE (Linux) while the frame ring is less than half
+    full, so it runs only on CPU time the bench and the node leave; normal (nice +10) from
+    half full until it has caught up to an eighth, so the ring does not overflow on a
+    machine with no time to spare (an emulated VM). With the writer on SCHED_IDLE the
+    bench missed 1.77x the bare loop under SCHED_OTHER (median of 5 alternated pairs of
+    10 s runs), against 2.71x at nice +10 alone; 210 against 332 misses per 10^4."""
+
+    def __init__(self, ring: FrameRing):
+        self.ring = ring
+        self.idle = False
+        self.ok = hasattr(os, "SCHED_IDLE") and self._can_return() and self._set(True)
+
+    @staticmethod
+    def _can_return() -> bool:
+        """Leaving SCHED_IDLE for SCHED_OTHER at its nice value needs root or an RLIMIT_NICE
+        that allows that nice value; without it the writer never goes idle (it could not
+        come back to catch up)."""
+        if os.geteuid() == 0:
+            return True
+        try:
+            import resource
+            return resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20 - os.getpriority(os.PRIO_PROCESS, 0)
+        except (ImportError, OSError, AttributeError):
+            return False
+
+    def _set(self, idle: bool) -> bool:
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE if idle else os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            return False
+        self.idle = idle
+        return True
+
+    def update(self) -> None:
+        if not self.ok:
+            return
+        backlog = int(self.ring.head[0]) - int(self.ring.head[1])
+        if self.idle and backlog > self.ring.capacity // 2:
+            self._set(False)
+        elif not self.idle and backlog < self.ring.capacity // 8:
+            self._set(True)
+
+
 def _writer_main(fd: int) -> None:
     """The writer process: records what the bench publishes until told to close (or until
     the bench is gone), then closes the files."""
@@ -315,6 +359,7 @@ def _writer_main(fd: int) -> None:
         writer = RecordWriter(Path(out), trace, **kw)
         conn.send("ready")
         chunk = CHUNK["realtime"]
+        policy = _Backlog(ring)
         final = None
         orphan = False
         last_flush = time.monotonic()
@@ -329,6 +374,7 @@ def _writer_main(fd: int) -> None:
             except (EOFError, OSError):
                 orphan = True
                 break      # the bench is gone: write what it published and close
+            policy.update()
             writer.frames(ring.take())
             k = int(trace.progress[0])
             now = time.monotonic()

@@ -303,3 +303,27 @@ def test_a_fallback_the_node_held_is_recorded_even_when_the_answer_carried_the_s
     p.command(3)                      # counter 5
     reading(4, 5)                     # on time again
     assert p.trace.u[3] == 40.0 and p.stats.not_applied == 1
+
+
+def test_the_writer_runs_idle_until_its_frame_ring_fills_and_then_catches_up(monkeypatch):
+    import os
+
+    from hil import writer as W
+    calls = []
+    monkeypatch.setattr(os, "sched_setscheduler", lambda pid, policy, param: calls.append(policy))
+    monkeypatch.setattr(W._Backlog, "_can_return", staticmethod(lambda: True))
+
+    class Ring:
+        capacity = 1024
+        head = np.zeros(2, dtype=np.int64)
+    ring = Ring()
+    b = W._Backlog(ring)
+    assert b.ok and b.idle and calls == [os.SCHED_IDLE]
+    for put, taken, idle in ((400, 0, True), (600, 0, False), (600, 300, False), (600, 500, True), (700, 500, True)):
+        ring.head[:] = (put, taken)
+        b.update()
+        assert b.idle is idle, (put, taken)
+    assert calls == [os.SCHED_IDLE, os.SCHED_OTHER, os.SCHED_IDLE]
+    monkeypatch.setattr(W._Backlog, "_can_return", staticmethod(lambda: False))
+    calls.clear()
+    assert not W._Backlog(ring).ok and calls == []        # never idle if it could not come back
