@@ -519,7 +519,9 @@ def _blueprint_rows(rrd):
     reader = RrdReader(str(rrd))
     rows = {}
     for chunk in reader.stream(store=reader.blueprints()[0]).to_chunks():
-        rows.setdefault(str(chunk.entity_path), {}).update(chunk.to_record_batch().to_pydict())
+        rb = chunk.to_record_batch()      # (timestamp columns need pandas to become Python objects)
+        rows.setdefault(str(chunk.entity_path), {}).update(
+            {n: rb.column(n).to_pylist() for n in rb.schema.names if ":" in n})
     return rows
 
 
@@ -544,7 +546,7 @@ def test_recording_opens_on_labelled_axes_a_zoom_of_the_fast_part_and_a_readable
         assert r["range"]["start"] == round(seg["50Hz"]["t0_s"] * 1e9)
         assert r["range"]["end"] == round(seg["100Hz"]["t1_s"] * 1e9)
     # every event, in time order, in the document the Events tab shows
-    table = [c.to_record_batch().to_pydict()["TextDocument:text"][-1][0] for c in _chunks(out / "run.rrd")
+    table = [c.to_record_batch().column("TextDocument:text").to_pylist()[-1][0] for c in _chunks(out / "run.rrd")
              if str(c.entity_path) == "/events_table"][-1]
     lines = [ln for ln in table.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
     events = rrd_events(out / "run.rrd")

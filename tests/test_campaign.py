@@ -114,8 +114,9 @@ def _recording_names(path):
     names = []
     for store in reader.recordings():
         for chunk in reader.stream(store=store).to_chunks():
-            batch = chunk.to_record_batch().to_pydict() if "propert" in str(chunk.entity_path) else {}
-            names += [n[0] for n in batch.get("RecordingInfo:name", [])]
+            rb = chunk.to_record_batch() if "propert" in str(chunk.entity_path) else None
+            if rb is not None and "RecordingInfo:name" in rb.schema.names:
+                names += [n[0] for n in rb.column("RecordingInfo:name").to_pylist()]
     return names
 
 
