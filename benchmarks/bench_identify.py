@@ -42,7 +42,7 @@ def main() -> None:
             run(RunConfig(controller="open-loop", drive=drv, duration_s=dur, faults=[], out=str(out), progress=False))
             logs.append(str(out / "bus.blf"))
         rows, got = [], {}
-        for mode in ("eq3", "refined"):
+        for mode in quick(("eq3", "refined"), ("eq3",)):
             best = {t: min(timed(t, mode, logs) for _ in range(quick(2, 1))) for t in ("1", cores)}
             got[mode] = best
             rows.append((mode, f"{best['1']:.2f}", f"{best[cores]:.2f}", f"{best[cores] / best['1']:.2f}"))
@@ -51,7 +51,7 @@ def main() -> None:
           "ratio > 1: the extra threads cost time.")
     figures("identify", [{"figure": f"hil identify, {mode} thresholds, 1 BLAS thread", "value": b["1"], "unit": "s"}
                          for mode, b in got.items()]
-            + [{"figure": f"refined: {cores} BLAS threads / 1", "value": got["refined"][cores] / got["refined"]["1"],
+            + [{"figure": f"{mode}: {cores} BLAS threads / 1", "value": got[mode][cores] / got[mode]["1"],
                 "unit": "x"}])
 
 

@@ -126,7 +126,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=quick(10.0, 0.5), help="seconds per side and round (default 10)")
     ap.add_argument("--rounds", type=int, default=quick(2, 1), help="alternated rounds per mode (default 2)")
-    ap.add_argument("--modes", default="other,fifo", help="scheduling modes (default other,fifo)")
+    ap.add_argument("--modes", default=quick("other,fifo", "other"), help="scheduling modes (default other,fifo)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     a = ap.parse_args()
     results = {}

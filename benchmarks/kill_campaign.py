@@ -143,7 +143,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _util import figures, quick
-    ap.add_argument("--kills", type=int, default=quick(10, 2))
+    ap.add_argument("--kills", type=int, default=quick(10, 1))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--cases", type=int, default=quick(24, 4))
     ap.add_argument("--seed", type=int, default=1)
