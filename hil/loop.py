@@ -165,7 +165,7 @@ class Run:
         peak = self.profile.peak if self.closed else 8.0
         t_c = cfg.temperature_c
         # set before the run from the reference, on ranges the viewer labels (recorder.nice_range);
-        # p̂'s spikes at a breakdown (to -1e7 µm/s²) leave its range: its band is what is read
+        # p̂'s spikes at a breakdown (to -1.9e7 µm/s² in the paper run) leave its range: its band is read
         ranges = {"/tracking": (-0.3, 1.15 * peak + 0.2), "/error": nice_range(-0.12 * peak, 0.12 * peak, pad=0),
                   "/diagnosis/fault": (-1.3, 0.6), "/temperature": (t_c - 3.0, t_c + 3.0),
                   "/diagnosis/p_hat": nice_range(-1.2e6, 1.2e6, pad=0)}
