@@ -318,6 +318,10 @@ class _Backlog:
         self.idle = idle
         return True
 
+    def release(self) -> None:
+        if self.ok and self.idle:
+            self._set(False)
+
     def update(self) -> None:
         if not self.ok:
             return
@@ -326,6 +330,13 @@ class _Backlog:
             self._set(False)
         elif not self.idle and backlog < self.ring.capacity // 8:
             self._set(True)
+
+
+def _affinity(cpus) -> None:
+    try:
+        os.sched_setaffinity(0, cpus)
+    except OSError:
+        pass
 
 
 def _writer_main(fd: int) -> None:
@@ -342,11 +353,6 @@ def _writer_main(fd: int) -> None:
         os.nice(10)   # the records wait; the bench's control process and the node must not
     except OSError:
         pass
-    if setup.get("cpu") is not None and hasattr(os, "sched_setaffinity"):
-        try:   # off the bench's CPU: with the node, which under SCHED_FIFO leaves it the sleeps
-            os.sched_setaffinity(0, [setup["cpu"]])
-        except OSError:
-            pass
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *a: stop.update(now=True))
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the bench's to handle
@@ -357,9 +363,16 @@ def _writer_main(fd: int) -> None:
         trace = Trace.on_buffers(n, ts, {k: m.buf for k, m in mem.items()})
         ring = FrameRing(ring_mem, RING_FRAMES)
         writer = RecordWriter(Path(out), trace, **kw)
+        # Started on any CPU: the bench waits for "ready", so its CPU is free (pinned to the
+        # node's, whose SCHED_FIFO polling leaves a quarter of it, the writer took 6.4 s to
+        # start and 4 s to close a 0.4 s run, against about 1 s). During the run, SCHED_IDLE
+        # keeps it off the bench's time; where it cannot be had, it goes beside the node.
+        policy = _Backlog(ring)
+        everywhere = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+        if setup.get("cpu") is not None and not policy.ok and everywhere is not None:
+            _affinity([setup["cpu"]])
         conn.send("ready")
         chunk = CHUNK["realtime"]
-        policy = _Backlog(ring)
         final = None
         orphan = False
         last_flush = time.monotonic()
@@ -381,6 +394,9 @@ def _writer_main(fd: int) -> None:
             if k - writer.flushed >= chunk or (k > writer.flushed and now - last_flush > 1.0):
                 writer.samples(k)
                 last_flush = now
+        policy.release()       # the run is over: nothing to yield to, all CPUs to finish on
+        if everywhere is not None:
+            _affinity(everywhere)
         writer.frames(ring.take())
         writer.samples(int(trace.progress[0]) if final is None else final)
         log = writer.buslog

@@ -324,6 +324,8 @@ def test_the_writer_runs_idle_until_its_frame_ring_fills_and_then_catches_up(mon
         b.update()
         assert b.idle is idle, (put, taken)
     assert calls == [os.SCHED_IDLE, os.SCHED_OTHER, os.SCHED_IDLE]
+    b.release()                                           # the run is over: back to normal to finish
+    assert not b.idle and calls[-1] == os.SCHED_OTHER
     monkeypatch.setattr(W._Backlog, "_can_return", staticmethod(lambda: False))
     calls.clear()
     assert not W._Backlog(ring).ok and calls == []        # never idle if it could not come back
