@@ -169,7 +169,6 @@ class Run:
         ranges = {"/tracking": (-0.3, 1.15 * peak + 0.2), "/error": nice_range(-0.12 * peak, 0.12 * peak, pad=0),
                   "/diagnosis/fault": (-1.3, 0.6), "/temperature": (t_c - 3.0, t_c + 3.0),
                   "/diagnosis/p_hat": nice_range(-1.2e6, 1.2e6, pad=0)}
-        ranges["zoom/error"] = ranges["/error"]
         thresholds = self.ctrl.realloc.thresholds if self.ctrl else (-0.5, -0.6)
         kw = dict(run_id=self.run_id, name=self.name(), closed=self.closed, observer=self.has_obs,
                   reference=self.profile.values if self.closed else None, ranges=ranges, log_format=cfg.log_format,

@@ -11,6 +11,7 @@ temperatures and the fault markers.
 """
 from __future__ import annotations
 
+import bisect
 import json
 import os
 import time
@@ -98,10 +99,9 @@ def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | No
             t0, t1, title = zoom
             left.append(rrb.Horizontal(
                 ts_view("/tracking", f"{title}: reference vs displacement (µm)", window=(t0, t1),
-                        contents=["/tracking/reference", "/tracking/sensor"], y_range=ranges.get("zoom/tracking"),
-                        legend=rrb.PlotLegend(visible=False)),
+                        contents=["/tracking/reference", "/tracking/sensor"], legend=rrb.PlotLegend(visible=False)),
                 ts_view("/error", f"{title}: tracking error (µm)", window=(t0, t1),
-                        y_range=ranges.get("zoom/error"), legend=rrb.PlotLegend(visible=False))))
+                        legend=rrb.PlotLegend(visible=False))))
             shares.append(1.0)
         left += [ts_view("/error", "Tracking error (µm)", legend=rrb.PlotLegend(visible=False)), voltages]
         shares += [1.0, 1.4]
@@ -152,7 +152,8 @@ class RerunRecorder:
         self.closed_loop, self.observer, self.thresholds = closed_loop, observer, thresholds
         self._styles()
         self._temps: list[tuple[float, float, float, float]] = []
-        self._events: list[tuple[float, int, str, str]] = []
+        self._events: list[tuple[float, int, str, str]] = []     # (t, order, level, text), sorted
+        self._events_new = False
         self._flushed_at = time.monotonic()
 
     def _styles(self) -> None:
@@ -200,22 +201,26 @@ class RerunRecorder:
 
     def event(self, t: float, text: str, level: str = "INFO") -> None:
         """An event at run time ``t``: a TextLog at ``events``, and the run's events as a
-        markdown table at ``events_table`` (static, rewritten with each event, in time
-        order: the ground-truth breakdowns are logged after the run). The viewer sized the
-        text log's columns on its first, still empty frame, which cut every time to
-        "+1…" and every text to a few letters; the document has no columns to size. It
+        markdown table at ``events_table`` (static, rewritten by ``flush`` when events came,
+        in time order: the ground-truth breakdowns are logged after the run). The viewer
+        sized the text log's columns on its first, still empty frame, which cut every time
+        to "+1…" and every text to a few letters; the document has no columns to size. It
         lists the last EVENT_LINES events; the log keeps all."""
         rr, rec = self.rr, self.rec
         rec.set_time("time", duration=t)
         rec.log("events", rr.TextLog(text, level=level))
-        self._events.append((t, len(self._events), level, text.replace("|", "/")))
-        rows = sorted(self._events)[-EVENT_LINES:]
+        bisect.insort(self._events, (t, len(self._events), level, text.replace("|", "/")))
+        self._events_new = True
+
+    def _events_table(self) -> None:
+        rows = self._events[-EVENT_LINES:]
         more = len(self._events) - len(rows)
-        rec.log("events_table", rr.TextDocument(
+        self.rec.log("events_table", self.rr.TextDocument(
             "| time (s) | level | event |\n|---:|---|---|\n"
-            + "\n".join(f"| {t_:.4f} | {lv} | {tx} |" for t_, _, lv, tx in rows)
+            + "\n".join(f"| {t:.4f} | {lv} | {tx} |" for t, _, lv, tx in rows)
             + (f"\n\n{more} earlier events: see the Event log tab" if more else ""), media_type="text/markdown"),
             static=True)
+        self._events_new = False
 
     def marker(self, path: str, t: float, value: float) -> None:
         self.rec.set_time("time", duration=t)
@@ -233,6 +238,8 @@ class RerunRecorder:
             for j, name in enumerate(("chamber_tc1", "chamber_tc2", "internal_tc"), start=1):
                 rec.send_columns(f"temperature/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=arr[:, j]))
             self._temps.clear()
+        if self._events_new:
+            self._events_table()
         now = time.monotonic()
         if force:
             rec.flush(timeout_sec=10.0)
