@@ -179,6 +179,97 @@ def _mpc_exact_step(gain, w, x, y, ref, p, u_prev, integral, ki, ts, u_min, u_ma
     return ok, min(max(z0 + integral, u_min), u_max), integral
 
 
+@njit("Tuple((boolean, int64))(float64[:, ::1], float64[:, ::1], float64[::1], float64, float64, int64[::1], "
+      "int64[::1], float64[::1], float64[::1], float64[::1], float64[:, ::1], int64)", cache=True, nogil=True)
+def _box_qp(hess, gain, w, lo, hi, act, free, z, rhs, x, chol, max_iter):  # pragma: no cover - compiled
+    """The MPC's QP  min 1/2 U'HU + q'U  s.t. lo <= U <= hi,  with q = -H U* and
+    U* = gain @ w the unconstrained minimiser (w as ``_mpc_unconstrained`` left it),
+    solved exactly by the primal-dual active-set method and certified by its KKT
+    conditions. U is left in ``x``.
+
+    Start: the bounds U* violates (``act``: -1 at lo, +1 at hi, 0 free). Each iteration
+    fixes the active moves at their bounds, solves H_FF U_F = (H U*)_F - H_FA U_A for the
+    free ones (Cholesky in ``chol``) and checks every free move within its bounds and
+    every active bound's multiplier of the right sign (g = H (U - U*): g_i >= 0 at lo,
+    g_i <= 0 at hi), each to 1e-9 relative. When both hold, U (clipped to the box) is the
+    QP's unique solution (H > 0). Otherwise free moves outside the box become active,
+    active bounds with a wrong-signed multiplier are released, and again. Returns
+    (certified, iterations); not certified within ``max_iter`` iterations, the caller
+    solves with OSQP. ``act``, ``free``, ``z``, ``rhs`` (length m) and ``chol`` (m x m)
+    are scratch, allocated once by the caller."""
+    m = hess.shape[0]
+    for i in range(m):
+        s = 0.0
+        for j in range(w.shape[0]):
+            s += gain[i, j] * w[j]
+        z[i] = s
+        act[i] = -1 if s < lo else (1 if s > hi else 0)
+    scale = 1.0 + max(abs(lo), abs(hi))
+    hmax = 0.0
+    for i in range(m):
+        for j in range(m):
+            hmax = max(hmax, abs(hess[i, j]))
+    tol_x = 1e-9 * scale
+    for it in range(max_iter):
+        nf = 0
+        for i in range(m):
+            x[i] = lo if act[i] < 0 else (hi if act[i] > 0 else 0.0)
+            if act[i] == 0:
+                free[nf] = i
+                nf += 1
+        for a in range(nf):          # (H U*)_F - H_FA U_A
+            i = free[a]
+            r = 0.0
+            for j in range(m):
+                r += hess[i, j] * (z[j] - x[j])
+            rhs[a] = r
+        for a in range(nf):          # H_FF = L L'
+            for b in range(a + 1):
+                s = hess[free[a], free[b]]
+                for c in range(b):
+                    s -= chol[a, c] * chol[b, c]
+                if a == b:
+                    if s <= 0.0:
+                        return False, it + 1     # not positive definite (never for H > 0)
+                    chol[a, a] = np.sqrt(s)
+                else:
+                    chol[a, b] = s / chol[b, b]
+        for a in range(nf):          # L y = rhs, then L' U_F = y
+            s = rhs[a]
+            for c in range(a):
+                s -= chol[a, c] * rhs[c]
+            rhs[a] = s / chol[a, a]
+        for a in range(nf - 1, -1, -1):
+            s = rhs[a]
+            for c in range(a + 1, nf):
+                s -= chol[c, a] * rhs[c]
+            rhs[a] = s / chol[a, a]
+        xmax = 0.0
+        for a in range(nf):
+            x[free[a]] = rhs[a]
+        for i in range(m):
+            xmax = max(xmax, abs(x[i]))
+        tol_g = 1e-9 * (1.0 + hmax * (xmax + scale))
+        changed = False
+        for i in range(m):
+            if act[i] == 0:
+                if x[i] < lo - tol_x:
+                    act[i], changed = -1, True
+                elif x[i] > hi + tol_x:
+                    act[i], changed = 1, True
+            else:
+                g = 0.0
+                for j in range(m):
+                    g += hess[i, j] * (x[j] - z[j])
+                if (act[i] < 0 and g < -tol_g) or (act[i] > 0 and g > tol_g):
+                    act[i], changed = 0, True
+        if not changed:
+            for i in range(m):
+                x[i] = min(max(x[i], lo), hi)
+            return True, it + 1
+    return False, max_iter
+
+
 @njit("void(float64[:, ::1], float64[::1], float64[::1], float64)", cache=True, nogil=True)
 def _lti_advance(a, b, x, u):  # pragma: no cover - compiled
     """x <- A x + b u in place."""
@@ -254,6 +345,19 @@ class MPC:
     active, and its status is checked as before. The command equals OSQP's to
     OSQP's tolerance (tested); ``exact_shortcut=False`` solves every step with OSQP.
     ``solves`` counts OSQP solves, ``exact`` the steps the closed form settled.
+
+    Decision (exact box QP, also with ``exact_shortcut``): when U* leaves the box, a
+    compiled primal-dual active-set solve (``_box_qp``) starts from the bounds U* violates
+    and stops when the KKT conditions hold (free moves inside the box, the active bounds'
+    multipliers of the right sign, to 1e-9 relative): then its U is the QP's unique
+    solution, exact where OSQP's is within its eps, and OSQP is not called. OSQP solves
+    the steps it cannot certify within ``box_max_iter`` (2 m) iterations; ``active_set``
+    counts the steps it settled. Why: the QP steps are about 1 % of a run, and OSQP took
+    35 µs on them in a warm loop and 100-380 µs on the real-time clock (cold between
+    samples), so they made up most of the loop's p99 latency (issue 12); the compiled
+    solve takes about a microsecond. In the paper run the first active set was right at
+    64 of its 66 QP steps and one more iteration settled the other two; the first moves
+    agreed with OSQP's to 9e-5 V (OSQP's eps 1e-6 on its scaled residuals).
     """
 
     def __init__(self, model: ModelDescription | None = None, *, ts: float, p: int = 10, m: int = 10,
@@ -321,6 +425,13 @@ class MPC:
         self.last_status = "unsolved"
         self._lo = np.empty(m)
         self._hi = np.empty(m)
+        # the compiled box QP (see the class doc): its scratch, allocated once
+        self.active_set = 0
+        self.box_max_iter = 2 * m
+        self._hess_c = np.ascontiguousarray(self.hess, dtype=float)
+        self._act, self._free = np.zeros(m, np.int64), np.zeros(m, np.int64)
+        self._z, self._rhs, self._xqp = np.zeros(m), np.zeros(m), np.zeros(m)
+        self._chol = np.zeros((m, m))
 
     def qp_terms(self, y: float, ref) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The linear term and the bounds of this step's QP (for tests and benchmarks)."""
@@ -344,6 +455,9 @@ class MPC:
                 self.exact += 1
                 self.last_status = 1
                 return u
+            u = self._box_step()
+            if u is not None:
+                return u
         elif self.ki:
             e = ref[0] - y
             cand = self.integral + self.ki * e * self.ts
@@ -366,9 +480,22 @@ class MPC:
                 self.last_status = 1
                 self.u_prev = u
                 return u
-            u = self._qp_step(y, ref)
+            u = self._box_step()
+            if u is None:
+                u = self._qp_step(y, ref)
         self.applied(u)
         return u
+
+    def _box_step(self) -> float | None:
+        """The command from the compiled box QP (``_box_qp``, on the ``w`` this step's closed
+        form has just filled), or None when it is not certified (OSQP then solves)."""
+        ok, _ = _box_qp(self._hess_c, self._gain, self._w, self.u_min - self.integral, self.u_max - self.integral,
+                        self._act, self._free, self._z, self._rhs, self._xqp, self._chol, self.box_max_iter)
+        if not ok:
+            return None
+        self.active_set += 1
+        self.last_status = 1
+        return min(max(self._xqp[0] + self.integral, self.u_min), self.u_max)
 
     def _qp_step(self, y: float, ref: np.ndarray) -> float:
         """The rest of ``step`` when a bound is active: solve the QP with this step's u_I.
@@ -400,6 +527,16 @@ class MPC:
             if not np.isfinite(u):
                 u = self.u_prev
         u = min(max(u, self.u_min), self.u_max)
+        # Decision: an answer within 1e-6 of the range from a bound is the bound. OSQP stops
+        # within its eps of an active bound (99.99999999 V for 100 V), and left there the
+        # command never equalled the bound, so the anti-windup (no integration while u sits
+        # on the bound the error pushes towards) never held the integral: it wound up at
+        # every saturation (a 20 Hz test: 19.7 V apart from the exact solve afterwards).
+        tol = 1e-6 * (self.u_max - self.u_min)
+        if u >= self.u_max - tol:
+            u = self.u_max
+        elif u <= self.u_min + tol:
+            u = self.u_min
         return u
 
     def _unconstrained(self, y: float, ref) -> float | None:

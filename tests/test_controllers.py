@@ -141,20 +141,84 @@ def test_mpc_matches_the_unconstrained_closed_form_when_no_bound_is_active():
 
 
 def test_mpc_exact_shortcut_gives_osqps_commands_and_leaves_active_bounds_to_osqp():
-    # the same closed loop twice: closed form where no bound binds, OSQP otherwise, vs
-    # OSQP on every step; the reference reaches both bounds, so both paths are taken
+    # the same closed loop three times: closed form where no bound binds and the compiled
+    # box QP where one does (the default); closed form and OSQP (the box QP given no
+    # iteration); OSQP on every step. The reference reaches both bounds, so every path is taken
     t = np.arange(1500) * TS
     r = 5 + 6 * np.sin(2 * np.pi * 20 * t)
     runs = {}
-    for shortcut in (True, False):
-        mpc = MPC(ts=TS, eps=1e-9, max_iter=20000, exact_shortcut=shortcut)
-        runs[shortcut] = (closed_loop_on_g(mpc, r), mpc)
-    (u_fast, fast), (u_osqp, osqp_only) = runs[True], runs[False]
-    assert fast.exact > 0 and fast.solves > 0                 # both paths were used
-    assert osqp_only.exact == 0 and osqp_only.solves == len(u_osqp)
+    for name in ("box", "closed+osqp", "osqp"):
+        mpc = MPC(ts=TS, eps=1e-9, max_iter=20000, exact_shortcut=name != "osqp")
+        if name == "closed+osqp":
+            mpc.box_max_iter = 0
+        runs[name] = (closed_loop_on_g(mpc, r), mpc)
+    (u_box, box), (u_fast, fast), (u_osqp, osqp_only) = runs["box"], runs["closed+osqp"], runs["osqp"]
+    assert box.exact > 0 and box.active_set > 0 and box.solves == 0   # the box QP settled every QP step
+    assert fast.exact > 0 and fast.active_set == 0 and fast.solves > 0
+    assert osqp_only.exact == 0 and osqp_only.active_set == 0 and osqp_only.solves == len(u_osqp)
     assert np.max(np.abs(u_fast - u_osqp)) < 1e-3             # V, over the whole run
-    # the run hit both bounds (where OSQP had to answer)
-    assert u_fast.min() == pytest.approx(0.0, abs=1e-6) and u_fast.max() == pytest.approx(100.0, abs=1e-6)
+    assert np.max(np.abs(u_box - u_osqp)) < 1e-5              # the exact solve is OSQP's, closer
+    # the run hit both bounds (where a QP had to answer); the exact solve puts the
+    # command on the bound itself
+    assert u_box.min() == u_fast.min() == u_osqp.min() == 0.0
+    assert u_box.max() == u_fast.max() == u_osqp.max() == 100.0
+
+
+def _kkt_residual(h, qv, lo, hi, x):
+    """The largest violation of the box QP's KKT conditions at x (numpy, independent of
+    the compiled solve): bounds, and the gradient's sign on each active bound / zero on
+    each free move."""
+    g = h @ x + qv
+    at_lo, at_hi = np.isclose(x, lo, rtol=0, atol=1e-9), np.isclose(x, hi, rtol=0, atol=1e-9)
+    free = ~(at_lo | at_hi)
+    viol = [np.max(np.maximum(lo - x, 0)), np.max(np.maximum(x - hi, 0))]
+    viol.append(np.max(np.abs(g[free]), initial=0.0) / (1 + np.max(np.abs(qv))))
+    viol.append(np.max(np.maximum(-g[at_lo], 0), initial=0.0) / (1 + np.max(np.abs(qv))))
+    viol.append(np.max(np.maximum(g[at_hi], 0), initial=0.0) / (1 + np.max(np.abs(qv))))
+    return max(viol)
+
+
+def test_box_qp_solves_the_mpcs_qp_exactly_where_bounds_bind():
+    # QPs of a closed loop that drives into both bounds, from many states: the compiled
+    # solve must meet the KKT conditions and agree with OSQP run to a tight tolerance
+    from controllers.tracking import _box_qp
+    mpc = MPC(ts=TS, eps=1e-10, max_iter=50000)
+    a, b, c = g_plant(ModelDescription())
+    rng = np.random.default_rng(7)
+    x = np.zeros(3)
+    checked = iters_max = 0
+    m = mpc.m
+    act, free = np.zeros(m, np.int64), np.zeros(m, np.int64)
+    z, rhs, xq, chol = np.zeros(m), np.zeros(m), np.zeros(m), np.zeros((m, m))
+    for k in range(3000):
+        ref = np.full(11, rng.uniform(-2.0, 9.0)) + rng.normal(0, 0.5, 11)   # some out of reach
+        y = float(c @ x)
+        qv, lo, hi = mpc.qp_terms(y, ref)
+        lo, hi = float(lo[0]), float(hi[0])
+        inside = mpc._unconstrained(y, ref)   # also fills w for this step
+        if inside is None:
+            ok, iters = _box_qp(mpc._hess_c, mpc._gain, mpc._w, lo, hi, act, free, z, rhs, xq, chol, 2 * m)
+            assert ok, f"QP {k} not certified"
+            iters_max = max(iters_max, iters)
+            assert _kkt_residual(mpc.hess, qv, lo, hi, xq) < 1e-7
+            ref_x = mpc.solve_qp(y, ref)
+            assert np.max(np.abs(xq - ref_x)) < 1e-4, k     # OSQP at eps 1e-10
+            checked += 1
+        u = mpc.step(y, ref)
+        mpc.applied(u)
+        x = a @ x + b * u
+    assert checked > 300            # bounds bound often enough for the test to mean something
+    assert iters_max >= 2           # and the first active set was not always the answer
+
+
+def test_box_qp_hands_an_uncertified_qp_to_osqp():
+    # with no iteration allowed nothing is certified: OSQP answers, the command is OSQP's
+    mpc, ref = MPC(ts=TS), np.full(11, 20.0)   # beyond the stroke: the upper bound binds
+    u_box = MPC(ts=TS).step(0.0, ref)
+    mpc.box_max_iter = 0
+    u = mpc.step(0.0, ref)
+    assert mpc.solves == 1 and mpc.active_set == 0
+    assert u == pytest.approx(u_box, abs=1e-3)
 
 
 @pytest.mark.parametrize("make", [lambda: MPC(ts=TS), lambda: MPC(ts=TS, exact_shortcut=False),
@@ -184,8 +248,10 @@ def test_step_applied_is_step_then_applied(make):
     for name in ("x", "integral", "u_prev", "exact", "solves"):
         if hasattr(pair, name):
             assert np.array_equal(getattr(pair, name), getattr(fused, name)), name
+    if isinstance(pair, MPC):
+        assert np.array_equal(pair.active_set, fused.active_set)
     if isinstance(pair, MPC) and pair.exact_shortcut:
-        assert fused.exact > 0 and fused.solves > 0            # both paths were taken
+        assert fused.exact > 0 and fused.active_set > 0        # both paths were taken
 
 
 def test_mpc_shortcut_pads_a_short_preview_like_the_qp():
@@ -345,3 +411,19 @@ def test_compiled_pi_model_is_eq_4_operator_by_operator():
         peek = pi.peek(u)
         assert pi.step(u) == pytest.approx(h, abs=1e-12) and peek == pytest.approx(h, abs=1e-12)
     assert np.allclose(pi.state, state, atol=1e-12)
+
+
+@pytest.mark.parametrize("path", ["box", "osqp"])
+def test_mpc_integral_is_held_while_the_command_sits_on_a_bound(path):
+    # a reference out of reach: the command goes to 100 V and stays; the anti-windup must
+    # then hold the integral. OSQP stops within its eps of the bound (99.99999999 V); the
+    # command is snapped to the bound, else the integral wound up at every saturation
+    mpc = MPC(ts=TS, exact_shortcut=path == "box")
+    ref = np.full(11, 20.0)
+    us, integrals = [], []
+    for _ in range(60):
+        us.append(mpc.step_applied(0.0, ref))
+        integrals.append(mpc.integral)
+    assert us[-1] == 100.0 and all(u == 100.0 for u in us[5:])
+    assert integrals[-1] == integrals[5] > 0.0       # held once on the bound
+    assert (mpc.active_set if path == "box" else mpc.solves) > 0

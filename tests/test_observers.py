@@ -336,15 +336,18 @@ def test_mpc_converges_within_the_papers_8_7_ms_after_a_bumpless_hand_over(temp,
 
 
 def test_the_hand_over_takes_the_integral_back_to_the_faults_onset():
+    # The integral loop on a rising stretch (65 V at the breakdown): its integral grows
+    # while the breakdown goes unanswered. (At the 1 Hz peak the command sits on 100 V and
+    # the anti-windup holds the integral: nothing builds up to take back.)
     from controllers.ftc import ONSET_F
-    from controllers.tracking import MPC
-    ctrl = FaultTolerantController(MPC(ts=TS), ts=TS, observer="fdesmo")
+    from controllers.tracking import PID
+    ctrl = FaultTolerantController(PID(ts=TS), ts=TS, observer="fdesmo")
     ref = sine_ref(1.0, 2.2)
     res_plant = DPSAPlant(PlantParams(), TS, np.random.default_rng(1))
     y = res_plant.measure()
     integ, fh = [], []
     for k in range(int(2.0 / TS)):
-        if k == int(1.5 / TS):
+        if k == int(1.25 / TS):
             res_plant.break_layer(3)
         s = ctrl.step(y, ref[k:k + 11])
         integ.append(ctrl.tracking.integral)
