@@ -355,9 +355,9 @@ class MPC:
     counts the steps it settled. Why: the QP steps are about 1 % of a run, and OSQP took
     35 µs on them in a warm loop and 100-380 µs on the real-time clock (cold between
     samples), so they made up most of the loop's p99 latency (issue 12); the compiled
-    solve takes about a microsecond. In the paper run the first active set was right at
-    64 of its 66 QP steps and one more iteration settled the other two; the first moves
-    agreed with OSQP's to 9e-5 V (OSQP's eps 1e-6 on its scaled residuals).
+    solve takes about 2 µs. In the paper run the first active set was right at
+    62 of its 66 QP steps and a second iteration settled the other 4; on a closed loop
+    that reaches both bounds its commands agree with OSQP's at eps 1e-9 to 3e-8 V (tested).
     """
 
     def __init__(self, model: ModelDescription | None = None, *, ts: float, p: int = 10, m: int = 10,
