@@ -706,15 +706,28 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
                 for res in done_iter:
                     results.append(res)
                     prog.case(res)
+        # the report, while the workers are still there: they read the recordings its plots
+        # need (they have rerun loaded) while this process draws the others
+        from .report import write_report
+        summary = write_report(out, camp, results.done, submit=_live_submit(pool))
     finally:
         close()
-    from .report import write_report
-    summary = write_report(out, camp, results.done)
     failed = summary["failed_cases"]
     if progress:
         print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed; "
               f"report: {out / 'report.md'}", file=sys.stderr, flush=True)
     return summary
+
+
+def _live_submit(pool):
+    """``submit(fn, *args) -> future`` on workers that are already running, or None (no
+    pool, or a local pool never started: a resumed campaign with nothing left to run,
+    where starting workers would cost more than the reads they would do)."""
+    if pool is None:
+        return None
+    if isinstance(pool, LocalPool):
+        return pool.pool.submit if pool.pool is not None else None
+    return pool.submit
 
 
 def _same_params(case: Case, result: dict) -> bool:

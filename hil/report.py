@@ -139,7 +139,10 @@ def _verdicts(cases: list[dict]) -> list[dict]:
     return out
 
 
-def write_report(out: Path, camp, done: dict) -> dict:
+def write_report(out: Path, camp, done: dict, submit=None) -> dict:
+    """report.md, tables.json and the plots. ``submit(fn, *args) -> future``: where the
+    recordings the fault-estimate plot needs are read (the campaign's workers), while this
+    process draws; None: here."""
     cases = [done[c.id] for c in camp.cases if c.id in done]
     tab = tables(cases)
     tab["cases"] = len(camp.cases)
@@ -147,7 +150,7 @@ def write_report(out: Path, camp, done: dict) -> dict:
     tab["verdicts"] = _verdicts(cases)
     tab["verdict_failed"] = [r["case"] for r in tab["verdicts"] if not r["passed"]]
     (out / "tables.json").write_text(json.dumps(json_safe(tab), indent=1, allow_nan=False))
-    plots = _plots(out, cases, tab)
+    plots = _plots(out, cases, tab, submit)
     failed = [c for c in cases if c["status"] != "completed"]
     lines = [f"# Campaign report: {camp.name}", "", camp.description, "",
              f"{len(cases)} of {len(camp.cases)} cases finished, {len(failed)} failed. Machine-readable: "
@@ -232,7 +235,64 @@ def _ms(v):
     return None if v is None else 1e3 * v
 
 
-def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
+def fault_windows(rrd: str, t_faults: list[float]) -> list | None:
+    """f̂a from 20 ms before to FAULT_WINDOW_S after each breakdown time: a list of
+    (ms after the breakdown, f̂a) per time, or None if the recording cannot be read.
+    Module level, so that a campaign's workers can run it."""
+    from .readback import rrd_series
+    try:
+        tt, fh = rrd_series(rrd, {"/diagnosis/fault/f_hat"})["/diagnosis/fault/f_hat"]
+    except Exception:
+        return None
+    out = []
+    for tf in t_faults:
+        m = (tt >= tf - 0.02) & (tt <= tf + FAULT_WINDOW_S)
+        out.append((1e3 * (tt[m] - tf), fh[m]))
+    return out
+
+
+def _fault_plot_cases(cases: list[dict]):
+    """(controller, temperatures, {(temperature, observer): case}) of the fault-estimate
+    plot, or None when there is nothing to compare (no SMO case with faults)."""
+    pairs = [c for c in cases if c["status"] == "completed" and c["kind"] == "run"
+             and c["params"].get("fault_case") != "none" and c.get("metrics") and c["metrics"]["faults"]]
+    if not (pairs and any(c["params"]["observer"] == "smo" for c in pairs)):
+        return None
+    ctrl = "mpc" if any(c["params"]["controller"] == "mpc" for c in pairs) else pairs[0]["params"]["controller"]
+    temps = sorted({c["params"]["temperature_c"] for c in pairs})
+    chosen = {}
+    for t in temps:
+        for obs in ("smo", "fdesmo", "scheduled"):
+            sel = [c for c in pairs if c["params"]["temperature_c"] == t and c["params"]["observer"] == obs
+                   and c["params"]["controller"] == ctrl]
+            if sel:
+                chosen[(t, obs)] = sel[0]
+    return ctrl, temps, chosen
+
+
+def _margins(fig, *, left: float, bottom: float, top: float, right: float = 0.2, hspace: float = 0.2,
+             wspace: float = 0.2) -> None:
+    """Fixed margins in inches (the plots' labels are known): ``tight_layout`` measured
+    every label's text first and took 0.25 s of the report's 0.6 s of drawing."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h, hspace=hspace,
+                        wspace=wspace)
+
+
+def _plots(out: Path, cases: list[dict], tab: dict, submit=None) -> list[tuple[str, str]]:
+    # the recordings of the fault-estimate plot are read first, on the workers if there
+    # are any, so that they read while matplotlib loads and the first plot is drawn here
+    fault_plot = _fault_plot_cases(cases)
+    windows = {}
+    if fault_plot is not None:
+        for key, c in fault_plot[2].items():
+            args = (str(Path(c["dir"]) / "run.rrd"), [f["t_fault_s"] for f in c["metrics"]["faults"][:2]])
+            try:
+                windows[key] = submit(fault_windows, *args) if submit is not None else None
+            except Exception:    # the pool is broken or gone: read here
+                windows[key] = None
+            if windows[key] is None:
+                windows[key] = args
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -260,31 +320,30 @@ def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
             ax.set_title(f"tracking RMSE, {title}")
             ax.set_ylabel("µm")
         axes[0].legend()
-        fig.tight_layout()
+        _margins(fig, left=0.7, bottom=0.45, top=0.4, wspace=0.25)
         fig.savefig(out / "tracking_rmse.png", dpi=110)
         plt.close(fig)
         made.append(("Tracking error per controller and temperature", "tracking_rmse.png"))
-    pairs = [c for c in cases if c["status"] == "completed" and c["kind"] == "run"
-             and c["params"].get("fault_case") != "none" and c.get("metrics") and c["metrics"]["faults"]]
-    temps = sorted({c["params"]["temperature_c"] for c in pairs})
-    if pairs and any(c["params"]["observer"] == "smo" for c in pairs):
-        from .readback import rrd_series
-        ctrl = "mpc" if any(c["params"]["controller"] == "mpc" for c in pairs) else pairs[0]["params"]["controller"]
+    if fault_plot is not None:
+        ctrl, temps, chosen = fault_plot
         fig, axes = plt.subplots(len(temps), 2, figsize=(10, 2.2 * len(temps)), squeeze=False, sharey=True)
         for i, t in enumerate(temps):
             for obs, style in (("smo", "tab:orange"), ("fdesmo", "tab:green"), ("scheduled", "tab:blue")):
-                sel = [c for c in pairs if c["params"]["temperature_c"] == t and c["params"]["observer"] == obs
-                       and c["params"]["controller"] == ctrl]
-                if not sel:
+                if (t, obs) not in chosen:
                     continue
-                c = sel[0]
-                try:
-                    tt, fh = rrd_series(Path(c["dir"]) / "run.rrd", {"/diagnosis/fault/f_hat"})["/diagnosis/fault/f_hat"]
-                except Exception:
+                c, w = chosen[(t, obs)], windows[(t, obs)]
+                if isinstance(w, tuple):
+                    w = fault_windows(*w)          # read here
+                else:
+                    try:
+                        w = w.result()
+                    except Exception:              # the worker failed: read here
+                        w = fault_windows(str(Path(c["dir"]) / "run.rrd"),
+                                          [f["t_fault_s"] for f in c["metrics"]["faults"][:2]])
+                if w is None:
                     continue
-                for j, f in enumerate(c["metrics"]["faults"][:2]):
-                    m = (tt >= f["t_fault_s"] - 0.02) & (tt <= f["t_fault_s"] + FAULT_WINDOW_S)
-                    axes[i, j].plot(1e3 * (tt[m] - f["t_fault_s"]), fh[m], color=style, label=obs)
+                for j, (f, (ms, fh)) in enumerate(zip(c["metrics"]["faults"][:2], w)):
+                    axes[i, j].plot(ms, fh, color=style, label=obs)
                     axes[i, j].set_title(f"{t:g} °C, fault {j + 1} (layer {f['layer']})", fontsize=9)
             for j in range(2):
                 axes[i, j].axhline(-0.5, color="grey", lw=0.7, ls="--")
@@ -296,7 +355,7 @@ def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
         axes[-1, 0].set_xlabel("ms after the breakdown")
         axes[-1, 1].set_xlabel("ms after the breakdown")
         fig.suptitle(f"fault estimate around each breakdown ({ctrl}); dashed r1, dotted r2", fontsize=10)
-        fig.tight_layout()
+        _margins(fig, left=0.7, bottom=0.55, top=0.65, hspace=0.5, wspace=0.06)
         fig.savefig(out / "fault_estimate.png", dpi=110)
         plt.close(fig)
         made.append(("Fault estimate around each breakdown, SMO vs FDeSMO (and the scheduled observer)",
@@ -310,7 +369,7 @@ def _plots(out: Path, cases: list[dict], tab: dict) -> list[tuple[str, str]]:
         ax.set_xlabel("detection delay (ms)")
         ax.set_ylabel("faults")
         ax.legend()
-        fig.tight_layout()
+        _margins(fig, left=0.7, bottom=0.55, top=0.15)
         fig.savefig(out / "detection_delay.png", dpi=110)
         plt.close(fig)
         made.append(("Detection delay distribution (Monte Carlo)", "detection_delay.png"))

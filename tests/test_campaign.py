@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from hil.campaign import Results, load, run_campaign
@@ -348,3 +349,52 @@ faults = { none = [], paper = ["3@max>1.4", "5@min>3.1"] }
     assert (out / "tracking_rmse.png").stat().st_size > 10_000
     assert (out / "fault_estimate.png").stat().st_size > 10_000
     assert json.loads((out / "tables.json").read_text()) == json.loads(json.dumps(tab))
+
+
+def test_report_reads_recordings_on_the_workers_and_falls_back_to_reading_here(tmp_path):
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    from hil import report
+    text = """
+[campaign]
+name = "fault-plot"
+[[steps]]
+name = "tracking"
+kind = "run"
+temperatures = [23]
+controllers = ["mpc"]
+observers = ["fdesmo", "smo"]
+faults = { paper = ["3@max>1.4", "5@min>3.1"] }
+"""
+    path = write(tmp_path, text)
+    out = tmp_path / "out"
+    run_campaign(path, out, jobs=1, progress=False)
+    camp, done = load(path), Results(out / "results.jsonl").done
+    png = out / "fault_estimate.png"
+
+    def plot(submit):
+        png.unlink()
+        report.write_report(out, camp, done, submit=submit)
+        return png.read_bytes()
+    here = plot(None)
+    calls = []
+    with ThreadPoolExecutor(2) as ex:
+        def on_workers(fn, *args):
+            calls.append((fn, args))
+            return ex.submit(fn, *args)
+        assert plot(on_workers) == here                       # the same plot from the workers' reads
+    assert [fn for fn, _ in calls] == [report.fault_windows] * 2     # one read per plotted case
+    assert all(a[0].endswith("run.rrd") and len(a[1]) == 2 for _, a in calls)
+
+    def broken_pool(fn, *args):
+        raise RuntimeError("pool is gone")
+
+    def failing_future(fn, *args):
+        f = Future()
+        f.set_exception(OSError("worker died"))
+        return f
+    assert plot(broken_pool) == here and plot(failing_future) == here   # read here instead
+    (ms, fh), _ = report.fault_windows(*calls[0][1])
+    assert ms[0] == pytest.approx(-20.0, abs=0.4) and ms[-1] == pytest.approx(1e3 * report.FAULT_WINDOW_S, abs=0.4)
+    assert len(ms) == len(fh) and np.isfinite(fh).all()
+    assert report.fault_windows(str(tmp_path / "missing.rrd"), [1.0]) is None
