@@ -56,3 +56,24 @@ def test_an_unknown_benchmark_name_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run_all.py"), "--only", "loop,warp",
                         "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 2 and "unknown benchmark(s) warp" in r.stderr and not list(tmp_path.iterdir())
+
+
+def test_the_profile_of_each_target_runs_and_its_parts_add_up():
+    # benchmarks/profile_targets.py (docs/performance.md's tables) on tiny sizes: every
+    # section prints its table, and each table's parts sum to its total row
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "profile_targets.py"), "--quick"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600, env={**__import__("os").environ, "CI": "1"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    sections = r.stdout.split("\n## ")[1:]
+    assert [s.splitlines()[0] for s in sections] == [
+        "Start-up of `hil run`", "The lock-step period", "A campaign case around its loop", "A campaign's timeline",
+        "The real-time period"]
+    for s in sections[:3]:          # the tables with a share column: parts, then the total
+        rows = [ln.split(" | ") for ln in s.splitlines() if ln.startswith("| ") and "---" not in ln][1:]
+        parts, total = rows[:-1], rows[-1]
+        value = lambda c: float(c.strip("* "))  # noqa: E731
+        assert sum(value(p[1]) for p in parts) == pytest.approx(value(total[1]), rel=0.02, abs=0.002), s
+        # each table's last part is what is left of its total: nothing is counted twice (a
+        # part timed inside another and added again would leave it below zero)
+        assert all(value(p[1]) >= -0.05 * value(total[1]) for p in parts), s
+        assert value(total[1]) > 0
