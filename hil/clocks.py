@@ -18,7 +18,14 @@ Real time (``realtime``): the node samples on its own clock. The bench waits for
 reading until 1.5 periods after the last one: blocked until ``SPIN_S`` before the next
 reading is due, then polling, because a blocked process's wake-up was most of the round
 trip here (bare echo, hil-ipc: 69 µs at the median and 270 µs at p99 blocked, 17 and 76 µs
-polling for the last 150 µs; the bare loop's misses fell from 170 to 87 per 10^4). It takes
+polling for the last 150 µs; the bare loop's misses fell from 170 to 87 per 10^4). The
+poll starts 300 µs before the reading is due, as the node's does before its instant:
+against 150 µs, in 8 alternated pairs of 4 s runs (MPC + FDeSMO, records on) the node
+missed 28 instead of 137 samples per 10^4 under SCHED_FIFO (medians) and 131 instead of
+201 under normal scheduling, and the latency's p99 was 118 instead of 193 µs and 122
+instead of 144 µs, lower in 7 of the 8 pairs. A reading that comes early (the node's
+ticks jitter) finds the bench polling instead of asleep; the price is 75 % of one CPU
+instead of 38 %, which leaves the records writer the rest of both. It takes
 every reading that came, steps the controller through each in order and answers the
 newest (older ones are skipped: their answer would come too late), taking at most ``MAX_BATCH`` frames before it answers, so
 that a bench that cannot keep up still feeds the node's watchdog. Without a reading for
@@ -41,7 +48,7 @@ from firmware_model import protocol as P
 from .errors import BusTimeoutError, NodeStateError
 
 PERIODIC = 256
-SPIN_S = 150e-6
+SPIN_S = 300e-6
 MAX_BATCH = 32    # real time: frames taken off the bus before the newest reading is answered
 
 
