@@ -585,10 +585,26 @@ def _worker_init(parent: int) -> None:
     SIGTERM when its parent dies, so kill -9 of the campaign leaves no worker, and then no
     resource tracker, which lives as long as a worker holds its pipe), and leaves Ctrl-C to
     the campaign, which stops them."""
+    import atexit
     import signal
     from firmware_model.rt import die_with_parent
     die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    atexit.register(_leave_at_once)
+
+
+def _leave_at_once() -> None:
+    """A worker's last exit handler (registered first, so it runs after every other one,
+    rerun's flush included, and after multiprocessing's own finalizers, which run before
+    the exit handlers): leave without the interpreter's teardown of numba, rerun and
+    scipy, which took the campaign's pool 0.59 s to shut down, after the last case and
+    in series with everything (the CLI skips it the same way, hil.cli.entry)."""
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
+    os._exit(0)
 
 
 class FolderLock:

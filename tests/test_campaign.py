@@ -398,3 +398,29 @@ faults = { paper = ["3@max>1.4", "5@min>3.1"] }
     assert ms[0] == pytest.approx(-20.0, abs=0.4) and ms[-1] == pytest.approx(1e3 * report.FAULT_WINDOW_S, abs=0.4)
     assert len(ms) == len(fh) and np.isfinite(fh).all()
     assert report.fault_windows(str(tmp_path / "missing.rrd"), [1.0]) is None
+
+
+def test_a_worker_leaves_without_the_interpreters_teardown_after_its_exit_handlers(tmp_path):
+    # campaign workers skip the teardown (0.59 s of the pool's shutdown): exit handlers
+    # registered after the worker's set-up (rerun's flush is one) still run, module
+    # teardown does not, and the exit code is 0
+    ran, torn = tmp_path / "handler_ran", tmp_path / "teardown_ran"
+    code = f"""
+import atexit, os
+from hil.campaign import _worker_init
+_worker_init(os.getppid())
+atexit.register(lambda: open({str(ran)!r}, "w").write("ran"))
+fd = os.open({str(torn)!r}, os.O_WRONLY | os.O_CREAT)
+class Torn:
+    def __del__(self, write=os.write, fd=fd):
+        write(fd, b"teardown")
+keep = Torn()
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert ran.read_text() == "ran"
+    assert torn.read_text() == ""
+    # the same without the worker's set-up: the teardown runs (the test can tell)
+    r = subprocess.run([sys.executable, "-c", code.replace("_worker_init(os.getppid())", "")], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0 and torn.read_text() == "teardown"
