@@ -691,26 +691,26 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
     pool, close = make_executor(jobs, executor, len(todo_all))
     close = close or pool
     try:
-        for name, kind, cases in camp.steps:
-            todo = [c for c in cases if c in todo_all]
-            if not todo:
-                continue
+        for wave in _waves(camp.steps):
             payloads = []
-            for c in todo:
-                d = {"id": c.id, "step": c.step, "kind": c.kind, "params": dict(c.params)}
-                model = None
-                if c.needs:
-                    model = _identified_model(results, camp, c.needs)
-                    if model is None:
-                        res = {"id": c.id, "step": c.step, "kind": c.kind, "params": c.params, "status": "failed",
-                               "error": f"model step '{c.needs}' has no model (it failed)", "metrics": None,
-                               "wall_s": 0.0, "dir": str(out / "cases" / c.id)}
-                        results.append(res)
-                        prog.case(res)
-                        continue
-                if kind == "identify":
-                    d["params"]["logs"] = _logs_of(results, camp, c.params["from"])
-                payloads.append((d, str(out / "cases" / c.id), model))
+            for name, kind, cases in wave:
+                for c in (c for c in cases if c in todo_all):
+                    d = {"id": c.id, "step": c.step, "kind": c.kind, "params": dict(c.params)}
+                    model = None
+                    if c.needs:
+                        model = _identified_model(results, camp, c.needs)
+                        if model is None:
+                            res = {"id": c.id, "step": c.step, "kind": c.kind, "params": c.params,
+                                   "status": "failed", "error": f"model step '{c.needs}' has no model (it failed)",
+                                   "metrics": None, "wall_s": 0.0, "dir": str(out / "cases" / c.id)}
+                            results.append(res)
+                            prog.case(res)
+                            continue
+                    if kind == "identify":
+                        d["params"]["logs"] = _logs_of(results, camp, c.params["from"])
+                    payloads.append((d, str(out / "cases" / c.id), model))
+            if not payloads:
+                continue
             if pool is None:
                 for p in payloads:
                     res = run_case(*p)
@@ -733,6 +733,24 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
         print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed; "
               f"report: {out / 'report.md'}", file=sys.stderr, flush=True)
     return summary
+
+
+def _waves(steps):
+    """The steps in groups that run as one batch: a step joins the group before it unless
+    it needs one of that group's steps (an identify step the logs of its ``from`` step, a
+    run the model of its identify step). One batch per step left a worker idle at every
+    step's end, waiting for the other's last case (paper.toml: 5 steps, 4 such ends)."""
+    waves, current, names = [], [], set()
+    for name, kind, cases in steps:
+        deps = {c.params.get("from") for c in cases if c.kind == "identify"} | {c.needs for c in cases if c.needs}
+        if current and deps & names:
+            waves.append(current)
+            current, names = [], set()
+        current.append((name, kind, cases))
+        names.add(name)
+    if current:
+        waves.append(current)
+    return waves
 
 
 def _live_submit(pool):

@@ -4,6 +4,7 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -424,3 +425,13 @@ keep = Torn()
     r = subprocess.run([sys.executable, "-c", code.replace("_worker_init(os.getppid())", "")], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0 and torn.read_text() == "teardown"
+
+
+def test_independent_steps_run_as_one_batch_and_dependent_ones_after_what_they_need():
+    from hil.campaign import _waves
+    camp = load(Path(__file__).resolve().parents[1] / "campaigns" / "identify.toml")
+    assert [[name for name, _k, _c in w] for w in _waves(camp.steps)] == [["sweeps"], ["model"],
+                                                                         ["identified", "nominal"]]
+    camp = load(Path(__file__).resolve().parents[1] / "campaigns" / "paper.toml")
+    waves = _waves(camp.steps)
+    assert len(waves) == 1 and [n for n, _k, _c in waves[0]] == [n for n, _k, _c in camp.steps]
