@@ -690,8 +690,9 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
                   f"(e.g. {stale[0].id}); running them again", file=sys.stderr, flush=True)
     pool, close = make_executor(jobs, executor, len(todo_all))
     close = close or pool
+    waves = _waves(camp.steps)
     try:
-        for wave in _waves(camp.steps):
+        for i_wave, wave in enumerate(waves):
             payloads = []
             for name, kind, cases in wave:
                 for c in (c for c in cases if c in todo_all):
@@ -719,9 +720,16 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
             else:
                 done_iter = pool.map_unordered(run_case, payloads) if isinstance(pool, LocalPool) else \
                     (f.result() for f in as_completed([pool.submit(run_case, *p) for p in payloads]))
-                for res in done_iter:
+                # the report's matplotlib is loaded once a local worker has no case left to run:
+                # on the core it leaves idle, while the others finish theirs
+                preload_at = len(payloads) - pool.jobs + 1 if isinstance(pool, LocalPool) and \
+                    i_wave == len(waves) - 1 else None
+                for n_done, res in enumerate(done_iter, 1):
                     results.append(res)
                     prog.case(res)
+                    if n_done == preload_at:
+                        from .report import preload_plotting
+                        preload_plotting()
         # the report, while the workers are still there: they read the recordings its plots
         # need (they have rerun loaded) while this process draws the others
         from .report import write_report

@@ -235,6 +235,25 @@ def _ms(v):
     return None if v is None else 1e3 * v
 
 
+def load_plotting():
+    """matplotlib's pyplot on the headless Agg backend, or None when matplotlib is missing."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    return plt
+
+
+def preload_plotting() -> None:
+    """Import matplotlib on a thread of its own (0.4 s), for a campaign whose last cases
+    leave a core idle: the report then finds it loaded. The report's own import waits for
+    this one if it is still going (Python's import lock)."""
+    import threading
+    threading.Thread(target=load_plotting, name="hil-report-preload", daemon=True).start()
+
+
 def fault_windows(rrd: str, t_faults: list[float]) -> list | None:
     """f̂a from 20 ms before to FAULT_WINDOW_S after each breakdown time: a list of
     (ms after the breakdown, f̂a) per time, or None if the recording cannot be read.
@@ -293,11 +312,8 @@ def _plots(out: Path, cases: list[dict], tab: dict, submit=None) -> list[tuple[s
                 windows[key] = None
             if windows[key] is None:
                 windows[key] = args
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = load_plotting()
+    if plt is None:
         return []
     made = []
     t3 = tab["table3_tracking"]

@@ -324,7 +324,11 @@ def test_killed_campaign_resumes_with_the_same_command_and_loses_nothing(tmp_pat
     assert done_before <= {x["id"] for x in rows}
 
 
-def test_report_builds_the_paper_tables_and_plots(tmp_path):
+def test_report_builds_the_paper_tables_and_plots(tmp_path, monkeypatch):
+    from hil import report
+    preloads = []
+    orig = report.preload_plotting
+    monkeypatch.setattr(report, "preload_plotting", lambda: preloads.append(1) or orig())
     text = """
 [campaign]
 name = "mini-paper"
@@ -350,6 +354,7 @@ faults = { none = [], paper = ["3@max>1.4", "5@min>3.1"] }
     assert (out / "tracking_rmse.png").stat().st_size > 10_000
     assert (out / "fault_estimate.png").stat().st_size > 10_000
     assert json.loads((out / "tables.json").read_text()) == json.loads(json.dumps(tab))
+    assert preloads == [1]      # matplotlib loaded once, when a worker had no case left
 
 
 def test_report_reads_recordings_on_the_workers_and_falls_back_to_reading_here(tmp_path):
