@@ -495,7 +495,7 @@ class MPC:
             return None
         self.active_set += 1
         self.last_status = 1
-        return min(max(self._xqp[0] + self.integral, self.u_min), self.u_max)
+        return self._on_bound(self._xqp[0] + self.integral)
 
     def _qp_step(self, y: float, ref: np.ndarray) -> float:
         """The rest of ``step`` when a bound is active: solve the QP with this step's u_I.
@@ -526,17 +526,24 @@ class MPC:
             u = z0 + self.integral
             if not np.isfinite(u):
                 u = self.u_prev
+        return self._on_bound(u)
+
+    def _on_bound(self, u: float) -> float:
+        """A QP step's command, clamped to the bounds, and within 1e-6 of the range from a
+        bound: the bound.
+
+        Decision: OSQP stops within its eps of an active bound (99.99999999 V for 100 V),
+        and the exact solve's bound comes back as (u_max - u_I) + u_I, which floating point
+        need not make u_max. Left there, the command never equalled the bound, so the
+        anti-windup (no integration while u sits on the bound the error pushes towards)
+        never held the integral: it wound up at every saturation (a 20 Hz test: 19.7 V
+        apart from the exact solve afterwards)."""
         u = min(max(u, self.u_min), self.u_max)
-        # Decision: an answer within 1e-6 of the range from a bound is the bound. OSQP stops
-        # within its eps of an active bound (99.99999999 V for 100 V), and left there the
-        # command never equalled the bound, so the anti-windup (no integration while u sits
-        # on the bound the error pushes towards) never held the integral: it wound up at
-        # every saturation (a 20 Hz test: 19.7 V apart from the exact solve afterwards).
         tol = 1e-6 * (self.u_max - self.u_min)
         if u >= self.u_max - tol:
-            u = self.u_max
-        elif u <= self.u_min + tol:
-            u = self.u_min
+            return self.u_max
+        if u <= self.u_min + tol:
+            return self.u_min
         return u
 
     def _unconstrained(self, y: float, ref) -> float | None:

@@ -427,3 +427,12 @@ def test_mpc_integral_is_held_while_the_command_sits_on_a_bound(path):
     assert us[-1] == 100.0 and all(u == 100.0 for u in us[5:])
     assert integrals[-1] == integrals[5] > 0.0       # held once on the bound
     assert (mpc.active_set if path == "box" else mpc.solves) > 0
+
+
+def test_a_qp_command_within_a_millionth_of_the_range_of_a_bound_is_the_bound():
+    mpc = MPC(ts=TS)
+    ui = -47.24408867569316                  # an integral term for which the bound does not come back
+    assert (100.0 - ui) + ui < 100.0         # (u_max - u_I) + u_I: floating point need not give u_max
+    for u, expected in ((100.0 - 1e-14, 100.0), ((100.0 - ui) + ui, 100.0), (99.99999999, 100.0),
+                        (100.5, 100.0), (1e-12, 0.0), (-3.0, 0.0), (99.9998, 99.9998), (0.0002, 0.0002)):
+        assert mpc._on_bound(u) == expected, u
