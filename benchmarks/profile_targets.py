@@ -170,9 +170,8 @@ def startup(repeats: int) -> str:
         rows.append((label, f"{med[k]:.3f}", f"{100 * med[k] / med['wall']:.0f} %"))
     rows.append(("**whole process, timed from outside**", f"**{med['wall']:.3f}**", "100 %"))
     floor = med["python"] + med["floor"]
-    return (f"Medians of {repeats} processes (after one that warms the caches). The floor of the start-up "
-            f"target (interpreter and the floor's imports) is {floor:.3f} s here; the process is "
-            f"{med['wall'] / floor:.2f}x it.\n\n" + md(["phase", "s", "share"], rows))
+    return (f"Medians of {repeats} processes (after one that warms the caches). Here the interpreter and the "
+            f"floor's imports take {floor:.3f} s of the process.\n\n" + md(["phase", "s", "share"], rows))
 
 
 # -- loop ------------------------------------------------------------------------------------
