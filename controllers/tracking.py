@@ -491,7 +491,7 @@ class MPC:
         form has just filled), or None when it is not certified (OSQP then solves)."""
         ok, _ = _box_qp(self._hess_c, self._gain, self._w, self.u_min - self.integral, self.u_max - self.integral,
                         self._act, self._free, self._z, self._rhs, self._xqp, self._chol, self.box_max_iter)
-        if not ok:
+        if not ok or not np.isfinite(self._xqp[0]):   # nothing finite to certify: OSQP's path
             return None
         self.active_set += 1
         self.last_status = 1

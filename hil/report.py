@@ -302,16 +302,15 @@ def _plots(out: Path, cases: list[dict], tab: dict, submit=None) -> list[tuple[s
     # the recordings of the fault-estimate plot are read first, on the workers if there
     # are any, so that they read while matplotlib loads and the first plot is drawn here
     fault_plot = _fault_plot_cases(cases)
-    windows = {}
+    windows = {}      # (temperature, observer) -> (the workers' future or None, fault_windows' arguments)
     if fault_plot is not None:
         for key, c in fault_plot[2].items():
             args = (str(Path(c["dir"]) / "run.rrd"), [f["t_fault_s"] for f in c["metrics"]["faults"][:2]])
             try:
-                windows[key] = submit(fault_windows, *args) if submit is not None else None
+                fut = submit(fault_windows, *args) if submit is not None else None
             except Exception:    # the pool is broken or gone: read here
-                windows[key] = None
-            if windows[key] is None:
-                windows[key] = args
+                fut = None
+            windows[key] = (fut, args)
     plt = load_plotting()
     if plt is None:
         return []
@@ -347,15 +346,11 @@ def _plots(out: Path, cases: list[dict], tab: dict, submit=None) -> list[tuple[s
             for obs, style in (("smo", "tab:orange"), ("fdesmo", "tab:green"), ("scheduled", "tab:blue")):
                 if (t, obs) not in chosen:
                     continue
-                c, w = chosen[(t, obs)], windows[(t, obs)]
-                if isinstance(w, tuple):
-                    w = fault_windows(*w)          # read here
-                else:
-                    try:
-                        w = w.result()
-                    except Exception:              # the worker failed: read here
-                        w = fault_windows(str(Path(c["dir"]) / "run.rrd"),
-                                          [f["t_fault_s"] for f in c["metrics"]["faults"][:2]])
+                c, (fut, args) = chosen[(t, obs)], windows[(t, obs)]
+                try:
+                    w = fut.result() if fut is not None else fault_windows(*args)
+                except Exception:                  # the worker failed: read here
+                    w = fault_windows(*args)
                 if w is None:
                     continue
                 for j, (f, (ms, fh)) in enumerate(zip(c["metrics"]["faults"][:2], w)):

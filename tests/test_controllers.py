@@ -436,3 +436,14 @@ def test_a_qp_command_within_a_millionth_of_the_range_of_a_bound_is_the_bound():
     for u, expected in ((100.0 - 1e-14, 100.0), ((100.0 - ui) + ui, 100.0), (99.99999999, 100.0),
                         (100.5, 100.0), (1e-12, 0.0), (-3.0, 0.0), (99.9998, 99.9998), (0.0002, 0.0002)):
         assert mpc._on_bound(u) == expected, u
+
+
+def test_the_box_qp_certifies_nothing_from_a_non_finite_input():
+    # what the closed form left in w is not finite: no command comes from the box QP (the
+    # step goes to OSQP's path, whose failures fall back to a clipped finite move)
+    mpc = MPC(ts=TS)
+    ref = np.full(11, 20.0)                 # beyond the stroke: a bound binds
+    mpc._unconstrained(0.0, ref)            # fills w for this step
+    assert mpc._box_step() == 100.0 and mpc.active_set == 1
+    mpc._w[:] = np.nan
+    assert mpc._box_step() is None and mpc.active_set == 1
