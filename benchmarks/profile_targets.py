@@ -313,19 +313,6 @@ def case(repeats: int) -> str:
 
 
 # -- campaign --------------------------------------------------------------------------------
-QUICK_CAMPAIGN = """
-[campaign]
-name = "quick"
-[[steps]]
-name = "runs"
-kind = "run"
-temperatures = [23, 40]
-controllers = ["pid"]
-observers = ["fdesmo", "smo"]
-faults = { two = ["3@0.1", "5@0.3"] }
-reference = "sine:5:1:6"
-duration_s = 0.5
-"""
 
 
 def _timeline(camp: str, jobs: int) -> dict:
@@ -351,8 +338,9 @@ def _timeline(camp: str, jobs: int) -> dict:
 
 def campaign(pairs: int) -> str:
     if quick(False, True):
+        from bench_campaign import QUICK      # the campaign benchmark's own quick pass
         path = Path(tempfile.mkdtemp()) / "quick.toml"
-        path.write_text(QUICK_CAMPAIGN)
+        path.write_text(QUICK)
         camp = str(path)
     else:
         camp = "campaigns/paper.toml"

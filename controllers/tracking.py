@@ -428,7 +428,6 @@ class MPC:
         # the compiled box QP (see the class doc): its scratch, allocated once
         self.active_set = 0
         self.box_max_iter = 2 * m
-        self._hess_c = np.ascontiguousarray(self.hess, dtype=float)
         self._act, self._free = np.zeros(m, np.int64), np.zeros(m, np.int64)
         self._z, self._rhs, self._xqp = np.zeros(m), np.zeros(m), np.zeros(m)
         self._chol = np.zeros((m, m))
@@ -489,7 +488,7 @@ class MPC:
     def _box_step(self) -> float | None:
         """The command from the compiled box QP (``_box_qp``, on the ``w`` this step's closed
         form has just filled), or None when it is not certified (OSQP then solves)."""
-        ok, _ = _box_qp(self._hess_c, self._gain, self._w, self.u_min - self.integral, self.u_max - self.integral,
+        ok, _ = _box_qp(self.hess, self._gain, self._w, self.u_min - self.integral, self.u_max - self.integral,
                         self._act, self._free, self._z, self._rhs, self._xqp, self._chol, self.box_max_iter)
         if not ok or not np.isfinite(self._xqp[0]):   # nothing finite to certify: OSQP's path
             return None

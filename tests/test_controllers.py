@@ -197,7 +197,7 @@ def test_box_qp_solves_the_mpcs_qp_exactly_where_bounds_bind():
         lo, hi = float(lo[0]), float(hi[0])
         inside = mpc._unconstrained(y, ref)   # also fills w for this step
         if inside is None:
-            ok, iters = _box_qp(mpc._hess_c, mpc._gain, mpc._w, lo, hi, act, free, z, rhs, xq, chol, 2 * m)
+            ok, iters = _box_qp(mpc.hess, mpc._gain, mpc._w, lo, hi, act, free, z, rhs, xq, chol, 2 * m)
             assert ok, f"QP {k} not certified"
             iters_max = max(iters_max, iters)
             assert _kkt_residual(mpc.hess, qv, lo, hi, xq) < 1e-7
