@@ -70,6 +70,9 @@ class Link:
         self.t_now = 0.0           # lock-step: the current sample time (logs other frames)
         self.origin = None         # real time: wall time (time.time) of the first reading
         self.periods = 0           # commands sent (the bus faults' clock on lock-step)
+        self.defer_others = realtime   # STATUS/TEMPS handled after the command (see take)
+        self.pending: list = []    # deferred frames
+        self.stamps: list = []     # real time: the bus timestamp of each reading of the last take
 
     def clock(self) -> float:
         """The run's time for the bus-fault wrapper."""
@@ -104,25 +107,37 @@ class Link:
         return self.t_now
 
     def take(self, timeout: float, sample0, spin_s: float = 0.0, max_frames: int = 1 << 30) -> list:
-        """Readings (NODE_SENSOR field tuples) that arrive within ``timeout`` s (the first
-        waited for, then whatever is queued), other frames handled on the way. ``spin_s``:
-        block only until ``spin_s`` before the timeout, then poll (a blocked receiver's
-        wake-up is most of the round trip: see hil.clocks.realtime). ``max_frames``: return
-        after that many frames even if more are queued (a bench that cannot keep up must
-        still answer something before the node's watchdog trips)."""
+        """Readings (NODE_SENSOR field tuples) that arrive within ``timeout`` s: the first
+        reading waited for, then whatever is queued. Other frames on the way do not end the
+        wait (a NODE_STATUS that came first used to return no reading, and the clock sent a
+        fallback command for a sample whose reading was still to come: one strict miss per
+        heartbeat, issue 22); with ``defer_others`` they are kept for ``after()``, else
+        handled at once. ``spin_s``: block only until ``spin_s`` before the timeout, then poll
+        (a blocked receiver's wake-up is most of the round trip: see hil.clocks.realtime).
+        ``max_frames``: return after that many frames even if more are queued (a bench that
+        cannot keep up must still answer something before the node's watchdog trips). The
+        bus timestamp of each reading returned is in ``stamps`` (same order)."""
         bus = self.bus
         if self.pump is not None:
             self.pump()
             timeout = 0.0
         out = []
-        if spin_s and timeout > 0:
-            perf = time.perf_counter
-            end = perf() + timeout
-            msg = bus.recv(max(timeout - spin_s, 0.0))
-            while msg is None and perf() < end:
-                msg = bus.recv(0.0)
-        else:
-            msg = bus.recv(timeout)
+        self.stamps.clear()
+        perf = time.perf_counter
+        end = perf() + timeout
+
+        def wait():
+            left = end - perf()
+            if left <= 0:
+                return bus.recv(0.0)
+            if spin_s:
+                m = bus.recv(max(left - spin_s, 0.0))
+                while m is None and perf() < end:
+                    m = bus.recv(0.0)
+                return m
+            return bus.recv(left)
+
+        msg = wait() if timeout > 0 else bus.recv(0.0)
         n = 0
         while msg is not None:
             self._one(msg, out, sample0)
@@ -130,7 +145,18 @@ class Link:
             if n >= max_frames:
                 break
             msg = bus.recv(0.0)
+            if msg is None and not out and timeout > 0:
+                msg = wait()           # only other frames so far: the reading is still to come
         return out
+
+    def after(self) -> None:
+        """Handle the frames ``take`` deferred (real time: after the period's command is
+        sent, so a heartbeat never costs the sample it arrives with)."""
+        pending = self.pending
+        while pending:
+            msg = pending.pop(0)
+            self.log(msg)
+            self.on_other(msg)
 
     def _one(self, msg, out: list, sample0) -> None:
         fid = msg.arbitration_id
@@ -143,6 +169,7 @@ class Link:
                 if self.realtime:
                     if self.origin is None and v[1] == P.STATE_RUNNING:
                         self.origin = msg.timestamp or time.time()
+                    self.stamps.append(msg.timestamp)
                     msg.timestamp = self._stamp(msg)
                 else:
                     msg.timestamp = ((v[5] - sample0) & 0xFFFFFFFF) * self.ts if sample0 is not None else 0.0
@@ -150,13 +177,19 @@ class Link:
             self.log(msg)
             return
         msg.timestamp = self._stamp(msg)
-        self.log(msg)
         if msg.is_error_frame:
+            self.log(msg)
             self.stats.error_frames += 1
         elif fid in (P.ID_STATUS, P.ID_TEMPS):
-            self.on_other(msg)
-        elif fid not in (P.ID_CMD, P.ID_CONTROL):
-            self.stats.foreign += 1
+            if self.defer_others:
+                self.pending.append(msg)
+            else:
+                self.log(msg)
+                self.on_other(msg)
+        else:
+            self.log(msg)
+            if fid not in (P.ID_CMD, P.ID_CONTROL):
+                self.stats.foreign += 1
 
 
 def _first_running(period, vs: list) -> list:
@@ -171,16 +204,17 @@ def _first_running(period, vs: list) -> list:
 
 
 def _through(period, vs: list):
-    """Step the period through every reading in order; (index, reading) of the newest one
-    that brought a new sample, or None. The others are skipped: not answered (counted)."""
+    """Step the period through every reading in order; (sample index, reading, position in
+    ``vs``) of the newest one that brought a new sample, or None. The others are skipped:
+    not answered (counted)."""
     newest = None
     reading = period.reading
-    for v in vs:
+    for i, v in enumerate(vs):
         k = reading(v)
         if k is not None:
             if newest is not None:
                 period.stats.skipped += 1
-            newest = (k, v)
+            newest = (k, v, i)
     return newest
 
 
@@ -209,7 +243,7 @@ def lockstep(period, link: Link, *, n: int, node_timeout_s: float, answer_timeou
                 period.stats.skipped += 1   # taken with a reading past the end: the run is over, not answered
             return
         if newest is not None:
-            k, v = newest
+            k, v, _ = newest
             last_rx = time.monotonic()
             rx_period = link.periods
             if v[0] != period.counter and k and not pumped:
@@ -242,10 +276,13 @@ def lockstep(period, link: Link, *, n: int, node_timeout_s: float, answer_timeou
                 return
 
 
-def realtime(period, link: Link, *, n: int, node_timeout_s: float, periodic, latency, restart) -> None:
+def realtime(period, link: Link, *, n: int, node_timeout_s: float, periodic, latency, latency_frame=None,
+             restart) -> None:
     ts = link.ts
     perf = time.perf_counter
+    wall = time.time
     take = link.take
+    after = link.after
     wait_first = max(node_timeout_s, 1.0)
     last_rx = None
     next_kick = None
@@ -255,16 +292,19 @@ def realtime(period, link: Link, *, n: int, node_timeout_s: float, periodic, lat
     while True:
         now = perf()
         if last_rx is None:
+            due = None
             timeout = 0.02 if period.sample0 is None else wait_first
             spin = 0.0
         else:
-            timeout = max((next_kick if next_kick is not None else last_rx + 1.5 * ts) - now, 0.0)
+            due = next_kick if next_kick is not None else last_rx + 1.5 * ts
+            timeout = max(due - now, 0.0)
             spin = timeout - max(last_rx + ts - SPIN_S - now, 0.0)   # poll from SPIN_S before the reading is due
         vs = take(timeout, period.sample0, spin, MAX_BATCH)
         t_rx = perf()
         if period.sample0 is None:
             vs = _first_running(period, vs)
             if not vs:
+                after()
                 if t_rx - t_start > wait_first:
                     raise BusTimeoutError(f"no NODE_SENSOR frame (id 0x{P.ID_SENSOR:03x}) of a running node "
                                           f"within {wait_first:g} s on {link.bus.channel_info}; is the node running?")
@@ -276,23 +316,34 @@ def realtime(period, link: Link, *, n: int, node_timeout_s: float, periodic, lat
         if period.past_end:
             if newest is not None:
                 period.stats.skipped += 1   # taken with a reading past the end: the run is over, not answered
+            after()
             return
         if newest is not None:
-            k, v = newest
+            k, v, i = newest
             _check_state(v, k, ts)
             link.send(period.command(k), 0.0)
             latency[k] = perf() - t_rx
+            if latency_frame is not None:
+                age = wall() - link.stamps[len(link.stamps) - len(vs) + i]
+                if 0.0 <= age < 60.0:        # a bus clock that is not wall time (an adapter's own) says nothing
+                    latency_frame[k] = age
             last_rx, next_kick = t_rx, None
             answered += 1
+            after()
             if k + 1 >= n:
                 return
         elif last_rx is not None:
+            after()
+            if t_rx < due:
+                continue     # only frames that brought no new sample: the reading is not late yet
             if t_rx - last_rx > node_timeout_s:
                 raise BusTimeoutError(f"no NODE_SENSOR frame (id 0x{P.ID_SENSOR:03x}) from the node for "
                                       f"{node_timeout_s:g} s on {link.bus.channel_info}; the node is gone")
             j = min(period.k + int((t_rx - last_rx) / ts), n - 1)   # the sample the node is at by now
             link.send(period.fallback(j), 0.0)
             next_kick = t_rx + ts
+        else:
+            after()
         if answered >= next_check:
             next_check = answered + PERIODIC
             if periodic(period.k):

@@ -28,7 +28,7 @@ FORMATS = ("csv", "parquet", "mdf")
 # the recording's series by entity prefix -> unit (the bus tables take theirs from the DBC)
 SERIES_UNITS = (("tracking_fault", ""), ("tracking_", "µm"), ("error_", "µm"), ("voltages_", "V"),
                 ("backups_", ""), ("diagnosis_p_hat", "µm/s²"), ("diagnosis_", ""), ("temperature_", "°C"),
-                ("timing_latency", "µs"))
+                ("timing_latency", "µs"), ("timing_frame_latency", "µs"))
 
 
 def unit_of(table: str, column: str) -> str:

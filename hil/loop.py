@@ -441,7 +441,8 @@ class Run:
                          answer_timeout_s=cfg.answer_timeout_s, periodic=self._periodic, restart=restart)
             else:
                 realtime(self.period, self.link, n=n, node_timeout_s=cfg.node_timeout_s,
-                         periodic=self._periodic, latency=self.trace.latency, restart=restart)
+                         periodic=self._periodic, latency=self.trace.latency,
+                         latency_frame=self.trace.frame_latency, restart=restart)
         finally:
             if hyg is not None:
                 hyg.release()
@@ -600,6 +601,7 @@ class Run:
         dur = max(k, getattr(getattr(self, "link", None), "periods", 0), 1) * self.ts   # fallbacks take bus time too
         answered = np.isfinite(tr.latency[:k])
         lat = tr.latency[:k][answered] * 1e6
+        flat = tr.frame_latency[:k][np.isfinite(tr.frame_latency[:k])] * 1e6
         u_done = tr.u[:k][np.isfinite(tr.u[:k])]
         sat = int(np.sum((u_done <= 0.0) | (u_done >= 100.0))) if closed else 0
         mpc = self.ctrl.tracking if self.ctrl is not None and isinstance(self.ctrl.tracking, MPC) else None
@@ -646,8 +648,8 @@ class Run:
                        "realtime_factor": (k * self.ts) / self.loop_s if self.loop_s else None,
                        "deadline_misses": misses, "miss_rate": misses / k if realtime_clock and k else None,
                        "late_frames": st.late_flags, "answered": st.answered,
-                       "latency_us": ({"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-                                       "max": float(lat.max())} if lat.size else None),
+                       "latency_us": _percentiles(lat),
+                       "latency_from_frame_us": _percentiles(flat),
                        "hygiene": self.hygiene or None},
             "controller_stats": {"mpc_failures": mpc.failures if mpc else None,
                                  "mpc_inaccurate": mpc.inaccurate if mpc else None,
@@ -677,6 +679,11 @@ class Run:
         if truth.get("timer"):
             out["timer"] = truth["timer"]
         return out
+
+
+def _percentiles(us: np.ndarray) -> dict | None:
+    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)),
+            "max": float(us.max())} if us.size else None
 
 
 def _iso(t: float | None) -> str | None:

@@ -44,12 +44,15 @@ class Trace:
     Index k is the node's sample k: ``y[k]`` its reading (NaN: never received),
     ``volts[k]``/``u[k]`` the command the node held over [k, k+1) (NaN: unknown),
     ``f_hat``/``p_hat``/``backups`` the controller's state after reading k, ``latency[k]``
-    reading received -> command sent in s (NaN: not answered), ``missed[k]`` 1 where the
+    reading received -> command sent in s (NaN: not answered), ``frame_latency[k]`` the
+    reading's bus timestamp (on hil-ipc the node's send time; on SocketCAN the kernel's
+    receive time) -> command sent, which also sees a bench that was not running when the
+    reading came (real time only; NaN elsewhere), ``missed[k]`` 1 where the
     node held the previous command because the bench's answer to k-1 was late or absent.
     """
 
     FIELDS = {"y": (), "u": (), "volts": (8,), "f_hat": (), "p_hat": (), "backups": (2,), "latency": (),
-              "missed": (), "progress": ()}
+              "frame_latency": (), "missed": (), "progress": ()}
 
     def __init__(self, n: int, ts: float, buffers: dict | None = None):
         self.n, self.ts = n, ts
@@ -62,7 +65,7 @@ class Trace:
             self.clear()
 
     def clear(self) -> None:
-        for name in ("y", "u", "volts", "latency"):
+        for name in ("y", "u", "volts", "latency", "frame_latency"):
             getattr(self, name)[:] = np.nan
         for name in ("f_hat", "p_hat", "backups", "missed", "progress"):
             getattr(self, name)[:] = 0.0
@@ -71,6 +74,10 @@ class Trace:
         """Copy every array out of the buffers it lives in (before shared memory goes)."""
         for name in self.FIELDS:
             setattr(self, name, np.array(getattr(self, name)))
+
+    @classmethod
+    def bytes_per_sample(cls, name: str) -> int:
+        return 8 * int(np.prod(cls.FIELDS[name] or (1,)))
 
     @classmethod
     def nbytes(cls, n: int) -> dict:

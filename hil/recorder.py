@@ -174,7 +174,8 @@ class RerunRecorder:
         for name, color in (("chamber_tc1", (255, 127, 14)), ("chamber_tc2", (214, 39, 40)),
                             ("internal_tc", (31, 119, 180))):
             style(f"temperature/{name}", colors=[color], names=[name])
-        style("timing/latency_us", colors=[(31, 119, 180)], names=["latency µs"])
+        style("timing/latency_us", colors=[(31, 119, 180)], names=["latency µs (reading taken -> command)"])
+        style("timing/frame_latency_us", colors=[(255, 127, 14)], names=["latency µs (reading sent -> command)"])
         style("timing/missed", colors=[(214, 39, 40)], names=["missed (1)"])
         for path, color, name in (("tracking/fault_true", (214, 39, 40), "true breakdown"),
                                   ("tracking/fault_detected", (44, 160, 44), "detected"),

@@ -4,12 +4,22 @@ the frames and the events.
 ``RecordWriter`` does the writing. On the lock-step clock the loop calls it between
 periods (every 2 s of samples), which costs the loop nothing it waits for. On the
 real-time clock nothing of it runs on the control path: ``RecordProcess`` keeps the trace
-in shared memory, puts every frame in a shared ring (one ``struct.pack_into``), batches the
-events, and a writer process reads them and runs ``RecordWriter`` (issue 12: writing
-run.rrd and the bus log must never delay an answer to a sample). The writer dies with
-the bench (it is told by its pipe closing, and by SIGTERM from the kernel on Linux), and
-still closes its files first, so a killed run leaves readable records up to its last
+in shared memory, puts every frame in a shared ring (one ``struct.pack_into``), the events
+in a second one, and a writer process reads them and runs ``RecordWriter`` (issue 12:
+writing run.rrd and the bus log must never delay an answer to a sample). The writer dies
+with the bench (it is told by its pipe closing, and by SIGTERM from the kernel on Linux),
+and still closes its files first, so a killed run leaves readable records up to its last
 half second.
+
+Nothing the bench does during the run waits for the writer (issue 22). The events went
+over the writer's socket, and a writer that did not read for a while (it runs on the CPU
+time the bench and the node leave) let that socket fill: the bench's next send blocked
+for 0.2-10 s, the node's 100 ms watchdog tripped, and every real-time run longer than
+about 25 s failed on a loaded machine (seen with py-spy: the bench in
+``Connection._send``). Both rings are in shared memory and never block: a frame that
+finds the frame ring full is lost from the log and counted (``records.bus_log_frames_lost``),
+a batch of events that finds the item ring full waits in the bench for the next try. The
+socket carries only the set-up, "ready", the close and the writer's answer.
 """
 from __future__ import annotations
 
@@ -30,9 +40,11 @@ from firmware_model.rt import PARENT_ENV
 from .period import Trace
 from .recorder import BusLog, RerunRecorder
 
-CHUNK = {"realtime": 1250, "lockstep": 5000}   # samples per recording chunk (see RerunRecorder)
+CHUNK = {"realtime": 2500, "lockstep": 5000}   # samples per recording chunk (see RerunRecorder)
 WRITER_POLL_S = 0.05
 RING_FRAMES = 1 << 16
+ITEM_RING_BYTES = 1 << 20   # pickled event batches: about 10,000 events of 100 bytes
+ITEM_BATCH = 256            # items per pickled batch (a batch must fit the ring many times over)
 
 # a frame in the ring: timestamp, id, flags, dlc, data length, data
 _REC = struct.Struct("<dIBBBx64s")
@@ -72,6 +84,7 @@ class RecordWriter:
                 cols[f"voltages/ch{i + 1}"] = tr.volts[sl, i]
             if self.clock == "realtime":
                 cols["timing/latency_us"] = tr.latency[sl] * 1e6
+                cols["timing/frame_latency_us"] = tr.frame_latency[sl] * 1e6
                 cols["timing/missed"] = tr.missed[sl]
             self.rec.columns(tr.t[sl], cols)
             self.flushed = k
@@ -145,6 +158,74 @@ class FrameRing:
         return out
 
 
+class ItemRing:
+    """Pickled batches of items (events, temperatures, markers) in shared memory, one
+    producer (the bench) and one consumer (the writer). A batch is a 4-byte length and its
+    bytes, written at the put count modulo the capacity (wrapping around its end); the put
+    and taken counts are int64 words at 0 and 8, counted in bytes, each written by one side
+    only and only after the bytes it covers (x86 keeps stores in order). ``put`` refuses a
+    batch that does not fit the free space (the caller keeps it and tries again later);
+    nothing waits."""
+
+    def __init__(self, shm: "Shared", capacity: int):
+        self.capacity = capacity
+        self.head = np.ndarray((2,), dtype=np.int64, buffer=shm.buf[:16])
+        self.buf = shm.buf[16:16 + capacity]
+
+    @staticmethod
+    def size(capacity: int) -> int:
+        return 16 + capacity
+
+    def _write(self, at: int, data: bytes) -> None:
+        i = at % self.capacity
+        n = min(len(data), self.capacity - i)
+        self.buf[i:i + n] = data[:n]
+        if n < len(data):
+            self.buf[:len(data) - n] = data[n:]
+
+    def _read(self, at: int, n: int) -> bytes:
+        i = at % self.capacity
+        m = min(n, self.capacity - i)
+        out = bytes(self.buf[i:i + m])
+        return out + bytes(self.buf[:n - m]) if m < n else out
+
+    def put(self, payload: bytes) -> bool:
+        w, r = int(self.head[0]), int(self.head[1])
+        need = 4 + len(payload)
+        if need > self.capacity - (w - r):
+            return False
+        self._write(w, struct.pack("<I", len(payload)))
+        self._write(w + 4, payload)
+        self.head[0] = w + need
+        return True
+
+    def take(self) -> list[bytes]:
+        r, w = int(self.head[1]), int(self.head[0])
+        out = []
+        while r < w:
+            (n,) = struct.unpack("<I", self._read(r, 4))
+            out.append(self._read(r + 4, n))
+            r += 4 + n
+        self.head[1] = r
+        return out
+
+
+def pickled_batches(items: list, limit: int) -> list[bytes]:
+    """``items`` pickled in batches of at most ITEM_BATCH items and ``limit`` bytes each
+    (a batch over the limit is split; a single item over it is its own batch)."""
+    import pickle
+    out, i = [], 0
+    while i < len(items):
+        j = min(i + ITEM_BATCH, len(items))
+        data = pickle.dumps(items[i:j], protocol=pickle.HIGHEST_PROTOCOL)
+        while len(data) > limit and j - i > 1:
+            j = i + (j - i) // 2
+            data = pickle.dumps(items[i:j], protocol=pickle.HIGHEST_PROTOCOL)
+        out.append(data)
+        i = j
+    return out
+
+
 class Shared:
     """A memory-mapped file both processes map (``buf``): in /dev/shm where there is one,
     else in the temporary folder (POSIX shared memory needs /dev/shm, which e.g. a minimal
@@ -179,6 +260,18 @@ class Shared:
         except FileNotFoundError:
             pass
 
+    def release(self, nbytes: int) -> None:
+        """Drop this process's mapping of the first ``nbytes`` (whole pages): the data stays
+        in the shared file and is read back from it if touched again. The writer does this
+        for the samples it has written, so its resident memory does not grow with the run as
+        it reads the trace (by 340 kB/s: 250 -> 450 MB over a 10 min run, issue 22's soak)."""
+        n = (nbytes // mmap.PAGESIZE) * mmap.PAGESIZE
+        if n > 0 and hasattr(self._mm, "madvise"):
+            try:
+                self._mm.madvise(mmap.MADV_DONTNEED, 0, min(n, len(self._mm)))
+            except (OSError, ValueError):
+                pass
+
 
 def _trace_memory(n: int, create: bool, names: dict | None = None) -> dict:
     sizes = Trace.nbytes(n)
@@ -208,7 +301,11 @@ class RecordProcess:
         self.ring = FrameRing(self._ring_mem, RING_FRAMES)
         self.ring.head[:] = 0
         self.log = self.ring.put
-        self._items: list = []
+        self._items_mem = Shared(ItemRing.size(ITEM_RING_BYTES))
+        self.items = ItemRing(self._items_mem, ITEM_RING_BYTES)
+        self.items.head[:] = 0
+        self._items: list = []          # items since the last samples()
+        self._batches: list = []        # pickled batches the item ring had no room for (the writer is behind)
         mine, theirs = socket.socketpair()
         self._conn = Connection(mine.detach())
         fd = theirs.fileno()
@@ -216,7 +313,7 @@ class RecordProcess:
                                      stdin=subprocess.DEVNULL, env={**os.environ, PARENT_ENV: str(os.getpid())})
         theirs.close()
         self._conn.send({"out": str(out), "n": n, "ts": ts, "names": {k: m.name for k, m in self._mem.items()},
-                         "ring": self._ring_mem.name, "kw": writer_kw, "cpu": cpu})
+                         "ring": self._ring_mem.name, "items": self._items_mem.name, "kw": writer_kw, "cpu": cpu})
         self._started = False
 
     def _wait(self, timeout: float, what: str) -> None:
@@ -247,19 +344,24 @@ class RecordProcess:
         self._items.extend(items)
 
     def samples(self, k: int) -> None:
-        """Publish that the trace holds samples [0, k) and hand over the batched events."""
+        """Publish that the trace holds samples [0, k) and hand the batched events to the
+        item ring, as many as it has room for (never waits: see the module doc)."""
         self.trace.progress[0] = k
         if self._items:
-            self._conn.send(("items", self._items))
+            self._batches += pickled_batches(self._items, ITEM_RING_BYTES // 8)
             self._items = []
+        while self._batches and self.items.put(self._batches[0]):
+            self._batches.pop(0)
 
     def close(self, k: int) -> dict:
         """Tell the writer to write up to sample k and close; returns its frame counts
         ({"tx", "rx", "shapes"}, as BusLog counts them)."""
         try:
             self.trace.progress[0] = k
-            self._conn.send(("close", self._items, k))
-            self._items = []
+            import pickle
+            left = [it for b in self._batches for it in pickle.loads(b)] + self._items
+            self._conn.send(("close", left, k))
+            self._batches, self._items = [], []
             while True:      # (a run that failed before wait_ready finds "ready" first)
                 self._wait(600.0, "closed its files")
                 try:
@@ -279,7 +381,8 @@ class RecordProcess:
             self._conn.close()
             self.trace.detach()            # the run reads the trace after this: private copies
             self.ring.head = self.ring.buf = None
-            for m in (*self._mem.values(), self._ring_mem):
+            self.items.head = self.items.buf = None
+            for m in (*self._mem.values(), self._ring_mem, self._items_mem):
                 m.close()
                 m.unlink()
 
@@ -345,7 +448,8 @@ def _writer_main(fd: int) -> None:
     from multiprocessing.connection import Connection
     conn = Connection(fd)
     setup = conn.recv()
-    out, n, ts, names, ring_name, kw = (setup[k] for k in ("out", "n", "ts", "names", "ring", "kw"))
+    out, n, ts, names, ring_name, items_name, kw = (setup[k] for k in ("out", "n", "ts", "names", "ring", "items",
+                                                                       "kw"))
     import os
     from firmware_model.rt import die_with_parent
     die_with_parent()
@@ -358,10 +462,17 @@ def _writer_main(fd: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the bench's to handle
     mem = _trace_memory(n, False, names)
     ring_mem = Shared(0, ring_name)
+    items_mem = Shared(0, items_name)
     writer = None
     try:
+        import pickle
         trace = Trace.on_buffers(n, ts, {k: m.buf for k, m in mem.items()})
         ring = FrameRing(ring_mem, RING_FRAMES)
+        items = ItemRing(items_mem, ITEM_RING_BYTES)
+
+        def take_items():
+            for b in items.take():
+                writer.apply(pickle.loads(b))
         writer = RecordWriter(Path(out), trace, **kw)
         # Started on any CPU: the bench waits for "ready", so its CPU is free (pinned to the
         # node's, whose SCHED_FIFO polling leaves a quarter of it, the writer took 6.4 s to
@@ -379,7 +490,8 @@ def _writer_main(fd: int) -> None:
         while not stop["now"]:
             try:
                 if conn.poll(WRITER_POLL_S):
-                    msg = conn.recv()
+                    msg = conn.recv()        # the close (its items come after the ring's)
+                    take_items()
                     writer.apply(msg[1])
                     if msg[0] == "close":
                         final = msg[2]
@@ -388,15 +500,20 @@ def _writer_main(fd: int) -> None:
                 orphan = True
                 break      # the bench is gone: write what it published and close
             policy.update()
+            take_items()
             writer.frames(ring.take())
             k = int(trace.progress[0])
             now = time.monotonic()
             if k - writer.flushed >= chunk or (k > writer.flushed and now - last_flush > 1.0):
                 writer.samples(k)
                 last_flush = now
+                for name, m in mem.items():     # written: not needed here any more (Shared.release)
+                    if name != "progress":
+                        m.release(writer.flushed * Trace.bytes_per_sample(name))
         policy.release()       # the run is over: nothing to yield to, all CPUs to finish on
         if everywhere is not None:
             _affinity(everywhere)
+        take_items()
         writer.frames(ring.take())
         writer.samples(int(trace.progress[0]) if final is None else final)
         log = writer.buslog
@@ -405,7 +522,7 @@ def _writer_main(fd: int) -> None:
         writer.close()
         writer = None
         if orphan or stop["now"]:   # nobody is left to remove the mapped files
-            for m in (*mem.values(), ring_mem):
+            for m in (*mem.values(), ring_mem, items_mem):
                 m.unlink()
         try:
             conn.send(("closed", counts))

@@ -221,6 +221,9 @@ def test_every_reading_is_answered_or_skipped_when_the_last_batch_runs_past_the_
             self.sent += 1
             self.periods += 1
 
+        def after(self):
+            pass
+
     for clock in (realtime, lockstep):
         p = Period(trace=Trace(6, 4e-4), ctrl=None, reference=None, drive=np.full(8, 10.0), cal=Calibration(),
                    preview=0)
@@ -329,3 +332,187 @@ def test_the_writer_runs_idle_until_its_frame_ring_fills_and_then_catches_up(mon
     monkeypatch.setattr(W._Backlog, "_can_return", staticmethod(lambda: False))
     calls.clear()
     assert not W._Backlog(ring).ok and calls == []        # never idle if it could not come back
+
+
+# -- issue 22: real time for as long as a run lasts ----------------------------------------
+
+class _ScheduledBus:
+    """A bus on an injected clock (``now``): a node that samples every ``ts`` from ``t0``,
+    each reading echoing the newest command sent before it (the node holds the newest), a
+    NODE_STATUS and a NODE_TEMPS right behind every ``heartbeat``-th reading, and extra
+    frames at given times. ``recv(timeout)`` moves the clock to the next frame's arrival or
+    by the timeout; ``log`` records what happened, in order, on that clock."""
+
+    def __init__(self, *, n, ts=4e-4, t0=1.0, heartbeat=10, early_status=()):
+        from firmware_model import protocol as P
+        self.P, self.n, self.ts, self.t0, self.heartbeat = P, n, ts, t0, heartbeat
+        self.now = 0.0
+        self.channel_info = "scheduled test bus"
+        self.k = 0                       # next reading to deliver
+        self.queue = []                  # (arrival, frame) of frames behind a reading
+        self.early = sorted(early_status)
+        self.counter = 0                 # newest command sent
+        self.log = []
+        self.pack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_pack
+        st = P.codec("NODE_STATUS")
+        self.status = st.encode({"State": 2, "SafeReason": 0, **P.enable_bits(0x7E, "Applied"), "WatchdogTrips": 0,
+                                 "BadUnknownId": 0, "BadLength": 0, "BadCounter": 0, "BadRange": 0, "Uptime": 0,
+                                 "BadCrc": 0, "LateCommands": 0, "ClockSlips": 0})
+        self.temps = P.codec("NODE_TEMPS").encode({"ChamberTc1": 22.0, "ChamberTc2": 22.0, "InternalTc": 22.5,
+                                                  "HeaterDuty": 0})
+
+    def _frame(self, fid, data, t):
+        f = self.P.fd_frame(fid, data)
+        f.timestamp = t
+        f.is_rx = True
+        return f
+
+    def _next(self):
+        """(arrival, frame) of the next frame, without taking it."""
+        cands = []
+        if self.queue:
+            cands.append(self.queue[0])
+        if self.early:
+            cands.append((self.early[0], None))
+        if self.k < self.n:
+            cands.append((self.t0 + self.k * self.ts, "reading"))
+        return min(cands, key=lambda c: c[0]) if cands else (float("inf"), None)
+
+    def recv(self, timeout=None):
+        t, what = self._next()
+        if t > self.now + (timeout or 0.0):
+            self.now += timeout or 1e-6      # a poll takes a microsecond
+            return None
+        self.now = max(self.now, t)
+        if what == "reading":
+            k = self.k
+            self.k += 1
+            self.log.append(("reading", k, self.now))
+            f = self._frame(self.P.ID_SENSOR, self.pack(self.counter, self.P.STATE_RUNNING, 0, 0, 100000, 1000 + k), t)
+            if k % self.heartbeat == 0:
+                self.queue += [(t, self._frame(self.P.ID_STATUS, self.status, t)),
+                               (t, self._frame(self.P.ID_TEMPS, self.temps, t))]
+            return f
+        if what is None:
+            self.early.pop(0)
+            self.log.append(("early status", None, self.now))
+            return self._frame(self.P.ID_STATUS, self.status, t)
+        self.queue.pop(0)
+        return what
+
+    def send(self, msg, timeout=None):
+        if msg.arbitration_id == self.P.ID_CMD:
+            self.counter = msg.data[0]
+            self.log.append(("command", msg.data[0], self.now))
+
+
+def test_a_heartbeat_is_handled_after_the_command_of_its_sample_and_never_costs_a_fallback(monkeypatch):
+    # issue 22: at every 100 ms heartbeat the bench missed a sample. A NODE_STATUS taken off
+    # the bus without a reading ended the wait, and the clock sent a fallback for a sample
+    # whose reading was still to come (the node then held it: a strict miss). And the
+    # heartbeat's frames were decoded, recorded and applied before the command went out.
+    from firmware_model import protocol as P
+    from hil import clocks as C
+    from hil.calibration import Calibration
+    from hil.period import Period, Trace
+    n = 60
+    bus = _ScheduledBus(n=n + 2, early_status=[1.0 + 4e-4 * k + 2e-4 for k in (5, 23, 41)])
+    monkeypatch.setattr(C.time, "perf_counter", lambda: bus.now)
+    monkeypatch.setattr(C.time, "time", lambda: bus.now)
+    p = Period(trace=Trace(n, 4e-4), ctrl=None, reference=None, drive=np.full(n, 10.0), cal=Calibration(), preview=0)
+    seen = []
+
+    def on_other(msg):
+        seen.append(msg.arbitration_id)
+        bus.log.append(("handled", msg.arbitration_id, bus.now))
+    link = C.Link(bus, pump=None, log=lambda m: None, on_other=on_other, stats=p.stats, realtime=True, ts=4e-4)
+    frame_latency = np.full(n, np.nan)
+    C.realtime(p, link, n=n, node_timeout_s=1.0, periodic=lambda k: False, latency=np.zeros(n),
+               latency_frame=frame_latency, restart=lambda: None)
+    assert p.stats.blind == 0 and p.stats.not_applied == 0, p.stats.as_dict()    # no fallback, no miss
+    assert p.stats.answered == n
+    assert seen.count(P.ID_STATUS) == n // 10 + 3 and seen.count(P.ID_TEMPS) == n // 10   # every one handled
+    # on the period's path: reading k, the command answering it, then its heartbeat's frames
+    order = [(what, x) for what, x, _ in bus.log if what in ("reading", "command", "handled")]
+    for k in range(0, n, 10):
+        i = order.index(("reading", k))
+        assert order[i + 1][0] == "command", order[i:i + 4]
+        assert order[i + 2:i + 4] == [("handled", P.ID_STATUS), ("handled", P.ID_TEMPS)], order[i:i + 4]
+    # the latency from the reading's bus time is kept: here the polls' microseconds
+    assert np.all((frame_latency >= 0.0) & (frame_latency < 1e-5)), frame_latency
+
+
+def test_the_records_path_never_waits_for_a_writer_that_does_not_read(tmp_path):
+    # issue 22: every real-time run longer than about 25 s died on a loaded machine. The
+    # events went to the writer over a socket; a writer starved of CPU did not read, the
+    # socket filled and the bench blocked in send for 0.2-10 s (py-spy: Connection._send),
+    # the node's watchdog tripped. Here the writer process is stopped outright while the
+    # bench publishes 3 minutes' worth of frames and 5,000 events: nothing may block, and
+    # once the writer goes on, every event and every frame the ring could hold is recorded.
+    import threading
+
+    from firmware_model import protocol as P
+    from hil.writer import RING_FRAMES, RecordProcess
+    n = 2000
+    kw = dict(run_id="a" * 32, name="stalled writer", closed=False, observer=False, reference=None, ranges={},
+              log_format="blf", strict=False, clock="realtime", blf="python-can")
+    rp = RecordProcess(tmp_path, n, 4e-4, kw)
+    rp.wait_ready()
+    os.kill(rp.proc.pid, signal.SIGSTOP)
+    frames = 3 * 60 * 5000 // 10
+    events = 5000
+    done = threading.Event()
+
+    def publish():
+        for i in range(events):
+            rp.apply([("event", i * 1e-3, f"event {i}", "INFO")])
+            for j in range(frames // events):
+                m = P.fd_frame(P.ID_SENSOR, bytes(12))
+                m.timestamp, m.is_rx = (i * (frames // events) + j) * 1e-4, True
+                rp.log(m)
+            rp.samples(min(i, n))
+        done.set()
+    t = threading.Thread(target=publish, daemon=True)
+    try:
+        t.start()
+        t.join(60.0)          # a publisher that blocks never finishes (the old socket did, at once)
+        assert done.is_set(), "the bench blocked on a writer that does not read"
+    finally:
+        os.kill(rp.proc.pid, signal.SIGCONT)
+    counts = rp.close(n)
+    assert rp.ring.lost == frames - RING_FRAMES                    # a full ring loses frames, counted
+    assert counts["rx"] == RING_FRAMES                             # every frame it held is in the log
+    texts = [text for _, _, text in rrd_events(tmp_path / "run.rrd")]
+    assert texts == [f"event {i}" for i in range(events)]          # every event, in order
+
+
+def test_the_item_ring_wraps_many_times_under_a_bursty_consumer_and_loses_nothing():
+    import pickle
+    import random
+
+    from hil.writer import ItemRing, Shared, pickled_batches
+    shm = Shared(ItemRing.size(4096))
+    try:
+        ring = ItemRing(shm, 4096)
+        ring.head[:] = 0
+        rnd = random.Random(7)
+        sent, got, pending = [], [], []
+        for i in range(20000):
+            item = ("event", float(i), "x" * rnd.randrange(0, 300), "INFO")
+            sent.append(item)
+            pending += pickled_batches([item], 1024)
+            while pending and ring.put(pending[0]):
+                pending.pop(0)
+            if rnd.random() < 0.05:            # the consumer wakes now and then and takes all
+                got += [it for b in ring.take() for it in pickle.loads(b)]
+        while pending:
+            got += [it for b in ring.take() for it in pickle.loads(b)]
+            while pending and ring.put(pending[0]):
+                pending.pop(0)
+        got += [it for b in ring.take() for it in pickle.loads(b)]
+        assert got == sent
+        assert int(ring.head[0]) > 50 * 4096         # wrapped many times
+    finally:
+        ring.head = ring.buf = None
+        shm.close()
+        shm.unlink()

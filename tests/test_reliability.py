@@ -318,6 +318,31 @@ def test_a_silent_bench_sends_a_lockstep_node_process_to_safe(tmp_path):
         node.close()
 
 
+def test_a_lockstep_node_process_gives_the_in_process_run_exactly(tmp_path):
+    # issue 22: a NODE_STATUS that reached the bench before the reading it follows ended the
+    # bench's wait for that reading; the lock-step clock then sent a fallback command, which a
+    # lock-step node takes as one more sample (64 fallbacks and 6 skipped readings in the paper
+    # run over hil-ipc, the breakdowns at other times). A node process must give what the node
+    # in this process gives, frame for frame.
+    from hil.bus import parse_bus
+    from hil.loop import RunConfig, run
+    from hil.nodes import NodeProcess
+    spec = "hil-ipc:t-ls-" + str(time.monotonic_ns())
+    node = NodeProcess(parse_bus(spec), clock="lockstep", temperature_c=23.0)
+    try:
+        hello = node.wait_ready()
+        sim = hello.split("simulation channel ", 1)[1].split(",", 1)[0].strip()
+        kw = dict(reference="sine:5:1:6", duration_s=1.2, faults=["3@max>0.3"], progress=False)
+        ext = run(RunConfig(bus=spec, node="external", sim=sim, out=str(tmp_path / "ext"), **kw))
+    finally:
+        node.close()
+    own = run(RunConfig(out=str(tmp_path / "own"), **kw))
+    assert ext["status"] == own["status"] == "completed", ext["error"]
+    assert ext["link"]["blind"] == ext["link"]["skipped"] == 0, ext["link"]
+    assert ext["tracking"] == own["tracking"] and ext["faults"] == own["faults"]
+    assert ext["bus"]["tx_frames"] == own["bus"]["tx_frames"] == 3000 + 2     # the commands, START and STOP
+
+
 # -- property-based: nothing a frame or a request holds can break the node -----------------------
 
 CMD_T = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)

@@ -186,6 +186,7 @@ def summary(m: dict, out: str) -> str:
     for bf in m.get("bus_faults") or []:
         lines.append(f"  bus fault {bf['spec']}: {bf['count']} injected")
     lat = ti.get("latency_us") or {}
+    flat = ti.get("latency_from_frame_us") or {}
     if r.get("clock") == "realtime":
         node = m.get("node") or {}
         # the real-time clock's figures of merit: what the node saw late, and how long the
@@ -193,7 +194,9 @@ def summary(m: dict, out: str) -> str:
         lines.append(f"  real time: {ti.get('deadline_misses')} of {ti['steps']} samples missed "
                      f"({100 * (ti.get('miss_rate') or 0):.2f}%), node: {node.get('late_commands')} late commands, "
                      f"{node.get('clock_slips')} clock slips; latency p50 {_f(lat.get('p50'), '{:.0f}')} µs, "
-                     f"p99 {_f(lat.get('p99'), '{:.0f}')} µs, max {_f(lat.get('max'), '{:.0f}')} µs")
+                     f"p99 {_f(lat.get('p99'), '{:.0f}')} µs, max {_f(lat.get('max'), '{:.0f}')} µs"
+                     + (f" (from the reading's bus time: p99 {_f(flat.get('p99'), '{:.0f}')} µs, "
+                        f"max {_f(flat.get('max'), '{:.0f}')} µs)" if flat else ""))
     v = m.get("verdict") or {}
     if v:
         bad = [c for c in v.get("checks", []) if not c["passed"]]
