@@ -18,6 +18,25 @@ the ratio of misses bench/bare. Targets (issue 12): misses at most 2x the bare l
 latency under 150 µs.
 
     .venv/bin/python benchmarks/bench_realtime.py [--duration 10] [--rounds 2] [--json FILE]
+
+Soak (issue 22: real time for as long as a run lasts, not only for 10 s):
+
+    .venv/bin/python benchmarks/bench_realtime.py --soak [SECONDS]     (default 600)
+
+runs ``hil run --realtime --reference sine:10:1:6 --fault none`` (MPC + FDeSMO, records on,
+SCHED_FIFO where permitted) for SECONDS, and the bare loop for SECONDS/2 before it and
+SECONDS/2 after it (so both sides see the same stretch of the shared machine),
+each as a process of its own so that this script can read the memory of every process of
+the side (the bench or the bare loop, the node, the records writer) from outside, every
+2 s. Figures per side: misses per 10^4 (the node's count), the miss events (a run of
+consecutive samples at which the node held something other than the answer to the
+sample before, found the same way for both sides: by the counter each NODE_SENSOR
+echoes) and the share of them at the most frequent phase of the node's 100 ms heartbeat
+(NODE_STATUS/NODE_TEMPS go out at Sample ≡ 0 mod 250; target: no phase over 5 %),
+latency p50/p99/max from the reading taken and from the reading's bus time (on hil-ipc
+the node's send time), the node's clock slips and watchdog trips (target 0), and the RSS
+of each process at 1 min and at the end (target: growth under 10 %). ``run_all.py`` runs
+it at 2 min.
 """
 from __future__ import annotations
 
@@ -45,6 +64,51 @@ from hil.loop import RunConfig, run  # noqa: E402
 from hil.nodes import NodeProcess  # noqa: E402
 
 TS = 1 / 2500
+HEARTBEAT = 250          # the node's NODE_STATUS/NODE_TEMPS period in samples (Sample ≡ 0 mod 250)
+# the phases at which a heartbeat that cost the bench its answer shows: the miss is at the
+# reading after the heartbeat's (Sample ≡ 1; before issue 22, 600 of 722 events were there)
+HEARTBEAT_PHASES = (0, 1, 2)
+SOAK_REFERENCE = "sine:10:1:6"
+
+
+def miss_events(samples: np.ndarray) -> dict:
+    """Strict misses (samples at which the node held something other than the answer to the
+    sample before) as events (runs of consecutive samples), and how the events fall on the
+    heartbeat's phase (the first sample of each event, mod HEARTBEAT)."""
+    samples = np.asarray(samples, dtype=np.int64)
+    if not samples.size:
+        return {"misses": 0, "events": 0, "top_phase": None, "top_phase_share": 0.0, "heartbeat_share": 0.0,
+                "samples": []}
+    samples.sort()
+    starts = samples[np.r_[True, np.diff(samples) > 1]]
+    counts = np.bincount(starts % HEARTBEAT, minlength=HEARTBEAT)
+    top = int(np.argmax(counts))
+    return {"misses": int(samples.size), "events": int(starts.size), "top_phase": top,
+            "top_phase_share": float(counts[top] / starts.size),
+            "heartbeat_share": float(counts[list(HEARTBEAT_PHASES)].sum() / starts.size), "samples": samples.tolist()}
+
+
+def log_misses(path) -> np.ndarray:
+    """The Sample of every strict miss in a bench's bus log: a reading whose echoed counter is
+    not that of the bench's answer to the reading before (the first BENCH_CMD logged after
+    it). A fallback the node held instead of the answer, or no answer at all (the bench took
+    two readings at once and answered the newer), is a miss: the bench's own count
+    (hil.period) by the log alone."""
+    import can
+    unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
+    out, answer, started = [], None, False
+    for m in can.LogReader(str(path)):
+        if m.arbitration_id == P.ID_CMD and not m.is_rx:
+            if answer == "due":
+                answer = m.data[0]
+        elif m.arbitration_id == P.ID_SENSOR and m.is_rx:
+            v = unpack(bytes(m.data))
+            if v is None or v[1] != P.STATE_RUNNING:
+                continue
+            if started and v[0] != answer:
+                out.append(v[5])
+            started, answer = True, "due"
+    return np.array(out, dtype=np.int64)
 
 
 def bare(duration_s: float, sched: str) -> dict:
@@ -66,6 +130,9 @@ def bare(duration_s: float, sched: str) -> dict:
         pack = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS).raw_pack
         n = int(round(duration_s / TS))
         lat = np.full(n, np.nan)
+        flat = np.full(n, np.nan)
+        missed = []
+        answer = False         # the counter of the answer to the latest reading (False: no reading yet)
         hyg.apply()
         bus.send(P.fd_frame(P.ID_CONTROL, start))
         counter, k, sample0 = 0, 0, None
@@ -87,11 +154,18 @@ def bare(duration_s: float, sched: str) -> dict:
             v = vs[-1]                      # answer the newest, as the bench does
             if sample0 is None:
                 sample0 = v[5]
+            for w in vs:                    # the same strict count as log_misses
+                if answer is not False and w[0] != answer:
+                    missed.append(w[5])
+                answer = None               # not answered (a newer reading came with it)...
             counter = (counter + 1) & 0xFF
             bus.send(P.fd_frame(P.ID_CMD, pack(counter, 0x7E, *([30000] * 8))))
+            answer = counter                # ...but the newest is
             k = v[5] - sample0 + 1
             if k - 1 < n:
                 lat[k - 1] = perf() - t_rx
+                flat[k - 1] = time.time() - link.stamps[-1]
+            link.after()
             last_rx = t_rx
         hyg.release()
         bus.send(P.fd_frame(P.ID_CONTROL, stop))
@@ -100,8 +174,10 @@ def bare(duration_s: float, sched: str) -> dict:
         bus.shutdown()
         node.close()
     us = lat[np.isfinite(lat)] * 1e6
-    return {"samples": k, "misses": truth["late_commands"], "latency": _pct(us), "node_timer": truth.get("timer"),
-            "hygiene": hyg.report}
+    return {"samples": k, "misses": truth["late_commands"], "latency": _pct(us),
+            "latency_from_frame": _pct(flat[np.isfinite(flat)] * 1e6), "node_timer": truth.get("timer"),
+            "clock_slips": truth.get("clock_slips"), "watchdog_trips": truth.get("watchdog_trips"),
+            "miss_events": miss_events(np.array(missed)), "hygiene": hyg.report}
 
 
 def bench(duration_s: float, sched: str) -> dict:
@@ -122,13 +198,206 @@ def _pct(us: np.ndarray) -> dict:
     return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
 
 
+# -- soak ------------------------------------------------------------------------------------
+def _tree(root: int) -> dict:
+    """pid -> label ("bench"/"bare", "node", "writer") of ``root`` and its descendants."""
+    out, todo = {}, [root]
+    while todo:
+        pid = todo.pop()
+        try:
+            cmd = open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace")
+            kids = []
+            for task in os.listdir(f"/proc/{pid}/task"):
+                kids += open(f"/proc/{pid}/task/{task}/children").read().split()
+        except OSError:
+            continue
+        label = "node" if " node " in cmd else "writer" if "hil.writer" in cmd else None
+        if pid == root:
+            label = "root"
+        if label:
+            out[pid] = label
+        todo += [int(k) for k in kids]
+    return out
+
+
+def _rss_kb(pid: int) -> tuple | None:
+    """(resident, of it private) in kB: VmRSS and RssAnon (not shared memory nor files)."""
+    got = {}
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith(("VmRSS:", "RssAnon:")):
+                got[line.split(":")[0]] = int(line.split()[1])
+    except OSError:
+        return None
+    return (got["VmRSS"], got.get("RssAnon")) if "VmRSS" in got else None
+
+
+def soak_side(side: str, seconds: float, every_s: float = 2.0) -> dict:
+    """One side of the soak in a process of its own; its processes' RSS read every
+    ``every_s`` from here. Returns the side's figures."""
+    import subprocess
+    with tempfile.TemporaryDirectory() as d:
+        if side == "bench":
+            cmd = [sys.executable, "-m", "hil", "run", "--realtime", "--reference", SOAK_REFERENCE, "--fault", "none",
+                   "--duration", f"{seconds:g}", "--max-duration", f"{max(seconds, 600):g}", "--out", d, "--quiet"]
+        else:
+            cmd = [sys.executable, __file__, "--soak-bare", f"{seconds:g}", "--json", f"{d}/bare.json"]
+        env = {**os.environ, "CI": "1"}
+        t_start = time.monotonic()
+        proc = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[1], env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT)
+        samples = []        # (t from the side's start, {label: rss kB})
+        t0 = None
+        while proc.poll() is None:
+            time.sleep(every_s)
+            tree = _tree(proc.pid)
+            labels = set(tree.values())
+            if t0 is None and {"node"} <= labels and (side == "bare" or "writer" in labels):
+                t0 = time.monotonic()      # every process of the side is up: the run starts about now
+            if t0 is not None:
+                samples.append((time.monotonic() - t0, {lab: _rss_kb(pid) for pid, lab in tree.items()}))
+        output = proc.stdout.read().decode(errors="replace")
+        wall = time.monotonic() - t_start
+        if side == "bench":
+            try:
+                m = json.loads((Path(d) / "metrics.json").read_text())
+            except (OSError, ValueError):
+                raise SystemExit(f"soak: the bench run left no metrics.json:\n{output[-2000:]}")
+            events = miss_events(log_misses(Path(d) / "bus.blf")) if (Path(d) / "bus.blf").is_file() else {}
+            node = m.get("node") or {}
+            r = {"status": m["status"], "error": m.get("error"), "samples": m["timing"]["steps"],
+                 "misses": node.get("late_commands"), "miss_events": events,
+                 "latency": m["timing"].get("latency_us") or {},
+                 "latency_from_frame": m["timing"].get("latency_from_frame_us") or {},
+                 "clock_slips": node.get("clock_slips"), "watchdog_trips": node.get("watchdog_trips"),
+                 "frames_lost": (m.get("records") or {}).get("bus_log_frames_lost"),
+                 "sched": ((m["timing"].get("hygiene") or {}).get("bench") or {}).get("sched")}
+        else:
+            try:
+                r = json.loads((Path(d) / "bare.json").read_text())
+            except (OSError, ValueError):
+                raise SystemExit(f"soak: the bare loop left no figures:\n{output[-2000:]}")
+            r["status"] = "completed" if r["samples"] >= int(seconds / TS) else "short"
+            r["sched"] = (r.get("hygiene") or {}).get("sched")
+    first_t = 60.0 if seconds >= 120 else seconds / 3
+    rss = {}
+    for lab in ("root", "node", "writer"):
+        series = [(t, v[lab]) for t, v in samples if v.get(lab)]
+        if not series:
+            continue
+        at1 = next((x for t, x in series if t >= first_t), series[-1][1])
+        end = ([x for t, x in series if t <= seconds - every_s] or [series[-1][1]])[-1]
+        rss[side if lab == "root" else lab] = {"first_kb": at1[0], "end_kb": end[0], "growth": end[0] / at1[0] - 1,
+                                                "private_first_kb": at1[1], "private_end_kb": end[1],
+                                                "first_at_s": first_t}
+    r.update({"rss": rss, "wall_s": wall, "seconds": seconds})
+    return r
+
+
+def _merge_bare(a: dict, b: dict, seconds: float) -> dict:
+    """The bare loop's two halves as one side: counts added, latency percentiles of the
+    halves' (their median for p50/p99, the larger max), RSS of the first half's start and
+    the second half's end."""
+    out = {"status": "completed" if a["status"] == b["status"] == "completed" else "short",
+           "samples": a["samples"] + b["samples"], "misses": a["misses"] + b["misses"], "sched": a.get("sched"),
+           "clock_slips": (a.get("clock_slips") or 0) + (b.get("clock_slips") or 0),
+           "watchdog_trips": (a.get("watchdog_trips") or 0) + (b.get("watchdog_trips") or 0),
+           "halves": [a, b], "seconds": seconds}
+    for key in ("latency", "latency_from_frame"):
+        la, lb = a.get(key) or {}, b.get(key) or {}
+        out[key] = {q: (max if q == "max" else lambda x, y: (x + y) / 2)(la[q], lb[q]) for q in la if q in lb}
+    ea, eb = a.get("miss_events") or {}, b.get("miss_events") or {}
+    out["miss_events"] = miss_events(np.array(ea.get("samples", []) + eb.get("samples", [])))
+    out["rss"] = {}
+    for proc in a["rss"]:
+        if proc in b["rss"]:
+            f, e = a["rss"][proc], b["rss"][proc]
+            out["rss"][proc] = {"first_kb": f["first_kb"], "end_kb": e["end_kb"], "growth": e["end_kb"] / f["first_kb"] - 1,
+                                "private_first_kb": f["private_first_kb"], "private_end_kb": e["private_end_kb"],
+                                "first_at_s": f["first_at_s"], "note": "first half's process, then the second's"}
+    return out
+
+
+def soak_report(seconds: float, sides: dict) -> None:
+    rows = []
+    for side in ("bare", "bench"):
+        r = sides[side]
+        ev = r.get("miss_events") or {}
+        lat, fl = r.get("latency") or {}, r.get("latency_from_frame") or {}
+        rows.append([side, r["status"], r.get("sched") or "-", r["samples"], f"{1e4 * r['misses'] / max(r['samples'], 1):.1f}",
+                     ev.get("events", "-"), f"{100 * ev.get('top_phase_share', 0):.1f} % (phase {ev.get('top_phase')})",
+                     f"{100 * ev.get('heartbeat_share', 0):.1f} %",
+                     " / ".join(f"{lat.get(q, float('nan')):.0f}" for q in ("p50", "p99", "max")),
+                     " / ".join(f"{fl.get(q, float('nan')):.0f}" for q in ("p50", "p99", "max")),
+                     r.get("clock_slips"), r.get("watchdog_trips")])
+    print(table(rows, ["side", "status", "scheduling", "samples", "misses/1e4", "miss events", "top heartbeat phase",
+                       "at the heartbeat (phases 0-2)", "latency p50/p99/max µs", "from bus time p50/p99/max µs", "clock slips", "watchdog trips"]))
+    print()
+    rows = [[side, proc, f"{v['first_kb'] / 1024:.1f}", f"{v['end_kb'] / 1024:.1f}", f"{100 * v['growth']:+.1f} %",
+             f"{(v['private_first_kb'] or 0) / 1024:.1f} -> {(v['private_end_kb'] or 0) / 1024:.1f}"]
+            for side in ("bare", "bench") for proc, v in sides[side]["rss"].items()]
+    first = sides["bench"]["rss"].get("bench", {}).get("first_at_s", 60)
+    print(table(rows, ["side", "process", f"RSS at {first:g} s MB", "RSS at the end MB", "growth",
+                       "of it private (RssAnon) MB"]))
+    b, a = sides["bench"], sides["bare"]
+    ratio = (b["misses"] / max(b["samples"], 1)) / max(a["misses"] / max(a["samples"], 1), 0.5 / max(a["samples"], 1))
+    growth = max((v["growth"] for v in b["rss"].values()), default=float("nan"))
+    print(f"\nsoak of {seconds:g} s: the bench, and the bare loop for half that before it and half after; the "
+          f"bench is `hil run --realtime --reference "
+          f"{SOAK_REFERENCE} --fault none` (MPC + FDeSMO, records on). Targets: run completed, bench/bare misses <= 2, "
+          "no heartbeat phase over 5 % of the miss events, latency p99 < 150 µs, 0 watchdog trips, RSS growth "
+          "under 10 %.")
+    ev = b.get("miss_events") or {}
+    figures("soak", [
+        {"figure": f"{seconds:g} s real-time run completed (1 = yes)", "value": int(b["status"] == "completed"),
+         "unit": "", "target": ">= 1"},
+        {"figure": "soak: bench misses / bare loop's", "value": ratio, "unit": "x", "target": "<= 2"},
+        {"figure": "soak: bench misses", "value": 1e4 * b["misses"] / max(b["samples"], 1), "unit": "per 1e4"},
+        {"figure": "soak: bare loop misses", "value": 1e4 * a["misses"] / max(a["samples"], 1), "unit": "per 1e4"},
+        {"figure": "soak: bench miss events at the top heartbeat phase", "value": 100 * ev.get("top_phase_share", 0),
+         "unit": "%", "target": "<= 5"},
+        {"figure": "soak: bare loop miss events at the top heartbeat phase",
+         "value": 100 * (a.get("miss_events") or {}).get("top_phase_share", 0), "unit": "%"},
+        {"figure": "soak: bench miss events at the heartbeat itself (phases 0-2 of 250)",
+         "value": 100 * ev.get("heartbeat_share", 0), "unit": "%", "target": "<= 5"},
+        {"figure": "soak: bench latency p99", "value": (b.get("latency") or {}).get("p99"), "unit": "µs",
+         "target": "<= 150"},
+        {"figure": "soak: bench latency from the reading's bus time, p99",
+         "value": (b.get("latency_from_frame") or {}).get("p99"), "unit": "µs"},
+        {"figure": "soak: node watchdog trips (bench side)", "value": b.get("watchdog_trips") or 0, "unit": "",
+         "target": "<= 0"},
+        {"figure": "soak: node clock slips (bench side)", "value": b.get("clock_slips") or 0, "unit": ""},
+        {"figure": "soak: RSS growth from 1 min to the end, largest of bench, node, writer", "value": 100 * growth,
+         "unit": "%", "target": "<= 10"},
+    ])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=quick(10.0, 0.5), help="seconds per side and round (default 10)")
     ap.add_argument("--rounds", type=int, default=quick(2, 1), help="alternated rounds per mode (default 2)")
     ap.add_argument("--modes", default=quick("other,fifo", "other"), help="scheduling modes (default other,fifo)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--soak", type=float, nargs="?", const=600.0, default=None, metavar="SECONDS",
+                    help="soak: the bare loop and then the bench for SECONDS each (default 600; see the module doc)")
+    ap.add_argument("--soak-bare", type=float, default=None, help=argparse.SUPPRESS)   # one soak side's process
     a = ap.parse_args()
+    if a.soak_bare is not None:
+        r = bare(a.soak_bare, "fifo")
+        Path(a.json).write_text(json.dumps(r))
+        return
+    if a.soak is not None:
+        seconds = quick(a.soak, 4.0)
+        # the bare loop's minutes bracket the bench's (half before, half after), so that both
+        # sides see the same stretch of this shared machine
+        first = soak_side("bare", seconds / 2)
+        sides = {"bench": soak_side("bench", seconds)}
+        sides["bare"] = _merge_bare(first, soak_side("bare", seconds / 2), seconds)
+        soak_report(seconds, sides)
+        if a.json:
+            Path(a.json).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "seconds": seconds, **sides},
+                                               indent=1))
+        return
     results = {}
     for mode in a.modes.split(","):
         rs = {"bare": [], "bench": []}

@@ -10,7 +10,7 @@ shows. Every ratio in it is measured within one benchmark's run, against the flo
 names, so it holds on a noisy shared machine where absolute times move by ±30 %.
 
 ``--quick`` runs every benchmark on tiny sizes: the test suite does that to check that
-each still runs and reports (its figures mean nothing). A full pass takes about 8 minutes
+each still runs and reports (its figures mean nothing). A full pass takes about 13 minutes
 on 2 cores; keep the machine otherwise idle for it.
 """
 from __future__ import annotations
@@ -37,6 +37,7 @@ BENCHMARKS = {
     "identify": "bench_identify.py",
     "campaign": "bench_campaign.py",
     "realtime": "bench_realtime.py",
+    "soak": ["bench_realtime.py", "--soak", "120"],     # issue 22: 2 min here (the benchmark's own default: 10)
     "kill_campaign": "kill_campaign.py",
 }
 
@@ -89,7 +90,8 @@ def main(argv=None) -> int:
             env = {**os.environ, "CI": "1", "HIL_BENCH_JSON": str(fig), "HIL_BENCH_QUICK": "1" if a.quick else "0"}
             t0 = time.perf_counter()
             with log.open("w", encoding="utf-8") as f:
-                rc = subprocess.run([sys.executable, str(HERE / BENCHMARKS[name])], cwd=ROOT, env=env, stdout=f,
+                script, *args = [BENCHMARKS[name]] if isinstance(BENCHMARKS[name], str) else BENCHMARKS[name]
+                rc = subprocess.run([sys.executable, str(HERE / script), *args], cwd=ROOT, env=env, stdout=f,
                                     stderr=subprocess.STDOUT).returncode
             wall = time.perf_counter() - t0
             got = json.loads(fig.read_text()) if fig.is_file() else None
