@@ -414,10 +414,22 @@ class _Backlog:
             return False
 
     def _set(self, idle: bool) -> bool:
+        """Every thread of the writer (rerun writes from threads of its own, started before
+        this; a policy set with pid 0 is the calling thread's only)."""
+        policy = os.SCHED_IDLE if idle else os.SCHED_OTHER
         try:
-            os.sched_setscheduler(0, os.SCHED_IDLE if idle else os.SCHED_OTHER, os.sched_param(0))
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            tids = [0]
+        try:
+            os.sched_setscheduler(0, policy, os.sched_param(0))
         except OSError:
             return False
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, policy, os.sched_param(0))
+            except OSError:
+                pass          # a thread that has just ended
         self.idle = idle
         return True
 

@@ -313,7 +313,10 @@ def test_the_writer_runs_idle_until_its_frame_ring_fills_and_then_catches_up(mon
 
     from hil import writer as W
     calls = []
-    monkeypatch.setattr(os, "sched_setscheduler", lambda pid, policy, param: calls.append(policy))
+    # every thread of the writer, rerun's own included (pid 0 is the calling thread only)
+    threads = []
+    monkeypatch.setattr(os, "sched_setscheduler",
+                        lambda pid, policy, param: calls.append(policy) if pid == 0 else threads.append((pid, policy)))
     monkeypatch.setattr(W._Backlog, "_can_return", staticmethod(lambda: True))
 
     class Ring:
@@ -327,6 +330,8 @@ def test_the_writer_runs_idle_until_its_frame_ring_fills_and_then_catches_up(mon
         b.update()
         assert b.idle is idle, (put, taken)
     assert calls == [os.SCHED_IDLE, os.SCHED_OTHER, os.SCHED_IDLE]
+    tids = {int(t) for t in os.listdir("/proc/self/task")}
+    assert {pid for pid, _ in threads} == tids and [p for pid, p in threads if pid == min(tids)] == calls
     b.release()                                           # the run is over: back to normal to finish
     assert not b.idle and calls[-1] == os.SCHED_OTHER
     monkeypatch.setattr(W._Backlog, "_can_return", staticmethod(lambda: False))
@@ -516,3 +521,12 @@ def test_the_item_ring_wraps_many_times_under_a_bursty_consumer_and_loses_nothin
         ring.head = ring.buf = None
         shm.close()
         shm.unlink()
+
+
+def test_a_bus_log_that_lost_frames_says_so_in_the_summary():
+    from hil.commands.run import summary
+    m = {"status": "completed", "run": {"clock": "realtime"}, "timing": {"steps": 10},
+         "records": {"bus_log": "bus.blf", "bus_log_frames_lost": 188543}}
+    assert "the bus log lost 188543 frames" in summary(m, "runs/x")
+    m["records"]["bus_log_frames_lost"] = 0
+    assert "lost" not in summary(m, "runs/x")

@@ -208,6 +208,10 @@ def summary(m: dict, out: str) -> str:
             if m.get("status") != "completed":
                 why.insert(0, f"the run did not complete ({m.get('status')})")
             lines.append("  verdict: FAIL: " + "; ".join(why))
+    lost = (m.get("records") or {}).get("bus_log_frames_lost")
+    if lost:
+        lines.append(f"  records: the bus log lost {lost} frames: the records writer fell a whole ring behind "
+                     "(it runs on the CPU time the bench and the node leave; a machine with none to spare)")
     log = (m.get("records") or {}).get("bus_log", "bus.blf")
     lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/{log}   view: hil view {out}")
     return "\n".join(lines)
