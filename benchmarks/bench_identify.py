@@ -19,7 +19,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _util import figures, quick, table  # noqa: E402
 
-from hil.loop import RunConfig, run  # noqa: E402
+from hil.run import RunConfig, run  # noqa: E402
 
 CODE = ("import sys, time; from hil.identify import identify, load_sweep; "
         "sw = [load_sweep(p) for p in sys.argv[2:]]; t = time.perf_counter(); "

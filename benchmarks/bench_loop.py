@@ -1,6 +1,6 @@
 """Lock-step steps per second of the whole bench loop (node, codec, the default in-process
 bus hil-local through python-can's Bus API, recording and bus log in the loop) next to the
-same computation called directly (hil.offline.simulate: physics + controller, no bus),
+same computation called directly (hil.run.offline.simulate: physics + controller, no bus),
 measured in the same run.
 
 A last row measures the transport floor: only the two frames of a period (BENCH_CMD
@@ -24,10 +24,10 @@ from _util import figures, quick, table  # noqa: E402
 import can  # noqa: E402
 
 from firmware_model import protocol as P  # noqa: E402
-from hil.loop import RunConfig, build_controller, run  # noqa: E402
-from hil.recorder import BusLog  # noqa: E402
-from hil.offline import simulate  # noqa: E402
-from hil.references import reference  # noqa: E402
+from hil.run.engine import RunConfig, build_controller, run  # noqa: E402
+from hil.records.recording import BusLog  # noqa: E402
+from hil.run.offline import simulate  # noqa: E402
+from hil.run.references import reference  # noqa: E402
 from controllers.model import ModelDescription  # noqa: E402
 
 TS = 1 / 2500
@@ -110,7 +110,7 @@ def records_off(duration: float) -> float:
     """Steps/s of the MPC lock-step loop with the records' writing taken out (the recording
     chunks and the bus log's batches are dropped instead of written): what the records
     cost the loop."""
-    from hil import writer
+    from hil.records import process as writer
     saved = writer.RecordWriter.samples, BusLog.flush
 
     def no_samples(self, k):

@@ -57,11 +57,11 @@ import numpy as np  # noqa: E402
 
 from firmware_model import protocol as P  # noqa: E402
 from firmware_model.rt import Hygiene, machine_cpus  # noqa: E402
-from hil.bus import open_bus, parse_bus  # noqa: E402
-from hil.clocks import SPIN_S, Link  # noqa: E402
-from hil.period import LinkStats  # noqa: E402
-from hil.loop import RunConfig, run  # noqa: E402
-from hil.nodes import NodeProcess  # noqa: E402
+from hil.interfaces.spec import open_bus, parse_bus  # noqa: E402
+from hil.run.clocks import SPIN_S, Link  # noqa: E402
+from hil.run.period import LinkStats  # noqa: E402
+from hil.run import RunConfig, run  # noqa: E402
+from hil.run.nodes import NodeProcess  # noqa: E402
 
 TS = 1 / 2500
 HEARTBEAT = 250          # the node's NODE_STATUS/NODE_TEMPS period in samples (Sample ≡ 0 mod 250)
@@ -93,7 +93,7 @@ def log_misses(path) -> np.ndarray:
     not that of the bench's answer to the reading before (the first BENCH_CMD logged after
     it). A fallback the node held instead of the answer, or no answer at all (the bench took
     two readings at once and answered the newer), is a miss: the bench's own count
-    (hil.period) by the log alone."""
+    (hil.run.period) by the log alone."""
     import can
     unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
     out, answer, started = [], None, False
@@ -142,7 +142,7 @@ def bare(duration_s: float, sched: str) -> dict:
         link = Link(bus, pump=None, log=lambda m: None, on_other=lambda m: None, stats=stats, realtime=True, ts=TS)
         last_rx = None
         while k < n and perf() < t_end:
-            # the bench's own wait (hil.clocks): blocked until SPIN_S before the reading is due, then polling
+            # the bench's own wait (hil.run.clocks): blocked until SPIN_S before the reading is due, then polling
             now = perf()
             timeout = 0.1 if last_rx is None else max(last_rx + 1.5 * TS - now, 0.0)
             spin = 0.0 if last_rx is None else timeout - max(last_rx + TS - SPIN_S - now, 0.0)
@@ -211,7 +211,7 @@ def _tree(root: int) -> dict:
                 kids += open(f"/proc/{pid}/task/{task}/children").read().split()
         except OSError:
             continue
-        label = "node" if " node " in cmd else "writer" if "hil.writer" in cmd else None
+        label = "node" if " node " in cmd else "writer" if "hil.records.process" in cmd else None
         if pid == root:
             label = "root"
         if label:

@@ -10,7 +10,7 @@ benchmarks say how far a figure is from its target; this says what it is made of
 * loop: one lock-step period of the MPC paper run split into the in-process node, the
   bench's receive, its accounting, the controller, the command's encoding, the send and
   the records, in µs (each part timed by a wrapper whose own cost, measured in the same
-  run, is taken off), next to the same computation without bus (hil.offline.simulate).
+  run, is taken off), next to the same computation without bus (hil.run.offline.simulate).
 * case: what a campaign case costs around its loop (records opened and closed, the
   node, metrics), in ms and in % of the loop.
 * campaign: ``hil campaign run campaigns/paper.toml`` with 1 and 2 jobs as timelines
@@ -119,9 +119,9 @@ import numpy, scipy, can, rerun, numba
 t["floor"] = time.perf_counter()
 import firmware_model.physics
 t["first_kernels"] = time.perf_counter()
-import hil.loop, hil.cli
+import hil.run.engine, hil.cli
 t["hil"] = time.perf_counter()
-from hil.loop import RunConfig, run
+from hil.run import RunConfig, run
 d = tempfile.mkdtemp()
 t0 = time.perf_counter()
 m = run(RunConfig(out=d, progress=False))
@@ -179,10 +179,10 @@ def loop(duration: float) -> str:
     from controllers.ftc import FaultTolerantController
     from controllers.model import ModelDescription
     from firmware_model.node import VirtualNode
-    from hil import clocks, loop as L
-    from hil.offline import simulate
-    from hil.period import Period
-    from hil.references import reference
+    from hil.run import clocks, engine as L
+    from hil.run.offline import simulate
+    from hil.run.period import Period
+    from hil.run.references import reference
     with tempfile.TemporaryDirectory() as d:
         L.run(L.RunConfig(out=f"{d}/warm", progress=False, duration_s=duration))      # warm
         tm = Timer()
@@ -216,7 +216,7 @@ def loop(duration: float) -> str:
             ("the command: channel volts, DAC codes, BENCH_CMD encode", command),
             ("the send (hil-local send, bus log append)", send),
             ("records between periods (rerun chunks, BLF batches, progress)", periodic),
-            ("the clock's own loop (hil.clocks.lockstep)", rest)]
+            ("the clock's own loop (hil.run.clocks.lockstep)", rest)]
     ref = reference("paper", ts=TS, duration_s=duration, preview=12).values
     ctrl_direct = L.build_controller(L.RunConfig(), ModelDescription(), TS)
     t0 = time.perf_counter()
@@ -226,7 +226,7 @@ def loop(duration: float) -> str:
     table_rows.append(("**one period**", f"**{us(loop_net):.2f}**", "100 %"))
     return (f"{n} periods of the MPC paper run (warm process); wrapper cost {1e6 * tm.own:.2f} µs a call, "
             f"taken off. {us(loop_net):.1f} µs a period is {TS / (loop_net / n):.1f}x real time; the same "
-            f"physics and controller without bus, codec, firmware or records (hil.offline.simulate) take "
+            f"physics and controller without bus, codec, firmware or records (hil.run.offline.simulate) take "
             f"{1e6 * direct:.1f} µs a step ({TS / direct:.1f}x real time): the loop is "
             f"{(loop_net / n) / direct:.2f}x it.\n\n" + md(["part of the period", "µs", "share"], table_rows))
 
@@ -235,9 +235,9 @@ def loop(duration: float) -> str:
 def case(repeats: int) -> str:
     import rerun as rr
 
-    from hil import loop as L
-    from hil import recorder as R
-    from hil import writer as W
+    from hil.run import engine as L
+    from hil.records import recording as R
+    from hil.records import process as W
     keys = []
     with tempfile.TemporaryDirectory() as d:
         L.run(L.RunConfig(out=f"{d}/warm", progress=False, temperature_c=40.0))
@@ -366,8 +366,8 @@ def realtime(duration: float, sched: str) -> str:
 
     from controllers.ftc import FaultTolerantController
     from controllers.tracking import MPC
-    from hil import clocks, loop as L
-    from hil.period import Period
+    from hil.run import clocks, engine as L
+    from hil.run.period import Period
     tm = Timer()
     tm.keep_samples = True
     tm.wrap(Period, "reading", "reading")

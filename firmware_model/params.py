@@ -12,7 +12,7 @@ Decisions on the paper's traps (DESIGN.md):
   24 % wide with a branch that slopes downwards, which no stack does.
 * Trap 2, stroke. Every channel is limited to 0-100 V (the stack's limit), so the
   stroke is about 7 µm at 22 °C, not the 10 µm of the text. The reference profiles
-  of the bench default to 10-90 % of the 22 °C stroke (see hil.references); the
+  of the bench default to 10-90 % of the 22 °C stroke (see hil.run.references); the
   paper's literal 1-10 µm stays available and saturates, which the bench reports.
 * Trap 8, psi(T). Only Fig. 3 describes it. The default is a monotone cubic (PCHIP)
   through psi = 1.030, 1.000, 1.004, 1.071, 1.150 at 19, 22, 23, 40, 60 °C, with

@@ -1,3 +1,3 @@
-from .cli import entry
+from hil.cli import entry
 
 entry()

@@ -22,7 +22,7 @@ import argparse  # noqa: E402
 import importlib  # noqa: E402
 import sys  # noqa: E402
 
-from .errors import ConfigError, HilError  # noqa: E402
+from hil.errors import ConfigError, HilError  # noqa: E402
 
 SUBCOMMANDS = ("run", "node", "view", "campaign", "identify", "export", "compare")
 
@@ -30,7 +30,7 @@ SUBCOMMANDS = ("run", "node", "view", "campaign", "identify", "export", "compare
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="piezo-hil: HIL bench for fault-tolerant control of "
                                      "distributed piezoelectric stack actuators")
-    from . import versions
+    from hil import versions
     v = versions()
     parser.add_argument("--version", action="version", version=f"hil {v['hil']} (protocol: DBC {v['dbc']})")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -4,7 +4,7 @@ and get pytest's reports (JUnit with ``--junitxml``, -k selection, parametrisati
 Registered through the ``pytest11`` entry point of piezo-hil: installed, pytest loads it
 by itself. Fixtures:
 
-* ``hil_run(**options)``: one run (the options of ``hil.loop.RunConfig``: controller,
+* ``hil_run(**options)``: one run (the options of ``hil.run.engine.RunConfig``: controller,
   observer, temperature_c, reference, faults, limits, ...) into a fresh folder under
   pytest's tmp_path; returns its metrics.json as a dict, with ``m["out"]`` its folder.
   ``progress`` is off unless asked for.
@@ -28,7 +28,7 @@ import pytest
 
 @pytest.fixture
 def hil_run(tmp_path):
-    from .loop import RunConfig, run
+    from hil.run import RunConfig, run
     count = [0]
 
     def _run(**options):
@@ -73,7 +73,7 @@ def hil_node():
 def hil_campaign(tmp_path):
     from pathlib import Path
 
-    from .campaign import run_campaign
+    from hil.campaign.core import run_campaign
     count = [0]
 
     def _campaign(path_or_toml, **options):

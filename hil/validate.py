@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import os
 
-from .errors import ConfigError
+from hil.errors import ConfigError
 
 MAX_DURATION_S = 600.0
 HARD_MAX_DURATION_S = 3 * 3600.0

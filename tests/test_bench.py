@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from firmware_model import protocol as P
-from hil.bus import open_bus, parse_bus
+from hil.interfaces.spec import open_bus, parse_bus
 from hil.cli import main as cli_main
 from hil.errors import BusOpenError, ConfigError
-from hil.loop import RunConfig, run
-from hil.readback import bus_frames, rrd_events, rrd_series
+from hil.run import RunConfig, run
+from hil.records.readback import bus_frames, rrd_events, rrd_series
 
 SCHEMA_KEYS = {
     "run": {"controller", "observer", "temperature_c", "reference", "seed", "clock", "bus", "duration_s"},
@@ -107,7 +107,7 @@ def test_rrd_reads_back_with_rerun_and_matches_the_metrics(paper_run):
 def test_a_recording_cut_inside_a_message_still_reads_up_to_the_cut(paper_run, tmp_path, keep):
     # kill -9 while rerun writes can leave half a message at the end of run.rrd; the
     # readers salvage the complete messages before it (and say so) instead of failing
-    from hil.readback import TruncatedRecordingWarning
+    from hil.records.readback import TruncatedRecordingWarning
     out, _m = paper_run
     full = rrd_series(out / "run.rrd")["/tracking/sensor"]
     data = (out / "run.rrd").read_bytes()
@@ -341,7 +341,7 @@ def test_cli_help_does_not_import_the_engine():
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
     # and the engine itself no longer pulls in scipy.signal
-    r = subprocess.run([sys.executable, "-c", "import sys, hil.loop; print('scipy.signal' in sys.modules)"],
+    r = subprocess.run([sys.executable, "-c", "import sys, hil.run.engine; print('scipy.signal' in sys.modules)"],
                        capture_output=True, text=True, timeout=60)
     assert r.stdout.strip() == "False", r.stderr
 
@@ -476,7 +476,7 @@ def test_compiled_channel_codes_equal_the_calibrations_per_value_conversion():
     # the loop converts the eight channel volts to DAC codes in one compiled call; each code
     # must be Calibration.volts_to_code of its value, clamps at 0 and 100 V included
     from hil.calibration import Calibration
-    from hil.dac import channel_codes
+    from hil.run.dac import channel_codes
     cal = Calibration()
     per_v = cal.volts_to_code(100.0) / 100.0
     rng = np.random.default_rng(3)
@@ -490,7 +490,7 @@ def test_command_codes_record_row_times_u_and_convert_it():
     # the loop's per-period command: volts[k] = row * u (eq. 16), and their DAC codes
     from controllers.ftc import _CHANNEL_ROWS
     from hil.calibration import Calibration
-    from hil.dac import channel_codes, command_codes
+    from hil.run.dac import channel_codes, command_codes
     cal = Calibration()
     per_v = cal.volts_to_code(100.0) / 100.0
     volts = np.full((4, 8), -7.0)
@@ -507,7 +507,7 @@ def test_command_codes_record_row_times_u_and_convert_it():
 @pytest.mark.parametrize("lo, hi", [(-0.76, 0.76), (-1.2e6, 1.2e6), (-3e6, 6e6), (20.0, 26.0), (0.0, 1.0),
                                     (-0.19, 0.44), (3.0, 3.0), (-1e-7, 4e-7), (97.0, 101.0)])
 def test_plot_ranges_hold_the_data_and_two_to_eight_labelled_ticks(lo, hi):
-    from hil.recorder import MAX_TICKS, labelled_ticks, nice_range
+    from hil.records.recording import MAX_TICKS, labelled_ticks, nice_range
     a, b = nice_range(lo, hi)
     assert a <= lo and b >= hi
     assert 2 <= labelled_ticks(a, b) <= MAX_TICKS
@@ -526,8 +526,8 @@ def _blueprint_rows(rrd):
 
 
 def test_recording_opens_on_labelled_axes_a_zoom_of_the_fast_part_and_a_readable_event_list(paper_run):
-    from hil.readback import _chunks, rrd_events
-    from hil.recorder import labelled_ticks
+    from hil.records.readback import _chunks, rrd_events
+    from hil.records.recording import labelled_ticks
     out, m = paper_run
     rows = _blueprint_rows(out / "run.rrd")
     views = {path: r["ViewBlueprint:display_name"][0][0] for path, r in rows.items()
@@ -555,7 +555,7 @@ def test_recording_opens_on_labelled_axes_a_zoom_of_the_fast_part_and_a_readable
 
 
 def test_reading_one_series_back_gives_what_reading_all_gives(paper_run):
-    from hil.readback import rrd_series
+    from hil.records.readback import rrd_series
     out, _ = paper_run
     every = rrd_series(out / "run.rrd")
     one = rrd_series(out / "run.rrd", {"/diagnosis/fault/f_hat"})

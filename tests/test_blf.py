@@ -1,11 +1,11 @@
-"""The bench's own BLF writer (hil.blf) against python-can: the same frames written by
+"""The bench's own BLF writer (hil.records.blf) against python-can: the same frames written by
 ``can.BLFWriter`` and by ``FastBLFWriter`` read back identical with ``can.LogReader``."""
 import can
 import numpy as np
 import pytest
 
 from firmware_model import protocol as P
-from hil.blf import FastBLFWriter
+from hil.records.blf import FastBLFWriter
 
 
 def _frames(n, seed=0):

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.campaign import Results, load, run_campaign
+from hil.campaign.core import Results, load, run_campaign
 from hil.errors import ConfigError
 
 SMALL = """
@@ -245,7 +245,7 @@ reference = "sine:5:1:6"
     assert not (out / "results.jsonl").exists()
     # broken while the campaign runs (after the check, before its case): that case fails, the rest runs
     bad_model.write_text("k_m = 1e7\n")
-    from hil import campaign as C
+    from hil.campaign import core as C
     orig = C.run_case
 
     def breaking(case, out_dir, model=None):
@@ -263,7 +263,7 @@ reference = "sine:5:1:6"
 
 
 def test_results_do_not_depend_on_the_executor(tmp_path, monkeypatch):
-    from hil import campaign as C
+    from hil.campaign import core as C
     camp = write(tmp_path, SMALL)
     run_campaign(camp, tmp_path / "serial", progress=False)
     run_campaign(camp, tmp_path / "jobs2", jobs=2, progress=False)
@@ -325,7 +325,7 @@ def test_killed_campaign_resumes_with_the_same_command_and_loses_nothing(tmp_pat
 
 
 def test_report_builds_the_paper_tables_and_plots(tmp_path, monkeypatch):
-    from hil import report
+    from hil.campaign import report
     preloads = []
     orig = report.preload_plotting
     monkeypatch.setattr(report, "preload_plotting", lambda: preloads.append(1) or orig())
@@ -360,7 +360,7 @@ faults = { none = [], paper = ["3@max>1.4", "5@min>3.1"] }
 def test_report_reads_recordings_on_the_workers_and_falls_back_to_reading_here(tmp_path):
     from concurrent.futures import Future, ThreadPoolExecutor
 
-    from hil import report
+    from hil.campaign import report
     text = """
 [campaign]
 name = "fault-plot"
@@ -413,7 +413,7 @@ def test_a_worker_leaves_without_the_interpreters_teardown_after_its_exit_handle
     ran, torn = tmp_path / "handler_ran", tmp_path / "teardown_ran"
     code = f"""
 import atexit, os
-from hil.campaign import _worker_init
+from hil.campaign.core import _worker_init
 _worker_init(os.getppid())
 atexit.register(lambda: open({str(ran)!r}, "w").write("ran"))
 fd = os.open({str(torn)!r}, os.O_WRONLY | os.O_CREAT)
@@ -433,7 +433,7 @@ keep = Torn()
 
 
 def test_independent_steps_run_as_one_batch_and_dependent_ones_after_what_they_need():
-    from hil.campaign import _waves
+    from hil.campaign.core import _waves
     camp = load(Path(__file__).resolve().parents[1] / "campaigns" / "identify.toml")
     assert [[name for name, _k, _c in w] for w in _waves(camp.steps)] == [["sweeps"], ["model"],
                                                                          ["identified", "nominal"]]

@@ -2,8 +2,8 @@
 import pytest
 
 from hil.cli import main as cli_main
-from hil.loop import RunConfig, run
-from hil.readback import rrd_series
+from hil.run import RunConfig, run
+from hil.records.readback import rrd_series
 
 
 @pytest.fixture(scope="module")

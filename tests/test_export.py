@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from hil.cli import main as cli_main
-from hil.loop import RunConfig, run
-from hil.readback import bus_frames, rrd_series
+from hil.run import RunConfig, run
+from hil.records.readback import bus_frames, rrd_series
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,8 @@ from hypothesis import strategies as st
 
 from controllers.model import PI_THRESHOLDS, ModelDescription
 from hil.cli import main as cli_main
-from hil.identify import IdentificationError, backlash_outputs, identify_logs
-from hil.loop import RunConfig, run
+from hil.identify.core import IdentificationError, backlash_outputs, identify_logs
+from hil.run import RunConfig, run
 
 # a non-default actuator: softer, more damped, another gain and other PI weights
 PLANT = {"k_m": 1.4e7, "b_m": 7000.0, "kd33_m": 1.0,

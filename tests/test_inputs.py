@@ -90,10 +90,10 @@ def test_a_read_only_or_full_disk_gets_one_line_and_keeps_what_was_recorded(caps
 
 
 def test_metrics_are_always_valid_json(tmp_path):
-    from hil.metrics import json_safe
+    from hil.scoring.metrics import json_safe
     bad = {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": float("-inf")}}
     assert json.loads(json.dumps(json_safe(bad), allow_nan=False)) == {"a": None, "b": [1.0, None], "c": {"d": None}}
-    from hil.loop import RunConfig, run
+    from hil.run import RunConfig, run
     run(RunConfig(controller="open-loop", drive="sine:5:10:90", duration_s=0.2, out=str(tmp_path), progress=False))
     json.loads((tmp_path / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
 
@@ -167,7 +167,7 @@ def test_a_campaign_with_failed_cases_exits_non_zero_and_says_how_many(capsys, t
     m.write_text("source = 'x'\n")
     p.write_text(CAMPAIGN_HEAD + RUN_STEP.replace('temperatures=[23]', 'temperatures=[23, 40]')
                  + f'model = "{m}"\nduration_s = 0.2\nreference = "sine:5:1:5"\n')
-    from hil import campaign as C
+    from hil.campaign import core as C
     orig = C.run_case
 
     def flaky(case, out_dir, model=None):
@@ -184,7 +184,7 @@ def test_a_campaign_with_failed_cases_exits_non_zero_and_says_how_many(capsys, t
 
 
 def test_a_second_campaign_into_the_same_folder_is_refused_with_the_owner(capsys, tmp_path):
-    from hil.campaign import FolderLock
+    from hil.campaign.core import FolderLock
     lock = FolderLock(tmp_path, "first")
     try:
         p = tmp_path / "c.toml"

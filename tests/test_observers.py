@@ -9,8 +9,8 @@ from controllers.observers import HGO, FaultObserver, SlidingModeFaultObserver
 from controllers.tracking import PID
 from firmware_model.params import PlantParams
 from firmware_model.physics import DPSAPlant
-from hil.offline import simulate
-from hil.references import paper_profile
+from hil.run.offline import simulate
+from hil.run.references import paper_profile
 
 TS = 1 / 2500
 OPERATIONAL = np.array([0, 1, 1, 1, 1, 1, 1, 0], float)
@@ -328,7 +328,7 @@ def test_hgo_is_its_continuous_observer_discretised_exactly():
 def test_mpc_converges_within_the_papers_8_7_ms_after_a_bumpless_hand_over(temp, tmp_path):
     # the paper: the error converges within 8.7 ms after reallocation (Table IV); same
     # definition as metrics.json (backup on -> |e| below the band for 10 ms)
-    from hil.loop import RunConfig, run
+    from hil.run import RunConfig, run
     m = run(RunConfig(controller="mpc", temperature_c=temp, out=str(tmp_path), progress=False))
     assert m["diagnosis"] == {"false_alarms": 0, "missed": 0, "unrecovered": 0}
     for f in m["faults"]:

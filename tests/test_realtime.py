@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from hil import period as period_mod
-from hil.loop import Run, RunConfig
-from hil.readback import bus_frames, rrd_events, rrd_series
+from hil.run import period as period_mod
+from hil.run import Run, RunConfig
+from hil.records.readback import bus_frames, rrd_events, rrd_series
 
 
 def rt(tmp_path, **kw):
@@ -178,7 +178,7 @@ def test_a_reading_past_the_end_closes_the_run_in_any_batch():
     # readings n-2, n-1 and n in one batch (a slow bench); or the last ones lost
     from firmware_model import protocol as P
     from hil.calibration import Calibration
-    from hil.period import Period, Trace
+    from hil.run.period import Period, Trace
     pack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_pack
     unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
     for ks in ([0, 1, 2, 3, 4], [0, 1, 2, 5], [0, 1, 2, 4]):
@@ -196,8 +196,8 @@ def test_every_reading_is_answered_or_skipped_when_the_last_batch_runs_past_the_
     # reading it could not answer any more counts as skipped (answered + skipped = readings)
     from firmware_model import protocol as P
     from hil.calibration import Calibration
-    from hil.clocks import lockstep, realtime
-    from hil.period import Period, Trace
+    from hil.run.clocks import lockstep, realtime
+    from hil.run.period import Period, Trace
     unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
     pack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_pack
 
@@ -241,8 +241,8 @@ def test_every_reading_is_answered_or_skipped_when_the_last_batch_runs_past_the_
 def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and_its_log(tmp_path, monkeypatch):
     # issue 15: a real-time run.rrd with missed samples (NaN) crashed inside least_squares.
     # Stall the bench so that samples are skipped; both records must identify the node.
-    from hil.identify import identify_logs
-    from hil.loop import run
+    from hil.identify.core import identify_logs
+    from hil.run import run
     orig = period_mod.Period.reading
 
     def slow(self, v):
@@ -266,7 +266,7 @@ def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and
     # every lost reading left out. (Accuracy: 0.96-1.02 of the lock-step k/m here; the
     # recording once read 0.84 when it showed an answer where the node held a fallback:
     # test_a_fallback_the_node_held_is_recorded_... covers that.)
-    from hil.identify import IdentificationError
+    from hil.identify.core import IdentificationError
     outcomes = []
     for path in (tmp_path / "rt" / "run.rrd", tmp_path / "rt" / "bus.blf"):
         try:
@@ -286,7 +286,7 @@ def test_a_fallback_the_node_held_is_recorded_even_when_the_answer_carried_the_s
     # must show the fallback (it showed the answer: one real-time run.rrd in eight was off)
     from firmware_model import protocol as P
     from hil.calibration import Calibration
-    from hil.period import Period, Trace
+    from hil.run.period import Period, Trace
     pack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_pack
     unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
     p = Period(trace=Trace(6, 4e-4), ctrl=None, reference=None, drive=np.array([10.0, 20, 30, 40, 50, 60]),
@@ -311,7 +311,7 @@ def test_a_fallback_the_node_held_is_recorded_even_when_the_answer_carried_the_s
 def test_the_writer_runs_idle_until_its_frame_ring_fills_and_then_catches_up(monkeypatch):
     import os
 
-    from hil import writer as W
+    from hil.records import process as W
     calls = []
     # every thread of the writer, rerun's own included (pid 0 is the calling thread only)
     threads = []
@@ -417,9 +417,9 @@ def test_a_heartbeat_is_handled_after_the_command_of_its_sample_and_never_costs_
     # whose reading was still to come (the node then held it: a strict miss). And the
     # heartbeat's frames were decoded, recorded and applied before the command went out.
     from firmware_model import protocol as P
-    from hil import clocks as C
+    from hil.run import clocks as C
     from hil.calibration import Calibration
-    from hil.period import Period, Trace
+    from hil.run.period import Period, Trace
     n = 60
     bus = _ScheduledBus(n=n + 2, early_status=[1.0 + 4e-4 * k + 2e-4 for k in (5, 23, 41)])
     monkeypatch.setattr(C.time, "perf_counter", lambda: bus.now)
@@ -457,7 +457,7 @@ def test_the_records_path_never_waits_for_a_writer_that_does_not_read(tmp_path):
     import threading
 
     from firmware_model import protocol as P
-    from hil.writer import RING_FRAMES, RecordProcess
+    from hil.records.process import RING_FRAMES, RecordProcess
     n = 2000
     kw = dict(run_id="a" * 32, name="stalled writer", closed=False, observer=False, reference=None, ranges={},
               log_format="blf", strict=False, clock="realtime", blf="python-can")
@@ -495,7 +495,7 @@ def test_the_item_ring_wraps_many_times_under_a_bursty_consumer_and_loses_nothin
     import pickle
     import random
 
-    from hil.writer import ItemRing, Shared, pickled_batches
+    from hil.records.process import ItemRing, Shared, pickled_batches
     shm = Shared(ItemRing.size(4096))
     try:
         ring = ItemRing(shm, 4096)

@@ -20,8 +20,8 @@ from firmware_model.node import VirtualNode
 from firmware_model.simserver import SimServer
 from hil.errors import ConfigError
 from hil.interfaces.faults import BusFault, BusFaultSpecError, FaultyBus
-from hil.loop import RunConfig, run
-from hil.readback import bus_frames, rrd_events, rrd_series
+from hil.run import RunConfig, run
+from hil.records.readback import bus_frames, rrd_events, rrd_series
 
 
 @pytest.fixture(scope="module")
@@ -295,8 +295,8 @@ def test_hil_node_refuses_a_remote_simulation_channel_without_the_flag(capsys):
 def test_a_silent_bench_sends_a_lockstep_node_process_to_safe(tmp_path):
     # the node as its own process (lock-step), the bench stops sending: the wall-clock watchdog
     spec = "hil-ipc:t-silent-" + str(time.monotonic_ns())
-    from hil.bus import open_bus, parse_bus
-    from hil.nodes import NodeProcess
+    from hil.interfaces.spec import open_bus, parse_bus
+    from hil.run.nodes import NodeProcess
     node = NodeProcess(parse_bus(spec), clock="lockstep", temperature_c=22.0)
     node.wait_ready()
     bus = open_bus(parse_bus(spec))
@@ -324,9 +324,9 @@ def test_a_lockstep_node_process_gives_the_in_process_run_exactly(tmp_path):
     # lock-step node takes as one more sample (64 fallbacks and 6 skipped readings in the paper
     # run over hil-ipc, the breakdowns at other times). A node process must give what the node
     # in this process gives, frame for frame.
-    from hil.bus import parse_bus
-    from hil.loop import RunConfig, run
-    from hil.nodes import NodeProcess
+    from hil.interfaces.spec import parse_bus
+    from hil.run import RunConfig, run
+    from hil.run.nodes import NodeProcess
     spec = "hil-ipc:t-ls-" + str(time.monotonic_ns())
     node = NodeProcess(parse_bus(spec), clock="lockstep", temperature_c=23.0)
     try:

@@ -14,9 +14,9 @@ import pytest
 
 from firmware_model import protocol as P
 from firmware_model.node import VirtualNode
-from hil.bus import open_bus
-from hil.loop import RunConfig, run
-from hil.readback import bus_frames, rrd_series
+from hil.interfaces.spec import open_bus
+from hil.run import RunConfig, run
+from hil.records.readback import bus_frames, rrd_series
 
 pytestmark = pytest.mark.vcan
 
@@ -91,7 +91,7 @@ def test_realtime_run_over_vcan_with_the_node_process_the_run_starts(tmp_path):
     # the real-time split over real SocketCAN: `hil run --realtime --bus socketcan:vcan0` starts
     # its own node process on vcan0 and stops it. No timing is asserted (the VM runs Python ~15x
     # slower): every sample is answered, skipped or lost, the records agree, the node is gone.
-    from hil.loop import Run
+    from hil.run import Run
     r = Run(RunConfig(bus="socketcan:vcan0", clock="realtime", controller="pid", reference="sine:5:1:6",
                       duration_s=0.2, faults=[], out=str(tmp_path), progress=False, node_timeout_s=20.0,
                       watchdog_periods=255, max_miss_rate=1.0, **VM_SCHED))

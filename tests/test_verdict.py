@@ -5,7 +5,7 @@ import xml.etree.ElementTree as ET
 import pytest
 
 from hil.cli import main as cli_main
-from hil.verdict import check_limit, parse_limit
+from hil.scoring.verdict import check_limit, parse_limit
 
 M = {"tracking": {"segments": [{"name": "1Hz", "rmse_um": 0.01}, {"name": "100Hz", "rmse_um": 0.3}]},
      "faults": [{"detection_delay_s": 0.012}, {"detection_delay_s": None}], "diagnosis": {"missed": 1},

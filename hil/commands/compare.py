@@ -14,7 +14,7 @@ def add_parser(sub) -> None:
 
 
 def main(args) -> int:
-    from ..compare import compare
+    from hil.records.compare import compare
     text, rrd = compare(args.runs, None if args.no_recording else args.out)
     print(text)
     if rrd is not None:

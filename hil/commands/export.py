@@ -15,7 +15,7 @@ def add_parser(sub) -> None:
 
 
 def main(args) -> int:
-    from ..export import export
+    from hil.records.export import export
     files = export(args.run, args.format, args.out)
     for f in files:
         print(f)

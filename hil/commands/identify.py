@@ -23,13 +23,13 @@ def add_parser(sub) -> None:
 
 
 def main(args) -> int:
-    from .. import validate as V
+    from hil import validate as V
     V.writable_file("--out", args.out)          # before the fit, not after it
     if args.temperature is not None:
         V.number("--temperature", args.temperature, lo=-40.0, hi=200.0, unit="°C")
     if args.plot and not args.no_plot:
         V.writable_file("--plot", args.plot)
-    from ..identify import identify_logs
+    from hil.identify.core import identify_logs
     progress = None if args.quiet else (lambda msg: print(f"hil identify: {msg}", file=sys.stderr, flush=True))
     rep = identify_logs(args.logs, out=args.out, thresholds=args.thresholds,
                         plot=False if args.no_plot else args.plot, progress=progress,

@@ -10,8 +10,8 @@ import os
 import signal
 import sys
 
-from ..bus import open_bus, parse_bus
-from ..errors import ConfigError, HilError
+from hil.interfaces.spec import open_bus, parse_bus
+from hil.errors import ConfigError, HilError
 
 
 def add_parser(sub) -> None:

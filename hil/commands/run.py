@@ -4,8 +4,8 @@ from __future__ import annotations
 import os
 import sys
 
-from ..config import CONTROLLERS, OBSERVERS, RunConfig
-from ..verdict import LIMIT_HELP
+from hil.run.settings import CONTROLLERS, OBSERVERS, RunConfig
+from hil.scoring.verdict import LIMIT_HELP
 
 
 def add_parser(sub) -> None:
@@ -89,8 +89,8 @@ def main(args) -> int:
                     bus_faults=args.bus_fault, on_missing=args.on_missing, node_timeout_s=args.node_timeout,
                     lockstep_timeout_s=args.lockstep_timeout, max_miss_rate=args.max_miss_rate, sched=args.sched,
                     max_duration_s=args.max_duration)
-    from ..errors import RecordsError
-    from ..loop import run  # the controllers, node and rerun: not needed for --help
+    from hil.errors import RecordsError
+    from hil.run import run  # the controllers, node and rerun: not needed for --help
     try:
         m = run(cfg)
     except RecordsError as e:       # metrics.json itself could not be written
@@ -100,7 +100,7 @@ def main(args) -> int:
         return 1
     print(summary(m, args.out))
     if args.junit:
-        from ..junit import run_junit
+        from hil.scoring.junit import run_junit
         try:
             run_junit(args.junit, m)
         except OSError as e:

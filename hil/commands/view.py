@@ -13,7 +13,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ..errors import ConfigError
+from hil.errors import ConfigError
 
 
 def add_parser(sub) -> None:
@@ -44,7 +44,7 @@ def campaign_cases(folder: Path) -> list[Path]:
 def campaign_recording(folder: Path, rerun: str) -> Path:
     """``folder/cases.rrd``, (re)written from the cases' recordings when missing or older
     than one of them. Cases cut by a kill are merged up to their last complete message."""
-    from ..readback import recording_problem
+    from hil.records.readback import recording_problem
     cases = campaign_cases(folder)
     if not cases:
         raise ConfigError(f"{folder}: a campaign folder without case recordings (results.jsonl lists none "
@@ -90,7 +90,7 @@ def collect(paths) -> list[Path]:
 
 
 def main(args) -> int:
-    from ..readback import recording_problem, salvage_recording
+    from hil.records.readback import recording_problem, salvage_recording
     files = collect(args.paths)
     # a run killed while rerun was writing ends inside a message, and the viewer refuses
     # the whole file: open a copy of its complete messages instead (in a folder that

@@ -43,7 +43,7 @@ from can import BusABC, CanOperationError
 
 from firmware_model.protocol import ID_CMD, ID_SENSOR, Frame
 
-from .local import copy_frame
+from hil.interfaces.local import copy_frame
 
 KINDS = ("drop", "dup", "delay", "reorder", "corrupt", "error-frame", "silent", "babble", "bus-off")
 DIRECTIONS = ("cmd", "sensor")

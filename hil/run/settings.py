@@ -1,14 +1,14 @@
 """What a run is asked to do: the controller, observer and reference choices, the fault
 schedule and the whole run configuration, checked with errors that name the option.
 
-Kept apart from hil.loop (which imports the controllers, the node and rerun) so that the
+Kept apart from hil.run.engine (which imports the controllers, the node and rerun) so that the
 command line can build its parser and check a configuration without those imports.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .errors import ConfigError
+from hil.errors import ConfigError
 
 CONTROLLERS = ("pid", "mpc", "fffb", "open-loop")
 THRESHOLD_CHOICES = ("eq3", "table", "refined")   # hil identify --thresholds
@@ -66,11 +66,11 @@ class RunConfig:
     #: Fault specs (FaultSpec.parse, 'paper', 'none'). None, the default: the paper's two
     #: breakdowns for a closed loop on the paper reference, those that fall inside the
     #: run (a shortened run keeps the first); nothing otherwise. An explicit spec after
-    #: the run's end is an error (hil.loop).
+    #: the run's end is an error (hil.run.engine).
     faults: list | None = None
     seed: int = 0
     duration_s: float | None = None
-    #: None: hil-local on the lock-step clock, hil-ipc on the real-time clock (hil.bus.default_bus)
+    #: None: hil-local on the lock-step clock, hil-ipc on the real-time clock (hil.interfaces.spec.default_bus)
     bus: str | None = None
     clock: str = "lockstep"
     out: str = "runs/run"
@@ -103,7 +103,7 @@ class RunConfig:
     #: Bus faults to inject (hil.interfaces.faults: KIND:DIRECTION[:PARAM][@START[-END]|:RATE%]).
     bus_faults: list | None = None
     #: What the bench sends for a sample whose reading did not come in time: "hold" the last
-    #: command, or "ramp" it towards 0 V at ramp_v_per_s (hil.period).
+    #: command, or "ramp" it towards 0 V at ramp_v_per_s (hil.run.period).
     on_missing: str = "hold"
     ramp_v_per_s: float = 250.0
     #: Lock-step with a node in another process: wait this long for a reading before the
@@ -112,9 +112,9 @@ class RunConfig:
     #: Lock-step node's wall-clock watchdog (NODE_CONTROL LockstepTimeout), 0.01-2.55 s.
     lockstep_timeout_s: float = 1.0
     #: Real time: a run whose deadline misses exceed this fraction of its samples ends with
-    #: a failed verdict (hil.verdict).
+    #: a failed verdict (hil.scoring.verdict).
     max_miss_rate: float = 0.005
-    #: Limits on any metric (hil.verdict.Limit: "tracking.segments.100Hz.rmse_um < 0.2"), checked
+    #: Limits on any metric (hil.scoring.verdict.Limit: "tracking.segments.100Hz.rmse_um < 0.2"), checked
     #: into the verdict with the built-in ones.
     limits: list | None = None
     #: Real time: the scheduling policy asked for (SCHED_FIFO where permitted, else normal)
@@ -129,8 +129,8 @@ class RunConfig:
         """Every field: type, finiteness, range (hil.validate), and the combinations; one
         line naming the option. Used by ``hil run`` and, per case, by campaigns (``hil
         campaign check`` runs exactly this)."""
-        from . import validate as V
-        from .interfaces.faults import BusFaultSpecError, parse_bus_faults
+        from hil import validate as V
+        from hil.interfaces.faults import BusFaultSpecError, parse_bus_faults
         V.text("--controller", self.controller, choices=CONTROLLERS)
         V.text("--observer", self.observer, choices=OBSERVERS)
         V.text("--clock", self.clock, choices=("lockstep", "realtime"))
@@ -164,7 +164,7 @@ class RunConfig:
         if self.limits is not None:
             if isinstance(self.limits, str) or not isinstance(self.limits, (list, tuple)):
                 raise ConfigError(f"--limit: expected a list of limits, got {self.limits!r}")
-            from .verdict import parse_limit
+            from hil.scoring.verdict import parse_limit
             for text in self.limits:
                 try:
                     parse_limit(text)
@@ -217,7 +217,7 @@ def plant_params(plant: dict, where: str = "plant"):
     """A node plant override table -> PlantParams, every key and value checked (unknown
     keys refused by name, numbers finite and in range, the PI table consistent)."""
     from firmware_model.params import PlantParams
-    from . import validate as V
+    from hil import validate as V
     if not isinstance(plant, dict):
         raise ConfigError(f"{where}: expected a table of node plant parameters, got {plant!r}")
     known = set(PlantParams.__dataclass_fields__)
@@ -277,9 +277,9 @@ def prepare(cfg: RunConfig) -> Prepared:
     or drive, the run's length (``--max-duration``, the memory its record needs), the
     reference within the sensor's range, and the fault schedule inside the run."""
     from controllers.model import ModelDescription, ModelFileError
-    from . import validate as V
-    from .calibration import Calibration
-    from .references import drive, reference
+    from hil import validate as V
+    from hil.calibration import Calibration
+    from hil.run.references import drive, reference
     cfg.validate()
     try:
         model = ModelDescription.load(cfg.model) if cfg.model else ModelDescription()

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
+from hil.errors import ConfigError
 
 STROKE_22C_UM = 6.991  # 0-100 V at 22 °C, Table I (see firmware_model.params)
 PAPER_LO, PAPER_HI = 0.1 * STROKE_22C_UM, 0.9 * STROKE_22C_UM

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
+from hil.errors import ConfigError
 
 FORMATS = ("csv", "parquet", "mdf")
 
@@ -63,7 +63,7 @@ def _sources(run: Path) -> tuple[Path, Path | None]:
 
 def tables(run: str | Path) -> dict[str, dict[str, np.ndarray | list]]:
     """name -> {column: values} for every table of a run (see the module doc)."""
-    from .readback import recording_problem, rrd_events, rrd_series
+    from hil.records.readback import recording_problem, rrd_events, rrd_series
     rrd, log = _sources(Path(run))
     problem = recording_problem(rrd)
     if problem:

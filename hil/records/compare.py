@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
+from hil.errors import ConfigError
 
 #: (entity in each run's recording, view title): the overlaid quantities
 OVERLAID = (("tracking/sensor", "Displacement (µm)"), ("error/tracking", "Tracking error (µm)"),
@@ -115,7 +115,7 @@ def overlay(runs: list[Path], ms: list[dict], out: Path) -> Path:
     import rerun as rr
     import rerun.blueprint as rrb
 
-    from .readback import rrd_series
+    from hil.records.readback import rrd_series
     names = [(m.get("run") or {}).get("name") or str(p) for p, m in zip(runs, ms)]
     data = []
     for run in runs:

@@ -1,7 +1,7 @@
 """Records of a run: rerun recording (run.rrd), bus log (bus.asc/.blf), metrics.json.
 
 The rerun recording is written as the run goes: samples are sent in chunks
-(hil.loop.CHUNK: 0.5 s of samples in real time, 2 s in lock-step) with
+(hil.run.engine.CHUNK: 0.5 s of samples in real time, 2 s in lock-step) with
 ``send_columns`` on the ``time`` duration timeline (no per-sample log calls); rerun writes them from its own thread, and the stream is
 flushed to disk at least once a second of wall time (``FLUSH_EVERY_S``), so a killed
 run still leaves a readable file up to about its last second. These flushes start
@@ -23,7 +23,7 @@ import numpy as np
 
 from firmware_model.protocol import frame_shape
 
-from .blf import FastBLFWriter
+from hil.records.blf import FastBLFWriter
 
 EVENT_LINES = 40     # events the events table shows (the last ones; the text log keeps all)
 FLUSH_EVERY_S = 1.0  # wall seconds between flushes of the rerun stream to disk

@@ -3,7 +3,7 @@
     reading -> check (sample number, echoed counter, CRC) -> control -> command
 
 ``Period.reading(v)`` is the whole period for one decoded reading ``v``; the clocks
-(hil.clocks) only decide when readings are taken off the bus and which one is answered.
+(hil.run.clocks) only decide when readings are taken off the bus and which one is answered.
 What the period does with what the bus brings (decisions, each tested in
 tests/test_reliability.py):
 
@@ -34,7 +34,7 @@ import numpy as np
 
 from firmware_model import protocol as P
 
-from .dac import command_codes
+from hil.run.dac import command_codes
 
 
 class Trace:

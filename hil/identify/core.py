@@ -54,8 +54,8 @@ from controllers.lti import tf2ss, zoh
 from controllers.model import PSI_MARGIN_C, PI_THRESHOLDS, ModelDescription
 from firmware_model import protocol as P
 
-from .calibration import Calibration
-from .errors import ConfigError
+from hil.calibration import Calibration
+from hil.errors import ConfigError
 
 MIN_SECONDS = 0.5
 MIN_EXCITATION_V = 10.0
@@ -348,7 +348,7 @@ def _from_rrd(path: Path, cal: Calibration, temperature_c: float | None) -> Swee
     """A run.rrd of ``hil run``: samples placed by their time on the ``time`` timeline
     (k = t / ts); the voltages recorded are what the node held (NaN where that is
     unknown), the sensor NaN where the reading was missed."""
-    from .readback import rrd_series
+    from hil.records.readback import rrd_series
     try:
         s = rrd_series(path)
     except Exception as e:

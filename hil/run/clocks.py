@@ -1,4 +1,4 @@
-"""The two clocks around the period (hil.period): when readings are taken off the bus,
+"""The two clocks around the period (hil.run.period): when readings are taken off the bus,
 which one is answered, and what is sent when none comes.
 
 Lock-step (``lockstep``): the node advances one sample per BENCH_CMD. After each command
@@ -45,7 +45,7 @@ import can
 
 from firmware_model import protocol as P
 
-from .errors import BusTimeoutError, NodeStateError
+from hil.errors import BusTimeoutError, NodeStateError
 
 PERIODIC = 256
 SPIN_S = 300e-6
@@ -113,7 +113,7 @@ class Link:
         fallback command for a sample whose reading was still to come: one strict miss per
         heartbeat, issue 22); with ``defer_others`` they are kept for ``after()``, else
         handled at once. ``spin_s``: block only until ``spin_s`` before the timeout, then poll
-        (a blocked receiver's wake-up is most of the round trip: see hil.clocks.realtime).
+        (a blocked receiver's wake-up is most of the round trip: see hil.run.clocks.realtime).
         ``max_frames``: return after that many frames even if more are queued (a bench that
         cannot keep up must still answer something before the node's watchdog trips). The
         bus timestamp of each reading returned is in ``stamps`` (same order)."""

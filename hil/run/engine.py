@@ -3,9 +3,9 @@
     Run.execute():  set up (records, node, bus, faults)  ->  START  ->  the clock's loop
                     ->  STOP (on every exit)  ->  ground truth, metrics, verdict, records closed
 
-The period itself (a reading in, a command out) is ``hil.period.Period``; the two clocks
-around it are ``hil.clocks.lockstep`` and ``hil.clocks.realtime``; the records are written
-by ``hil.writer`` (between periods on the lock-step clock, by a process of its own on the
+The period itself (a reading in, a command out) is ``hil.run.period.Period``; the two clocks
+around it are ``hil.run.clocks.lockstep`` and ``hil.run.clocks.realtime``; the records are written
+by ``hil.records.process`` (between periods on the lock-step clock, by a process of its own on the
 real-time clock). The node lives in this process (lock-step default), in a child process
 this run starts and stops (real-time default) or elsewhere (``--node external``); in
 every case only frames pass between bench and node, and the ground truth (true faults,
@@ -29,13 +29,13 @@ from controllers.model import PSI_MARGIN_C, ModelDescription
 from controllers.tracking import FFFB, MPC, PID
 from firmware_model import protocol as P
 
-from . import metrics as M
-from . import versions
-from . import verdict as V
-from .bus import default_bus, open_bus, parse_bus
-from .calibration import Calibration
-from .clocks import Link, lockstep, realtime
-from .config import (  # noqa: F401 (API)
+from hil.scoring import metrics as M
+from hil import versions
+from hil.scoring import verdict as V
+from hil.interfaces.spec import default_bus, open_bus, parse_bus
+from hil.calibration import Calibration
+from hil.run.clocks import Link, lockstep, realtime
+from hil.run.settings import (  # noqa: F401 (API)
     CONTROLLERS,
     OBSERVERS,
     PAPER_FAULTS,
@@ -44,13 +44,13 @@ from .config import (  # noqa: F401 (API)
     parse_faults,
     prepare,
 )
-from .errors import ConfigError, HilError, RecordsError
-from .nodes import InProcessNode, NodeProcess
-from .period import Period, Trace
-from .recorder import nice_range, write_json_atomic
-from .references import Profile
-from .simlink import TcpSim
-from .writer import CHUNK, RecordProcess, RecordWriter
+from hil.errors import ConfigError, HilError, RecordsError
+from hil.run.nodes import InProcessNode, NodeProcess
+from hil.run.period import Period, Trace
+from hil.records.recording import nice_range, write_json_atomic
+from hil.run.references import Profile
+from hil.run.simlink import TcpSim
+from hil.records.process import CHUNK, RecordProcess, RecordWriter
 
 PROGRESS_EVERY = 1024   # periods between checks of the stop request, records and progress (lock-step)
 
@@ -99,7 +99,7 @@ class Run:
     """Everything of one run; ``execute()`` returns the metrics dict."""
 
     def __init__(self, cfg: RunConfig):
-        prep = prepare(cfg)     # every check, the same as hil campaign check's (hil.config)
+        prep = prepare(cfg)     # every check, the same as hil campaign check's (hil.run.settings)
         self.cfg = cfg
         self.cal = Calibration()
         self.ts = self.cal.ts
@@ -186,7 +186,7 @@ class Run:
         that this run has it (status running), so a run killed at any moment never leaves
         another run's metrics beside its recording. A bus log of the other format left by
         an earlier run would pass for this run's: it goes."""
-        from . import validate as V
+        from hil import validate as V
         V.writable_folder("--out", self.out)
         self.started_at = time.time()
         try:
@@ -271,7 +271,7 @@ class Run:
     def _open_bus(self):
         bus = open_bus(self.spec)
         if self.cfg.bus_faults:
-            from .interfaces.faults import FaultyBus, parse_bus_faults
+            from hil.interfaces.faults import FaultyBus, parse_bus_faults
             self.faulty = FaultyBus(bus, parse_bus_faults(self.cfg.bus_faults), seed=self.cfg.seed,
                                     clock=lambda: self.link.clock(), on_event=self._on_bus_fault)
             return self.faulty

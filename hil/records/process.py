@@ -1,4 +1,4 @@
-"""Writing a run's records: run.rrd and the bus log, from the trace (hil.period.Trace),
+"""Writing a run's records: run.rrd and the bus log, from the trace (hil.run.period.Trace),
 the frames and the events.
 
 ``RecordWriter`` does the writing. On the lock-step clock the loop calls it between
@@ -37,8 +37,8 @@ import numpy as np
 from firmware_model.protocol import Frame
 from firmware_model.rt import PARENT_ENV
 
-from .period import Trace
-from .recorder import BusLog, RerunRecorder
+from hil.run.period import Trace
+from hil.records.recording import BusLog, RerunRecorder
 
 CHUNK = {"realtime": 2500, "lockstep": 5000}   # samples per recording chunk (see RerunRecorder)
 WRITER_POLL_S = 0.05
@@ -285,7 +285,7 @@ class RecordProcess:
     bench fills ``trace``, calls ``log(frame)`` per frame, ``apply(items)`` for events,
     ``samples(k)`` now and then (only publishes k) and ``close()`` at the end.
 
-    The writer is started as ``python -m hil.writer`` (not with multiprocessing, whose
+    The writer is started as ``python -m hil.records.process`` (not with multiprocessing, whose
     spawn re-imports the caller's main module: a user's script without a main guard would
     run again in the child); bench and writer talk over a socket pair, pickled messages."""
 
@@ -309,7 +309,7 @@ class RecordProcess:
         mine, theirs = socket.socketpair()
         self._conn = Connection(mine.detach())
         fd = theirs.fileno()
-        self.proc = subprocess.Popen([sys.executable, "-m", "hil.writer", str(fd)], pass_fds=(fd,),
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil.records.process", str(fd)], pass_fds=(fd,),
                                      stdin=subprocess.DEVNULL, env={**os.environ, PARENT_ENV: str(os.getpid())})
         theirs.close()
         self._conn.send({"out": str(out), "n": n, "ts": ts, "names": {k: m.name for k, m in self._mem.items()},

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import json_safe
+from hil.scoring.metrics import json_safe
 
 
 def _f(v, fmt="{:.3f}"):
@@ -258,7 +258,7 @@ def fault_windows(rrd: str, t_faults: list[float]) -> list | None:
     """f̂a from 20 ms before to FAULT_WINDOW_S after each breakdown time: a list of
     (ms after the breakdown, f̂a) per time, or None if the recording cannot be read.
     Module level, so that a campaign's workers can run it."""
-    from .readback import rrd_series
+    from hil.records.readback import rrd_series
     try:
         tt, fh = rrd_series(rrd, {"/diagnosis/fault/f_hat"})["/diagnosis/fault/f_hat"]
     except Exception:

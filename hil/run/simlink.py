@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import socket
 
-from .errors import BusTimeoutError, ConfigError, HilError
+from hil.errors import BusTimeoutError, ConfigError, HilError
 
 
 class TcpSim:

@@ -64,9 +64,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import CONTROLLERS, OBSERVERS, PAPER_FAULTS, RunConfig, parse_faults, prepare
-from .references import reference
-from .errors import ConfigError, HilError
+from hil.run.settings import CONTROLLERS, OBSERVERS, PAPER_FAULTS, RunConfig, parse_faults, prepare
+from hil.run.references import reference
+from hil.errors import ConfigError, HilError
 
 KINDS = ("run", "characterize", "soak", "identify", "montecarlo")
 COMMON = {"name", "kind", "description"}
@@ -164,7 +164,7 @@ def load(path: str | Path, limits: list[str] | None = None) -> Campaign:
     steps = data.get("steps")
     if not isinstance(steps, list) or not steps:
         raise _err(path, "steps", "expected at least one [[steps]] table")
-    from . import validate as V
+    from hil import validate as V
     seed = V.number("seed", head.get("seed", 0), lo=0, hi=V.SEED_MAX, integer=True, where=f"{path}: [campaign]: ")
     camp = Campaign(path, str(head["name"]), str(head.get("description", "")), seed)
     names: dict[str, str] = {}
@@ -197,10 +197,10 @@ def load(path: str | Path, limits: list[str] | None = None) -> Campaign:
 
 
 def _limits(path, where, value) -> list[str]:
-    """A step's (or [defaults]') ``limits``: a list of limit expressions (hil.verdict)."""
+    """A step's (or [defaults]') ``limits``: a list of limit expressions (hil.scoring.verdict)."""
     if value is None:
         return []
-    from .verdict import parse_limit
+    from hil.scoring.verdict import parse_limit
     if isinstance(value, str) or not isinstance(value, list) or not all(isinstance(x, str) for x in value):
         raise _err(path, where, f"limits: expected a list of strings such as [\"diagnosis.missed == 0\"], "
                                 f"got {value!r}")
@@ -234,7 +234,7 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
         if not isinstance(bus_faults, dict) or not bus_faults:
             raise _err(path, where, "bus_faults: expected a table of named bus-fault cases, e.g. "
                                     "{ clean = [], dup = [\"dup:cmd@1.0\"] }")
-        from .interfaces.faults import BusFaultSpecError, parse_bus_faults
+        from hil.interfaces.faults import BusFaultSpecError, parse_bus_faults
         for bname, specs in bus_faults.items():
             if not isinstance(specs, list) or not all(isinstance(x, str) for x in specs):
                 raise _err(path, where, f"bus_faults.{bname}: expected a list of bus-fault specs")
@@ -285,7 +285,7 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
                 params["plant"] = dict(st["plant"])
             cases.append(Case(f"{name}/{_slug(d)}-{t:g}C-s{s}", name, kind, params))
     elif kind == "soak":
-        from . import validate as V
+        from hil import validate as V
         temps = _list(path, where, st, "temperatures")
         w = f"{path}: {where}: "
         start = V.number("start_c", st.get("start_c", 22.0), lo=-40.0, hi=150.0, unit="°C", where=w)
@@ -300,14 +300,14 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
         src = st.get("from")
         if src not in names or names[src] != "characterize":
             raise _err(path, where, f"from: expected the name of an earlier characterize step, got {src!r}")
-        from .config import THRESHOLD_CHOICES
+        from hil.run.settings import THRESHOLD_CHOICES
         thr = st.get("thresholds", "eq3")
         if thr not in THRESHOLD_CHOICES:
             raise _err(path, where, f"thresholds: expected one of {', '.join(THRESHOLD_CHOICES)}, got {thr!r}")
         cases.append(Case(f"{name}/model", name, kind, {"from": src, "thresholds": thr}))
     elif kind == "montecarlo":
         n = st.get("cases")
-        from . import validate as V
+        from hil import validate as V
         if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= V.MAX_CASES:
             raise _err(path, where, f"cases: expected an integer 1-{V.MAX_CASES}, got {n!r}")
         obss = _list(path, where, st, "observers", str, [o for o in OBSERVERS if o != "none"],
@@ -349,7 +349,7 @@ def _expand(path, where, name, kind, st, defaults, names, seed0) -> list[Case]:
                 elif dur is not None:
                     params["duration_s"] = float(dur)
                 cases.append(Case(f"{name}/{i:03d}-{o}-{temp:g}C-L{layer}-t{tf:g}", name, kind, params))
-    # validate every run-like case now, exactly as the run will (hil.config.prepare), so a
+    # validate every run-like case now, exactly as the run will (hil.run.settings.prepare), so a
     # file that checks runs, and a bad value fails before hours of work
     for c in cases:
         if kind in ("run", "characterize", "montecarlo"):
@@ -398,7 +398,7 @@ def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
     try:
         out.mkdir(parents=True, exist_ok=True)
         if case["kind"] in ("run", "characterize", "montecarlo"):
-            from .loop import run
+            from hil.run import run
             cfg = _run_config(case["params"], out, model)
             cfg.label = case["id"]
             m = run(cfg)
@@ -409,7 +409,7 @@ def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
             res["metrics"] = soak(**case["params"])
             res["status"] = "completed"
         elif case["kind"] == "identify":
-            from .identify import identify_logs
+            from hil.identify.core import identify_logs
             logs = case["params"]["logs"]
             model_path = out / "model.toml"
             report = identify_logs(logs, out=model_path, thresholds=case["params"].get("thresholds", "eq3"))
@@ -643,7 +643,7 @@ def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: 
                  progress: bool = True, retry_failed: bool = False, limits: list[str] | None = None) -> dict:
     camp = load(path, limits)
     out = Path(out)
-    from . import validate as V
+    from hil import validate as V
     V.writable_folder("--out", out)
     lock = FolderLock(out, camp.name)
     try:
@@ -728,11 +728,11 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
                     results.append(res)
                     prog.case(res)
                     if n_done == preload_at:
-                        from .report import preload_plotting
+                        from hil.campaign.report import preload_plotting
                         preload_plotting()
         # the report, while the workers are still there: they read the recordings its plots
         # need (they have rerun loaded) while this process draws the others
-        from .report import write_report
+        from hil.campaign.report import write_report
         summary = write_report(out, camp, results.done, submit=_live_submit(pool))
     finally:
         close()

@@ -9,7 +9,7 @@ simulation channel, for fault injection and scoring).
   process dies (Linux), and ``close()`` stops it on every exit of the run, Ctrl-C and
   failures included.
 * an external node (``--node external --sim HOST:PORT``): started by the user; the bench
-  only connects to its simulation channel (``hil.simlink.TcpSim``).
+  only connects to its simulation channel (``hil.run.simlink.TcpSim``).
 """
 from __future__ import annotations
 
@@ -21,9 +21,9 @@ import time
 
 from firmware_model.rt import PARENT_ENV
 
-from .bus import BusSpec, open_bus
-from .errors import ConfigError, HilError
-from .simlink import TcpSim
+from hil.interfaces.spec import BusSpec, open_bus
+from hil.errors import ConfigError, HilError
+from hil.run.simlink import TcpSim
 
 
 class InProcessNode:
@@ -32,7 +32,7 @@ class InProcessNode:
     def __init__(self, spec: BusSpec, *, seed: int, temperature_c: float, plant: dict | None = None):
         from firmware_model.node import VirtualNode
         from firmware_model.params import NodeConfig
-        from .config import plant_params
+        from hil.run.settings import plant_params
         config = NodeConfig(plant=plant_params(plant)) if plant else None
         self.bus = open_bus(spec)
         self.node = VirtualNode(self.bus, config=config, seed=seed, clock="lockstep", temperature_c=temperature_c)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import can
 
-from .errors import BusOpenError, ConfigError
+from hil.errors import BusOpenError, ConfigError
 
 VCAN_HINT = ("create it with: sudo modprobe vcan && sudo ip link add dev {ch} type vcan && "
              "sudo ip link set {ch} mtu 72 up   (mtu 72 = CAN FD)")
