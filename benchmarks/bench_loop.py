@@ -24,8 +24,9 @@ from _util import figures, quick, table  # noqa: E402
 import can  # noqa: E402
 
 from firmware_model import protocol as P  # noqa: E402
-from hil.run.engine import RunConfig, build_controller, run  # noqa: E402
-from hil.records.recording import BusLog  # noqa: E402
+from hil.run import RunConfig, run  # noqa: E402
+from hil.run.control import build_controller  # noqa: E402
+from hil.records.buslog import BusLog  # noqa: E402
 from hil.run.offline import simulate  # noqa: E402
 from hil.run.references import reference  # noqa: E402
 from controllers.model import ModelDescription  # noqa: E402
@@ -110,7 +111,7 @@ def records_off(duration: float) -> float:
     """Steps/s of the MPC lock-step loop with the records' writing taken out (the recording
     chunks and the bus log's batches are dropped instead of written): what the records
     cost the loop."""
-    from hil.records import process as writer
+    from hil.records import writer
     saved = writer.RecordWriter.samples, BusLog.flush
 
     def no_samples(self, k):

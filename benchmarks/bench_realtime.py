@@ -58,7 +58,8 @@ import numpy as np  # noqa: E402
 from firmware_model import protocol as P  # noqa: E402
 from firmware_model.rt import Hygiene, machine_cpus  # noqa: E402
 from hil.interfaces.spec import open_bus, parse_bus  # noqa: E402
-from hil.run.clocks import SPIN_S, Link  # noqa: E402
+from hil.run.clocks import SPIN_S, Realtime  # noqa: E402
+from hil.run.link import Link  # noqa: E402
 from hil.run.period import LinkStats  # noqa: E402
 from hil.run import RunConfig, run  # noqa: E402
 from hil.run.nodes import NodeProcess  # noqa: E402
@@ -139,7 +140,8 @@ def bare(duration_s: float, sched: str) -> dict:
         perf = time.perf_counter
         t_end = perf() + duration_s + 5.0
         stats = LinkStats()
-        link = Link(bus, pump=None, log=lambda m: None, on_other=lambda m: None, stats=stats, realtime=True, ts=TS)
+        link = Link(bus, pump=None, log=lambda m: None, on_other=lambda m: None, stats=stats,
+                    time_base=Realtime().time_base(TS))
         last_rx = None
         while k < n and perf() < t_end:
             # the bench's own wait (hil.run.clocks): blocked until SPIN_S before the reading is due, then polling

@@ -179,7 +179,9 @@ def loop(duration: float) -> str:
     from controllers.ftc import FaultTolerantController
     from controllers.model import ModelDescription
     from firmware_model.node import VirtualNode
-    from hil.run import clocks, engine as L
+    from hil.run import engine as L
+    from hil.run.control import build_controller
+    from hil.run.link import Link
     from hil.run.offline import simulate
     from hil.run.period import Period
     from hil.run.references import reference
@@ -187,11 +189,11 @@ def loop(duration: float) -> str:
         L.run(L.RunConfig(out=f"{d}/warm", progress=False, duration_s=duration))      # warm
         tm = Timer()
         tm.wrap(VirtualNode, "service", "node")
-        tm.wrap(clocks.Link, "take", "take")
+        tm.wrap(Link, "take", "take")
         tm.wrap(Period, "reading", "reading")
         tm.wrap(FaultTolerantController, "step_values", "ctrl")
         tm.wrap(Period, "command", "command")
-        tm.wrap(clocks.Link, "send", "send")
+        tm.wrap(Link, "send", "send")
         tm.wrap(L.Run, "_periodic", "periodic")
         try:
             m = L.run(L.RunConfig(out=f"{d}/run", progress=False, duration_s=duration))
@@ -218,7 +220,7 @@ def loop(duration: float) -> str:
             ("records between periods (rerun chunks, BLF batches, progress)", periodic),
             ("the clock's own loop (hil.run.clocks.lockstep)", rest)]
     ref = reference("paper", ts=TS, duration_s=duration, preview=12).values
-    ctrl_direct = L.build_controller(L.RunConfig(), ModelDescription(), TS)
+    ctrl_direct = build_controller(L.RunConfig(), ModelDescription(), TS)
     t0 = time.perf_counter()
     simulate(ctrl_direct, ref, faults=[(1.5, 2)])
     direct = (time.perf_counter() - t0) / len(ref)
@@ -237,7 +239,7 @@ def case(repeats: int) -> str:
 
     from hil.run import engine as L
     from hil.records import recording as R
-    from hil.records import process as W
+    from hil.records import writer as W
     keys = []
     with tempfile.TemporaryDirectory() as d:
         L.run(L.RunConfig(out=f"{d}/warm", progress=False, temperature_c=40.0))
@@ -245,10 +247,10 @@ def case(repeats: int) -> str:
         for cls, name, key in ((L.Run, "__init__", "init"), (L.Run, "_claim_folder", "claim"),
                                (R, "blueprint", "blueprint"), (rr.RecordingStream, "save", "save"),
                                (R.RerunRecorder, "_styles", "styles"), (L.Run, "_records", "records"),
-                               (L.Run, "_start_node", "node"), (L.Run, "_sim_setup", "sim"),
+                               (L.Run, "_place_node", "node"), (L.Run, "_sim_setup", "sim"),
                                (L.Run, "_loop", "loop"), (W.RecordWriter, "samples", "samples"),
                                (W.RecordWriter, "close", "wclose"), (L.Run, "_close", "close"),
-                               (L.Run, "_metrics", "metrics"), (L.Run, "_finish", "finish"), (L, "run", "run")):
+                               (L, "document", "metrics"), (L.Run, "_finish", "finish"), (L, "run", "run")):
             tm.wrap(cls, name, key)
             keys.append(key)
         # metrics.json is written twice: "running" when the folder is claimed, the result at the
@@ -366,14 +368,15 @@ def realtime(duration: float, sched: str) -> str:
 
     from controllers.ftc import FaultTolerantController
     from controllers.tracking import MPC
-    from hil.run import clocks, engine as L
+    from hil.run import engine as L
+    from hil.run.link import Link
     from hil.run.period import Period
     tm = Timer()
     tm.keep_samples = True
     tm.wrap(Period, "reading", "reading")
     tm.wrap(FaultTolerantController, "step_values", "ctrl")
     tm.wrap(Period, "command", "command")
-    tm.wrap(clocks.Link, "send", "send")
+    tm.wrap(Link, "send", "send")
     tm.wrap(MPC, "_qp_step", "osqp")
     try:
         with tempfile.TemporaryDirectory() as d:

@@ -162,6 +162,10 @@ class FaultTolerantController:
             self.tracking.integral = float(hist_i[onset])
             self.hand_overs.append((k, (k - onset) % HISTORY))
 
+    def stats(self) -> dict:
+        """The tracking controller's own counts (MPC: its solver's; see each controller)."""
+        return self.tracking.stats()
+
     def set_temperature(self, temp_c: float) -> None:
         """The measured (internal thermocouple) temperature: the scheduled observer takes
         psi-hat from the model's identified table there; the others ignore it."""

@@ -25,6 +25,7 @@ import scipy.sparse as sp
 from numba import njit
 
 from .hysteresis import PIInverse
+from .inverse import npz_ignore_inverse
 from .lti import tf_bilinear, tf_zoh
 from .model import ModelDescription
 
@@ -124,6 +125,10 @@ class PID:
         u = min(max(u_unsat, self.u_min), self.u_max)
         self.saturated += u != u_unsat
         return u
+
+    def stats(self) -> dict:
+        """Counts of the controller's own (none: an integral loop cannot fail)."""
+        return {}
 
     def applied(self, u: float) -> None:  # noqa: D401 - interface
         pass
@@ -575,6 +580,12 @@ class MPC:
             raise RuntimeError(f"OSQP status {res.info.status}")
         return np.array(res.x)
 
+    def stats(self) -> dict:
+        """The solver's counts: steps by the closed form (``exact``), by the compiled box QP
+        (``active_set``), by OSQP (``solves``), and OSQP's failed and inaccurate solves."""
+        return {"mpc_failures": self.failures, "mpc_inaccurate": self.inaccurate, "mpc_solves": self.solves,
+                "mpc_exact": self.exact, "mpc_active_set": self.active_set}
+
     def applied(self, u: float) -> None:
         """Advance the internal model with the command actually applied."""
         _lti_advance(self.a, self.b, self.x, u)
@@ -616,23 +627,7 @@ class FFFB:
         model = model or ModelDescription()
         self.ts, self.ki, self.preview = ts, ki, preview
         self.u_min, self.u_max = u_min, u_max
-        num = np.asarray(model.g_num, float)
-        den = np.asarray(model.g_den, float)
-        num = np.trim_zeros(num, "f")
-        zeros = np.roots(num)
-        lead = num[0]
-        mp = zeros[np.real(zeros) < 0]
-        nmp = zeros[np.real(zeros) >= 0]
-        n_mp = np.real(np.poly(mp)) * lead
-        dc_nmp = float(np.real(np.prod(-nmp))) if len(nmp) else 1.0
-        n_eff = n_mp * dc_nmp  # NPZ-Ignore numerator
-        dc = num[-1] / den[-1]
-        tau = 1.0 / (2 * np.pi * f_roll_hz)
-        roll = np.polymul([tau, 1.0], [tau, 1.0])
-        inv_num = den * dc  # normalise: Gn = G / G(0)
-        inv_den = np.polymul(n_eff, roll)
-        if len(inv_num) > len(inv_den):
-            raise ValueError("FFFB: the inverse is improper even after the roll-off; raise its order")
+        inv_num, inv_den, nmp = npz_ignore_inverse(model.g_num, model.g_den, f_roll_hz)
         self.nmp_zeros = nmp
         self.a, self.b, self.c, self.d = tf_bilinear(inv_num, inv_den, ts)
         # the filter's step in one compiled call: contiguous A, b, c and the state
@@ -665,6 +660,10 @@ class FFFB:
         else:
             self.integral = cand
         return min(max(u, self.u_min), self.u_max)
+
+    def stats(self) -> dict:
+        """Counts of the controller's own (none)."""
+        return {}
 
     def applied(self, u: float) -> None:
         self.u_prev = u

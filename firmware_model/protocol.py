@@ -36,6 +36,7 @@ STATE_BOOT, STATE_READY, STATE_RUNNING, STATE_SAFE = 0, 1, 2, 3
 STATE_NAMES = {0: "boot", 1: "ready", 2: "running", 3: "safe"}
 REQ_NONE, REQ_START, REQ_STOP, REQ_RESET = 0, 1, 2, 3
 SAFE_NONE, SAFE_WATCHDOG, SAFE_REQUEST, SAFE_FAULT = 0, 1, 2, 3
+SAFE_REASONS = {0: "none", 1: "watchdog", 2: "request", 3: "fault"}
 
 CAN_FD_DLCS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 

@@ -90,7 +90,7 @@ def test_a_read_only_or_full_disk_gets_one_line_and_keeps_what_was_recorded(caps
 
 
 def test_metrics_are_always_valid_json(tmp_path):
-    from hil.scoring.metrics import json_safe
+    from hil.jsonio import json_safe
     bad = {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": float("-inf")}}
     assert json.loads(json.dumps(json_safe(bad), allow_nan=False)) == {"a": None, "b": [1.0, None], "c": {"d": None}}
     from hil.run import RunConfig, run

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from hil.run import period as period_mod
+from hil.run.link import LockstepTime
 from hil.run import Run, RunConfig
 from hil.records.readback import bus_frames, rrd_events, rrd_series
 
@@ -205,12 +206,12 @@ def test_every_reading_is_answered_or_skipped_when_the_last_batch_runs_past_the_
         ts = 4e-4
         pump = None
         periods = 0
-        t_now = 0.0
         bus = type("B", (), {"channel_info": "fake"})()
 
         def __init__(self, batches):
             self.batches = list(batches)
             self.sent = 0
+            self.time = LockstepTime(self.ts)
 
         def take(self, *a):
             # each reading echoes the last command sent (counters run 1, 2, ...)
@@ -430,7 +431,9 @@ def test_a_heartbeat_is_handled_after_the_command_of_its_sample_and_never_costs_
     def on_other(msg):
         seen.append(msg.arbitration_id)
         bus.log.append(("handled", msg.arbitration_id, bus.now))
-    link = C.Link(bus, pump=None, log=lambda m: None, on_other=on_other, stats=p.stats, realtime=True, ts=4e-4)
+    from hil.run.link import Link
+    link = Link(bus, pump=None, log=lambda m: None, on_other=on_other, stats=p.stats,
+                time_base=C.Realtime().time_base(4e-4))
     frame_latency = np.full(n, np.nan)
     C.realtime(p, link, n=n, node_timeout_s=1.0, periodic=lambda k: False, latency=np.zeros(n),
                latency_frame=frame_latency, restart=lambda: None)

@@ -64,7 +64,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.run.settings import CONTROLLERS, OBSERVERS, PAPER_FAULTS, RunConfig, parse_faults, prepare
+from hil.run.faults import PAPER_FAULTS, parse_faults
+from hil.run.prepare import prepare
+from hil.run.settings import CONTROLLERS, OBSERVERS, RunConfig
 from hil.run.references import reference
 from hil.errors import ConfigError, HilError
 

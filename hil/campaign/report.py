@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.scoring.metrics import json_safe
+from hil.jsonio import json_safe
 
 
 def _f(v, fmt="{:.3f}"):

@@ -1,15 +1,12 @@
-"""Writing a run's records: run.rrd and the bus log, from the trace (hil.run.period.Trace),
-the frames and the events.
+"""The real-time clock's records: written by a process of their own, never on the control
+path (issue 12: writing run.rrd and the bus log must never delay an answer to a sample).
 
-``RecordWriter`` does the writing. On the lock-step clock the loop calls it between
-periods (every 2 s of samples), which costs the loop nothing it waits for. On the
-real-time clock nothing of it runs on the control path: ``RecordProcess`` keeps the trace
-in shared memory, puts every frame in a shared ring (one ``struct.pack_into``), the events
-in a second one, and a writer process reads them and runs ``RecordWriter`` (issue 12:
-writing run.rrd and the bus log must never delay an answer to a sample). The writer dies
-with the bench (it is told by its pipe closing, and by SIGTERM from the kernel on Linux),
-and still closes its files first, so a killed run leaves readable records up to its last
-half second.
+``RecordProcess`` keeps the trace in shared memory, puts every frame in a shared ring (one
+``struct.pack_into``), the events in a second one (hil.records.rings), and a writer
+process (``python -m hil.records.process``) reads them and runs the same ``RecordWriter``
+as the lock-step clock. The writer dies with the bench (it is told by its pipe closing,
+and by SIGTERM from the kernel on Linux), and still closes its files first, so a killed
+run leaves readable records up to its last second.
 
 Nothing the bench does during the run waits for the writer (issue 22). The events went
 over the writer's socket, and a writer that did not read for a while (it runs on the CPU
@@ -23,254 +20,20 @@ socket carries only the set-up, "ready", the close and the writer's answer.
 """
 from __future__ import annotations
 
-import mmap
 import os
 import signal
-import struct
-import tempfile
 import time
-import uuid
 from pathlib import Path
 
-import numpy as np
-
-from firmware_model.protocol import Frame
 from firmware_model.rt import PARENT_ENV
 
-from hil.run.period import Trace
-from hil.records.recording import BusLog, RerunRecorder
+from hil.records.rings import ITEM_BATCH, FrameRing, ItemRing, Shared, pickled_batches  # noqa: F401
+from hil.records.trace import Trace
+from hil.records.writer import CHUNK, RecordWriter
 
-CHUNK = {"realtime": 2500, "lockstep": 5000}   # samples per recording chunk (see RerunRecorder)
 WRITER_POLL_S = 0.05
 RING_FRAMES = 1 << 16
 ITEM_RING_BYTES = 1 << 20   # pickled event batches: about 10,000 events of 100 bytes
-ITEM_BATCH = 256            # items per pickled batch (a batch must fit the ring many times over)
-
-# a frame in the ring: timestamp, id, flags, dlc, data length, data
-_REC = struct.Struct("<dIBBBx64s")
-_EXT, _RTR, _ERR, _FD, _BRS, _ESI, _RX = 1, 2, 4, 8, 16, 32, 64
-
-
-class RecordWriter:
-    """Writes the trace, the frames and the events of one run (see module doc)."""
-
-    def __init__(self, out: Path, trace: Trace, *, run_id: str, name: str, closed: bool, observer: bool,
-                 reference: np.ndarray | None, ranges: dict, log_format: str, strict: bool, clock: str,
-                 thresholds=(-0.5, -0.6), blf: str = "fast", zoom: tuple | None = None):
-        self.out = Path(out)
-        self.trace = trace
-        self.closed, self.observer, self.clock = closed, observer, clock
-        self.reference = reference
-        self.rec = RerunRecorder(self.out / "run.rrd", run_id=run_id, name=name, closed_loop=closed,
-                                 observer=observer, strict=strict, ranges=ranges, timing=clock == "realtime",
-                                 thresholds=thresholds, zoom=zoom)
-        self.buslog = BusLog(self.out / f"bus.{log_format}", blf=blf)
-        self.flushed = 0
-
-    def samples(self, k: int) -> None:
-        """Send samples [flushed, k) to the recording and flush the bus log."""
-        i0 = self.flushed
-        if k > i0:
-            tr = self.trace
-            sl = slice(i0, k)
-            cols = {"tracking/sensor": tr.y[sl]}
-            if self.closed:
-                r = self.reference[sl]
-                cols.update({"tracking/reference": r, "error/tracking": r - tr.y[sl]})
-                if self.observer:
-                    cols.update({"diagnosis/fault/f_hat": tr.f_hat[sl], "diagnosis/p_hat": tr.p_hat[sl],
-                                 "backups/backup1": tr.backups[sl, 0], "backups/backup2": tr.backups[sl, 1]})
-            for i in range(8):
-                cols[f"voltages/ch{i + 1}"] = tr.volts[sl, i]
-            if self.clock == "realtime":
-                cols["timing/latency_us"] = tr.latency[sl] * 1e6
-                cols["timing/frame_latency_us"] = tr.frame_latency[sl] * 1e6
-                cols["timing/missed"] = tr.missed[sl]
-            self.rec.columns(tr.t[sl], cols)
-            self.flushed = k
-        self.buslog.flush()
-
-    def frames(self, batch) -> None:
-        for m in batch:
-            self.buslog(m)
-
-    def apply(self, items) -> None:
-        """Events, temperatures and markers: ("event", t, text, level), ("temps", t, a, b, c),
-        ("marker", path, t, value)."""
-        for it in items:
-            if it[0] == "event":
-                self.rec.event(it[1], it[2], it[3])
-            elif it[0] == "temps":
-                self.rec.temperatures(*it[1:])
-            elif it[0] == "marker":
-                self.rec.marker(*it[1:])
-
-    def close(self) -> None:
-        try:
-            self.buslog.close()
-        finally:
-            self.rec.close()
-
-
-class FrameRing:
-    """Frames in shared memory: the bench puts, the writer process takes (single producer,
-    single consumer; the counts are int64 words: put count at 0, taken count at 1)."""
-
-    def __init__(self, shm: "Shared", capacity: int):
-        self.shm, self.capacity = shm, capacity
-        self.head = np.ndarray((2,), dtype=np.int64, buffer=shm.buf[:16])
-        self.buf = shm.buf[16:16 + capacity * _REC.size]
-        self._pack = _REC.pack_into
-        self.lost = 0
-
-    @staticmethod
-    def size(capacity: int) -> int:
-        return 16 + capacity * _REC.size
-
-    def put(self, msg) -> None:
-        i = int(self.head[0])
-        if i - int(self.head[1]) >= self.capacity:
-            self.lost += 1            # the writer fell a whole ring behind: the log loses this frame
-            return
-        flags = ((_EXT if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0)
-                 | (_ERR if msg.is_error_frame else 0) | (_FD if msg.is_fd else 0)
-                 | (_BRS if msg.bitrate_switch else 0) | (_ESI if msg.error_state_indicator else 0)
-                 | (_RX if msg.is_rx else 0))
-        data = bytes(msg.data)
-        self._pack(self.buf, (i % self.capacity) * _REC.size, msg.timestamp, msg.arbitration_id, flags,
-                   msg.dlc, len(data), data)
-        self.head[0] = i + 1
-
-    def take(self) -> list:
-        i, w = int(self.head[1]), int(self.head[0])
-        out = []
-        for j in range(i, w):
-            ts, arb, flags, dlc, n, data = _REC.unpack_from(self.buf, (j % self.capacity) * _REC.size)
-            f = object.__new__(Frame)
-            f.timestamp, f.arbitration_id, f.dlc, f.channel = ts, arb, dlc, None
-            f.is_extended_id, f.is_remote_frame = bool(flags & _EXT), bool(flags & _RTR)
-            f.is_error_frame, f.is_fd = bool(flags & _ERR), bool(flags & _FD)
-            f.bitrate_switch, f.error_state_indicator = bool(flags & _BRS), bool(flags & _ESI)
-            f.is_rx = bool(flags & _RX)
-            f.data = bytearray(data[:n])
-            out.append(f)
-        self.head[1] = w
-        return out
-
-
-class ItemRing:
-    """Pickled batches of items (events, temperatures, markers) in shared memory, one
-    producer (the bench) and one consumer (the writer). A batch is a 4-byte length and its
-    bytes, written at the put count modulo the capacity (wrapping around its end); the put
-    and taken counts are int64 words at 0 and 8, counted in bytes, each written by one side
-    only and only after the bytes it covers (x86 keeps stores in order). ``put`` refuses a
-    batch that does not fit the free space (the caller keeps it and tries again later);
-    nothing waits."""
-
-    def __init__(self, shm: "Shared", capacity: int):
-        self.capacity = capacity
-        self.head = np.ndarray((2,), dtype=np.int64, buffer=shm.buf[:16])
-        self.buf = shm.buf[16:16 + capacity]
-
-    @staticmethod
-    def size(capacity: int) -> int:
-        return 16 + capacity
-
-    def _write(self, at: int, data: bytes) -> None:
-        i = at % self.capacity
-        n = min(len(data), self.capacity - i)
-        self.buf[i:i + n] = data[:n]
-        if n < len(data):
-            self.buf[:len(data) - n] = data[n:]
-
-    def _read(self, at: int, n: int) -> bytes:
-        i = at % self.capacity
-        m = min(n, self.capacity - i)
-        out = bytes(self.buf[i:i + m])
-        return out + bytes(self.buf[:n - m]) if m < n else out
-
-    def put(self, payload: bytes) -> bool:
-        w, r = int(self.head[0]), int(self.head[1])
-        need = 4 + len(payload)
-        if need > self.capacity - (w - r):
-            return False
-        self._write(w, struct.pack("<I", len(payload)))
-        self._write(w + 4, payload)
-        self.head[0] = w + need
-        return True
-
-    def take(self) -> list[bytes]:
-        r, w = int(self.head[1]), int(self.head[0])
-        out = []
-        while r < w:
-            (n,) = struct.unpack("<I", self._read(r, 4))
-            out.append(self._read(r + 4, n))
-            r += 4 + n
-        self.head[1] = r
-        return out
-
-
-def pickled_batches(items: list, limit: int) -> list[bytes]:
-    """``items`` pickled in batches of at most ITEM_BATCH items and ``limit`` bytes each
-    (a batch over the limit is split; a single item over it is its own batch)."""
-    import pickle
-    out, i = [], 0
-    while i < len(items):
-        j = min(i + ITEM_BATCH, len(items))
-        data = pickle.dumps(items[i:j], protocol=pickle.HIGHEST_PROTOCOL)
-        while len(data) > limit and j - i > 1:
-            j = i + (j - i) // 2
-            data = pickle.dumps(items[i:j], protocol=pickle.HIGHEST_PROTOCOL)
-        out.append(data)
-        i = j
-    return out
-
-
-class Shared:
-    """A memory-mapped file both processes map (``buf``): in /dev/shm where there is one,
-    else in the temporary folder (POSIX shared memory needs /dev/shm, which e.g. a minimal
-    VM's root file system lacks)."""
-
-    def __init__(self, size: int, name: str | None = None):
-        if name is None:
-            base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else \
-                tempfile.gettempdir()
-            name = os.path.join(base, f"hil-{os.getpid()}-{uuid.uuid4().hex[:12]}")
-            with open(name, "wb") as f:
-                f.truncate(max(size, 8))
-            self.owner = True
-        else:
-            self.owner = False
-        self.name = name
-        self._f = open(name, "r+b")
-        self._mm = mmap.mmap(self._f.fileno(), 0)
-        self.buf = memoryview(self._mm)
-
-    def close(self) -> None:
-        try:
-            self.buf.release()
-            self._mm.close()
-        except (BufferError, ValueError):
-            pass        # arrays still map it: the mapping goes with them
-        self._f.close()
-
-    def unlink(self) -> None:
-        try:
-            os.unlink(self.name)
-        except FileNotFoundError:
-            pass
-
-    def release(self, nbytes: int) -> None:
-        """Drop this process's mapping of the first ``nbytes`` (whole pages): the data stays
-        in the shared file and is read back from it if touched again. The writer does this
-        for the samples it has written, so its resident memory does not grow with the run as
-        it reads the trace (by 340 kB/s: 250 -> 450 MB over a 10 min run, issue 22's soak)."""
-        n = (nbytes // mmap.PAGESIZE) * mmap.PAGESIZE
-        if n > 0 and hasattr(self._mm, "madvise"):
-            try:
-                self._mm.madvise(mmap.MADV_DONTNEED, 0, min(n, len(self._mm)))
-            except (OSError, ValueError):
-                pass
 
 
 def _trace_memory(n: int, create: bool, names: dict | None = None) -> dict:
@@ -340,8 +103,20 @@ class RecordProcess:
             raise RuntimeError(f"the records writer process failed to start: {msg}")
         self._started = True
 
+    def start(self) -> None:
+        self.wait_ready()
+
+    @property
+    def frames_lost(self) -> int:
+        """Frames the bus log lost: the writer fell a whole ring behind (never waited for)."""
+        return self.ring.lost
+
     def apply(self, items) -> None:
         self._items.extend(items)
+
+    def between(self, k: int) -> None:
+        """Between periods: publish how far the trace is filled and hand over the events."""
+        self.samples(k)
 
     def samples(self, k: int) -> None:
         """Publish that the trace holds samples [0, k) and hand the batched events to the

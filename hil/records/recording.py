@@ -12,22 +12,14 @@ temperatures and the fault markers.
 from __future__ import annotations
 
 import bisect
-import json
-import os
 import time
-from collections import Counter
 from pathlib import Path
 
-import can
 import numpy as np
 
-from firmware_model.protocol import frame_shape
-
-from hil.records.blf import FastBLFWriter
 
 EVENT_LINES = 40     # events the events table shows (the last ones; the text log keeps all)
 FLUSH_EVERY_S = 1.0  # wall seconds between flushes of the rerun stream to disk
-BLF_COMPRESSION = 1  # zlib level of the BLF containers (level 6, the default, cost 1 µs more a frame)
 
 CHANNEL_WIDTHS = [5.0, 4.4, 3.8, 3.2, 2.6, 2.0, 1.4, 1.0]
 CHANNEL_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -252,97 +244,3 @@ class RerunRecorder:
     def close(self) -> None:
         self.flush()
         self.rec.disconnect()
-
-
-class BusLog:
-    """The bench's bus traffic: every frame it sends and receives, in a python-can log
-    format (.blf, the default, or .asc), and the frames counted by direction and shape
-    for the bus load.
-
-    Logging a frame is one list append (``append``, or calling the log); ``flush()``
-    writes what was collected. The loop flushes every 256 periods, with every
-    recording chunk and on any exit, so a killed run loses at most the last ~0.2 s:
-    writing a batch in one tight loop cost far less than writing each frame in the
-    middle of the control period (MPC loop: ~5 µs a period less, measured). Logged frames must not change afterwards (the bench logs the frames it
-    received and the ones it built to send, and neither is touched again).
-    """
-
-    def __init__(self, path: Path, blf: str = "fast"):
-        self.path = Path(path)
-        if self.path.suffix == ".blf":
-            self.writer = (FastBLFWriter(self.path, compression_level=BLF_COMPRESSION) if blf == "fast"
-                           else can.BLFWriter(str(self.path), compression_level=BLF_COMPRESSION))
-        elif self.path.suffix == ".asc":
-            self.writer = can.ASCWriter(str(self.path))
-        else:
-            raise ValueError(f"bus log: expected a .asc or .blf path, got {self.path}")
-        self._batch: list = []
-        self.append = self._batch.append
-        self.frames = 0
-        self.shapes: dict[bool, Counter] = {False: Counter(), True: Counter()}   # is_rx -> frame_shape -> n
-
-    def __call__(self, msg: can.Message) -> None:
-        self._batch.append(msg)
-
-    @property
-    def tx_frames(self) -> int:
-        return sum(self.shapes[False].values())
-
-    @property
-    def rx_frames(self) -> int:
-        return sum(self.shapes[True].values())
-
-    def flush(self) -> None:
-        """Write the collected frames and count them (the batch is emptied even if
-        writing fails, so a full disk does not make the next flush repeat frames)."""
-        batch = self._batch
-        if batch:
-            try:
-                tx, rx = self.shapes[False], self.shapes[True]
-                for m in batch:
-                    (rx if m.is_rx else tx)[frame_shape(m)] += 1
-                if isinstance(self.writer, FastBLFWriter):
-                    self.writer.write(batch)
-                elif isinstance(self.writer, can.BLFWriter):
-                    for m in batch:
-                        self.writer.on_message_received(m)
-                else:
-                    # ASC numbers channels from the name's digits: a virtual bus called
-                    # 'piezo-hil-1a2b70041' is not channel 1a2b70041. The log holds one
-                    # bus, logged as the writer's default channel.
-                    for m in batch:
-                        m.channel = None
-                        self.writer.on_message_received(m)
-                self.frames += len(batch)
-            finally:
-                batch.clear()
-        f = getattr(self.writer, "file", None)
-        if f is not None and hasattr(f, "flush") and self.path.suffix == ".asc":
-            f.flush()
-
-    def close(self) -> None:
-        try:
-            self.flush()
-        finally:
-            self.writer.stop()
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with tmp.open("w") as fh:
-        json.dump(data, fh, indent=2, default=_json_default)
-        fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o)}")

@@ -1,37 +1,42 @@
-"""The two clocks around the period (hil.run.period): when readings are taken off the bus,
-which one is answered, and what is sent when none comes.
+"""The two clocks around the period (hil.run.period), as objects: each owns what differs
+between them, so the run never asks which one it has.
 
-Lock-step (``lockstep``): the node advances one sample per BENCH_CMD. After each command
-the in-process node is pumped, and the bench takes every reading that came back. It
-answers the newest reading whose echoed counter is its latest command (an older echo
+===================== ============================== ==============================
+                      ``Lockstep``                   ``Realtime``
+===================== ============================== ==============================
+the node              in this process, pumped after  ``hil node --clock realtime``,
+                      each command (``hil-local``)   a child process (``hil-ipc``)
+records writer        between periods, here          a process of its own, fed from
+                      (hil.records.writer)           shared memory (records.process)
+hygiene               none                           SCHED_FIFO, CPUs, timer slack, gc
+node watchdog         25 periods (10 ms)             250 periods (100 ms)
+time base             sample time                    bus time from the first reading
+misses                none (the node waits)          deadline misses, in the verdict
+===================== ============================== ==============================
+
+Lock-step loop (``lockstep``): the node advances one sample per BENCH_CMD. After each
+command the in-process node is pumped, and the bench takes every reading that came back.
+It answers the newest reading whose echoed counter is its latest command (an older echo
 means a reading the node produced for an extra frame -- a duplicated command -- and the
 answer to the latest command is still to come: wait for it). When no reading comes
 (pumped: none came back; a node in another process: none within ``answer_timeout_s``),
 the command for the next sample is the fallback (hold or ramp) -- a lost command or a
-lost reading costs one sample, not the run. The run ends when the node's sample
-``n - 1`` is answered (or, if commands keep getting lost, after ``2 n`` commands); the
-node is gone when no reading comes for ``node_timeout_s`` of wall time or of sample time
-(that many seconds' worth of fallback commands), and then the run fails
-(BusTimeoutError), after STOP.
+lost reading costs one sample, not the run. The run ends when the node's sample ``n - 1``
+is answered (or, if commands keep getting lost, after ``2 n`` commands); the node is gone
+when no reading comes for ``node_timeout_s`` of wall time or of sample time (that many
+seconds' worth of fallback commands), and then the run fails (BusTimeoutError), after STOP.
 
-Real time (``realtime``): the node samples on its own clock. The bench waits for a
+Real-time loop (``realtime``): the node samples on its own clock. The bench waits for a
 reading until 1.5 periods after the last one: blocked until ``SPIN_S`` before the next
 reading is due, then polling, because a blocked process's wake-up was most of the round
-trip here (bare echo, hil-ipc: 69 µs at the median and 270 µs at p99 blocked, 17 and 76 µs
-polling for the last 150 µs; the bare loop's misses fell from 170 to 87 per 10^4). The
-poll starts 300 µs before the reading is due, as the node's does before its instant:
-against 150 µs, in 8 alternated pairs of 4 s runs (MPC + FDeSMO, records on) the node
-missed 28 instead of 137 samples per 10^4 under SCHED_FIFO (medians) and 131 instead of
-201 under normal scheduling, and the latency's p99 was 118 instead of 193 µs and 122
-instead of 144 µs, lower in 7 of the 8 pairs. A reading that comes early (the node's
-ticks jitter) finds the bench polling instead of asleep; the price is 75 % of one CPU
-instead of 38 %, which leaves the records writer the rest of both. It takes
+trip on the machines measured (docs/performance.md: what each choice gained). It takes
 every reading that came, steps the controller through each in order and answers the
-newest (older ones are skipped: their answer would come too late), taking at most ``MAX_BATCH`` frames before it answers, so
-that a bench that cannot keep up still feeds the node's watchdog. Without a reading for
-1.5 periods it sends the fallback command for the sample the node is at by now, once a
-period, until readings come back or ``node_timeout_s`` passes. The run ends with the
-reading of its last sample (or a later one).
+newest (older ones are skipped: their answer would come too late), taking at most
+``MAX_BATCH`` frames before it answers, so that a bench that cannot keep up still feeds the
+node's watchdog. Without a reading for 1.5 periods it sends the fallback command for the
+sample the node is at by now, once a period, until readings come back or
+``node_timeout_s`` passes. The run ends with the reading of its last sample (or a later
+one).
 
 Both: the periodic work (stop request, records, progress) runs every ``PERIODIC`` periods
 behind one comparison; on the real-time clock the records only publish how far the trace
@@ -41,155 +46,14 @@ from __future__ import annotations
 
 import time
 
-import can
-
 from firmware_model import protocol as P
 
-from hil.errors import BusTimeoutError, NodeStateError
+from hil.errors import BusTimeoutError, ConfigError, NodeStateError
+from hil.run.link import LockstepTime, RealtimeTime
 
 PERIODIC = 256
 SPIN_S = 300e-6
 MAX_BATCH = 32    # real time: frames taken off the bus before the newest reading is answered
-
-
-class Link:
-    """The bench's end of the bus: sends and takes frames, logs each with the run's time
-    (``t_of``: the sample time on the lock-step clock, the time since the first reading on
-    the real-time clock), hands STATUS/TEMPS frames to ``on_other`` and decodes readings."""
-
-    def __init__(self, bus, *, pump, log, on_other, stats, realtime: bool, ts: float):
-        self.bus = bus
-        self.pump = pump
-        self.log = log
-        self.on_other = on_other
-        self.stats = stats
-        self.realtime = realtime
-        self.ts = ts
-        self.unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
-        self.sensor_len = P.codec("NODE_SENSOR").length
-        self.t_now = 0.0           # lock-step: the current sample time (logs other frames)
-        self.origin = None         # real time: wall time (time.time) of the first reading
-        self.periods = 0           # commands sent (the bus faults' clock on lock-step)
-        self.defer_others = realtime   # STATUS/TEMPS handled after the command (see take)
-        self.pending: list = []    # deferred frames
-        self.stamps: list = []     # real time: the bus timestamp of each reading of the last take
-
-    def clock(self) -> float:
-        """The run's time for the bus-fault wrapper."""
-        if self.realtime:
-            return 0.0 if self.origin is None else time.time() - self.origin
-        return self.periods * self.ts
-
-    def send(self, frame, t: float) -> bool:
-        try:
-            self.bus.send(frame)
-        except can.CanError:
-            self.stats.send_errors += 1
-            return False
-        finally:
-            self.periods += 1
-        frame.timestamp = (time.time() - self.origin) if (self.realtime and self.origin is not None) else t
-        frame.is_rx = False   # logged as the bench's own (Tx) frame
-        self.log(frame)
-        return True
-
-    def send_control(self, frame) -> None:
-        self.bus.send(frame)
-        frame.timestamp = self._stamp(None)
-        frame.is_rx = False
-        self.log(frame)
-
-    def _stamp(self, msg) -> float:
-        if self.realtime:
-            if self.origin is None:
-                return 0.0
-            return (msg.timestamp if msg is not None and msg.timestamp else time.time()) - self.origin
-        return self.t_now
-
-    def take(self, timeout: float, sample0, spin_s: float = 0.0, max_frames: int = 1 << 30) -> list:
-        """Readings (NODE_SENSOR field tuples) that arrive within ``timeout`` s: the first
-        reading waited for, then whatever is queued. Other frames on the way do not end the
-        wait (a NODE_STATUS that came first used to return no reading, and the clock sent a
-        fallback command for a sample whose reading was still to come: one strict miss per
-        heartbeat, issue 22); with ``defer_others`` they are kept for ``after()``, else
-        handled at once. ``spin_s``: block only until ``spin_s`` before the timeout, then poll
-        (a blocked receiver's wake-up is most of the round trip: see hil.run.clocks.realtime).
-        ``max_frames``: return after that many frames even if more are queued (a bench that
-        cannot keep up must still answer something before the node's watchdog trips). The
-        bus timestamp of each reading returned is in ``stamps`` (same order)."""
-        bus = self.bus
-        if self.pump is not None:
-            self.pump()
-            timeout = 0.0
-        out = []
-        self.stamps.clear()
-        perf = time.perf_counter
-        end = perf() + timeout
-
-        def wait():
-            left = end - perf()
-            if left <= 0:
-                return bus.recv(0.0)
-            if spin_s:
-                m = bus.recv(max(left - spin_s, 0.0))
-                while m is None and perf() < end:
-                    m = bus.recv(0.0)
-                return m
-            return bus.recv(left)
-
-        msg = wait() if timeout > 0 else bus.recv(0.0)
-        n = 0
-        while msg is not None:
-            self._one(msg, out, sample0)
-            n += 1
-            if n >= max_frames:
-                break
-            msg = bus.recv(0.0)
-            if msg is None and not out and timeout > 0:
-                msg = wait()           # only other frames so far: the reading is still to come
-        return out
-
-    def after(self) -> None:
-        """Handle the frames ``take`` deferred (real time: after the period's command is
-        sent, so a heartbeat never costs the sample it arrives with)."""
-        pending = self.pending
-        while pending:
-            msg = pending.pop(0)
-            self.log(msg)
-            self.on_other(msg)
-
-    def _one(self, msg, out: list, sample0) -> None:
-        fid = msg.arbitration_id
-        if fid == P.ID_SENSOR and not msg.is_error_frame and not msg.is_remote_frame and len(msg.data) == self.sensor_len:
-            v = self.unpack(msg.data)
-            if v is None:
-                self.stats.bad_crc += 1
-                msg.timestamp = self._stamp(msg)
-            else:
-                if self.realtime:
-                    if self.origin is None and v[1] == P.STATE_RUNNING:
-                        self.origin = msg.timestamp or time.time()
-                    self.stamps.append(msg.timestamp)
-                    msg.timestamp = self._stamp(msg)
-                else:
-                    msg.timestamp = ((v[5] - sample0) & 0xFFFFFFFF) * self.ts if sample0 is not None else 0.0
-                out.append(v)
-            self.log(msg)
-            return
-        msg.timestamp = self._stamp(msg)
-        if msg.is_error_frame:
-            self.log(msg)
-            self.stats.error_frames += 1
-        elif fid in (P.ID_STATUS, P.ID_TEMPS):
-            if self.defer_others:
-                self.pending.append(msg)
-            else:
-                self.log(msg)
-                self.on_other(msg)
-        else:
-            self.log(msg)
-            if fid not in (P.ID_CMD, P.ID_CONTROL):
-                self.stats.foreign += 1
 
 
 def _first_running(period, vs: list) -> list:
@@ -224,7 +88,7 @@ def _check_state(v: tuple, k: int, ts: float) -> None:
                              "records so far are kept")
 
 
-def lockstep(period, link: Link, *, n: int, node_timeout_s: float, answer_timeout_s: float, periodic,
+def lockstep(period, link, *, n: int, node_timeout_s: float, answer_timeout_s: float, periodic,
              restart) -> None:
     ts = link.ts
     pumped = link.pump is not None
@@ -249,7 +113,7 @@ def lockstep(period, link: Link, *, n: int, node_timeout_s: float, answer_timeou
             if v[0] != period.counter and k and not pumped:
                 continue   # an extra reading (a duplicated command): the answer to our latest comes next
             _check_state(v, k, ts)
-            link.t_now = k * ts
+            link.time.now = k * ts
             link.send(period.command(k), k * ts)
             if k + 1 >= n or link.periods >= 2 * n:
                 return
@@ -262,7 +126,7 @@ def lockstep(period, link: Link, *, n: int, node_timeout_s: float, answer_timeou
                 j = period.next_index()
                 if j >= n or link.periods >= 2 * n:
                     return
-                link.t_now = j * ts
+                link.time.now = j * ts
                 link.send(period.fallback(j), j * ts)
             elif time.monotonic() - last_rx > node_timeout_s:
                 raise BusTimeoutError(f"no NODE_SENSOR frame (id 0x{P.ID_SENSOR:03x}) from the node within "
@@ -276,7 +140,7 @@ def lockstep(period, link: Link, *, n: int, node_timeout_s: float, answer_timeou
                 return
 
 
-def realtime(period, link: Link, *, n: int, node_timeout_s: float, periodic, latency, latency_frame=None,
+def realtime(period, link, *, n: int, node_timeout_s: float, periodic, latency, latency_frame=None,
              restart) -> None:
     ts = link.ts
     perf = time.perf_counter
@@ -348,3 +212,104 @@ def realtime(period, link: Link, *, n: int, node_timeout_s: float, periodic, lat
             next_check = answered + PERIODIC
             if periodic(period.k):
                 return
+
+
+# -- the clocks as objects ------------------------------------------------------------------
+
+class Lockstep:
+    """The lock-step clock (module doc)."""
+
+    name = "lockstep"
+    default_bus = "hil-local"
+    watchdog_periods = 25
+    misses_are_deadlines = False
+    time_base_note = "sample time (sample index / 2.5 kHz from the run's start)"
+
+    def time_base(self, ts: float) -> LockstepTime:
+        return LockstepTime(ts)
+
+    def check(self, cfg, spec) -> None:
+        """Refusals of this clock (hil.run.prepare makes them, so a check refuses what a run does)."""
+
+    def records(self, out, n: int, ts: float, kw: dict, cfg):
+        from hil.records.trace import Trace
+        from hil.records.writer import LocalRecords
+        return LocalRecords(out, Trace(n, ts), **kw)
+
+    def place_node(self, cfg, spec, warm_up):
+        from hil.run.nodes import InProcessNode
+        return InProcessNode(spec, seed=cfg.seed, temperature_c=cfg.temperature_c, plant=cfg.plant)
+
+    def hygiene(self, cfg):
+        return None
+
+    def loop(self, period, link, *, cfg, n: int, trace, periodic, restart) -> None:
+        lockstep(period, link, n=n, node_timeout_s=cfg.node_timeout_s, answer_timeout_s=cfg.answer_timeout_s,
+                 periodic=periodic, restart=restart)
+
+
+class Realtime:
+    """The real-time clock (module doc)."""
+
+    name = "realtime"
+    default_bus = "hil-ipc"
+    watchdog_periods = 250
+    misses_are_deadlines = True
+    time_base_note = "receive time, seconds from the first reading"
+
+    def time_base(self, ts: float) -> RealtimeTime:
+        return RealtimeTime(ts)
+
+    def check(self, cfg, spec) -> None:
+        if cfg.node == "inprocess" and spec.is_virtual:
+            raise ConfigError(f"--bus {cfg.bus or self.default_bus} with --realtime: the real-time node runs in a "
+                              "process of its own, which an in-process bus cannot reach; expected hil-ipc (the "
+                              "default), socketcan:CHANNEL or another bus between processes")
+        if cfg.node == "inprocess" and cfg.plant:
+            raise ConfigError("plant: overrides of the node's plant need the lock-step clock (the real-time node "
+                              "runs in a process of its own with the default plant)")
+        if cfg.warmup_s > 0:
+            raise ConfigError(f"--warmup: fast-forwarding needs the lock-step clock, got {cfg.warmup_s:g} s with "
+                              "--realtime")
+
+    def records(self, out, n: int, ts: float, kw: dict, cfg):
+        from firmware_model.rt import machine_cpus
+        from hil.records.process import RecordProcess
+        cpus = machine_cpus()
+        return RecordProcess(out, n, ts, {**kw, "blf": "python-can"},
+                             cpu=cpus[-1] if cfg.pin_cpus and len(cpus) >= 2 else None)
+
+    def place_node(self, cfg, spec, warm_up):
+        """``hil node --clock realtime`` as a child process; ``warm_up()`` runs while it
+        starts (the period's compiled kernels, loaded before the clock starts)."""
+        from firmware_model.rt import machine_cpus
+        from hil.run.nodes import NodeProcess
+        cpus = machine_cpus()
+        node = NodeProcess(spec, clock="realtime", temperature_c=cfg.temperature_c,
+                           rt_priority=60 if cfg.sched == "fifo" else None,
+                           cpu=cpus[-1] if cfg.pin_cpus and len(cpus) >= 2 else None)
+        warm_up()
+        try:
+            node.wait_ready()
+        except BaseException:
+            node.close()
+            raise
+        node.sim.reset(seed=cfg.seed, clock="realtime", temperature_c=cfg.temperature_c)
+        return node
+
+    def hygiene(self, cfg):
+        from firmware_model.rt import Hygiene, machine_cpus
+        cpus = machine_cpus()
+        return Hygiene(fifo=cfg.sched == "fifo", priority=50, cpus=[cpus[0]] if cfg.pin_cpus and len(cpus) >= 2
+                       else None)
+
+    def loop(self, period, link, *, cfg, n: int, trace, periodic, restart) -> None:
+        realtime(period, link, n=n, node_timeout_s=cfg.node_timeout_s, periodic=periodic, latency=trace.latency,
+                 latency_frame=trace.frame_latency, restart=restart)
+
+
+CLOCKS = {"lockstep": Lockstep(), "realtime": Realtime()}
+
+
+def clock_of(name: str):
+    return CLOCKS[name]

@@ -8,8 +8,12 @@ simulation channel, for fault injection and scoring).
   with ``--realtime``). It dies with the bench: the kernel sends it SIGTERM if the bench
   process dies (Linux), and ``close()`` stops it on every exit of the run, Ctrl-C and
   failures included.
-* an external node (``--node external --sim HOST:PORT``): started by the user; the bench
-  only connects to its simulation channel (``hil.run.simlink.TcpSim``).
+* ``ExternalNode`` (``--node external``): started by the user (a ``hil node`` process, or a
+  real board); the bench connects to its simulation channel if it has one
+  (``hil.run.simlink.TcpSim``).
+
+Each gives the run ``sim`` (the simulation channel, or None), ``pump`` (None but for the
+node in this process) and ``close()`` -> what the node's process said on stderr.
 """
 from __future__ import annotations
 
@@ -40,8 +44,27 @@ class InProcessNode:
         self.node.boot()
         self.pump = self.node.service     # everything queued for the node, after each command
 
-    def close(self) -> None:
+    def close(self) -> str:
         self.bus.shutdown()
+        return ""
+
+
+class ExternalNode:
+    """A node this run did not start (``--node external``): a ``hil node`` process with a
+    simulation channel at ``sim`` (HOST:PORT), or a real board (no channel: nothing is
+    injected, nothing scored against ground truth)."""
+
+    pump = None
+
+    def __init__(self, sim: str | None, *, seed: int, clock: str, temperature_c: float):
+        self.sim = TcpSim(sim) if sim else None
+        if self.sim is not None:
+            self.sim.reset(seed=seed, clock=clock, temperature_c=temperature_c)
+
+    def close(self) -> str:
+        if self.sim is not None:
+            self.sim.close()
+        return ""
 
 
 class NodeProcess:
@@ -68,7 +91,9 @@ class NodeProcess:
         except OSError as e:
             raise HilError(f"cannot start the node process ({' '.join(cmd[:4])} ...): {e}") from e
         self.sim = None
+        self.pump = None
         self.hello = ""
+        self.sim_address = None
         self._t0 = time.monotonic()
 
     def wait_ready(self) -> str:
@@ -91,8 +116,8 @@ class NodeProcess:
         finally:
             sel.close()
         self.hello = line.decode(errors="replace").strip()
-        addr = self.hello.split("simulation channel ", 1)[-1].split(",", 1)[0].strip()
-        self.sim = TcpSim(addr)
+        self.sim_address = self.hello.split("simulation channel ", 1)[-1].split(",", 1)[0].strip()
+        self.sim = TcpSim(self.sim_address)
         return self.hello
 
     def close(self) -> str:

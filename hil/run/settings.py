@@ -9,51 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from hil.errors import ConfigError
+from hil.run.faults import PAPER_FAULTS, FaultSpec, parse_faults  # noqa: F401
 
 CONTROLLERS = ("pid", "mpc", "fffb", "open-loop")
 THRESHOLD_CHOICES = ("eq3", "table", "refined")   # hil identify --thresholds
 OBSERVERS = ("fdesmo", "smo", "scheduled", "none")
-PAPER_FAULTS = ("3@max>1.4", "5@min>3.1")
-
-
-@dataclass
-class FaultSpec:
-    layer: int
-    when: str          # now | time | max | min
-    at_s: float = 0.0
-
-    @classmethod
-    def parse(cls, text: str) -> "FaultSpec":
-        """``L@T`` (layer L at T s), ``L@max>T`` / ``L@min>T`` (next max/min after T)."""
-        if not isinstance(text, str):
-            raise ConfigError(f"--fault {text!r}: expected a fault spec string such as 3@max>1.4")
-        layer_s, sep, rest = text.partition("@")
-        err = ConfigError(f"--fault {text!r}: expected LAYER@TIME, LAYER@max>TIME or LAYER@min>TIME "
-                          f"(layer 1-8, time in s), e.g. 3@max>1.4")
-        if not sep or not layer_s.isdigit():
-            raise err
-        layer = int(layer_s)
-        if not 1 <= layer <= 8:
-            raise ConfigError(f"--fault {text!r}: layer: expected 1-8, got {layer}")
-        try:
-            when, t = (rest[:3], float(rest[4:])) if rest.startswith(("max>", "min>")) else ("time", float(rest))
-        except ValueError:
-            raise err from None
-        if not (t >= 0 and t < 1e6):   # NaN, inf and negative times never happen
-            raise ConfigError(f"--fault {text!r}: time: expected a finite number of seconds >= 0, got {t}")
-        return cls(layer, when, t)
-
-
-def parse_faults(items) -> list[FaultSpec]:
-    out = []
-    for it in items or []:
-        if it == "paper":
-            out += [FaultSpec.parse(s) for s in PAPER_FAULTS]
-        elif it == "none":
-            continue
-        else:
-            out.append(FaultSpec.parse(it))
-    return out
 
 
 @dataclass
@@ -152,9 +112,6 @@ class RunConfig:
         V.number("answer_timeout_s", self.answer_timeout_s, lo=0, lo_open=True, hi=60.0, unit="s")
         V.number("ramp_v_per_s", self.ramp_v_per_s, lo=0, lo_open=True, hi=1e6, unit="V/s")
         V.number("--warmup", self.warmup_s, lo=0.0, hi=V.MAX_WARMUP_S, unit="s")
-        if self.warmup_s > 0 and self.clock != "lockstep":
-            raise ConfigError(f"--warmup: fast-forwarding needs the lock-step clock, got {self.warmup_s:g} s with "
-                              "--realtime")
         if self.setpoint_c is not None:
             V.number("--setpoint", self.setpoint_c, lo=0.0, hi=150.0, unit="°C")
         if self.watchdog_periods is not None:
@@ -257,64 +214,3 @@ def plant_params(plant: dict, where: str = "plant"):
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: {e}") from None
     return p
-
-
-@dataclass
-class Prepared:
-    """What ``prepare`` checked and built: the model, the profile, the samples, the faults."""
-    model: object
-    profile: object
-    n_steps: int
-    faults: list
-    preview: int
-
-
-def prepare(cfg: RunConfig) -> Prepared:
-    """Every check a run makes before it starts, and nothing heavy (no numba, no rerun):
-    ``hil run`` calls it through ``Run``, ``hil campaign check`` and ``run`` for every case,
-    so a file that checks runs. The configuration (``validate``), the model file (it
-    loads, every value in range; the scheduled observer needs a psi table), the reference
-    or drive, the run's length (``--max-duration``, the memory its record needs), the
-    reference within the sensor's range, and the fault schedule inside the run."""
-    from controllers.model import ModelDescription, ModelFileError
-    from hil import validate as V
-    from hil.calibration import Calibration
-    from hil.run.references import drive, reference
-    cfg.validate()
-    try:
-        model = ModelDescription.load(cfg.model) if cfg.model else ModelDescription()
-    except ModelFileError as e:   # controllers know nothing of the CLI: name the option here
-        raise ConfigError(f"--model: {e}") from None
-    if cfg.observer == "scheduled" and cfg.controller != "open-loop" and not model.psi:
-        where = f"--model {cfg.model}" if cfg.model else "the built-in model (no --model)"
-        raise ConfigError(f"--observer scheduled: {where} has no psi(T) table to schedule on; expected a model "
-                          "identified from sweeps at several temperatures (hil identify), e.g. --model "
-                          "models/node-psi.toml")
-    cal = Calibration()
-    ts = cal.ts
-    closed = cfg.controller != "open-loop"
-    preview = 11 if cfg.controller == "mpc" else (1 if closed else 0)
-    if closed:
-        profile = reference(cfg.reference, ts=ts, duration_s=cfg.duration_s, preview=max(preview, 11))
-    else:
-        profile = drive(cfg.drive, ts=ts, duration_s=cfg.duration_s)
-    if profile.duration_s > cfg.max_duration_s:
-        raise ConfigError(f"--duration: the run would last {profile.duration_s:g} s, more than the "
-                          f"{cfg.max_duration_s:g} s --max-duration allows")
-    n_steps = int(round(profile.duration_s / ts))
-    V.memory_for(n_steps, "--duration")
-    if closed:
-        lo_um, hi_um = cal.sensor_zero_um, cal.sensor_zero_um + cal.adc_full_scale_v / cal.sensor_v_per_um
-        lo_v, hi_v = float(profile.values.min()), float(profile.values.max())
-        if lo_v < lo_um or hi_v > hi_um:
-            raise ConfigError(f"--reference {cfg.reference}: expected values the sensor can read, {lo_um:g} to "
-                              f"{hi_um:.2f} µm, got {lo_v:.3g} to {hi_v:.3g} µm")
-    specs, explicit = cfg.fault_specs(profile.duration_s)
-    faults = parse_faults(specs)
-    for f in faults if explicit else ():   # a breakdown the node would never see is a mistake
-        if f.at_s >= profile.duration_s:
-            what = f"at {f.at_s:g} s" if f.when == "time" else f"at the next {f.when} after {f.at_s:g} s"
-            raise ConfigError(f"--fault {f.layer}@{'' if f.when == 'time' else f.when + '>'}{f.at_s:g}: {what}, "
-                              f"not before the run ends ({profile.duration_s:g} s); expected a time inside "
-                              "the run, or a longer --duration")
-    return Prepared(model, profile, n_steps, faults, preview)

@@ -29,21 +29,6 @@ SCHEMA = 1
 U_OBSERVABLE = 25.0
 
 
-def json_safe(obj):
-    """``obj`` with every float that is not finite replaced by None (JSON has no NaN or
-    Infinity: metrics.json stays valid JSON whatever a run produced), numpy scalars as
-    Python numbers."""
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
-
-
 def _rm(e: np.ndarray) -> tuple[float | None, float | None]:
     if e.size == 0:
         return None, None

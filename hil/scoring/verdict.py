@@ -142,16 +142,19 @@ def check(name: str, value, limit: float, op: str, unit: str = "") -> dict:
     return {"name": name, "value": value, "op": op, "limit": limit, "unit": unit, "passed": bool(ok)}
 
 
-def verdict(m: dict, cfg) -> dict:
+def verdict(m: dict, *, miss_rate_limit: float | None = None, limits=()) -> dict:
+    """The checks of a metrics document: the deadline-miss rate against
+    ``miss_rate_limit`` (the real-time clock's; None: no such check), the MPC's solver
+    failures, and every user limit (``limits``: their texts)."""
     checks = []
     ti = m.get("timing") or {}
-    if cfg.clock == "realtime" and ti.get("steps"):
-        checks.append(check("deadline miss rate", ti.get("miss_rate"), cfg.max_miss_rate, "<=", "fraction"))
+    if miss_rate_limit is not None and ti.get("steps"):
+        checks.append(check("deadline miss rate", ti.get("miss_rate"), miss_rate_limit, "<=", "fraction"))
     cs = m.get("controller_stats") or {}
     if cs.get("mpc_failures") is not None and ti.get("steps"):
         checks.append(check("MPC solver failure rate", cs["mpc_failures"] / ti["steps"], MAX_SOLVER_FAILURE_RATE,
                             "<=", "fraction"))
-    for text in getattr(cfg, "limits", None) or []:
+    for text in limits or []:
         checks.append(check_limit(m, parse_limit(text)))
     failed = [c for c in checks if not c["passed"]]
     return {"passed": not failed and m.get("status") == "completed", "checks": checks,

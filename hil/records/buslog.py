@@ -1,0 +1,87 @@
+"""The bench's bus log: every frame it sends and receives, in a python-can log format (BLF,
+the default, or ASC), with the frames counted by direction and shape for the bus load."""
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import can
+
+from firmware_model.protocol import frame_shape
+
+from hil.records.blf import FastBLFWriter
+
+BLF_COMPRESSION = 1  # zlib level of the BLF containers (level 6, the default, cost 1 µs more a frame)
+
+
+class BusLog:
+    """The bench's bus traffic: every frame it sends and receives, in a python-can log
+    format (.blf, the default, or .asc), and the frames counted by direction and shape
+    for the bus load.
+
+    Logging a frame is one list append (``append``, or calling the log); ``flush()``
+    writes what was collected. The loop flushes every 256 periods, with every
+    recording chunk and on any exit, so a killed run loses at most the last ~0.2 s:
+    writing a batch in one tight loop cost far less than writing each frame in the
+    middle of the control period (MPC loop: ~5 µs a period less, measured). Logged frames must not change afterwards (the bench logs the frames it
+    received and the ones it built to send, and neither is touched again).
+    """
+
+    def __init__(self, path: Path, blf: str = "fast"):
+        self.path = Path(path)
+        if self.path.suffix == ".blf":
+            self.writer = (FastBLFWriter(self.path, compression_level=BLF_COMPRESSION) if blf == "fast"
+                           else can.BLFWriter(str(self.path), compression_level=BLF_COMPRESSION))
+        elif self.path.suffix == ".asc":
+            self.writer = can.ASCWriter(str(self.path))
+        else:
+            raise ValueError(f"bus log: expected a .asc or .blf path, got {self.path}")
+        self._batch: list = []
+        self.append = self._batch.append
+        self.frames = 0
+        self.shapes: dict[bool, Counter] = {False: Counter(), True: Counter()}   # is_rx -> frame_shape -> n
+
+    def __call__(self, msg: can.Message) -> None:
+        self._batch.append(msg)
+
+    @property
+    def tx_frames(self) -> int:
+        return sum(self.shapes[False].values())
+
+    @property
+    def rx_frames(self) -> int:
+        return sum(self.shapes[True].values())
+
+    def flush(self) -> None:
+        """Write the collected frames and count them (the batch is emptied even if
+        writing fails, so a full disk does not make the next flush repeat frames)."""
+        batch = self._batch
+        if batch:
+            try:
+                tx, rx = self.shapes[False], self.shapes[True]
+                for m in batch:
+                    (rx if m.is_rx else tx)[frame_shape(m)] += 1
+                if isinstance(self.writer, FastBLFWriter):
+                    self.writer.write(batch)
+                elif isinstance(self.writer, can.BLFWriter):
+                    for m in batch:
+                        self.writer.on_message_received(m)
+                else:
+                    # ASC numbers channels from the name's digits: a virtual bus called
+                    # 'piezo-hil-1a2b70041' is not channel 1a2b70041. The log holds one
+                    # bus, logged as the writer's default channel.
+                    for m in batch:
+                        m.channel = None
+                        self.writer.on_message_received(m)
+                self.frames += len(batch)
+            finally:
+                batch.clear()
+        f = getattr(self.writer, "file", None)
+        if f is not None and hasattr(f, "flush") and self.path.suffix == ".asc":
+            f.flush()
+
+    def close(self) -> None:
+        try:
+            self.flush()
+        finally:
+            self.writer.stop()

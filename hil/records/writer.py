@@ -1,0 +1,120 @@
+"""Writing a run's records to its folder: run.rrd from the trace (hil.records.trace) and
+the events, the bus log from the frames. ``RecordWriter`` does the writing wherever it
+runs; ``LocalRecords`` runs it in the bench's own process between periods (the lock-step
+clock), where it costs the loop nothing it waits for. On the real-time clock the same
+writer runs in a process of its own (hil.records.process).
+
+Both give the run the same calls (the records sink): ``trace``, ``log(frame)``,
+``apply(items)``, ``start()``, ``between(k)`` (the periodic work between periods),
+``close(k)`` -> the frame counts ({"tx", "rx", "shapes"}) and ``frames_lost``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hil.records.buslog import BusLog
+from hil.records.recording import RerunRecorder
+from hil.records.trace import Trace
+
+#: samples per recording chunk: 2 s on the lock-step clock (written between periods), 1 s
+#: on the real-time clock (rerun keeps about 0.5 kB per chunk for the file's footer)
+CHUNK = {"realtime": 2500, "lockstep": 5000}
+
+
+class RecordWriter:
+    """Writes the trace, the frames and the events of one run (see module doc)."""
+
+    def __init__(self, out: Path, trace: Trace, *, run_id: str, name: str, closed: bool, observer: bool,
+                 reference: np.ndarray | None, ranges: dict, log_format: str, strict: bool, clock: str,
+                 thresholds=(-0.5, -0.6), blf: str = "fast", zoom: tuple | None = None):
+        self.out = Path(out)
+        self.trace = trace
+        self.closed, self.observer, self.clock = closed, observer, clock
+        self.reference = reference
+        self.rec = RerunRecorder(self.out / "run.rrd", run_id=run_id, name=name, closed_loop=closed,
+                                 observer=observer, strict=strict, ranges=ranges, timing=clock == "realtime",
+                                 thresholds=thresholds, zoom=zoom)
+        self.buslog = BusLog(self.out / f"bus.{log_format}", blf=blf)
+        self.flushed = 0
+
+    def samples(self, k: int) -> None:
+        """Send samples [flushed, k) to the recording and flush the bus log."""
+        i0 = self.flushed
+        if k > i0:
+            tr = self.trace
+            sl = slice(i0, k)
+            cols = {"tracking/sensor": tr.y[sl]}
+            if self.closed:
+                r = self.reference[sl]
+                cols.update({"tracking/reference": r, "error/tracking": r - tr.y[sl]})
+                if self.observer:
+                    cols.update({"diagnosis/fault/f_hat": tr.f_hat[sl], "diagnosis/p_hat": tr.p_hat[sl],
+                                 "backups/backup1": tr.backups[sl, 0], "backups/backup2": tr.backups[sl, 1]})
+            for i in range(8):
+                cols[f"voltages/ch{i + 1}"] = tr.volts[sl, i]
+            if self.clock == "realtime":
+                cols["timing/latency_us"] = tr.latency[sl] * 1e6
+                cols["timing/frame_latency_us"] = tr.frame_latency[sl] * 1e6
+                cols["timing/missed"] = tr.missed[sl]
+            self.rec.columns(tr.t[sl], cols)
+            self.flushed = k
+        self.buslog.flush()
+
+    def frames(self, batch) -> None:
+        for m in batch:
+            self.buslog(m)
+
+    def apply(self, items) -> None:
+        """Events, temperatures and markers: ("event", t, text, level), ("temps", t, a, b, c),
+        ("marker", path, t, value)."""
+        for it in items:
+            if it[0] == "event":
+                self.rec.event(it[1], it[2], it[3])
+            elif it[0] == "temps":
+                self.rec.temperatures(*it[1:])
+            elif it[0] == "marker":
+                self.rec.marker(*it[1:])
+
+    def close(self) -> None:
+        try:
+            self.buslog.close()
+        finally:
+            self.rec.close()
+
+    def counts(self) -> dict:
+        """The frames written, by direction and shape (the bus load is computed from them)."""
+        log = self.buslog
+        return {"tx": log.tx_frames, "rx": log.rx_frames, "shapes": dict(log.shapes[False] + log.shapes[True])}
+
+
+class LocalRecords:
+    """The records sink of the lock-step clock: ``RecordWriter`` in this process, a chunk
+    of the recording every CHUNK samples between periods and the bus log flushed at every
+    other call, so the bus log on disk lags by at most a few hundred periods."""
+
+    frames_lost = 0
+
+    def __init__(self, out: Path, trace: Trace, **kw):
+        self.writer = RecordWriter(out, trace, **kw)
+        self.trace = trace
+        self.log = self.writer.buslog.append
+        self.apply = self.writer.apply
+        self._written = 0
+        self._chunk = CHUNK["lockstep"]
+
+    def start(self) -> None:
+        pass
+
+    def between(self, k: int) -> None:
+        if k - self._written >= self._chunk:
+            self.writer.samples(k)
+            self._written = k
+        else:
+            self.writer.buslog.flush()
+
+    def close(self, k: int) -> dict:
+        self.writer.samples(k)
+        self.writer.close()
+        return self.writer.counts()
