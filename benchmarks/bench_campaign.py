@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _util import figures, quick  # noqa: E402
 
-from hil.campaign.core import load  # noqa: E402
+from hil.campaign import load  # noqa: E402
 
 # the quick pass (run_all.py --quick): two short cases, so the benchmark is checked to run
 QUICK = """

@@ -7,7 +7,12 @@ class HilError(Exception):
 
 
 class ConfigError(HilError, ValueError):
-    """A bad argument, file or key: the message names it and what was expected."""
+    """A bad argument, file or key: the message names it and what was expected. ``field``:
+    the run setting at fault (hil.run.settings), by which a campaign names its key."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
 
 
 class BusOpenError(HilError, OSError):

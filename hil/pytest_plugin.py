@@ -73,7 +73,7 @@ def hil_node():
 def hil_campaign(tmp_path):
     from pathlib import Path
 
-    from hil.campaign.core import run_campaign
+    from hil.campaign import run_campaign
     count = [0]
 
     def _campaign(path_or_toml, **options):

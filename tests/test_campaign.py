@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.campaign.core import Results, load, run_campaign
+from hil.campaign import load, run_campaign
+from hil.campaign.results import Results
 from hil.errors import ConfigError
 
 SMALL = """
@@ -245,7 +246,7 @@ reference = "sine:5:1:6"
     assert not (out / "results.jsonl").exists()
     # broken while the campaign runs (after the check, before its case): that case fails, the rest runs
     bad_model.write_text("k_m = 1e7\n")
-    from hil.campaign import core as C
+    from hil.campaign import cases as C
     orig = C.run_case
 
     def breaking(case, out_dir, model=None):
@@ -263,7 +264,7 @@ reference = "sine:5:1:6"
 
 
 def test_results_do_not_depend_on_the_executor(tmp_path, monkeypatch):
-    from hil.campaign import core as C
+    from hil.campaign import executors as C
     camp = write(tmp_path, SMALL)
     run_campaign(camp, tmp_path / "serial", progress=False)
     run_campaign(camp, tmp_path / "jobs2", jobs=2, progress=False)
@@ -413,7 +414,7 @@ def test_a_worker_leaves_without_the_interpreters_teardown_after_its_exit_handle
     ran, torn = tmp_path / "handler_ran", tmp_path / "teardown_ran"
     code = f"""
 import atexit, os
-from hil.campaign.core import _worker_init
+from hil.campaign.executors import _worker_init
 _worker_init(os.getppid())
 atexit.register(lambda: open({str(ran)!r}, "w").write("ran"))
 fd = os.open({str(torn)!r}, os.O_WRONLY | os.O_CREAT)
@@ -433,7 +434,7 @@ keep = Torn()
 
 
 def test_independent_steps_run_as_one_batch_and_dependent_ones_after_what_they_need():
-    from hil.campaign.core import _waves
+    from hil.campaign.scheduler import _waves
     camp = load(Path(__file__).resolve().parents[1] / "campaigns" / "identify.toml")
     assert [[name for name, _k, _c in w] for w in _waves(camp.steps)] == [["sweeps"], ["model"],
                                                                          ["identified", "nominal"]]

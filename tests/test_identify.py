@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 
 from controllers.model import PI_THRESHOLDS, ModelDescription
 from hil.cli import main as cli_main
-from hil.identify.core import IdentificationError, backlash_outputs, identify_logs
+from hil.identify import IdentificationError, backlash_outputs, identify_logs
 from hil.run import RunConfig, run
 
 # a non-default actuator: softer, more damped, another gain and other PI weights

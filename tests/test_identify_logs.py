@@ -13,7 +13,7 @@ import pytest
 from controllers.model import ModelDescription
 from firmware_model import protocol as P
 from hil.cli import main as cli_main
-from hil.identify.core import IdentificationError, identify_logs
+from hil.identify import IdentificationError, identify_logs
 from hil.run import RunConfig, run
 
 PLANT = {"k_m": 1.4e7, "b_m": 7000.0}
@@ -244,7 +244,8 @@ def test_identify_reports_where_psi_is_trusted(chirp, tmp_path, capsys):
 
 def test_the_measured_frequency_response_agrees_with_the_identified_model(chirp):
     # issue 16: the plot draws H1 from the chirp (with its coherence) against G(s)
-    from hil.identify.core import _first_loops, identify, load_sweep, measured_frf
+    from hil.identify import identify, load_sweep
+    from hil.identify.plot import _first_loops, measured_frf
     log, _ = chirp
     sw = load_sweep(log)
     f, h, coh = measured_frf(sw)

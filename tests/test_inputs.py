@@ -167,7 +167,7 @@ def test_a_campaign_with_failed_cases_exits_non_zero_and_says_how_many(capsys, t
     m.write_text("source = 'x'\n")
     p.write_text(CAMPAIGN_HEAD + RUN_STEP.replace('temperatures=[23]', 'temperatures=[23, 40]')
                  + f'model = "{m}"\nduration_s = 0.2\nreference = "sine:5:1:5"\n')
-    from hil.campaign import core as C
+    from hil.campaign import cases as C
     orig = C.run_case
 
     def flaky(case, out_dir, model=None):
@@ -184,7 +184,7 @@ def test_a_campaign_with_failed_cases_exits_non_zero_and_says_how_many(capsys, t
 
 
 def test_a_second_campaign_into_the_same_folder_is_refused_with_the_owner(capsys, tmp_path):
-    from hil.campaign.core import FolderLock
+    from hil.campaign.lock import FolderLock
     lock = FolderLock(tmp_path, "first")
     try:
         p = tmp_path / "c.toml"

@@ -242,7 +242,7 @@ def test_every_reading_is_answered_or_skipped_when_the_last_batch_runs_past_the_
 def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and_its_log(tmp_path, monkeypatch):
     # issue 15: a real-time run.rrd with missed samples (NaN) crashed inside least_squares.
     # Stall the bench so that samples are skipped; both records must identify the node.
-    from hil.identify.core import identify_logs
+    from hil.identify import identify_logs
     from hil.run import run
     orig = period_mod.Period.reading
 
@@ -267,7 +267,7 @@ def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and
     # every lost reading left out. (Accuracy: 0.96-1.02 of the lock-step k/m here; the
     # recording once read 0.84 when it showed an answer where the node held a fallback:
     # test_a_fallback_the_node_held_is_recorded_... covers that.)
-    from hil.identify.core import IdentificationError
+    from hil.identify import IdentificationError
     outcomes = []
     for path in (tmp_path / "rt" / "run.rrd", tmp_path / "rt" / "bus.blf"):
         try:

@@ -5,8 +5,6 @@ clock is the bench's periods), so every count below is exact for the seed."""
 import json
 import math
 import socket
-import subprocess
-import sys
 import time
 
 import can
@@ -19,7 +17,7 @@ from firmware_model import protocol as P
 from firmware_model.node import VirtualNode
 from firmware_model.simserver import SimServer
 from hil.errors import ConfigError
-from hil.interfaces.faults import BusFault, BusFaultSpecError, FaultyBus
+from hil.interfaces.faults import BusFault, BusFaultSpecError
 from hil.run import RunConfig, run
 from hil.records.readback import bus_frames, rrd_events, rrd_series
 

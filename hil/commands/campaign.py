@@ -28,7 +28,7 @@ def add_parser(sub) -> None:
 
 
 def main(args) -> int:
-    from hil.campaign.core import run_campaign
+    from hil.campaign import run_campaign
     if args.jobs < 1:
         print("hil campaign: --jobs: expected >= 1", file=sys.stderr)
         return 2
@@ -38,7 +38,8 @@ def main(args) -> int:
     if args.junit:
         from pathlib import Path
 
-        from hil.campaign.core import Results, load
+        from hil.campaign import load
+        from hil.campaign.results import Results
         from hil.scoring.junit import campaign_junit
         camp = load(args.file, args.limit)
         done = Results(Path(args.out) / "results.jsonl").done
@@ -61,7 +62,7 @@ def main(args) -> int:
 
 
 def check(args) -> int:
-    from hil.campaign.core import load
+    from hil.campaign import load
     camp = load(args.file)
     print(f"campaign {camp.name}: {len(camp.cases)} cases")
     for name, kind, cases in camp.steps:

@@ -4,12 +4,14 @@ from __future__ import annotations
 import json
 import sys
 
+from hil.identify import THRESHOLD_CHOICES
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("identify", help="identify the DPSA model from open-loop sweeps (bus logs or run.rrd)")
     p.add_argument("logs", nargs="+", help="bus.blf / bus.asc / run.rrd of open-loop runs, or their run folders")
     p.add_argument("--out", required=True, help="model file to write (TOML)")
-    p.add_argument("--thresholds", default="eq3", choices=("eq3", "table", "refined"),
+    p.add_argument("--thresholds", default="eq3", choices=THRESHOLD_CHOICES,
                    help="PI thresholds: eq. (3) (default), Table I's, or refined (eq. 3's, then fitted to the data)")
     p.add_argument("--temperature", type=float, default=None, metavar="C",
                    help="temperature (°C) of logs that carry none (no NODE_TEMPS frames); such logs are refused "
@@ -29,7 +31,7 @@ def main(args) -> int:
         V.number("--temperature", args.temperature, lo=-40.0, hi=200.0, unit="°C")
     if args.plot and not args.no_plot:
         V.writable_file("--plot", args.plot)
-    from hil.identify.core import identify_logs
+    from hil.identify import identify_logs
     progress = None if args.quiet else (lambda msg: print(f"hil identify: {msg}", file=sys.stderr, flush=True))
     rep = identify_logs(args.logs, out=args.out, thresholds=args.thresholds,
                         plot=False if args.no_plot else args.plot, progress=progress,

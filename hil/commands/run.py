@@ -4,91 +4,39 @@ from __future__ import annotations
 import os
 import sys
 
-from hil.run.settings import CONTROLLERS, OBSERVERS, RunConfig
-from hil.scoring.verdict import LIMIT_HELP
+from hil.run.settings import RunConfig, settings
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("run", help="one bench run; writes metrics.json, run.rrd and the bus log to --out",
                        description="Run the loop against the virtual node (in process by default) or a node on a "
                                    "real bus, and record it.")
-    p.add_argument("--out", required=False, default="runs/run", help="output folder (default runs/run)")
-    p.add_argument("--controller", default="mpc", choices=CONTROLLERS, help="tracking controller (default mpc)")
-    p.add_argument("--observer", default="fdesmo", choices=OBSERVERS, help="fault observer (default fdesmo)")
-    p.add_argument("--temperature", type=float, default=23.0, help="chamber temperature, °C (default 23)")
-    p.add_argument("--reference", default="paper",
-                   help="paper (default: 1/50/100 Hz profile in 10-90%% of stroke), paper-literal (1-10 µm), "
-                        "sine:F:LO:HI, step:T:LO:HI, csv:PATH (t_s, µm)")
-    p.add_argument("--drive", default=None,
-                   help="open-loop drive (with --controller open-loop): sine:F:VLO:VHI, step:T:V0:V1, "
-                        "chirp:F0:F1:VLO:VHI, csv:PATH (t_s, V)")
-    p.add_argument("--fault", action="append", default=None, metavar="SPEC",
-                   help="breakdown: LAYER@TIME, LAYER@max>TIME, LAYER@min>TIME, 'paper' (3@max>1.4 and 5@min>3.1, "
-                        "the default for the paper reference) or 'none'; repeatable")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=None,
-                   help="seconds (default: the reference's length; at most --max-duration)")
-    p.add_argument("--max-duration", type=float, default=600.0, metavar="S",
-                   help="the longest run accepted, s (default 600; up to 10800: the record is kept in memory, about "
-                        "130 bytes a sample)")
-    p.add_argument("--bus", default=os.environ.get("HIL_BUS"),
-                   help="hil-local (default on the lock-step clock: in this process), hil-ipc (default with "
-                        "--realtime: between processes of this machine), socketcan:vcan0, or any python-can "
-                        "interface:channel (env HIL_BUS)")
-    p.add_argument("--realtime", action="store_true",
-                   help="real-time clock: the node samples at 2.5 kHz on its own, in a process this run starts")
-    p.add_argument("--bus-fault", action="append", default=None, metavar="SPEC",
-                   help="inject a bus fault, KIND:DIRECTION[:PARAM][@START[-END]|:RATE%%] (repeatable); KIND: drop, "
-                        "dup, delay, reorder, corrupt, error-frame, silent, babble, bus-off; DIRECTION: cmd or sensor; "
-                        "e.g. 'dup:cmd@1.0', 'drop:sensor:1%%', 'silent:sensor@1.0-1.2'")
-    p.add_argument("--on-missing", default="hold", choices=("hold", "ramp"),
-                   help="command for a sample whose reading did not come in time: hold the last one (default) or "
-                        "ramp it towards 0 V")
-    p.add_argument("--node-timeout", type=float, default=2.0, metavar="S",
-                   help="seconds without any reading before the node counts as gone and the run fails (default 2)")
-    p.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
-                   help="lock-step: the node goes safe after this many wall seconds without a command (0.01-2.55, "
-                        "default 1)")
-    p.add_argument("--max-miss-rate", type=float, default=0.005, metavar="FRACTION",
-                   help="real time: a run missing more than this fraction of its samples fails its verdict "
-                        "(default 0.005)")
-    p.add_argument("--sched", default="fifo", choices=("fifo", "other"),
-                   help="real time: SCHED_FIFO for bench and node where permitted (default), or normal scheduling")
-    p.add_argument("--node", default="inprocess", choices=("inprocess", "external"),
-                   help="inprocess (default) or external (a 'hil node' process on --bus)")
-    p.add_argument("--sim", default=None, help="HOST:PORT of an external node's simulation channel")
-    p.add_argument("--model", default=None, help="model file (TOML from 'hil identify') for MPC/FFFB/observers")
-    p.add_argument("--log-format", default="blf", choices=("blf", "asc"), help="bus log format (default blf)")
-    p.add_argument("--ki", type=float, default=None, help="integral gain, V/(µm s) (default 7000 = paper's 1000 "
-                                                          "on bench signals)")
-    p.add_argument("--du-weight", type=float, default=None, metavar="W",
-                   help="MPC: weight on command changes, 1/V² (default 2e-5; the paper's is 0.01)")
-    p.add_argument("--noise", type=float, default=None, help="sensor noise, µm RMS (node default 0.003)")
-    p.add_argument("--setpoint", type=float, default=None, help="heater setpoint, °C, sent before the run")
-    p.add_argument("--warmup", type=float, default=0.0, help="idle warm-up to fast-forward first, s (lock-step)")
-    p.add_argument("--watchdog", type=int, default=None, metavar="PERIODS",
-                   help="node watchdog in periods (default 25 lock-step, 250 real time)")
-    p.add_argument("--limit", action="append", default=None, metavar="EXPR",
-                   help="a limit on any metric, checked into the verdict (repeatable): " + LIMIT_HELP
-                        + "; for example 'tracking.segments.100Hz.rmse_um < 0.2 µm'. A failed limit: exit 3")
+    for name, kind, default, st in settings():      # every option is a RunConfig field's (hil.run.settings)
+        if st.flag is None:
+            continue
+        kw = {"dest": name, "help": st.help or None}
+        if st.const is not None:
+            kw.update(action="store_const", const=st.const, default=default)
+        elif st.repeat:
+            kw.update(action="append", default=None, metavar=st.metavar)
+        else:
+            kw.update(default=os.environ.get(st.env, default) if st.env else default, choices=st.choices,
+                      type=int if st.integer else float if "float" in kind else str)
+            if not st.choices:
+                kw["metavar"] = st.metavar or st.flag.lstrip("-").upper().replace("-", "_")
+        p.add_argument(st.flag, **kw)
     p.add_argument("--junit", default=None, metavar="FILE",
                    help="write the verdict as JUnit XML (one test case per check) for CI servers")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=main)
 
 
+def config(args) -> RunConfig:
+    """The RunConfig of parsed ``hil run`` arguments: one field per option."""
+    return RunConfig(**{name: getattr(args, name) for name, _k, _d, st in settings() if st.flag is not None})
+
+
 def main(args) -> int:
-    faults = args.fault   # None: the default schedule (RunConfig.faults)
-    cfg = RunConfig(controller=args.controller, observer=args.observer, temperature_c=args.temperature,
-                    reference=args.reference, drive=args.drive, faults=faults, seed=args.seed,
-                    duration_s=args.duration, bus=args.bus, clock="realtime" if args.realtime else "lockstep",
-                    out=args.out, node=args.node, sim=args.sim, model=args.model, log_format=args.log_format,
-                    ki=args.ki, du_weight=args.du_weight, limits=args.limit, progress=not args.quiet,
-                    noise_um=args.noise,
-                    watchdog_periods=args.watchdog, setpoint_c=args.setpoint, warmup_s=args.warmup,
-                    bus_faults=args.bus_fault, on_missing=args.on_missing, node_timeout_s=args.node_timeout,
-                    lockstep_timeout_s=args.lockstep_timeout, max_miss_rate=args.max_miss_rate, sched=args.sched,
-                    max_duration_s=args.max_duration)
+    cfg = config(args)
     from hil.errors import RecordsError
     from hil.run import run  # the controllers, node and rerun: not needed for --help
     try:
@@ -216,6 +164,3 @@ def summary(m: dict, out: str) -> str:
     lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/{log}   view: hil view {out}")
     return "\n".join(lines)
 
-
-if __name__ == "__main__":
-    sys.exit(main(None))

@@ -43,6 +43,7 @@ from can import BusABC, CanOperationError
 
 from firmware_model.protocol import ID_CMD, ID_SENSOR, Frame
 
+from hil.errors import ConfigError
 from hil.interfaces.local import copy_frame
 
 KINDS = ("drop", "dup", "delay", "reorder", "corrupt", "error-frame", "silent", "babble", "bus-off")
@@ -53,8 +54,11 @@ MAX_RATE_PCT = 100.0
 EVENTS_PER_SPEC = 20
 
 
-class BusFaultSpecError(ValueError):
+class BusFaultSpecError(ConfigError):
     """A --bus-fault spec that does not parse (names the spec and what was expected)."""
+
+    def __init__(self, message: str):
+        super().__init__(message, field="bus_faults")
 
 
 def _time(text: str, spec: str, what: str) -> float:

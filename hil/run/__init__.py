@@ -7,21 +7,18 @@ for ground truth). May import hil.interfaces, hil.records, hil.scoring, controll
 firmware_model; never hil.campaign, hil.identify or hil.commands.
 
 ``from hil.run import RunConfig, run``: ``run(RunConfig(...))`` returns metrics.json's
-content. ``RunConfig`` and ``prepare`` load nothing heavy; ``run`` and ``Run`` import the
+content. ``RunConfig`` and ``hil.run.prepare.prepare`` (every check a run makes) load nothing heavy; ``run`` and ``Run`` import the
 controllers, numba and rerun when first used.
 """
 from __future__ import annotations
 
 from hil.run.settings import RunConfig
 
-__all__ = ["RunConfig", "run", "Run", "prepare"]
+__all__ = ["RunConfig", "run", "Run"]
 
 
 def __getattr__(name: str):
     if name in ("run", "Run"):
         from hil.run import engine
         return getattr(engine, name)
-    if name == "prepare":
-        from hil.run.settings import prepare
-        return prepare
     raise AttributeError(f"module 'hil.run' has no attribute {name!r}")

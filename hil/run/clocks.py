@@ -264,13 +264,13 @@ class Realtime:
         if cfg.node == "inprocess" and spec.is_virtual:
             raise ConfigError(f"--bus {cfg.bus or self.default_bus} with --realtime: the real-time node runs in a "
                               "process of its own, which an in-process bus cannot reach; expected hil-ipc (the "
-                              "default), socketcan:CHANNEL or another bus between processes")
+                              "default), socketcan:CHANNEL or another bus between processes", field="bus")
         if cfg.node == "inprocess" and cfg.plant:
             raise ConfigError("plant: overrides of the node's plant need the lock-step clock (the real-time node "
-                              "runs in a process of its own with the default plant)")
+                              "runs in a process of its own with the default plant)", field="plant")
         if cfg.warmup_s > 0:
             raise ConfigError(f"--warmup: fast-forwarding needs the lock-step clock, got {cfg.warmup_s:g} s with "
-                              "--realtime")
+                              "--realtime", field="warmup_s")
 
     def records(self, out, n: int, ts: float, kw: dict, cfg):
         from firmware_model.rt import machine_cpus

@@ -26,7 +26,7 @@ import time
 from firmware_model.rt import PARENT_ENV
 
 from hil.interfaces.spec import BusSpec, open_bus
-from hil.errors import ConfigError, HilError
+from hil.errors import HilError
 from hil.run.simlink import TcpSim
 
 

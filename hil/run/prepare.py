@@ -40,17 +40,24 @@ def prepare(cfg) -> Prepared:
     from hil.calibration import Calibration
     from hil.interfaces.spec import parse_bus
     from hil.run.clocks import clock_of
+    from hil.run.settings import about
     cfg.validate()
     clock = clock_of(cfg.clock)
     bus = cfg.bus or clock.default_bus
-    clock.check(cfg, parse_bus(bus))
+    with about("bus"):
+        spec = parse_bus(bus)
+    clock.check(cfg, spec)
     model = _model(cfg)
     cal = Calibration()
     closed = cfg.controller != "open-loop"
-    profile = _profile(cfg, cal, closed)
+    with about("reference" if closed else "drive"):
+        profile = _profile(cfg, cal, closed)
     n_steps = int(round(profile.duration_s / cal.ts))
-    V.memory_for(n_steps, "--duration")
-    return Prepared(model, profile, n_steps, _faults(cfg, profile), PREVIEW if closed else 0, bus)
+    with about("duration_s"):
+        V.memory_for(n_steps, "--duration")
+    with about("faults"):
+        faults = _faults(cfg, profile)
+    return Prepared(model, profile, n_steps, faults, PREVIEW if closed else 0, bus)
 
 
 def _model(cfg):
@@ -58,18 +65,18 @@ def _model(cfg):
     try:
         model = ModelDescription.load(cfg.model) if cfg.model else ModelDescription()
     except ModelFileError as e:   # controllers know nothing of the CLI: name the option here
-        raise ConfigError(f"--model: {e}") from None
+        raise ConfigError(f"--model: {e}", field="model") from None
     where = f"--model {cfg.model}" if cfg.model else "the built-in model (no --model)"
     if cfg.observer == "scheduled" and cfg.controller != "open-loop" and not model.psi:
         raise ConfigError(f"--observer scheduled: {where} has no psi(T) table to schedule on; expected a model "
                           "identified from sweeps at several temperatures (hil identify), e.g. --model "
-                          "models/node-psi.toml")
+                          "models/node-psi.toml", field="observer")
     if cfg.controller == "fffb":
         from controllers.inverse import npz_ignore_inverse
         try:
             npz_ignore_inverse(model.g_num, model.g_den)
         except ValueError as e:
-            raise ConfigError(f"{where}: cannot build the fffb controller: {e}") from None
+            raise ConfigError(f"{where}: cannot build the fffb controller: {e}", field="model") from None
     return model
 
 
@@ -81,7 +88,7 @@ def _profile(cfg, cal, closed: bool):
         profile = drive(cfg.drive, ts=cal.ts, duration_s=cfg.duration_s)
     if profile.duration_s > cfg.max_duration_s:
         raise ConfigError(f"--duration: the run would last {profile.duration_s:g} s, more than the "
-                          f"{cfg.max_duration_s:g} s --max-duration allows")
+                          f"{cfg.max_duration_s:g} s --max-duration allows", field="duration_s")
     if closed:
         lo_um, hi_um = cal.sensor_zero_um, cal.sensor_zero_um + cal.adc_full_scale_v / cal.sensor_v_per_um
         lo_v, hi_v = float(profile.values.min()), float(profile.values.max())

@@ -1,24 +1,23 @@
 """The bench's side of the simulation channel: fault injection and ground truth.
 
-``InProcessSim`` wraps a node living in this process; ``TcpSim`` talks to ``hil node``
-over its TCP simulation channel. Both offer the same calls; the loop never sends any of
-this over the board protocol.
+``TcpSim`` talks to a ``hil node`` process over its TCP simulation channel; an in-process
+node (hil.run.nodes.InProcessNode) offers the same calls directly. The loop never sends
+any of this over the board protocol.
 """
 from __future__ import annotations
 
 import json
 import socket
 
-from hil.errors import BusTimeoutError, ConfigError, HilError
+from hil.errors import BusTimeoutError, HilError
 
 
 class TcpSim:
     def __init__(self, address: str, timeout: float = 30.0):
-        host, _, port = address.rpartition(":")
-        if not host or not port.isdigit():
-            raise ConfigError(f"--sim: expected HOST:PORT of the node's simulation channel, got {address!r}")
+        from hil.run.settings import sim_address
+        host, port = sim_address(address)
         try:
-            self.sock = socket.create_connection((host, int(port)), timeout=timeout)
+            self.sock = socket.create_connection((host, port), timeout=timeout)
         except OSError as e:
             raise HilError(f"cannot reach the node's simulation channel at {address}: {e}; "
                            f"is 'hil node --sim {address}' running?") from e

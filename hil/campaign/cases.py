@@ -1,0 +1,72 @@
+"""One case run in this process (``run_case``: a run, a chamber soak or an identification),
+never raising: a failure is a result."""
+from __future__ import annotations
+
+import time
+import traceback
+from pathlib import Path
+
+from hil.run.settings import RunConfig
+
+
+def run_config(params: dict, out: Path, model: str | None = None) -> RunConfig:
+    """The RunConfig of a case's parameters (its names of fault cases dropped)."""
+    p = {k: v for k, v in params.items() if k not in ("fault_case", "bus_fault_case")}
+    if model is not None:
+        p["model"] = model
+    return RunConfig(out=str(out), progress=False, **p)
+
+
+def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
+    """Run one case in this process; never raises (a failure is a result)."""
+    t0 = time.time()
+    out = Path(out_dir)
+    res = {"id": case["id"], "step": case["step"], "kind": case["kind"], "params": case["params"],
+           "dir": str(out), "status": "failed", "error": None, "metrics": None}
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if case["kind"] in ("run", "characterize", "montecarlo"):
+            from hil.run import run
+            cfg = run_config(case["params"], out, model)
+            cfg.label = case["id"]
+            m = run(cfg)
+            res["metrics"] = m
+            res["status"] = "completed" if m["status"] == "completed" else "failed"
+            res["error"] = m.get("error")
+        elif case["kind"] == "soak":
+            res["metrics"] = soak(**case["params"])
+            res["status"] = "completed"
+        elif case["kind"] == "identify":
+            from hil.identify import identify_logs
+            logs = case["params"]["logs"]
+            model_path = out / "model.toml"
+            report = identify_logs(logs, out=model_path, thresholds=case["params"].get("thresholds", "eq3"))
+            res["metrics"] = report
+            res["model"] = str(model_path)
+            res["status"] = "completed"
+    except Exception as e:  # a failing case is a result, the campaign goes on
+        res["error"] = f"{type(e).__name__}: {e}"
+        res["traceback"] = traceback.format_exc(limit=6)
+    res["wall_s"] = time.time() - t0
+    return res
+
+
+def soak(temperature_c: float, start_c: float, tolerance_c: float, max_hours: float) -> dict:
+    """Heater setpoint to ``temperature_c`` from a chamber at ``start_c``; the lock-step
+    node fast-forwards the idle soak in 10 s steps until the internal thermocouple is
+    within ``tolerance_c`` (through the simulation port: the chamber is not on the bus)."""
+    from firmware_model.node import VirtualNode
+    node = VirtualNode(None, seed=0, temperature_c=start_c)
+    node.boot()
+    node.chamber.set_setpoint(temperature_c)
+    sim = node.sim()
+    t, trace = 0.0, []
+    while t < max_hours * 3600:
+        sim.fast_forward(10.0)
+        t += 10.0
+        trace.append((t, node.chamber.air, node.chamber.internal))
+        if abs(node.chamber.internal - temperature_c) <= tolerance_c:
+            break
+    settled = abs(node.chamber.internal - temperature_c) <= tolerance_c
+    return {"temperature_c": temperature_c, "start_c": start_c, "settled": settled, "soak_s": t,
+            "internal_c": node.chamber.internal, "trace": trace[:: max(1, len(trace) // 200)]}

@@ -1,0 +1,123 @@
+"""Where a campaign's cases run: this process, local worker processes replaced as they age
+(``LocalPool``), or a Dask cluster (``make_executor``)."""
+from __future__ import annotations
+
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+
+from hil.errors import ConfigError, HilError
+
+
+#: Cases a local worker process runs before it is replaced by a fresh one. rerun-sdk 0.41
+#: keeps about 1.6 MB of native memory per recording after the stream is closed (measured:
+#: 49.5 MB over 30 closed recordings, untouched by gc and malloc_trim), which over 3000
+#: Monte Carlo cases grew a worker to 2.5 GB. A fresh worker costs about 1 s, 1-2 % of 200
+#: cases. So a campaign with more cases than this also runs in a worker with --jobs 1.
+#: The pool is replaced as a whole after every jobs x WORKER_CASES cases (Python 3.11's
+#: own max_tasks_per_child hung here once its first workers had exited: 400 of 3000 cases
+#: done, no worker left).
+WORKER_CASES = 200
+
+
+def make_executor(jobs: int, executor: str | None, n_cases: int = 0):
+    """A concurrent.futures-like executor: local processes, or a Dask cluster (None: run
+    the cases in this process)."""
+    if executor:
+        if not executor.startswith("dask://"):
+            raise ConfigError(f"--executor: expected dask://HOST:PORT, got {executor!r}")
+        try:
+            from distributed import Client
+        except ImportError:
+            raise HilError("--executor dask://: needs the 'distributed' package (pip install -e '.[dask]')") from None
+        addr = "tcp://" + executor[len("dask://"):]
+        try:
+            client = Client(addr, timeout=10)
+        except OSError as e:
+            raise HilError(f"cannot reach the Dask scheduler at {addr}: {e}") from None
+        except Exception as e:   # something answered, but not a Dask scheduler
+            raise HilError(f"--executor {executor}: {addr} did not answer as a Dask scheduler "
+                           f"({type(e).__name__}: {str(e)[:120]})") from None
+        return client.get_executor(pure=False), client.close
+    if jobs <= 1 and n_cases <= WORKER_CASES:
+        return None, lambda: None
+    return LocalPool(max(jobs, 1)), None
+
+
+class LocalPool:
+    """Local worker processes, replaced by fresh ones after every ``jobs`` x WORKER_CASES
+    cases (see WORKER_CASES): ``map_unordered(fn, payloads)`` yields results as they come."""
+
+    def __init__(self, jobs: int):
+        self.jobs = jobs
+        self.pool = None
+        self.pools = 0          # how many pools were started (tests)
+
+    def _new(self):
+        self.close()
+        self.pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=get_context("spawn"),
+                                        initializer=_worker_init, initargs=(os.getpid(),))
+        self.pools += 1
+
+    def map_unordered(self, fn, payloads):
+        per = self.jobs * WORKER_CASES
+        for i in range(0, len(payloads), per):
+            if self.pool is None or i:
+                self._new()
+            futs = [self.pool.submit(fn, *p) for p in payloads[i:i + per]]
+            for f in as_completed(futs):
+                yield f.result()
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+
+    def __call__(self):        # as the close() of make_executor
+        self.close()
+
+
+def _worker_init(parent: int) -> None:
+    """A campaign's worker process: it dies with the campaign (Linux: the kernel sends it
+    SIGTERM when its parent dies, so kill -9 of the campaign leaves no worker, and then no
+    resource tracker, which lives as long as a worker holds its pipe), and leaves Ctrl-C to
+    the campaign, which stops them."""
+    import atexit
+    import signal
+    from firmware_model.rt import die_with_parent
+    die_with_parent(parent)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    atexit.register(_leave_at_once)
+
+
+def _leave_at_once() -> None:
+    """A worker's last exit handler (registered first, so it runs after every other one,
+    rerun's flush included, and after multiprocessing's own finalizers, which run before
+    the exit handlers): leave without the interpreter's teardown of numba, rerun and
+    scipy, which took the campaign's pool 0.59 s to shut down, after the last case and
+    in series with everything (the CLI skips it the same way, hil.cli.entry)."""
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
+    os._exit(0)
+
+
+def live_submit(pool):
+    """``submit(fn, *args) -> future`` on workers that are already running, or None (no
+    pool, or a local pool never started: a resumed campaign with nothing left to run,
+    where starting workers would cost more than the reads they would do)."""
+    if pool is None:
+        return None
+    if isinstance(pool, LocalPool):
+        return pool.pool.submit if pool.pool is not None else None
+    return pool.submit
+
+
+def results_of(pool, fn, payloads):
+    """The results of ``fn(*payload)`` for every payload on ``pool``, as they finish."""
+    if isinstance(pool, LocalPool):
+        return pool.map_unordered(fn, payloads)
+    return (f.result() for f in as_completed([pool.submit(fn, *p) for p in payloads]))

@@ -1,0 +1,187 @@
+"""A campaign run: its cases in waves of steps (a step joins the wave before it unless it
+needs one of that wave's results), skipping what results.jsonl already holds, then the
+report.
+
+Steps run
+in file order; the cases of a step run in parallel (``jobs``) on local processes or on a
+Dask cluster. Results do not depend on the executor: every case is seeded.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from hil.campaign import cases as C
+from hil.campaign.executors import LocalPool, live_submit, make_executor, results_of
+from hil.campaign.lock import FolderLock
+from hil.campaign.results import CaseLog, Results
+from hil.campaign.schema import Campaign, Case, load
+from hil.errors import ConfigError
+from hil.jsonio import json_default
+
+
+def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: str | None = None,
+                 progress: bool = True, retry_failed: bool = False, limits: list[str] | None = None) -> dict:
+    camp = load(path, limits)
+    out = Path(out)
+    from hil import validate as V
+    V.writable_folder("--out", out)
+    lock = FolderLock(out, camp.name)
+    try:
+        return _run_campaign(camp, path, out, jobs=jobs, executor=executor, progress=progress,
+                             retry_failed=retry_failed)
+    finally:
+        lock.release()
+
+
+def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, progress: bool,
+                  retry_failed: bool) -> dict:
+    _claim(camp, path, out)
+    results = Results(out / "results.jsonl")
+    todo, stale = _todo(camp, results, retry_failed)
+    log = CaseLog(len(camp.cases), len(camp.cases) - len(todo), progress)
+    if progress:
+        print(f"campaign {camp.name}: {len(camp.cases)} cases, {len(camp.cases) - len(todo)} already done"
+              f"{', jobs ' + str(jobs) if not executor else ', ' + executor}", file=sys.stderr, flush=True)
+        if stale:
+            print(f"campaign {camp.name}: {len(stale)} finished case(s) changed in the file since they ran "
+                  f"(e.g. {stale[0].id}); running them again", file=sys.stderr, flush=True)
+    pool, close = make_executor(jobs, executor, len(todo))
+    close = close or pool
+    waves = _waves(camp.steps)
+    try:
+        for i_wave, wave in enumerate(waves):
+            payloads = _payloads(camp, wave, todo, results, log, out)
+            if not payloads:
+                continue
+            if pool is None:
+                for p in payloads:
+                    res = C.run_case(*p)
+                    results.append(res)
+                    log.case(res)
+                continue
+            # the report's matplotlib is loaded once a local worker has no case left to run:
+            # on the core it leaves idle, while the others finish theirs
+            preload_at = len(payloads) - pool.jobs + 1 if isinstance(pool, LocalPool) and \
+                i_wave == len(waves) - 1 else None
+            for n_done, res in enumerate(results_of(pool, C.run_case, payloads), 1):
+                results.append(res)
+                log.case(res)
+                if n_done == preload_at:
+                    from hil.campaign.report import preload_plotting
+                    preload_plotting()
+        # the report, while the workers are still there: they read the recordings its plots
+        # need (they have rerun loaded) while this process draws the others
+        from hil.campaign.report import write_report
+        summary = write_report(out, camp, results.done, submit=live_submit(pool))
+    finally:
+        close()
+    failed = summary["failed_cases"]
+    if progress:
+        print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed; "
+              f"report: {out / 'report.md'}", file=sys.stderr, flush=True)
+    return summary
+
+
+def _claim(camp: Campaign, path, out: Path) -> None:
+    """The folder's campaign.toml becomes this file; a folder with another campaign's
+    results is refused."""
+    stored = out / "campaign.toml"
+    if stored.exists() and (out / "results.jsonl").exists():
+        try:
+            before = load(stored).name
+        except ConfigError:
+            before = None
+        if before is not None and before != camp.name:
+            raise ConfigError(f"{out}: holds the results of campaign '{before}', not '{camp.name}' ({path}); "
+                              "expected a fresh --out folder for another campaign")
+    stored.write_text(Path(path).read_text())
+
+
+def _todo(camp: Campaign, results: Results, retry_failed: bool) -> tuple[list[Case], list[Case]]:
+    """(cases to run, in file order; finished cases whose parameters changed since)."""
+    # resuming after an edit of the file: a finished case whose parameters changed is stale
+    stale = [c for c in camp.cases if c.id in results.done and not _same_params(c, results.done[c.id])]
+    todo = [c for c in camp.cases if c.id not in results.done or c in stale
+            or (retry_failed and results.done[c.id]["status"] != "completed")]
+    # what depends on a case that runs again runs again too: an identify step on its sweeps,
+    # a run on its identified model (steps come in order, so one pass suffices)
+    rerun_steps = {c.step for c in todo}
+    for c in camp.cases:
+        if c in todo:
+            continue
+        src = c.params.get("from") if c.kind == "identify" else c.needs
+        if src in rerun_steps:
+            todo.append(c)
+            rerun_steps.add(c.step)
+    todo.sort(key=camp.cases.index)
+    return todo, stale
+
+
+def _payloads(camp: Campaign, wave, todo, results: Results, log: CaseLog, out: Path) -> list[tuple]:
+    """(case, folder, model) of every case of the wave left to run; a case whose identify
+    step made no model is a failed result at once."""
+    payloads = []
+    for _name, kind, cases in wave:
+        for c in (c for c in cases if c in todo):
+            d = {"id": c.id, "step": c.step, "kind": c.kind, "params": dict(c.params)}
+            model = None
+            if c.needs:
+                model = _identified_model(results, camp, c.needs)
+                if model is None:
+                    res = {"id": c.id, "step": c.step, "kind": c.kind, "params": c.params,
+                           "status": "failed", "error": f"model step '{c.needs}' has no model (it failed)",
+                           "metrics": None, "wall_s": 0.0, "dir": str(out / "cases" / c.id)}
+                    results.append(res)
+                    log.case(res)
+                    continue
+            if kind == "identify":
+                d["params"]["logs"] = _logs_of(results, camp, c.params["from"])
+            payloads.append((d, str(out / "cases" / c.id), model))
+    return payloads
+
+
+def _waves(steps):
+    """The steps in groups that run as one batch: a step joins the group before it unless
+    it needs one of that group's steps (an identify step the logs of its ``from`` step, a
+    run the model of its identify step). One batch per step left a worker idle at every
+    step's end, waiting for the other's last case (paper.toml: 5 steps, 4 such ends)."""
+    waves, current, names = [], [], set()
+    for name, kind, cases in steps:
+        deps = {c.params.get("from") for c in cases if c.kind == "identify"} | {c.needs for c in cases if c.needs}
+        if current and deps & names:
+            waves.append(current)
+            current, names = [], set()
+        current.append((name, kind, cases))
+        names.add(name)
+    if current:
+        waves.append(current)
+    return waves
+
+
+def _same_params(case: Case, result: dict) -> bool:
+    """Whether a finished result was run with the case's current parameters (as JSON;
+    the identify step's log list is added at run time and not compared)."""
+    now = json.loads(json.dumps(case.params, default=json_default))
+    then = {k: v for k, v in (result.get("params") or {}).items() if k != "logs"}
+    return now == then
+
+
+def _identified_model(results: Results, camp: Campaign, step: str) -> str | None:
+    for c in camp.cases:
+        if c.step == step:
+            r = results.done.get(c.id)
+            if r and r["status"] == "completed":
+                return r.get("model")
+    return None
+
+
+def _logs_of(results: Results, camp: Campaign, step: str) -> list[str]:
+    logs = []
+    for c in camp.cases:
+        if c.step == step:
+            r = results.done.get(c.id)
+            if r and r["status"] == "completed":
+                logs.append(str(Path(r["dir"]) / "bus.blf"))
+    return logs
