@@ -1,6 +1,7 @@
 import os
 import socket
 import threading
+import time
 
 import pytest
 
@@ -36,18 +37,56 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
-@pytest.fixture(autouse=True)
-def no_leaked_threads_or_buses():
-    """Every test closes its buses and threads (python-can test/conftest.py habit)."""
+def open_buses() -> dict[str, int]:
+    """Buses open in this process, per interface the bench uses (virtual, hil-local, hil-ipc)."""
     import can.interfaces.virtual as v
+
+    from hil.interfaces import ipc, local
+    counts = {"virtual": sum(len(q) for q in v.channels.values()),
+              "hil-local": sum(local.open_channels().values()), "hil-ipc": sum(ipc.open_channels().values())}
+    return {k: n for k, n in counts.items() if n}
+
+
+def child_processes() -> set[int]:
+    """This process's live children (not multiprocessing's helpers, which live for the session)."""
+    pids = set()
+    for task in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{task}/children") as f:
+                pids |= {int(x) for x in f.read().split()}
+        except OSError:
+            pass
+    keep = set()
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read()
+            with open(f"/proc/{pid}/stat") as f:
+                state = f.read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z" and b"resource_tracker" not in cmd and b"forkserver" not in cmd:
+            keep.add(pid)
+    return keep
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_threads_buses_or_processes():
+    """Every test closes its buses (of every interface it opened), threads and processes
+    (python-can test/conftest.py habit)."""
     before_threads = {t.ident for t in threading.enumerate()}
-    before_channels = {k: len(q) for k, q in v.channels.items()}
+    before_buses = open_buses()
+    before_children = child_processes()
     yield
     leaked = [t for t in threading.enumerate() if t.ident not in before_threads and t.is_alive()
               and not t.daemon]
     assert not leaked, f"test leaked threads: {leaked}"
-    open_now = {k: len(q) for k, q in v.channels.items() if len(q) > before_channels.get(k, 0)}
-    assert not open_now, f"test left virtual buses open: {open_now}"
+    open_now = {k: n for k, n in open_buses().items() if n > before_buses.get(k, 0)}
+    assert not open_now, f"test left buses open: {open_now}"
+    deadline = time.monotonic() + 5.0      # a child told to stop may take a moment to go
+    while (children := child_processes() - before_children) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not children, f"test left child processes running: {sorted(children)}"
 
 
 @pytest.fixture

@@ -155,37 +155,7 @@ def write_report(out: Path, camp, done: dict, submit=None) -> dict:
     lines = [f"# Campaign report: {camp.name}", "", camp.description, "",
              f"{len(cases)} of {len(camp.cases)} cases finished, {len(failed)} failed. Machine-readable: "
              "`tables.json`, every case: `results.jsonl`, `cases/<id>/`.", ""]
-    if tab["table3_tracking"]:
-        lines += ["## Tracking without breakdown (analogue of Table III)", "",
-                  _md(["step", "T (°C)", "controller", "RMSE 1 Hz (µm)", "MAXE 1 Hz (µm)", "RMSE 100 Hz (µm)",
-                       "MAXE 100 Hz (µm)"],
-                      [(r["step"], r["temperature_c"], r["controller"], _f(r["rmse_1hz_um"]), _f(r["maxe_1hz_um"]),
-                        _f(r["rmse_100hz_um"]), _f(r["maxe_100hz_um"])) for r in tab["table3_tracking"]]), ""]
-    if tab["table4_convergence"]:
-        lines += ["## Convergence after reallocation (analogue of Table IV)", "",
-                  _md(["step", "T (°C)", "controller", "1 Hz fault (ms)", "100 Hz fault (ms)"],
-                      [(r["step"], r["temperature_c"], r["controller"], _f(_ms(r["convergence_1hz_s"]), "{:.1f}"),
-                        _f(_ms(r["convergence_100hz_s"]), "{:.1f}")) for r in tab["table4_convergence"]]),
-                  "", "— : no backup switched on for that fault (missed), so no convergence time.", ""]
-    if tab["table2_fault_estimation"]:
-        lines += ["## Fault detection, SMO vs FDeSMO (analogue of Table II)", "",
-                  _md(["T (°C)", "observer", "cases", "delay fault 1 (ms)", "delay fault 2 (ms)", "missed",
-                       "false alarms"],
-                      [(r["temperature_c"], r["observer"], r["cases"], _f(r["delay_fault1_ms"], "{:.1f}"),
-                        _f(r["delay_fault2_ms"], "{:.1f}"), r["missed"], r["false_alarms"])
-                       for r in tab["table2_fault_estimation"]]), ""]
-    if tab["montecarlo"]:
-        lines += ["## Monte Carlo breakdowns", "",
-                  _md(["observer", "faults", "detected", "rate", "false alarms", "delay p50 (ms)", "p90 (ms)",
-                       "max (ms)", "from the breakdown: p50 (ms)", "p90 (ms)"],
-                      [(r["observer"], r["faults"], r["detected"], f"{100 * r['detection_rate']:.1f} %",
-                        r["false_alarms"], _f(r["delay_p50_ms"], "{:.1f}"), _f(r["delay_p90_ms"], "{:.1f}"),
-                        _f(r["delay_max_ms"], "{:.1f}"), _f(r.get("delay_from_breakdown_p50_ms"), "{:.1f}"),
-                        _f(r.get("delay_from_breakdown_p90_ms"), "{:.1f}")) for r in tab["montecarlo"]]),
-                  "", "Delays are counted from when the breakdown is observable: the first sample at or after it "
-                      "with the command at 25 V or more (below that a lost layer moves the output by less than "
-                      "0.28 µm and the fault signal of eq. 5 is a quarter of its mid-stroke value); the last two "
-                      "columns count from the breakdown itself.", ""]
+    lines += _paper_tables(tab)
     for ident in tab["identification"]:
         lines += ["## Identified model", "",
                   f"k/m = {ident['k_m']:.4g} 1/s², b/m = {ident['b_m']:.4g} 1/s "
@@ -229,6 +199,43 @@ def write_report(out: Path, camp, done: dict, submit=None) -> dict:
                                                       [_case_row(out, c) for c in cases]), ""]
     (out / "report.md").write_text("\n".join(lines))
     return tab
+
+
+def _paper_tables(tab: dict) -> list[str]:
+    """The analogues of the paper's Tables II-IV and the Monte Carlo table, those the campaign has."""
+    lines = []
+    if tab["table3_tracking"]:
+        lines += ["## Tracking without breakdown (analogue of Table III)", "",
+                  _md(["step", "T (°C)", "controller", "RMSE 1 Hz (µm)", "MAXE 1 Hz (µm)", "RMSE 100 Hz (µm)",
+                       "MAXE 100 Hz (µm)"],
+                      [(r["step"], r["temperature_c"], r["controller"], _f(r["rmse_1hz_um"]), _f(r["maxe_1hz_um"]),
+                        _f(r["rmse_100hz_um"]), _f(r["maxe_100hz_um"])) for r in tab["table3_tracking"]]), ""]
+    if tab["table4_convergence"]:
+        lines += ["## Convergence after reallocation (analogue of Table IV)", "",
+                  _md(["step", "T (°C)", "controller", "1 Hz fault (ms)", "100 Hz fault (ms)"],
+                      [(r["step"], r["temperature_c"], r["controller"], _f(_ms(r["convergence_1hz_s"]), "{:.1f}"),
+                        _f(_ms(r["convergence_100hz_s"]), "{:.1f}")) for r in tab["table4_convergence"]]),
+                  "", "— : no backup switched on for that fault (missed), so no convergence time.", ""]
+    if tab["table2_fault_estimation"]:
+        lines += ["## Fault detection, SMO vs FDeSMO (analogue of Table II)", "",
+                  _md(["T (°C)", "observer", "cases", "delay fault 1 (ms)", "delay fault 2 (ms)", "missed",
+                       "false alarms"],
+                      [(r["temperature_c"], r["observer"], r["cases"], _f(r["delay_fault1_ms"], "{:.1f}"),
+                        _f(r["delay_fault2_ms"], "{:.1f}"), r["missed"], r["false_alarms"])
+                       for r in tab["table2_fault_estimation"]]), ""]
+    if tab["montecarlo"]:
+        lines += ["## Monte Carlo breakdowns", "",
+                  _md(["observer", "faults", "detected", "rate", "false alarms", "delay p50 (ms)", "p90 (ms)",
+                       "max (ms)", "from the breakdown: p50 (ms)", "p90 (ms)"],
+                      [(r["observer"], r["faults"], r["detected"], f"{100 * r['detection_rate']:.1f} %",
+                        r["false_alarms"], _f(r["delay_p50_ms"], "{:.1f}"), _f(r["delay_p90_ms"], "{:.1f}"),
+                        _f(r["delay_max_ms"], "{:.1f}"), _f(r.get("delay_from_breakdown_p50_ms"), "{:.1f}"),
+                        _f(r.get("delay_from_breakdown_p90_ms"), "{:.1f}")) for r in tab["montecarlo"]]),
+                  "", "Delays are counted from when the breakdown is observable: the first sample at or after it "
+                      "with the command at 25 V or more (below that a lost layer moves the output by less than "
+                      "0.28 µm and the fault signal of eq. 5 is a quarter of its mid-stroke value); the last two "
+                      "columns count from the breakdown itself.", ""]
+    return lines
 
 
 def _ms(v):
@@ -298,6 +305,42 @@ def _margins(fig, *, left: float, bottom: float, top: float, right: float = 0.2,
                         wspace=wspace)
 
 
+def _fault_estimate_plot(plt, out: Path, fault_plot, windows) -> tuple[str, str]:
+    """fault_estimate.png: f̂a around each breakdown per temperature and observer, read
+    from the recordings (the workers' futures where they read them)."""
+    ctrl, temps, chosen = fault_plot
+    fig, axes = plt.subplots(len(temps), 2, figsize=(10, 2.2 * len(temps)), squeeze=False, sharey=True)
+    for i, t in enumerate(temps):
+        for obs, style in (("smo", "tab:orange"), ("fdesmo", "tab:green"), ("scheduled", "tab:blue")):
+            if (t, obs) not in chosen:
+                continue
+            c, (fut, args) = chosen[(t, obs)], windows[(t, obs)]
+            try:
+                w = fut.result() if fut is not None else fault_windows(*args)
+            except Exception:                  # the worker failed: read here
+                w = fault_windows(*args)
+            if w is None:
+                continue
+            for j, (f, (ms, fh)) in enumerate(zip(c["metrics"]["faults"][:2], w)):
+                axes[i, j].plot(ms, fh, color=style, label=obs)
+                axes[i, j].set_title(f"{t:g} °C, fault {j + 1} (layer {f['layer']})", fontsize=9)
+        for j in range(2):
+            axes[i, j].axhline(-0.5, color="grey", lw=0.7, ls="--")
+            axes[i, j].axhline(-0.6, color="grey", lw=0.7, ls=":")
+            axes[i, j].axvline(0, color="red", lw=0.7)
+    axes[0, 0].legend(fontsize=8)
+    for i in range(len(temps)):
+        axes[i, 0].set_ylabel("f̂a")
+    axes[-1, 0].set_xlabel("ms after the breakdown")
+    axes[-1, 1].set_xlabel("ms after the breakdown")
+    fig.suptitle(f"fault estimate around each breakdown ({ctrl}); dashed r1, dotted r2", fontsize=10)
+    _margins(fig, left=0.7, bottom=0.55, top=0.65, hspace=0.5, wspace=0.06)
+    fig.savefig(out / "fault_estimate.png", dpi=110)
+    plt.close(fig)
+    return ("Fault estimate around each breakdown, SMO vs FDeSMO (and the scheduled observer)",
+            "fault_estimate.png")
+
+
 def _plots(out: Path, cases: list[dict], tab: dict, submit=None) -> list[tuple[str, str]]:
     # the recordings of the fault-estimate plot are read first, on the workers if there
     # are any, so that they read while matplotlib loads and the first plot is drawn here
@@ -340,37 +383,7 @@ def _plots(out: Path, cases: list[dict], tab: dict, submit=None) -> list[tuple[s
         plt.close(fig)
         made.append(("Tracking error per controller and temperature", "tracking_rmse.png"))
     if fault_plot is not None:
-        ctrl, temps, chosen = fault_plot
-        fig, axes = plt.subplots(len(temps), 2, figsize=(10, 2.2 * len(temps)), squeeze=False, sharey=True)
-        for i, t in enumerate(temps):
-            for obs, style in (("smo", "tab:orange"), ("fdesmo", "tab:green"), ("scheduled", "tab:blue")):
-                if (t, obs) not in chosen:
-                    continue
-                c, (fut, args) = chosen[(t, obs)], windows[(t, obs)]
-                try:
-                    w = fut.result() if fut is not None else fault_windows(*args)
-                except Exception:                  # the worker failed: read here
-                    w = fault_windows(*args)
-                if w is None:
-                    continue
-                for j, (f, (ms, fh)) in enumerate(zip(c["metrics"]["faults"][:2], w)):
-                    axes[i, j].plot(ms, fh, color=style, label=obs)
-                    axes[i, j].set_title(f"{t:g} °C, fault {j + 1} (layer {f['layer']})", fontsize=9)
-            for j in range(2):
-                axes[i, j].axhline(-0.5, color="grey", lw=0.7, ls="--")
-                axes[i, j].axhline(-0.6, color="grey", lw=0.7, ls=":")
-                axes[i, j].axvline(0, color="red", lw=0.7)
-        axes[0, 0].legend(fontsize=8)
-        for i in range(len(temps)):
-            axes[i, 0].set_ylabel("f̂a")
-        axes[-1, 0].set_xlabel("ms after the breakdown")
-        axes[-1, 1].set_xlabel("ms after the breakdown")
-        fig.suptitle(f"fault estimate around each breakdown ({ctrl}); dashed r1, dotted r2", fontsize=10)
-        _margins(fig, left=0.7, bottom=0.55, top=0.65, hspace=0.5, wspace=0.06)
-        fig.savefig(out / "fault_estimate.png", dpi=110)
-        plt.close(fig)
-        made.append(("Fault estimate around each breakdown, SMO vs FDeSMO (and the scheduled observer)",
-                     "fault_estimate.png"))
+        made.append(_fault_estimate_plot(plt, out, fault_plot, windows))
     if tab["montecarlo"]:
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for r in tab["montecarlo"]:

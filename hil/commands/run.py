@@ -88,22 +88,7 @@ def summary(m: dict, out: str) -> str:
     if not ti.get("steps"):   # stopped before the first sample (bus, node): the error says why
         lines.append(f"  no samples run; records: {out}/metrics.json")
         return "\n".join(lines)
-    tr = m.get("tracking") or {}
-    if tr.get("segments"):
-        lines.append(f"  {'segment':<10} {'RMSE µm':>9} {'MAXE µm':>9} {'RMSE %':>7}")
-        for s in tr["segments"]:
-            lines.append(f"  {s['name']:<10} {_f(s['rmse_um']):>9} {_f(s['maxe_um']):>9} "
-                         f"{_f(s.get('rmse_pct'), '{:.2f}'):>7}")
-        lines.append(f"  {'overall':<10} {_f(tr.get('rmse_um')):>9} {_f(tr.get('maxe_um')):>9} "
-                     f"{_f(tr.get('rmse_pct'), '{:.2f}'):>7}")
-    if m.get("faults"):
-        lines.append(f"  {'fault':<8} {'t_fault':>8} {'detected':>9} {'delay ms':>9} {'backup':>7} {'conv ms':>8}")
-        for f in m["faults"]:
-            d = f.get("detection_delay_s")
-            c = f.get("convergence_s")
-            lines.append(f"  layer {f['layer']:<2} {_f(f.get('t_fault_s'), '{:.4f}'):>8} "
-                         f"{_f(f.get('t_detected_s'), '{:.4f}'):>9} {_f(None if d is None else 1e3 * d, '{:.1f}'):>9} "
-                         f"{_f(f.get('backup_layer'), '{}'):>7} {_f(None if c is None else 1e3 * c, '{:.1f}'):>8}")
+    lines += _tracking(m)
     dr = m.get("drift")
     if dr and dr.get("um_per_s") is not None:
         lines.append(f"  drift: {dr['um_per_s']:.4f} µm/s, internal thermocouple "
@@ -123,6 +108,52 @@ def summary(m: dict, out: str) -> str:
                  f"{_f(ti.get('loop_s'), '{:.2f}')} s of loop"
                  + (f", {rt:.1f}x faster than real time" if rt and r.get("clock") == "lockstep" else "")
                  + f"; {_f(ti.get('wall_s'), '{:.2f}')} s with set-up and records")
+    lines += _link_and_timing(m, r, ti)
+    v = m.get("verdict") or {}
+    if v:
+        bad = [c for c in v.get("checks", []) if not c["passed"]]
+        if v.get("passed"):
+            lines.append(f"  verdict: PASS ({len(v.get('checks', []))} check(s))")
+        else:
+            why = [f"{c['name']}: {_value(c)} not {c['op']} {c['limit']:g}{(' ' + c['unit']) if c.get('unit') else ''}"
+                   + (f" ({c['error']})" if c.get("error") else "") for c in bad]
+            if m.get("status") != "completed":
+                why.insert(0, f"the run did not complete ({m.get('status')})")
+            lines.append("  verdict: FAIL: " + "; ".join(why))
+    lost = (m.get("records") or {}).get("bus_log_frames_lost")
+    if lost:
+        lines.append(f"  records: the bus log lost {lost} frames: the records writer fell a whole ring behind "
+                     "(it runs on the CPU time the bench and the node leave; a machine with none to spare)")
+    log = (m.get("records") or {}).get("bus_log", "bus.blf")
+    lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/{log}   view: hil view {out}")
+    return "\n".join(lines)
+
+
+def _tracking(m: dict) -> list[str]:
+    """The tracking table per segment and the fault table."""
+    lines = []
+    tr = m.get("tracking") or {}
+    if tr.get("segments"):
+        lines.append(f"  {'segment':<10} {'RMSE µm':>9} {'MAXE µm':>9} {'RMSE %':>7}")
+        for s in tr["segments"]:
+            lines.append(f"  {s['name']:<10} {_f(s['rmse_um']):>9} {_f(s['maxe_um']):>9} "
+                         f"{_f(s.get('rmse_pct'), '{:.2f}'):>7}")
+        lines.append(f"  {'overall':<10} {_f(tr.get('rmse_um')):>9} {_f(tr.get('maxe_um')):>9} "
+                     f"{_f(tr.get('rmse_pct'), '{:.2f}'):>7}")
+    if m.get("faults"):
+        lines.append(f"  {'fault':<8} {'t_fault':>8} {'detected':>9} {'delay ms':>9} {'backup':>7} {'conv ms':>8}")
+        for f in m["faults"]:
+            d = f.get("detection_delay_s")
+            c = f.get("convergence_s")
+            lines.append(f"  layer {f['layer']:<2} {_f(f.get('t_fault_s'), '{:.4f}'):>8} "
+                         f"{_f(f.get('t_detected_s'), '{:.4f}'):>9} {_f(None if d is None else 1e3 * d, '{:.1f}'):>9} "
+                         f"{_f(f.get('backup_layer'), '{}'):>7} {_f(None if c is None else 1e3 * c, '{:.1f}'):>8}")
+    return lines
+
+
+def _link_and_timing(m: dict, r: dict, ti: dict) -> list[str]:
+    """Link trouble, injected bus faults and, on the real-time clock, misses and latency."""
+    lines = []
     link = m.get("link") or {}
     names = {"lost": "readings lost", "duplicates": "duplicate readings", "stale": "stale readings",
              "skipped": "readings skipped", "not_applied": "commands not held", "blind": "fallback commands",
@@ -145,22 +176,4 @@ def summary(m: dict, out: str) -> str:
                      f"p99 {_f(lat.get('p99'), '{:.0f}')} µs, max {_f(lat.get('max'), '{:.0f}')} µs"
                      + (f" (from the reading's bus time: p99 {_f(flat.get('p99'), '{:.0f}')} µs, "
                         f"max {_f(flat.get('max'), '{:.0f}')} µs)" if flat else ""))
-    v = m.get("verdict") or {}
-    if v:
-        bad = [c for c in v.get("checks", []) if not c["passed"]]
-        if v.get("passed"):
-            lines.append(f"  verdict: PASS ({len(v.get('checks', []))} check(s))")
-        else:
-            why = [f"{c['name']}: {_value(c)} not {c['op']} {c['limit']:g}{(' ' + c['unit']) if c.get('unit') else ''}"
-                   + (f" ({c['error']})" if c.get("error") else "") for c in bad]
-            if m.get("status") != "completed":
-                why.insert(0, f"the run did not complete ({m.get('status')})")
-            lines.append("  verdict: FAIL: " + "; ".join(why))
-    lost = (m.get("records") or {}).get("bus_log_frames_lost")
-    if lost:
-        lines.append(f"  records: the bus log lost {lost} frames: the records writer fell a whole ring behind "
-                     "(it runs on the CPU time the bench and the node leave; a machine with none to spare)")
-    log = (m.get("records") or {}).get("bus_log", "bus.blf")
-    lines.append(f"  records: {out}/metrics.json  {out}/run.rrd  {out}/{log}   view: hil view {out}")
-    return "\n".join(lines)
-
+    return lines

@@ -9,5 +9,9 @@ any interface:
 * ``hil-ipc`` (``ipc.IpcBus``): between processes of one machine, without root or kernel
   modules (Unix datagram sockets); the real-time node's default transport.
 
-``faults.FaultyBus`` wraps any bus to inject bus faults (``hil run --bus-fault``).
+``faults.FaultyBus`` wraps any bus to inject bus faults (``hil run --bus-fault``);
+``spec`` parses ``--bus`` and opens what it names.
+
+Knows frames only (firmware_model.protocol) and the error root; never imports hil.run,
+hil.records, hil.scoring, hil.campaign, hil.identify or hil.commands.
 """

@@ -22,16 +22,23 @@ every process receives its own frames back and must filter them; a real-time run
 it missed 631 of 10^4 samples (issue 12).
 
 Frame encoding: ``<d I B B`` (timestamp, arbitration id, flags, dlc) then the data. The
-participants are the ``<pid>-<port>.udp`` files of the folder, re-read when the folder
-changes (its mtime, looked at with one ``stat`` at most every ``REFRESH_S`` = 50 ms: a
-``stat`` took up to 22 µs at p99 here, too much for every frame), and at once when a frame
-arrives from a port not yet known, so a participant that sends is heard at once; a file
-whose process is gone (a killed participant) is removed when the folder is read. A receiver whose queue is full loses
-the frame, as a CAN controller with a full receive buffer does.
+participants are the ``<pid>-<port>.udp`` files of the folder. A bus that joins or leaves
+the channel announces it by writing a new value into the channel's ``.generation`` file
+(8 bytes, mapped into every participant's memory); every send compares it with the value
+the sender last read (a memory read, no system call) and re-reads the folder when it
+changed, so a bus is sent to from the first frame after it has opened (issue 23: python-
+can's back-to-back tests lost the first frames when only the folder's mtime, looked at
+every ``REFRESH_S``, told). The folder is also re-read when its mtime changes (one
+``stat`` at most every ``REFRESH_S`` = 50 ms: a ``stat`` took up to 22 µs at p99 here, too
+much for every frame) and at once when a frame arrives from a port not yet known; a file
+whose process is gone (a killed participant, which announced nothing) is removed when
+the folder is read. A receiver whose queue is full loses the frame, as a CAN controller
+with a full receive buffer does.
 """
 from __future__ import annotations
 
 import errno
+import mmap
 import os
 import socket
 import struct
@@ -46,6 +53,7 @@ from firmware_model.protocol import Frame
 
 _HEAD = struct.Struct("<dIBB")
 REFRESH_S = 0.05
+_OPEN: dict = {}        # id(bus) -> channel of every bus open in this process (open_channels)
 _EXT, _RTR, _ERR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
 
 
@@ -58,6 +66,23 @@ def channel_dir(channel: str) -> Path:
     d = root / channel
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     return d
+
+
+def _generation(folder: Path) -> mmap.mmap:
+    """The channel's generation counter (8 bytes of ``.generation``), mapped."""
+    fd = os.open(folder / ".generation", os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        if os.fstat(fd).st_size < 8:
+            os.ftruncate(fd, 8)     # two buses creating it at once both make it 8 bytes of 0
+        return mmap.mmap(fd, 8)
+    finally:
+        os.close(fd)
+
+
+def _announce(gen: mmap.mmap) -> None:
+    """A new generation: every participant re-reads the folder before its next send (the
+    value only has to differ from every one read before: the clock's nanoseconds and pid)."""
+    struct.pack_into("<Q", gen, 0, (time.monotonic_ns() ^ (os.getpid() << 40)) & 0xFFFFFFFFFFFFFFFF)
 
 
 def _alive(pid: int) -> bool:
@@ -132,19 +157,31 @@ class IpcBus(BusABC):
         self._known: set = set()
         self._mtime = -1
         self._next_refresh = 0.0
+        try:
+            self._gen = _generation(self._dir)
+        except (OSError, ValueError) as e:
+            self._sock.close()
+            self._path.unlink(missing_ok=True)
+            raise CanInitializationError(f"hil-ipc: cannot map {self._dir / '.generation'}: {e}") from e
+        _announce(self._gen)
+        self._seen = self._gen[:8]
         self._open = True
+        _OPEN[id(self)] = channel
         self._refresh()
 
     def fileno(self) -> int:
         return self._sock.fileno()
 
     def _refresh(self) -> None:
+        gen = self._gen[:8]
+        joined = gen != self._seen          # a bus joined or left since the folder was read
         now = time.monotonic()
-        if now < self._next_refresh:
+        if not joined and now < self._next_refresh:
             return
+        self._seen = gen
         self._next_refresh = now + REFRESH_S
         st = os.stat(self._dir).st_mtime_ns
-        if st != self._mtime:
+        if joined or st != self._mtime:
             self._mtime = st
             peers = []
             for p in self._dir.glob("*.udp"):
@@ -240,11 +277,14 @@ class IpcBus(BusABC):
         super().shutdown()
         if self._open:
             self._open = False
+            _OPEN.pop(id(self), None)
             self._sock.close()
             try:
                 self._path.unlink()
             except OSError:
                 pass
+            _announce(self._gen)       # the others stop sending to this port
+            self._gen.close()
 
     @staticmethod
     def _detect_available_configs():
@@ -253,3 +293,10 @@ class IpcBus(BusABC):
         names = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
         return [{"interface": "hil-ipc", "channel": n} for n in names]
 
+
+def open_channels() -> dict[str, int]:
+    """Channel name -> hil-ipc buses open on it in this process (tests: nothing left open)."""
+    out: dict[str, int] = {}
+    for ch in list(_OPEN.values()):
+        out[ch] = out.get(ch, 0) + 1
+    return out

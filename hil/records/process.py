@@ -229,6 +229,40 @@ def _affinity(cpus) -> None:
         pass
 
 
+def _follow(conn, writer, trace, ring, take_items, mem, policy, stop) -> tuple[int | None, bool]:
+    """The writer's loop during the run: items, frames and every CHUNK samples (or each
+    second) written, until the close message (final: the samples run) or the bench is gone
+    (orphan)."""
+    chunk = CHUNK["realtime"]
+    final = None
+    orphan = False
+    last_flush = time.monotonic()
+    while not stop["now"]:
+        try:
+            if conn.poll(WRITER_POLL_S):
+                msg = conn.recv()        # the close (its items come after the ring's)
+                take_items()
+                writer.apply(msg[1])
+                if msg[0] == "close":
+                    final = msg[2]
+                    break
+        except (EOFError, OSError):
+            orphan = True
+            break      # the bench is gone: write what it published and close
+        policy.update()
+        take_items()
+        writer.frames(ring.take())
+        k = int(trace.progress[0])
+        now = time.monotonic()
+        if k - writer.flushed >= chunk or (k > writer.flushed and now - last_flush > 1.0):
+            writer.samples(k)
+            last_flush = now
+            for name, m in mem.items():     # written: not needed here any more (Shared.release)
+                if name != "progress":
+                    m.release(writer.flushed * Trace.bytes_per_sample(name))
+    return final, orphan
+
+
 def _writer_main(fd: int) -> None:
     """The writer process: records what the bench publishes until told to close (or until
     the bench is gone), then closes the files."""
@@ -270,33 +304,7 @@ def _writer_main(fd: int) -> None:
         if setup.get("cpu") is not None and not policy.ok and everywhere is not None:
             _affinity([setup["cpu"]])
         conn.send("ready")
-        chunk = CHUNK["realtime"]
-        final = None
-        orphan = False
-        last_flush = time.monotonic()
-        while not stop["now"]:
-            try:
-                if conn.poll(WRITER_POLL_S):
-                    msg = conn.recv()        # the close (its items come after the ring's)
-                    take_items()
-                    writer.apply(msg[1])
-                    if msg[0] == "close":
-                        final = msg[2]
-                        break
-            except (EOFError, OSError):
-                orphan = True
-                break      # the bench is gone: write what it published and close
-            policy.update()
-            take_items()
-            writer.frames(ring.take())
-            k = int(trace.progress[0])
-            now = time.monotonic()
-            if k - writer.flushed >= chunk or (k > writer.flushed and now - last_flush > 1.0):
-                writer.samples(k)
-                last_flush = now
-                for name, m in mem.items():     # written: not needed here any more (Shared.release)
-                    if name != "progress":
-                        m.release(writer.flushed * Trace.bytes_per_sample(name))
+        final, orphan = _follow(conn, writer, trace, ring, take_items, mem, policy, stop)
         policy.release()       # the run is over: nothing to yield to, all CPUs to finish on
         if everywhere is not None:
             _affinity(everywhere)

@@ -7,27 +7,24 @@ from controllers.model import ModelDescription
 from controllers.tracking import FFFB, MPC, PID
 from firmware_model import protocol as P
 
-from hil.errors import ConfigError
 
 
 def build_controller(cfg, model: ModelDescription, ts: float):
-    """The FaultTolerantController of ``cfg`` (None for open loop); a model that loads but
-    cannot build the controller is a ConfigError naming ``--model``."""
+    """The FaultTolerantController of ``cfg`` (None for open loop). Refuses nothing:
+    hil.run.prepare has checked everything the controllers' constructors check (the
+    model's values, the feedforward's inverse, the scheduled observer's psi table, p0,
+    the gains), so what a campaign's check passes, this builds (tests/test_architecture.py)."""
     kw = {} if cfg.ki is None else {"ki": cfg.ki}
-    try:
-        if cfg.controller == "pid":
-            tracking = PID(ts=ts, **kw)
-        elif cfg.controller == "mpc":
-            tracking = MPC(model, ts=ts, **kw, **({} if cfg.du_weight is None else {"r_du": cfg.du_weight}))
-        elif cfg.controller == "fffb":
-            tracking = FFFB(model, ts=ts, **kw)
-        else:
-            return None
-        obs = None if cfg.observer == "none" else cfg.observer
-        return FaultTolerantController(tracking, model=model, ts=ts, observer=obs, p0=cfg.p0)
-    except ValueError as e:
-        where = f"--model {cfg.model}" if cfg.model else "the built-in model (no --model)"
-        raise ConfigError(f"{where}: cannot build the {cfg.controller} controller: {e}") from None
+    if cfg.controller == "pid":
+        tracking = PID(ts=ts, **kw)
+    elif cfg.controller == "mpc":
+        tracking = MPC(model, ts=ts, **kw, **({} if cfg.du_weight is None else {"r_du": cfg.du_weight}))
+    elif cfg.controller == "fffb":
+        tracking = FFFB(model, ts=ts, **kw)
+    else:
+        return None
+    obs = None if cfg.observer == "none" else cfg.observer
+    return FaultTolerantController(tracking, model=model, ts=ts, observer=obs, p0=cfg.p0)
 
 
 def warm_up(cfg, model, profile, cal, preview: int) -> None:

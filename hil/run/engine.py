@@ -14,7 +14,6 @@ psi) comes through the simulation channel after the run, for scoring only.
 """
 from __future__ import annotations
 
-import math
 import signal
 import sys
 import threading
@@ -213,17 +212,7 @@ class Run:
         return False
 
     def _record_events(self) -> None:
-        items = []
-        for k, i, f_prev in self.period.backup_events:
-            t = k * self.ts
-            items.append(("event", t, f"backup {i + 1} ON: f̂a = {f_prev:.4f} < r{i + 1} = "
-                                      f"{self.ctrl.realloc.thresholds[i]:g}", "WARN"))
-            y = self.trace.y[k]
-            items.append(("marker", "tracking/fault_detected", t, float(y) if math.isfinite(y) else 0.0))
-        self.period.backup_events.clear()
-        items += [("event", t, text, level) for t, text, level in self.events]
-        self.events.clear()
-        self.records.apply(items)
+        self.records.apply(self.period.take_events())
 
     def _loop(self) -> None:
         cfg = self.cfg

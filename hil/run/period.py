@@ -234,6 +234,21 @@ class Period:
         self.events.append((k0 * tr.ts, f"samples {k0}-{k1 - 1}: {k1 - k0} reading(s) lost "
                                         "(bridged for the controller, a gap in the record)", "WARN"))
 
+    def take_events(self) -> list:
+        """The records' items for what happened since the last call: each backup switched
+        on (an event and a marker at the reading) and the run's events; both lists emptied."""
+        items = []
+        for k, i, f_prev in self.backup_events:
+            t = k * self.trace.ts
+            items.append(("event", t, f"backup {i + 1} ON: f̂a = {f_prev:.4f} < r{i + 1} = "
+                                      f"{self.ctrl.realloc.thresholds[i]:g}", "WARN"))
+            y = self.trace.y[k]
+            items.append(("marker", "tracking/fault_detected", t, float(y) if math.isfinite(y) else 0.0))
+        self.backup_events.clear()
+        items += [("event", t, text, level) for t, text, level in self.events]
+        self.events.clear()
+        return items
+
     def next_index(self) -> int:
         """The sample the next command is for on the lock-step clock (one per command)."""
         return self._answered_k + 1
