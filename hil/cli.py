@@ -83,9 +83,8 @@ def entry() -> None:
     """The ``hil`` command (and ``python -m hil``): ``main()``, then out without the
     interpreter's teardown. Every command has closed its files and stopped its processes
     when it returns; what the teardown still does is free the objects of numba, rerun,
-    scipy and the rest, which took 0.3-0.35 s of every ``hil run`` (1.86-1.93 s against
-    1.50-1.61 s with os._exit, three runs each). The output streams and logging are
-    flushed first. A crash (an exception main() does not turn into an exit code) still
+    scipy and the rest, a measurable part of a short command (docs/performance.md,
+    "Start-up of hil run"). The output streams and logging are flushed first. A crash (an exception main() does not turn into an exit code) still
     leaves through Python's normal path, with its traceback."""
     rc = main()
     try:

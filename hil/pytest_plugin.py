@@ -18,9 +18,6 @@ by itself. Fixtures:
 Nothing heavy is imported until a fixture is used."""
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import uuid
 
 import pytest
@@ -49,24 +46,16 @@ class _Node:
 
 @pytest.fixture
 def hil_node():
+    from hil.run.nodes import NodeProcess
     bus = f"hil-ipc:pytest-{uuid.uuid4().hex[:8]}"
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "node", "--bus", bus, "--sim", "127.0.0.1:0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ})
-    line = proc.stdout.readline()        # "hil node: on BUS, simulation channel HOST:PORT, ..."
-    if "simulation channel" not in line:
-        proc.kill()
-        raise RuntimeError(f"hil node did not start: {line.strip() or proc.stderr.read().strip()}")
-    sim = line.split("simulation channel ", 1)[1].split(",", 1)[0].strip()
-    node = _Node(proc, bus, sim)
-    yield node
-    proc.terminate()
+    node = NodeProcess(bus)
     try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5)
-    proc.stdout.close()
-    proc.stderr.close()
+        node.wait_ready(connect=False)       # "hil node: on BUS, simulation channel HOST:PORT, ..."
+    except Exception as e:
+        node.close()
+        raise RuntimeError(f"hil node did not start: {e}") from None
+    yield _Node(node.proc, bus, node.sim_address)
+    node.close()
 
 
 @pytest.fixture

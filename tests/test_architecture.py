@@ -267,3 +267,16 @@ def test_the_refusal_walk_sees_a_refusal_the_check_does_not_make(tmp_path, monke
     err, _ = _run_refusal(cfg)
     prepare(cfg)         # passes: the walk's comparison of the two (above) would fail
     assert "refused by the run alone" in str(err)
+
+
+def test_an_options_help_states_the_default_the_setting_has():
+    # the option's help is written beside the field; a default it names is the field's
+    import re
+    checked = 0
+    for name, _kind, default, st in settings():
+        said = re.search(r"\(default ([-0-9.e]+)[;),]", st.help or "")
+        if said is None or not isinstance(default, (int, float)) or isinstance(default, bool):
+            continue
+        assert float(said.group(1)) == default, (name, st.help, default)
+        checked += 1
+    assert checked >= 4, checked

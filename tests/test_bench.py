@@ -163,8 +163,10 @@ def test_sixty_degrees_shows_the_sign_gate_limit(tmp_path):
     # the bench must report it, not hide it
     m = run(RunConfig(temperature_c=60.0, out=str(tmp_path), progress=False))
     assert m["status"] == "completed"
-    assert m["faults"][0]["t_backup_on_s"] is None or m["faults"][0]["t_backup_on_s"] > 2.0
-    assert m["diagnosis"]["missed"] + m["diagnosis"]["false_alarms"] >= 1
+    first = m["faults"][0]
+    assert first["layer"] == 3 and first["t_fault_s"] == pytest.approx(1.5184, abs=1e-3)
+    assert first["t_backup_on_s"] is None and first["t_detected_s"] is None    # missed, and said so
+    assert m["diagnosis"]["missed"] == 1 and m["diagnosis"]["false_alarms"] == 0
 
 
 def test_open_loop_drive_records_without_scoring(tmp_path):

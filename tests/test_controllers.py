@@ -221,14 +221,22 @@ def test_box_qp_hands_an_uncertified_qp_to_osqp():
     assert u == pytest.approx(u_box, abs=1e-3)
 
 
-@pytest.mark.parametrize("make", [lambda: MPC(ts=TS), lambda: MPC(ts=TS, exact_shortcut=False),
-                                  lambda: PID(ts=TS), lambda: FFFB(ts=TS)], ids=["mpc", "mpc-osqp", "pid", "fffb"])
-def test_step_applied_is_step_then_applied(make):
+#: each controller, the state that must come out the same both ways, and the MPC paths the drive takes
+STATE = {"mpc": (lambda: MPC(ts=TS), ("x", "u_prev", "integral", "exact", "solves", "active_set", "failures"), "closed form and box QP"),
+         "mpc-osqp": (lambda: MPC(ts=TS, exact_shortcut=False), ("x", "u_prev", "integral", "exact", "solves", "active_set", "failures"),
+                      "OSQP"),
+         "pid": (lambda: PID(ts=TS), ("integral", "_y_prev", "saturated"), None),
+         "fffb": (lambda: FFFB(ts=TS), ("x", "integral", "u_prev", "last_ff"), None)}
+
+
+@pytest.mark.parametrize("kind", STATE)
+def test_step_applied_is_step_then_applied(kind):
     # the fault-tolerant loop calls step_applied (the MPC fuses the model advance into the
     # closed form); it must be step + applied exactly, through both MPC paths (bounds hit)
     t = np.arange(1500) * TS
     r = 5 + 6 * np.sin(2 * np.pi * 20 * t)
     a, b, c = g_plant(ModelDescription())
+    make, state, paths = STATE[kind]
     runs = []
     for fused in (False, True):
         ctrl, x, us = make(), np.zeros(3), []
@@ -245,13 +253,12 @@ def test_step_applied_is_step_then_applied(make):
     (u_pair, pair), (u_fused, fused) = runs
     assert u_pair == u_fused                                   # bit for bit
     assert max(u_pair) > 99.0 and min(u_pair) < 1.0                # near or at both limits
-    for name in ("x", "integral", "u_prev", "exact", "solves"):
-        if hasattr(pair, name):
-            assert np.array_equal(getattr(pair, name), getattr(fused, name)), name
-    if isinstance(pair, MPC):
-        assert np.array_equal(pair.active_set, fused.active_set)
-    if isinstance(pair, MPC) and pair.exact_shortcut:
+    for name in state:
+        assert np.array_equal(getattr(pair, name), getattr(fused, name)), name
+    if paths == "closed form and box QP":
         assert fused.exact > 0 and fused.active_set > 0        # both paths were taken
+    elif paths == "OSQP":
+        assert fused.exact == 0 and fused.solves > 0
 
 
 def test_mpc_shortcut_pads_a_short_preview_like_the_qp():

@@ -67,9 +67,10 @@ def test_refined_thresholds_find_the_nodes_and_reach_the_noise_floor(sweeps, tmp
     # eq. (3)'s evenly spaced thresholds miss the node's (Table I's); refined ones find
     # every operator that carries weight (|w| >= 0.02), within 0.5 V
     thr = np.array(ref["pi_thresholds"])
-    for r, w in zip(PI_THRESHOLDS[1:], PLANT["pi_weights"][1:]):
-        if abs(w) >= 0.02:
-            assert np.min(np.abs(thr - r)) < 0.5, (r, thr)
+    weighted = [r for r, w in zip(PI_THRESHOLDS[1:], PLANT["pi_weights"][1:]) if abs(w) >= 0.02]
+    assert len(weighted) == 6            # the node's operators at 6.7-51.8 V
+    for r in weighted:
+        assert np.min(np.abs(thr - r)) < 0.5, (r, thr)
     assert thr[0] == 0.0 and np.all(np.diff(thr) > 0)
     assert ref["k_m"] == pytest.approx(PLANT["k_m"], rel=0.01)
     assert ref["b_m"] == pytest.approx(PLANT["b_m"], rel=0.02)

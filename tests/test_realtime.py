@@ -257,28 +257,22 @@ def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and
     monkeypatch.setattr(period_mod.Period, "reading", slow)
     # ... and lose 1 % of the readings, which the recording keeps as NaN
     r, m = rt(tmp_path / "rt", controller="open-loop", drive="chirp:1:100:0:100", duration_s=1.0,
-              bus_faults=["drop:sensor:1%"])
+              bus_faults=["drop:sensor:0.5%"])
     assert m["status"] == "completed", m["error"]
-    assert m["link"]["skipped"] + m["timing"]["deadline_misses"] > 0 and m["link"]["lost"] > 5
+    assert m["link"]["skipped"] + m["timing"]["deadline_misses"] > 0 and m["link"]["lost"] > 3
     s = rrd_series(tmp_path / "rt" / "run.rrd")
     assert np.isnan(s["/tracking/sensor"][1]).sum() >= m["link"]["lost"]
-    # Real time is not repeatable, so this asserts what must hold in every run: each record
-    # is identified or refused with its counts, never a crash, and an identified one has
-    # every lost reading left out. (Accuracy: 0.96-1.02 of the lock-step k/m here; the
-    # recording once read 0.84 when it showed an answer where the node held a fallback:
+    # 0.5 % of the readings lost leaves about half of the 1 % of unknown commands a log may
+    # have bridged (hil.identify.sweep.MAX_BRIDGED; at 1 % lost, which of the two records
+    # identified depended on the machine's load): both records identify, every lost
+    # reading left out. (Accuracy: 0.96-1.02 of the lock-step k/m here; the recording once
+    # read 0.84 when it showed an answer where the node held a fallback:
     # test_a_fallback_the_node_held_is_recorded_... covers that.)
-    from hil.identify import IdentificationError
-    outcomes = []
     for path in (tmp_path / "rt" / "run.rrd", tmp_path / "rt" / "bus.blf"):
-        try:
-            rep = identify_logs([path])
-        except IdentificationError as e:
-            assert "periods have an unknown command" in str(e) or "record the sweep again" in str(e), e
-            outcomes.append("refused")
-            continue
-        assert rep["fits"][0]["missing_readings"] >= m["link"]["lost"]
-        assert 0.5 * ref["k_m"] < rep["k_m"] < 2.0 * ref["k_m"]
-        outcomes.append("identified")   # (which of the two identifies depends on the machine's load)
+        rep = identify_logs([path])
+        assert rep["fits"][0]["missing_readings"] >= m["link"]["lost"], path
+        assert rep["fits"][0]["bridged_commands"] <= 25, path
+        assert 0.5 * ref["k_m"] < rep["k_m"] < 2.0 * ref["k_m"], path
 
 
 def test_a_fallback_the_node_held_is_recorded_even_when_the_answer_carried_the_same_sample():

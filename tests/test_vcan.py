@@ -4,10 +4,6 @@ Marked ``vcan``: skipped with a reason where no vcan0 exists; CI runs them insid
 ../shared/vcan-vm/vcan-vm.sh, whose guest kernel has vcan (and runs Python ~15x slower,
 so the scenarios here are short)."""
 import json
-import os
-import socket
-import subprocess
-import sys
 
 import can
 import pytest
@@ -26,27 +22,17 @@ pytestmark = pytest.mark.vcan
 VM_SCHED = {"sched": "other", "pin_cpus": False}
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def node_process():
     """One node process for the module: every run resets it through the simulation channel
     (its seed, clock and temperature), and each start costs ~30 s of imports in the VM."""
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "node", "--bus", "socketcan:vcan0", "--sim",
-                             f"127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "CI": "1"})
-    line = proc.stdout.readline()          # "hil node: on socketcan:vcan0, ..." once it listens
-    assert "hil node: on socketcan:vcan0" in line, proc.stderr.read()
-    yield f"127.0.0.1:{port}"
-    proc.terminate()
-    proc.wait(timeout=30)
-    proc.stdout.close()
-    proc.stderr.close()
+    from hil.run.nodes import NodeProcess
+    node = NodeProcess("socketcan:vcan0")
+    try:
+        assert "hil node: on socketcan:vcan0" in node.wait_ready(connect=False)
+        yield node.sim_address
+    finally:
+        node.close()
 
 
 def test_node_answers_over_socketcan_back_to_back():

@@ -24,10 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from hil.jsonio import json_safe
+from hil.text import fmt
 
 
-def _f(v, fmt="{:.3f}"):
-    return "—" if v is None else fmt.format(v)
+def _f(v, spec="{:.3f}"):
+    return fmt(v, spec, missing="—")
 
 
 def _seg(m, name, key):

@@ -5,6 +5,7 @@ import os
 import sys
 
 from hil.run.settings import RunConfig, settings
+from hil.text import fmt
 
 
 def add_parser(sub) -> None:
@@ -67,8 +68,8 @@ def main(args) -> int:
     return 0
 
 
-def _f(v, fmt="{:.3f}"):
-    return "-" if v is None else fmt.format(v)
+def _f(v, spec="{:.3f}"):
+    return fmt(v, spec)
 
 
 def _value(c: dict) -> str:

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.errors import ConfigError
+from hil.text import fmt
 
 #: (entity in each run's recording, view title): the overlaid quantities
 OVERLAID = (("tracking/sensor", "Displacement (µm)"), ("error/tracking", "Tracking error (µm)"),
@@ -77,16 +78,6 @@ def rows(ms: list[dict]) -> list[tuple[str, list]]:
     return out
 
 
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return str(v)
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
 def table(runs: list[Path], ms: list[dict]) -> str:
     labels = [chr(ord("A") + i) for i in range(len(ms))]
     body = rows(ms)
@@ -94,14 +85,14 @@ def table(runs: list[Path], ms: list[dict]) -> str:
     head = ["metric", *labels] + (["B - A"] if diff else [])
     lines = []
     for label, vals in body:
-        cells = [label, *map(_fmt, vals)]
+        cells = [label, *map(fmt, vals)]
         if diff:
             a, b = vals
             num = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (a, b))
             d = (b - a) if num and label != "seed" else None
             if d is not None and abs(d) <= 1e-9 * max(abs(a), abs(b)):
                 d = 0   # equal but for rounding (3.2 ms from two sample counts)
-            cells.append("" if d is None else _fmt(d))
+            cells.append("" if d is None else fmt(d))
         lines.append(cells)
     widths = [max(len(str(r[i])) for r in [head, *lines]) for i in range(len(head))]
     out = ["  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(zip(r, widths)))

@@ -74,18 +74,22 @@ class NodeProcess:
     #: about a second here, in minutes in an emulated VM (imports at 1/15 of the speed)
     READY_TIMEOUT_S = 600.0
 
-    def __init__(self, spec: BusSpec, *, clock: str, temperature_c: float, rt_priority: int | None = None,
-                 cpu: int | None = None, spin_us: float | None = None):
-        cmd = [sys.executable, "-m", "hil", "node", "--bus", str(spec), "--sim", "127.0.0.1:0", "--clock", clock,
-               "--temperature", repr(float(temperature_c)), "--die-with-parent"]
-        if rt_priority is not None:
-            cmd += ["--rt-priority", str(rt_priority)]
-        if cpu is not None:
-            cmd += ["--cpu", str(cpu)]
-        if spin_us is not None:
-            cmd += ["--spin-us", repr(float(spin_us))]
-        env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1"),
-               PARENT_ENV: str(os.getpid())}    # --die-with-parent: also if this process dies first
+    def __init__(self, spec: BusSpec | str, *, clock: str | None = None, temperature_c: float | None = None,
+                 rt_priority: int | None = None, cpu: int | None = None, spin_us: float | None = None,
+                 sim: str = "127.0.0.1:0", die_with_parent: bool = True):
+        """``hil node`` on ``spec`` with its simulation channel at ``sim`` (port 0: one the
+        node chooses, read from its first line). None: the node's own default."""
+        cmd = [sys.executable, "-m", "hil", "node", "--bus", str(spec), "--sim", sim]
+        for flag, value in (("--clock", clock), ("--temperature", None if temperature_c is None
+                                                  else repr(float(temperature_c))),
+                            ("--rt-priority", rt_priority), ("--cpu", cpu),
+                            ("--spin-us", None if spin_us is None else repr(float(spin_us)))):
+            if value is not None:
+                cmd += [flag, str(value)]
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+        if die_with_parent:
+            cmd.append("--die-with-parent")
+            env[PARENT_ENV] = str(os.getpid())    # also if this process dies first
         try:
             self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
         except OSError as e:
@@ -96,8 +100,9 @@ class NodeProcess:
         self.sim_address = None
         self._t0 = time.monotonic()
 
-    def wait_ready(self) -> str:
-        """Wait for the node's 'on BUS, simulation channel HOST:PORT' line; returns it."""
+    def wait_ready(self, connect: bool = True) -> str:
+        """Wait for the node's 'on BUS, simulation channel HOST:PORT' line; returns it, and
+        connects to the simulation channel (``sim``) unless ``connect`` is False."""
         sel = selectors.DefaultSelector()
         sel.register(self.proc.stdout, selectors.EVENT_READ)
         line = b""
@@ -117,7 +122,8 @@ class NodeProcess:
             sel.close()
         self.hello = line.decode(errors="replace").strip()
         self.sim_address = self.hello.split("simulation channel ", 1)[-1].split(",", 1)[0].strip()
-        self.sim = TcpSim(self.sim_address)
+        if connect:
+            self.sim = TcpSim(self.sim_address)
         return self.hello
 
     def close(self) -> str:

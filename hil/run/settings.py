@@ -134,10 +134,11 @@ class RunConfig:
     warmup_s: float = _s(0.0, flag="--warmup", unit="s", lo=0.0, hi=V.MAX_WARMUP_S, steps=("characterize",),
                          help="idle warm-up to fast-forward first, s (lock-step)")
     #: The longest run accepted (a run keeps its record in memory, about 130 bytes a sample).
-    max_duration_s: float = _s(600.0, flag="--max-duration", unit="s", lo=0.0, lo_open=True,
+    max_duration_s: float = _s(V.MAX_DURATION_S, flag="--max-duration", unit="s", lo=0.0, lo_open=True,
                                hi=V.HARD_MAX_DURATION_S, metavar="S",
-                               help="the longest run accepted, s (default 600; up to 10800: the record is kept in "
-                                    "memory, about 130 bytes a sample)")
+                               help=f"the longest run accepted, s (default {V.MAX_DURATION_S:g}; up to "
+                                    f"{V.HARD_MAX_DURATION_S:g}: the record is kept in memory, about "
+                                    f"{V.BYTES_PER_SAMPLE} bytes a sample)")
     #: Bus faults to inject (hil.interfaces.faults: KIND:DIRECTION[:PARAM][@START[-END]|:RATE%]).
     bus_faults: list | None = _s(None, flag="--bus-fault", repeat=True, metavar="SPEC",
                                  help="inject a bus fault, KIND:DIRECTION[:PARAM][@START[-END]|:RATE%%] (repeatable); "
