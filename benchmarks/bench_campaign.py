@@ -46,10 +46,14 @@ duration_s = 0.2
 
 
 def campaign_process(path: Path, out: str, *args: str) -> float:
-    """Seconds of one whole ``hil campaign run`` process."""
+    """Seconds of one whole ``hil campaign run`` process (exit 3, cases that failed their
+    verdict, is an outcome of the campaign, not of the process: paper.toml's 60 °C cases
+    miss a breakdown, trap 8)."""
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "hil", "campaign", "run", str(path), "--out", out, "--quiet", *args],
-                   cwd=ROOT, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "CI": "1"})
+    p = subprocess.run([sys.executable, "-m", "hil", "campaign", "run", str(path), "--out", out, "--quiet", *args],
+                       cwd=ROOT, stdout=subprocess.DEVNULL, env={**os.environ, "CI": "1"})
+    if p.returncode not in (0, 3):
+        raise subprocess.CalledProcessError(p.returncode, p.args)
     return time.perf_counter() - t0
 
 

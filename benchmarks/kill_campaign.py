@@ -82,6 +82,14 @@ def command(camp: Path, out: Path, jobs: int) -> list[str]:
             "--quiet"]
 
 
+def _campaign(cmd: list, env: dict) -> None:
+    """The campaign to its end; exit 3 (cases that failed their verdict: the 60 °C ones miss a
+    breakdown, trap 8) is an outcome, not a failure of the process."""
+    p = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL)
+    if p.returncode not in (0, 3):
+        raise subprocess.CalledProcessError(p.returncode, cmd)
+
+
 def load(out: Path) -> list[tuple]:
     return sorted(comparable(json.loads(x)) for x in (out / "results.jsonl").read_text().splitlines())
 
@@ -93,7 +101,7 @@ def trial(work: Path, *, kills: int, jobs: int, cases: int, seed: int, log=print
     camp.write_text(CAMPAIGN.format(temps=json.dumps(temps)))
     env = {**os.environ, "CI": "1"}
     t0 = time.perf_counter()
-    subprocess.run(command(camp, work / "whole", jobs), check=True, env=env, stdout=subprocess.DEVNULL)
+    _campaign(command(camp, work / "whole", jobs), env)
     whole_s = time.perf_counter() - t0
     reference = load(work / "whole")
     rng = random.Random(seed)
@@ -129,7 +137,7 @@ def trial(work: Path, *, kills: int, jobs: int, cases: int, seed: int, log=print
                 os.kill(p, signal.SIGKILL)
             except OSError:
                 pass
-    subprocess.run(command(camp, out, jobs), check=True, env=env, stdout=subprocess.DEVNULL)
+    _campaign(command(camp, out, jobs), env)
     resumed = load(out)
     ids = [r[0] for r in resumed]
     same = resumed == reference

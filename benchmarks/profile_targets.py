@@ -333,7 +333,7 @@ def _timeline(camp: str, jobs: int) -> dict:
                 report = t
         p.wait()
         end = time.perf_counter() - t0
-    if p.returncode != 0 or None in (first, last, report):
+    if p.returncode not in (0, 3) or None in (first, last, report):   # 3: verdicts failed, an outcome
         raise RuntimeError(f"campaign {camp} --jobs {jobs} failed (exit {p.returncode})")
     return {"first": first, "last": last, "report": report, "end": end}
 

@@ -45,6 +45,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _unrecognized(parser: argparse.ArgumentParser, args, extra: list[str]) -> None:
+    """Exit 2 with the subcommand's own usage, naming what it did not recognise and the
+    closest options it has (``hil run --controler``: did you mean --controller?)."""
+    import difflib
+    sub = parser
+    if getattr(args, "command", None):
+        action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        sub = action.choices[args.command]
+        for a in sub._actions:         # hil campaign run: the action's own parser
+            if isinstance(a, argparse._SubParsersAction) and getattr(args, a.dest, None) in a.choices:
+                sub = a.choices[getattr(args, a.dest)]
+    options = [o for a in sub._actions for o in a.option_strings]
+    hints = []
+    for x in extra:
+        if x.startswith("-"):
+            close = difflib.get_close_matches(x.split("=", 1)[0], options, n=1, cutoff=0.6)
+            if close:
+                hints.append(f"{x.split('=', 1)[0]}: did you mean {close[0]}?")
+    sub.error(f"unrecognized arguments: {' '.join(extra)}" + (f" ({'; '.join(hints)})" if hints else ""))
+
+
 def _unavailable(name: str, e: Exception) -> int:
     print(f"hil {name}: unavailable here: {e}", file=sys.stderr)
     return 2
@@ -52,7 +73,9 @@ def _unavailable(name: str, e: Exception) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        _unrecognized(parser, args, extra)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

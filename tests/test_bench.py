@@ -564,3 +564,36 @@ def test_reading_one_series_back_gives_what_reading_all_gives(paper_run):
     assert list(one) == ["/diagnosis/fault/f_hat"]
     np.testing.assert_array_equal(one["/diagnosis/fault/f_hat"][0], every["/diagnosis/fault/f_hat"][0])
     np.testing.assert_array_equal(one["/diagnosis/fault/f_hat"][1], every["/diagnosis/fault/f_hat"][1])
+
+
+def test_a_node_without_a_simulation_channel_is_run_as_a_real_board(tmp_path, capsys):
+    # issue 24: a board has no simulation channel. The run accepts --fault none (and runs
+    # without breakdowns by default), says what it cannot know instead of printing zeros,
+    # and labels the temperature with what the node measured beside what was asked
+    import uuid
+
+    from hil.cli import main as cli_main
+    from hil.run.nodes import NodeProcess
+    bus = f"hil-ipc:board-{uuid.uuid4().hex[:8]}"
+    node = NodeProcess(bus)          # its simulation channel is never used: a board's stand-in
+    try:
+        node.wait_ready(connect=False)
+        args = ["run", "--quiet", "--bus", bus, "--node", "external", "--reference", "sine:5:1:5", "--duration", "0.6"]
+        assert cli_main([*args, "--fault", "none", "--out", str(tmp_path / "none")]) == 0
+        capsys.readouterr()
+        rc = cli_main([*args, "--temperature", "40", "--out", str(tmp_path / "hot")])
+        out, err = capsys.readouterr()
+    finally:
+        node.close()
+    assert rc == 0
+    m = json.loads((tmp_path / "hot" / "metrics.json").read_text())
+    assert m["status"] == "completed" and m["run"]["faults_scheduled"] == []
+    assert m["faults"] is None and m["diagnosis"]["missed"] is None and m["diagnosis"]["false_alarms"] is None
+    assert m["diagnosis"]["truth"].startswith("unknown: no ground truth") and m["diagnosis"]["backups_on"] == []
+    assert "unknown: no ground truth" in out and "false alarms 0" not in out
+    assert m["truth"]["temperature_c"] is None
+    assert [c["name"] for c in m["verdict"]["checks"]] == ["MPC solver failure rate"]   # nothing it cannot know
+    assert m["run"]["temperature_c"] == 40.0 and abs(m["run"]["measured_temperature_c"] - 23.0) < 1.5
+    assert any("chamber thermocouples read" in w for w in m["warnings"])
+    assert "  warning: the node's chamber thermocouples read" in out          # in the summary, even with --quiet
+    assert "(chamber 2" in out.splitlines()[0]

@@ -319,7 +319,10 @@ def test_killed_campaign_resumes_with_the_same_command_and_loses_nothing(tmp_pat
     done_before = {json.loads(x)["id"] for x in res.read_text().splitlines() if x.strip()}
     assert len(done_before) in (1, 2, 3)
     r = subprocess.run(cmd, capture_output=True, env={**os.environ, "CI": "1"}, timeout=300)
-    assert r.returncode == 0, r.stderr.decode()
+    # every case ran to its end; at 60 °C the FDeSMO misses the breakdown (trap 8), which
+    # the verdict says (exit 3), as an uninterrupted campaign would
+    assert r.returncode == 3, r.stderr.decode()
+    assert "1 of 4 case(s) failed their verdict (e.g. runs/pid-fdesmo-60C-one-s0)" in r.stderr.decode()
     rows = [json.loads(x) for x in res.read_text().splitlines()]
     assert len(rows) == 4 and len({x["id"] for x in rows}) == 4      # every case once, none lost
     assert done_before <= {x["id"] for x in rows}

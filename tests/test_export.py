@@ -26,13 +26,16 @@ def test_csv_and_parquet_hold_the_recording_and_the_decoded_log(a_run, tmp_path,
         rows = list(csv.DictReader(f))
     s = rrd_series(d / "run.rrd")
     assert len(rows) == m["timing"]["steps"] == len(s["/tracking/sensor"][0])
-    np.testing.assert_array_equal([float(r["tracking_sensor"]) for r in rows], s["/tracking/sensor"][1])
-    np.testing.assert_array_equal([float(r["voltages_ch3"]) for r in rows], s["/voltages/ch3"][1])
+    # every header carries its unit in brackets (issue 24: the tables are in physical units)
+    assert list(rows[0])[0] == "time_s [s]"
+    np.testing.assert_array_equal([float(r["tracking_sensor [µm]"]) for r in rows], s["/tracking/sensor"][1])
+    np.testing.assert_array_equal([float(r["voltages_ch3 [V]"]) for r in rows], s["/voltages/ch3"][1])
+    assert "diagnosis_fault_f_hat" in rows[0]         # dimensionless: no brackets
     with (tmp_path / "csv" / "bus_NODE_SENSOR.csv").open() as f:
         sensor = list(csv.DictReader(f))
     ref = bus_frames(d / "bus.blf")["NODE_SENSOR"]
-    assert [int(r["Sample"]) for r in sensor] == [x["Sample"] for x in ref]          # integers stay integers
-    assert [float(r["Sensor"]) for r in sensor] == pytest.approx([x["Sensor"] for x in ref])   # volts
+    assert [int(r["Sample [samples]"]) for r in sensor] == [x["Sample"] for x in ref]          # integers stay integers
+    assert [float(r["Sensor [V]"]) for r in sensor] == pytest.approx([x["Sensor"] for x in ref])   # volts, the DBC's
     with (tmp_path / "csv" / "events.csv").open() as f:
         ev = list(csv.DictReader(f))
     assert any("breakdown of layer 3" in e["text"] for e in ev)
@@ -40,6 +43,9 @@ def test_csv_and_parquet_hold_the_recording_and_the_decoded_log(a_run, tmp_path,
     import pyarrow.parquet as pq
     t = pq.read_table(tmp_path / "pq" / "samples.parquet")
     np.testing.assert_array_equal(t.column("tracking_sensor").to_numpy(), s["/tracking/sensor"][1])
+    assert t.schema.field("tracking_sensor").metadata == {b"unit": "µm".encode()}
+    assert t.schema.field("time_s").metadata == {b"unit": b"s"}
+    assert not t.schema.field("diagnosis_fault_f_hat").metadata
     assert pq.read_table(tmp_path / "pq" / "bus_BENCH_CMD.parquet").num_rows == m["timing"]["steps"]
 
 

@@ -126,7 +126,7 @@ def test_the_verdict_fails_a_run_with_an_injected_stall(tmp_path, monkeypatch):
     assert m["status"] == "completed", m["error"]
     v = m["verdict"]
     assert not v["passed"] and v["failed"] == ["deadline miss rate"]
-    chk = v["checks"][0]
+    chk = next(c for c in v["checks"] if c["name"] == "deadline miss rate")
     assert chk["value"] > 0.01 and chk["limit"] == 0.01
     from hil.commands.run import summary
     text = summary(m, str(tmp_path))

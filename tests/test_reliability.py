@@ -73,7 +73,7 @@ def test_one_duplicated_command_costs_one_sample_not_the_run(clean, tmp_path):
     assert m["status"] == "completed" and m["timing"]["steps"] == 8025
     assert m["tracking"]["rmse_um"] == pytest.approx(clean["tracking"]["rmse_um"], rel=0.10)
     assert both_detected(m)
-    assert m["bus_faults"] == [{"spec": "dup:cmd@1.0", "kind": "dup", "direction": "cmd", "count": 1}]
+    assert m["bus_faults"] == [{"spec": "dup:cmd@1.0", "kind": "dup", "direction": "cmd", "count": 1, "periods": 1}]
     # the node advanced twice for that frame: one reading the bench took but did not answer,
     # and the node held that command again (recorded so)
     assert m["link"]["skipped"] == 1 and m["link"]["not_applied"] == 1
@@ -405,3 +405,18 @@ def test_any_simulation_channel_line_is_answered_and_never_breaks_the_node(lines
         assert math.isfinite(node.plant.noise_um) and 0 <= node.plant.noise_um <= 1.0
         assert math.isfinite(node.plant.temperature_c)
         node.tick()                           # and it still samples
+
+
+def test_babble_is_counted_in_frames_and_by_the_node(tmp_path):
+    # issue 24: "125 injected" counted periods, and the node's counts of the junk were not
+    # in metrics.json
+    m = run(RunConfig(reference="sine:5:1:5", duration_s=1.2, faults=[], bus_faults=["babble:cmd@1.0-1.05"],
+                      out=str(tmp_path), progress=False))
+    assert m["status"] == "completed"
+    bf = m["bus_faults"][0]
+    assert bf["periods"] == 125 and bf["count"] == 8 * bf["periods"]      # 8 junk frames a period (default)
+    node = m["node"]
+    # every junk frame is refused by the node and counted by class (an id it does not take;
+    # one that happens to hit a command's id fails its length or its CRC)
+    assert node["bad_unknown_id"] + node["bad_length"] + node["bad_crc"] == bf["count"]
+    assert node["bad_unknown_id"] > 0.9 * bf["count"]

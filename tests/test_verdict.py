@@ -115,3 +115,88 @@ def test_campaign_limits_reach_every_case_the_report_junit_and_exit_code(tmp_pat
     assert cli_main(["campaign", "check", str(f)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "c.toml" in err[0] and "runs" in err[0] and "limits: expected" in err[0]
+    # a limit on a metric that does not exist, or in a unit of another dimension: refused by
+    # the check, before any case runs (issue 24)
+    for bad, said in (("tracking.rmse_uum < 1", "did you mean tracking.rmse_um?"),
+                      ("tracking.rmse_um < 1 s", "is in µm (length), not s (time)")):
+        f.write_text(CAMP.replace('limits = ["tracking.rmse_um < 0.05 µm"]', f'limits = ["{bad}"]'))
+        assert cli_main(["campaign", "check", str(f)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "runs" in err[0] and said in err[0], err
+
+
+@pytest.mark.parametrize("expr, message", [
+    ("tracking.rmse_uum < 0.1", "no metric tracking.rmse_uum in metrics.json; did you mean tracking.rmse_um?"),
+    ("tracking.segments.100Hz.rmse_um < 2 s", "is in µm (length), not s (time)"),
+    ("faults[*].detection_delay_s < 5 µm", "is in s (time), not µm (length)"),
+    ("timing.miss_rate < 1 furlong", "unknown unit 'furlong'"),
+])
+def test_a_limit_naming_no_metric_or_the_wrong_dimension_is_refused_before_the_run(expr, message, capsys,
+                                                                                   tmp_path):
+    # issue 24: the typo ran the whole run and then exited 3; a wrong unit passed silently
+    assert cli_main(["run", "--quiet", "--out", str(tmp_path / "r"), "--limit", expr]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hil run: error: --limit: ") and message in err[0], err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("expr, limit, unit", [
+    ("tracking.rmse_um < 0.2 mm", 200.0, "µm"),            # converted where the dimension matches
+    ("tracking.segments.100Hz.rmse_um < 50 nm", 0.05, "µm"),
+    ("faults[*].detection_delay_s < 20 ms", 0.02, "s"),
+    ("timing.miss_rate <= 0.5 %", 0.005, "fraction"),
+    ("timing.latency_us.p99 < 0.15 ms", 150.0, "µs"),
+    ("diagnosis.missed == 0", 0.0, "count"),              # no unit: the metric's own
+])
+def test_a_limit_in_another_unit_of_the_same_dimension_is_converted(expr, limit, unit):
+    from hil.scoring.verdict import checked_limit
+    lim = checked_limit(expr)
+    assert lim.value == pytest.approx(limit) and lim.unit == unit
+
+
+def test_every_number_of_a_run_document_is_in_the_limit_schema(tmp_path):
+    # the schema a limit is checked against names every number metrics.json holds (closed
+    # loop with faults, open loop with drift), so no real metric is refused
+    from hil.run import RunConfig, run
+    from hil.scoring.schema import METRICS, shape
+    docs = [run(RunConfig(out=str(tmp_path / "a"), progress=False, duration_s=1.6)),
+            run(RunConfig(out=str(tmp_path / "b"), progress=False, controller="open-loop", drive="sine:1:0:100",
+                          duration_s=0.5, setpoint_c=40.0))]
+
+    def leaves(v, path=""):
+        if isinstance(v, dict):
+            for k, x in v.items():
+                yield from leaves(x, f"{path}.{k}" if path else k)
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            for x in v:
+                yield from leaves(x, f"{path}[]")
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            yield path
+    skip = ("run.", "verdict.", "node.timer.hygiene", "timing.hygiene", "truth.alive", "truth.bad_frames",
+            "schema", "drift.window")
+    found = {shape(p) for m in docs for p in leaves(m) if not p.startswith(skip)}
+    assert found and not (found - set(METRICS)), sorted(found - set(METRICS))
+
+
+def test_a_run_with_ground_truth_fails_its_verdict_when_it_misses_a_breakdown(tmp_path, capsys):
+    # issue 24: at 60 °C the FDeSMO misses the 1 Hz breakdown (trap 8); the summary said so
+    # and the verdict said PASS. The default verdict now checks the diagnosis, and the
+    # summary lists every check it made
+    rc = cli_main(["run", "--quiet", "--temperature", "60", "--duration", "2.0", "--out", str(tmp_path / "hot")])
+    out = capsys.readouterr().out
+    m = json.loads((tmp_path / "hot" / "metrics.json").read_text())
+    assert m["diagnosis"]["missed"] == 1 and rc == 3 and not m["verdict"]["passed"]
+    assert "no breakdown missed" in m["verdict"]["failed"]
+    assert "verdict: FAIL: no breakdown missed: 1 not == 0 count" in out
+    assert "    FAIL  no breakdown missed: 1 == 0 count" in out and "    pass  no false alarm: 0 == 0 count" in out
+    rc = cli_main(["run", "--quiet", "--duration", "2.0", "--out", str(tmp_path / "ok")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "verdict: PASS (3 check(s))" in out and "    pass  no breakdown missed: 0 == 0 count" in out
+
+
+def test_the_parser_names_the_subcommand_and_the_closest_option(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli_main(["run", "--controler", "pid"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "usage: hil run " in err
+    assert "hil run: error: unrecognized arguments: --controler pid (--controler: did you mean --controller?)" in err

@@ -211,13 +211,13 @@ def _limits(path, where, value) -> list[str]:
     """A step's (or [defaults]') ``limits``: a list of limit expressions (hil.scoring.verdict)."""
     if value is None:
         return []
-    from hil.scoring.verdict import parse_limit
+    from hil.scoring.verdict import checked_limit
     if isinstance(value, str) or not isinstance(value, list) or not all(isinstance(x, str) for x in value):
         raise ConfigError(f"{path}: {where}: limits: expected a list of strings such as [\"diagnosis.missed == 0\"], "
                           f"got {value!r}")
     for x in value:
         try:
-            parse_limit(x)
+            checked_limit(x)
         except ValueError as e:
             raise ConfigError(f"{path}: {where}: limits: {e}") from None
     return list(value)

@@ -83,8 +83,12 @@ def summary(m: dict, out: str) -> str:
     """The run in a few lines; every value may be missing (a run that failed early), and
     then prints as '-' (never a crash in the summary of a failed run)."""
     r = m.get("run") or {}
+    measured = r.get("measured_temperature_c")
     lines = [f"run {str(r.get('run_id', ''))[:8]}  {r.get('controller')}/{r.get('observer') or '-'}  "
-             f"{_f(r.get('temperature_c'), '{:g}')} °C  {r.get('clock')} on {r.get('bus')}  {m.get('status')}"]
+             f"{_f(r.get('temperature_c'), '{:g}')} °C" + (f" (chamber {measured:.1f} °C)" if measured is not None
+                                                           else "")
+             + f"  {r.get('clock')} on {r.get('bus')}  {m.get('status')}"]
+    lines += [f"  warning: {w}" for w in m.get("warnings") or []]
     ti = m.get("timing") or {}
     if not ti.get("steps"):   # stopped before the first sample (bus, node): the error says why
         lines.append(f"  no samples run; records: {out}/metrics.json")
@@ -96,7 +100,10 @@ def summary(m: dict, out: str) -> str:
                      f"{_f(dr.get('internal_tc_rate_c_per_min'), '{:.2f}')} °C/min")
     d = m.get("diagnosis") or {}
     sat = m.get("saturation") or {}
-    if d.get("missed") is not None:   # open loop and --observer none run no diagnosis
+    if d.get("truth"):                # no ground truth: what the bench decided, not whether it was right
+        on = ", ".join(f"backup {b['backup_layer']} on at {b['t_s']:.4f} s" for b in d.get("backups_on") or [])
+        lines.append(f"  diagnosis: {d['truth']}; the bench's own: {on or 'no backup switched on'}")
+    elif d.get("missed") is not None:   # open loop and --observer none run no diagnosis
         lines.append(f"  diagnosis: false alarms {d.get('false_alarms')}, missed {d.get('missed')}; saturation "
                      f"{_f(100 * sat['fraction'] if sat.get('fraction') is not None else None, '{:.1f}')}% of samples")
     elif sat.get("fraction") is not None and r.get("controller") != "open-loop":
@@ -110,17 +117,7 @@ def summary(m: dict, out: str) -> str:
                  + (f", {rt:.1f}x faster than real time" if rt and r.get("clock") == "lockstep" else "")
                  + f"; {_f(ti.get('wall_s'), '{:.2f}')} s with set-up and records")
     lines += _link_and_timing(m, r, ti)
-    v = m.get("verdict") or {}
-    if v:
-        bad = [c for c in v.get("checks", []) if not c["passed"]]
-        if v.get("passed"):
-            lines.append(f"  verdict: PASS ({len(v.get('checks', []))} check(s))")
-        else:
-            why = [f"{c['name']}: {_value(c)} not {c['op']} {c['limit']:g}{(' ' + c['unit']) if c.get('unit') else ''}"
-                   + (f" ({c['error']})" if c.get("error") else "") for c in bad]
-            if m.get("status") != "completed":
-                why.insert(0, f"the run did not complete ({m.get('status')})")
-            lines.append("  verdict: FAIL: " + "; ".join(why))
+    lines += _verdict(m)
     lost = (m.get("records") or {}).get("bus_log_frames_lost")
     if lost:
         lines.append(f"  records: the bus log lost {lost} frames: the records writer fell a whole ring behind "
@@ -164,7 +161,8 @@ def _link_and_timing(m: dict, r: dict, ti: dict) -> list[str]:
     if trouble:
         lines.append("  link: " + ", ".join(f"{k} {v}" for k, v in trouble.items()))
     for bf in m.get("bus_faults") or []:
-        lines.append(f"  bus fault {bf['spec']}: {bf['count']} injected")
+        lines.append(f"  bus fault {bf['spec']}: {bf['count']} frame(s) in {bf.get('periods', bf['count'])} "
+                     "period(s)")
     lat = ti.get("latency_us") or {}
     flat = ti.get("latency_from_frame_us") or {}
     if r.get("clock") == "realtime":
@@ -178,3 +176,25 @@ def _link_and_timing(m: dict, r: dict, ti: dict) -> list[str]:
                      + (f" (from the reading's bus time: p99 {_f(flat.get('p99'), '{:.0f}')} µs, "
                         f"max {_f(flat.get('max'), '{:.0f}')} µs)" if flat else ""))
     return lines
+
+
+def _verdict(m: dict) -> list[str]:
+    """The verdict, then every check it made, passed or not (a pass says what it checked)."""
+    v = m.get("verdict") or {}
+    if not v:
+        return []
+    checks = v.get("checks", [])
+
+    def said(c):
+        unit = f" {c['unit']}" if c.get("unit") else ""
+        return f"{c['name']}: {_value(c)} {c['op']} {c['limit']:g}{unit}" + (f" ({c['error']})" if c.get("error")
+                                                                              else "")
+    if v.get("passed"):
+        lines = [f"  verdict: PASS ({len(checks)} check(s))"]
+    else:
+        why = [f"{c['name']}: {_value(c)} not {c['op']} {c['limit']:g}{(' ' + c['unit']) if c.get('unit') else ''}"
+               + (f" ({c['error']})" if c.get("error") else "") for c in checks if not c["passed"]]
+        if m.get("status") != "completed":
+            why.insert(0, f"the run did not complete ({m.get('status')})")
+        lines = ["  verdict: FAIL: " + "; ".join(why)]
+    return lines + [f"    {'pass' if c['passed'] else 'FAIL'}  {said(c)}" for c in checks]

@@ -169,7 +169,8 @@ class FaultyBus(BusABC):
         self.clock = clock or (lambda: 0.0)
         self.on_event = on_event
         self.cmd_id, self.sensor_id = cmd_id, sensor_id
-        self.counts = {f.spec: 0 for f in self.faults}
+        self.counts = {f.spec: 0 for f in self.faults}      # frames dropped, added, changed or refused
+        self.periods = {f.spec: 0 for f in self.faults}     # the periods (occasions) it acted in
         self._fired: set[str] = set()
         self._held_rx: list = []          # (release time, frame): delayed received frames
         self._held_tx: list = []          # (release time, frame): delayed sent frames
@@ -195,11 +196,13 @@ class FaultyBus(BusABC):
             return bool(self.rng.random() < f.rate)
         return True
 
-    def _event(self, f: BusFault, t: float, text: str) -> None:
-        """Count it; report the first EVENTS_PER_SPEC of each spec (a window kind only its
-        first frame), so a long silence or a high rate cannot flood the event log: the
-        counts in ``summary()`` are exact."""
-        n = self.counts[f.spec] = self.counts[f.spec] + 1
+    def _event(self, f: BusFault, t: float, text: str, frames: int = 1) -> None:
+        """Count it (the frames it acted on, and the periods it acted in); report the first
+        EVENTS_PER_SPEC of each spec (a window kind only its first frame), so a long
+        silence or a high rate cannot flood the event log: the counts in ``summary()`` are
+        exact."""
+        self.counts[f.spec] += frames
+        n = self.periods[f.spec] = self.periods[f.spec] + 1
         if self.on_event is None:
             return
         window_kind = f.kind in ("silent", "bus-off", "babble") and f.rate is None
@@ -236,7 +239,7 @@ class FaultyBus(BusABC):
                 continue      # these add frames once a period (``_extra``), whatever the traffic
             if f.kind in ("silent", "bus-off"):
                 if f.window(t) and out:
-                    self._event(f, t, f"{len(out)} frame(s) lost ({f.kind})")
+                    self._event(f, t, f"{len(out)} frame(s) lost ({f.kind})", frames=len(out))
                     out = []
                 continue
             if not periodic or not out or not self._hits(f, t):
@@ -274,7 +277,7 @@ class FaultyBus(BusABC):
                 self._event(f, t, "error frame")
             elif f.kind == "babble" and f.window(t) and (f.rate is None or self.rng.random() < f.rate):
                 extra += self._junk(int(f.param))
-                self._event(f, t, f"{int(f.param)} junk frame(s)")
+                self._event(f, t, f"{int(f.param)} junk frame(s)", frames=int(f.param))
         return extra
 
     def _due(self, held: list, t: float) -> list:
@@ -320,9 +323,10 @@ class FaultyBus(BusABC):
         self.inner.shutdown()
 
     def summary(self) -> list[dict]:
-        """Per spec: the spec, its kind and direction, and how many times it acted."""
-        return [{"spec": f.spec, "kind": f.kind, "direction": f.direction, "count": self.counts[f.spec]}
-                for f in self.faults]
+        """Per spec: the spec, its kind and direction, the frames it acted on (``count``:
+        dropped, added, changed or refused) and the periods it acted in (``periods``)."""
+        return [{"spec": f.spec, "kind": f.kind, "direction": f.direction, "count": self.counts[f.spec],
+                 "periods": self.periods[f.spec]} for f in self.faults]
 
 
 def parse_bus_faults(specs) -> list[BusFault]:

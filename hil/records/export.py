@@ -11,6 +11,10 @@ From a run folder (or a run.rrd and its bus log beside it):
 * ``bus_<MESSAGE>``: every frame of the bus log, decoded with the DBC in physical units
   (time_s on the run's clock, rx, then the signals), one table per message.
 
+Every column carries its unit: in a CSV file's header after its name ("tracking_sensor
+[µm]", "time_s [s]"; no brackets: no unit), in a Parquet file as each field's metadata
+(``unit``), in MDF4 as each channel's unit.
+
 Formats: CSV (one file per table), Parquet (pyarrow comes with rerun), or MDF4 (``mdf``:
 one ``run.mf4`` with a channel group per table, named after it, every channel with its
 unit; needs asammdf, ``pip install -e '.[mdf]'``), which automotive measurement tools
@@ -136,24 +140,41 @@ def export(run: str | Path, fmt: str = "csv", out: str | Path | None = None) -> 
     for name, cols in tabs.items():
         if fmt == "csv":
             path = dest / f"{name}.csv"
-            _write_csv(path, cols)
+            _write_csv(path, cols, name)
         else:
-            import pyarrow as pa
-            import pyarrow.parquet as pq
             path = dest / f"{name}.parquet"
-            pq.write_table(pa.table({k: (np.asarray(v) if not isinstance(v, list) else v) for k, v in cols.items()}),
-                           path)
+            _write_parquet(path, cols, name)
         files.append(path)
     return files
 
 
-def _write_csv(path: Path, cols: dict) -> None:
+def header(table: str, column: str) -> str:
+    """A CSV column's header: its name and, in brackets, its unit ("tracking_sensor [µm]")."""
+    unit = unit_of(table, column)
+    return f"{column} [{unit}]" if unit else column
+
+
+def _write_parquet(path: Path, cols: dict, table: str) -> None:
+    """Columns by their plain names, each field's unit in its metadata (b"unit"), as
+    pyarrow and pandas read it back (``schema.field(name).metadata``)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    arrays, fields = [], []
+    for k, v in cols.items():
+        arr = pa.array(np.asarray(v) if not isinstance(v, list) else v)
+        unit = unit_of(table, k)
+        fields.append(pa.field(k, arr.type, metadata={b"unit": unit.encode()} if unit else None))
+        arrays.append(arr)
+    pq.write_table(pa.Table.from_arrays(arrays, schema=pa.schema(fields)), path)
+
+
+def _write_csv(path: Path, cols: dict, table: str) -> None:
     import csv
     names = list(cols)
     n = len(cols[names[0]])
     with path.open("w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
-        w.writerow(names)
+        w.writerow([header(table, c) for c in names])
         data = [cols[c] for c in names]
         for i in range(n):
             row = []

@@ -74,7 +74,7 @@ class Run:
         self.hygiene: dict = {}
         self.started_at = None
         self.bus_counts: dict = {}
-        self.node = self.bus = self.faulty = self.link = None
+        self.node = self.bus = self.faulty = self.link = self.reports = self.measured_c = None
         self._stop_requested = False
 
     # -- set-up -----------------------------------------------------------------------------
@@ -257,7 +257,9 @@ class Run:
         """Ground truth, the records closed, then the metrics (the real-time writer's frame
         counts are known once it has closed) and metrics.json."""
         wall = time.perf_counter() - wall0
-        truth = {"faults": []}
+        truth = {}          # no simulation channel (a real board): nothing is known beyond the frames
+        if self.reports is not None:
+            self.measured_c = self.reports.chamber_temperature(self.cfg.temperature_c)
         try:
             sim = self.node.sim if self.node is not None else None
             if sim is not None:
@@ -335,7 +337,8 @@ class Run:
         """metrics.json "run": what the run was asked to do, and where it ran."""
         cfg = self.cfg
         return {"controller": cfg.controller, "observer": cfg.observer if self.closed else None,
-                "temperature_c": cfg.temperature_c, "reference": cfg.reference if self.closed else None,
+                "temperature_c": cfg.temperature_c, "measured_temperature_c": self.measured_c,
+                "reference": cfg.reference if self.closed else None,
                 "drive": cfg.drive, "seed": cfg.seed, "clock": cfg.clock, "bus": self.bus_spec,
                 "duration_s": k * self.ts, "planned_duration_s": self.profile.duration_s,
                 "faults_scheduled": [asdict(f) for f in self.faults], "bus_faults": list(cfg.bus_faults or []),

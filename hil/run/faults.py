@@ -18,10 +18,12 @@ class FaultSpec:
     def parse(cls, text: str) -> "FaultSpec":
         """``L@T`` (layer L at T s), ``L@max>T`` / ``L@min>T`` (next max/min after T)."""
         if not isinstance(text, str):
-            raise ConfigError(f"--fault {text!r}: expected a fault spec string such as 3@max>1.4")
+            raise ConfigError(f"--fault {text!r}: expected a fault spec string such as '3@max>1.4' (quoted: the "
+                              "shell reads > as a redirection)")
         layer_s, sep, rest = text.partition("@")
         err = ConfigError(f"--fault {text!r}: expected LAYER@TIME, LAYER@max>TIME or LAYER@min>TIME "
-                          f"(layer 1-8, time in s), e.g. 3@max>1.4")
+                          "(layer 1-8, time in s), e.g. --fault '3@max>1.4' (quoted: the shell reads > as a "
+                          "redirection)")
         if not sep or not layer_s.isdigit():
             raise err
         layer = int(layer_s)

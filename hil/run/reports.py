@@ -8,6 +8,11 @@ from controllers.model import PSI_MARGIN_C
 from firmware_model import protocol as P
 
 
+#: °C between the temperature asked for and the one the node's chamber thermocouples read
+#: beyond which the run warns
+TEMPERATURE_TOLERANCE_C = 2.0
+
+
 class NodeReports:
     """``on_frame(msg)`` for the link's ``on_other``. Keeps the node's last status
     (``status``), every temperature reading (``temps``: (t, tc1, tc2, internal)), and says
@@ -22,6 +27,22 @@ class NodeReports:
         self._codecs = {P.ID_TEMPS: P.codec("NODE_TEMPS"), P.ID_STATUS: P.codec("NODE_STATUS")}
         self._safe_seen = False
         self._psi_warned = False
+
+    def chamber_temperature(self, asked_c: float) -> float | None:
+        """The chamber temperature the node measured (its two chamber thermocouples, median
+        over the run), and a warning when it differs from the one asked for by more than
+        TEMPERATURE_TOLERANCE_C. Decision: the run keeps the temperature asked for as its
+        label (``run.temperature_c``) and says what was measured beside it
+        (``run.measured_temperature_c``): a campaign's cases stay grouped by what they
+        asked for, and a board whose chamber is elsewhere is said to be."""
+        if not self.temps:
+            return None
+        measured = sorted((t[1] + t[2]) / 2 for t in self.temps)[len(self.temps) // 2]
+        if abs(measured - asked_c) > TEMPERATURE_TOLERANCE_C:
+            self.warn(self.temps[-1][0], f"the node's chamber thermocouples read {measured:.1f} °C, not the "
+                                         f"{asked_c:g} °C asked for (--temperature): the run is labelled with what "
+                                         "was asked")
+        return float(measured)
 
     def on_frame(self, msg) -> None:
         codec = self._codecs[msg.arbitration_id]

@@ -84,8 +84,9 @@ class RunConfig:
     #: run (a shortened run keeps the first); nothing otherwise. An explicit spec after
     #: the run's end is an error (hil.run.prepare).
     faults: list | None = _s(None, flag="--fault", repeat=True, metavar="SPEC",
-                             help="breakdown: LAYER@TIME, LAYER@max>TIME, LAYER@min>TIME, 'paper' (3@max>1.4 and "
-                                  "5@min>3.1, the default for the paper reference) or 'none'; repeatable")
+                             help="breakdown: LAYER@TIME, 'LAYER@max>TIME', 'LAYER@min>TIME' (quoted: > is the "
+                                  "shell's), 'paper' ('3@max>1.4' and '5@min>3.1', the default for the paper "
+                                  "reference) or 'none'; repeatable")
     seed: int = _s(0, flag="--seed", lo=0, hi=V.SEED_MAX, integer=True, key="seeds")
     duration_s: float | None = _s(None, flag="--duration", unit="s", steps=("run", "characterize", "montecarlo"),
                                   help="seconds (default: the reference's length; at most --max-duration)")
@@ -196,10 +197,10 @@ class RunConfig:
                          if self.max_duration_s < V.HARD_MAX_DURATION_S else "s")
         with about("limits"):
             if self.limits is not None:
-                from hil.scoring.verdict import parse_limit
+                from hil.scoring.verdict import checked_limit
                 for text in self.limits:
                     try:
-                        parse_limit(text)
+                        checked_limit(text)
                     except ValueError as e:
                         raise ConfigError(f"--limit: {e}") from None
         with about("sim"):
@@ -218,10 +219,13 @@ class RunConfig:
         with about("node"):
             if self.node == "external" and not self.sim:
                 # a real board: no simulation channel, so nothing can be injected into it
-                if self.faults or self.noise_um is not None or self.warmup_s:
-                    raise ConfigError("--fault, --noise and --warmup act through the virtual node's simulation "
-                                      "channel: with --node external they need --sim HOST:PORT (a real board has no "
-                                      "such channel; run it with --fault none)")
+                asked = [name for name, on in (("--fault", bool(parse_faults(self.faults or []))),
+                                               ("--noise", self.noise_um is not None),
+                                               ("--warmup", bool(self.warmup_s))) if on]
+                if asked:
+                    raise ConfigError(f"{', '.join(asked)}: act through the virtual node's simulation channel: with "
+                                      "--node external they need --sim HOST:PORT (a real board has no such "
+                                      "channel: leave them out; its faults are its own)")
         with about("plant"):
             if self.plant is not None:
                 plant_params(self.plant)
@@ -232,7 +236,8 @@ class RunConfig:
         """(specs, explicit): the schedule asked for, or the default one (see ``faults``)."""
         if self.faults is not None:
             return list(self.faults), True
-        if self.reference != "paper" or self.controller == "open-loop":
+        if self.reference != "paper" or self.controller == "open-loop" or (self.node == "external" and not self.sim):
+            # (a node without a simulation channel cannot be broken on purpose)
             return [], False
         return [f for f in PAPER_FAULTS if FaultSpec.parse(f).at_s < duration_s], False
 

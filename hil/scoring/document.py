@@ -92,11 +92,25 @@ def _tracking(f: RunFacts, valid: np.ndarray) -> dict:
     return M.tracking_metrics(t[valid], _error(f)[valid], f.segments, f.peak)
 
 
+NO_TRUTH = "unknown: no ground truth (a node without a simulation channel)"
+
+
 def _faults(f: RunFacts, valid: np.ndarray) -> dict:
     """``faults`` (per true breakdown) and ``diagnosis``; without an observer nothing is
-    detected, and the diagnosis is null."""
+    detected, and the diagnosis is null. Without ground truth (a real board: no simulation
+    channel) the true breakdowns are unknown, so ``faults`` is null and so are the missed
+    and false counts (decision: never a 0 the bench cannot know); what the bench itself
+    decided is given instead, labelled as such: ``diagnosis.backups_on``, each backup it
+    switched on and when (the detection times of its own observer)."""
     tr, k = f.trace, f.k
-    truth_faults = f.truth.get("faults", [])
+    if "faults" not in f.truth:
+        diag = {"false_alarms": None, "missed": None, "unrecovered": None, "truth": NO_TRUTH}
+        if f.observer:
+            b = tr.backups[:k] > 0.5
+            diag["backups_on"] = [{"backup_layer": 1 if j == 0 else 8, "t_s": float(tr.t[np.flatnonzero(b[:, j])[0]])}
+                                  for j in range(b.shape[1] if b.size else 0) if b[:, j].any()]
+        return {"faults": None, "diagnosis": diag}
+    truth_faults = f.truth["faults"]
     if f.observer and valid.any():
         faults, diag = M.fault_metrics(tr.t[:k][valid], _error(f)[valid], tr.f_hat[:k][valid],
                                        tr.backups[:k][valid] > 0.5, truth_faults, f.thresholds, f.ts,
@@ -150,7 +164,12 @@ def node_counts(status: dict | None, truth: dict) -> dict:
     s = status or {}
     out = {"late_commands": s.get("LateCommands"), "clock_slips": s.get("ClockSlips"),
            "bad_crc": s.get("BadCrc"), "bad_counter": s.get("BadCounter"),
+           "bad_unknown_id": s.get("BadUnknownId"), "bad_length": s.get("BadLength"),
            "watchdog_trips": s.get("WatchdogTrips"), "state": P.STATE_NAMES.get(s.get("State"))}
+    bad = truth.get("bad_frames") or {}
+    if bad:                                       # exact, to the end of the run (NODE_STATUS: at 10 Hz)
+        out["bad_unknown_id"] = bad.get("unknown_id", 0) + bad.get("error_frames", 0)
+        out["bad_length"] = bad.get("wrong_length")
     if truth.get("late_commands") is not None:   # the simulation channel has the exact counts
         out["late_commands"] = truth["late_commands"]
         out["clock_slips"] = truth.get("clock_slips")

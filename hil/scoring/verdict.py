@@ -1,7 +1,9 @@
 """A run's verdict: checks with limits, each a line of data (name, value, limit, unit,
 passed), and the run passes when every check does.
 
-Built in (decisions): on the real-time clock, the deadline-miss rate (samples whose
+Built in (decisions): with ground truth (the virtual node) and an observer, no
+breakdown missed and no false alarm (``diagnosis.missed == 0``, ``diagnosis.false_alarms
+== 0``: a run that misses a fault does not pass, whatever its tracking); on the real-time clock, the deadline-miss rate (samples whose
 command the node did not hold in time) must not exceed ``--max-miss-rate`` (default 0.5 %:
 a run missing more than 1 sample in 200 no longer says much about the controller); with
 the MPC, solver failures (every OSQP solve that did not reach a solution, and every step
@@ -42,6 +44,16 @@ class Limit:
     @property
     def text(self) -> str:
         return f"{self.path} {self.op} {self.value:g}" + (f" {self.unit}" if self.unit else "")
+
+
+def checked_limit(expr: str) -> Limit:
+    """A limit from its text, its metric checked against the schema (hil.scoring.schema)
+    and its value converted to the metric's unit (``< 0.2 mm`` on a µm metric: 200 µm);
+    ValueError (one line) for a metric that does not exist or a unit of another dimension."""
+    from hil.scoring import schema
+    lim = parse_limit(expr)
+    value = schema.convert(lim.value, lim.unit, lim.path)
+    return Limit(name=lim.name, path=lim.path, op=lim.op, value=value, unit=schema.unit_of(lim.path))
 
 
 def parse_limit(expr: str) -> Limit:
@@ -148,6 +160,10 @@ def verdict(m: dict, *, miss_rate_limit: float | None = None, limits=()) -> dict
     failures, and every user limit (``limits``: their texts)."""
     checks = []
     ti = m.get("timing") or {}
+    diag = m.get("diagnosis") or {}
+    if (m.get("truth") or {}).get("temperature_c") is not None and diag.get("missed") is not None:
+        checks.append(check("no breakdown missed", diag["missed"], 0, "==", "count"))
+        checks.append(check("no false alarm", diag.get("false_alarms"), 0, "==", "count"))
     if miss_rate_limit is not None and ti.get("steps"):
         checks.append(check("deadline miss rate", ti.get("miss_rate"), miss_rate_limit, "<=", "fraction"))
     cs = m.get("controller_stats") or {}
@@ -155,7 +171,7 @@ def verdict(m: dict, *, miss_rate_limit: float | None = None, limits=()) -> dict
         checks.append(check("MPC solver failure rate", cs["mpc_failures"] / ti["steps"], MAX_SOLVER_FAILURE_RATE,
                             "<=", "fraction"))
     for text in limits or []:
-        checks.append(check_limit(m, parse_limit(text)))
+        checks.append(check_limit(m, checked_limit(text)))
     failed = [c for c in checks if not c["passed"]]
     return {"passed": not failed and m.get("status") == "completed", "checks": checks,
             "failed": [c["name"] for c in failed]}
