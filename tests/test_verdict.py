@@ -140,18 +140,19 @@ def test_a_limit_naming_no_metric_or_the_wrong_dimension_is_refused_before_the_r
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.parametrize("expr, limit, unit", [
-    ("tracking.rmse_um < 0.2 mm", 200.0, "µm"),            # converted where the dimension matches
-    ("tracking.segments.100Hz.rmse_um < 50 nm", 0.05, "µm"),
-    ("faults[*].detection_delay_s < 20 ms", 0.02, "s"),
-    ("timing.miss_rate <= 0.5 %", 0.005, "fraction"),
-    ("timing.latency_us.p99 < 0.15 ms", 150.0, "µs"),
-    ("diagnosis.missed == 0", 0.0, "count"),              # no unit: the metric's own
+@pytest.mark.parametrize("expr, limit, unit, name", [
+    ("tracking.rmse_um < 0.2 mm", 200.0, "µm", "tracking.rmse_um < 0.2 mm"),   # converted: the dimension matches
+    ("tracking.segments.100Hz.rmse_um < 50 nm", 0.05, "µm", "tracking.segments.100Hz.rmse_um < 50 nm"),
+    ("faults[*].detection_delay_s < 20 ms", 0.02, "s", "faults[*].detection_delay_s < 20 ms"),
+    ("timing.miss_rate <= 0.5 %", 0.005, "fraction", "timing.miss_rate <= 0.5 %"),
+    ("timing.latency_us.p99 < 0.15 ms", 150.0, "µs", "timing.latency_us.p99 < 0.15 ms"),
+    ("tracking.rmse_um < 0.5 µm", 0.5, "µm", "tracking.rmse_um < 0.5"),        # the metric's own unit
+    ("diagnosis.missed == 0", 0.0, "count", "diagnosis.missed == 0"),          # no unit: the metric's own
 ])
-def test_a_limit_in_another_unit_of_the_same_dimension_is_converted(expr, limit, unit):
+def test_a_limit_in_another_unit_of_the_same_dimension_is_converted(expr, limit, unit, name):
     from hil.scoring.verdict import checked_limit
     lim = checked_limit(expr)
-    assert lim.value == pytest.approx(limit) and lim.unit == unit
+    assert lim.value == pytest.approx(limit) and lim.unit == unit and lim.name == name
 
 
 def test_every_number_of_a_run_document_is_in_the_limit_schema(tmp_path):

@@ -2,8 +2,9 @@
 passed), and the run passes when every check does.
 
 Built in (decisions): with ground truth (the virtual node) and an observer, no
-breakdown missed and no false alarm (``diagnosis.missed == 0``, ``diagnosis.false_alarms
-== 0``: a run that misses a fault does not pass, whatever its tracking); on the real-time clock, the deadline-miss rate (samples whose
+breakdown missed and no false alarm (``diagnosis.missed == 0``,
+``diagnosis.false_alarms == 0``: a run that misses a fault does not pass, whatever its
+tracking); on the real-time clock, the deadline-miss rate (samples whose
 command the node did not hold in time) must not exceed ``--max-miss-rate`` (default 0.5 %:
 a run missing more than 1 sample in 200 no longer says much about the controller); with
 the MPC, solver failures (every OSQP solve that did not reach a solution, and every step
@@ -53,7 +54,11 @@ def checked_limit(expr: str) -> Limit:
     from hil.scoring import schema
     lim = parse_limit(expr)
     value = schema.convert(lim.value, lim.unit, lim.path)
-    return Limit(name=lim.name, path=lim.path, op=lim.op, value=value, unit=schema.unit_of(lim.path))
+    unit = schema.unit_of(lim.path)
+    name = lim.name
+    if lim.unit and lim.unit != unit and name == f"{lim.path} {lim.op} {lim.value:g}":
+        name += f" {lim.unit}"        # the default name says the number as it was given
+    return Limit(name=name, path=lim.path, op=lim.op, value=value, unit=unit)
 
 
 def parse_limit(expr: str) -> Limit:
