@@ -69,3 +69,32 @@ def test_fast_blf_without_stop_keeps_its_full_containers(tmp_path):
     # without the final header the times are relative to the file's start (kept to the ms)
     start = int(frames[0].timestamp * 1000) / 1000
     assert np.allclose([x.timestamp + start for x in got], [y.timestamp for y in frames[:len(got)]], rtol=0, atol=2e-9)
+
+
+@pytest.mark.parametrize("fmt", ["blf", "asc"])
+def test_a_run_log_starts_at_the_run_s_wall_clock_start_and_its_frames_on_the_run_s_clock(tmp_path, fmt):
+    # issue 24: python -m can.logconvert bus.blf bus.asc gave "Begin Triggerblock ... 1970"
+    import datetime
+
+    from hil.records.readback import bus_frames
+    from hil.run import RunConfig, run
+    m = run(RunConfig(reference="sine:5:1:5", duration_s=0.2, faults=[], log_format=fmt, out=str(tmp_path),
+                      progress=False))
+    started = datetime.datetime.fromisoformat(m["run"]["started_at"].replace("Z", "+00:00")).timestamp()
+    log = tmp_path / f"bus.{fmt}"
+    if fmt == "blf":
+        reader = can.BLFReader(str(log))
+        assert abs(reader.start_timestamp - started) < 1.0            # the header: the run's start
+        first = next(iter(reader))
+        assert abs(first.timestamp - started) < 1.0                    # what other tools show
+        converted = tmp_path / "converted.asc"
+        with can.ASCWriter(str(converted)) as w:
+            for msg in can.BLFReader(str(log)):
+                w.on_message_received(msg)
+        text = converted.read_text()
+    else:
+        text = log.read_text()
+    block = next(line for line in text.splitlines() if line.startswith("Begin Triggerblock"))
+    assert str(datetime.datetime.fromtimestamp(started).year) in block and "1970" not in block
+    sensors = bus_frames(log)["NODE_SENSOR"]                           # the run's clock, from 0
+    assert [s["_t"] for s in sensors[:3]] == pytest.approx([0.0, 0.0004, 0.0008], abs=1e-6)

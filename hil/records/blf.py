@@ -54,8 +54,12 @@ _FD_DLC = [n if n <= 8 else next(i for i, L in enumerate((0, 1, 2, 3, 4, 5, 6, 7
                                   if L >= n) for n in range(65)]
 
 
+#: a time before this (1990-01-01) is not a Unix time but a run's clock from 0
+UNIX_TIME_FROM = 631152000.0
+
+
 def _systemtime(ts: float | None) -> tuple:
-    if ts is None or ts < 631152000:   # not a Unix time: unknown
+    if ts is None or ts < UNIX_TIME_FROM:   # not a Unix time: unknown
         return (0,) * 8
     t = datetime.datetime.fromtimestamp(round(ts, 3), tz=datetime.timezone.utc)
     return t.year, t.month, t.isoweekday() % 7, t.day, t.hour, t.minute, t.second, t.microsecond // 1000
@@ -65,7 +69,12 @@ class FastBLFWriter:
     """``on_message_received(msg)`` / ``stop()``, like python-can's writers; logs every
     frame on ``channel`` (the run's log holds one bus)."""
 
-    def __init__(self, path: str | Path, *, channel: int = 1, compression_level: int = 1):
+    def __init__(self, path: str | Path, *, channel: int = 1, compression_level: int = 1,
+                 started: float | None = None):
+        """``started``: the wall-clock time (time.time()) that frames stamped on a run's
+        clock from 0 count from; the header's start and stop dates are then that plus the
+        first and the last frame's time (hil.records.buslog.BusLog)."""
+        self.started = started or 0.0
         self.file = open(path, "wb")
         self.channel = channel
         self.level = compression_level
@@ -160,9 +169,12 @@ class FastBLFWriter:
 
     def _write_header(self, file_size: int) -> None:
         self.file.write(FILE_HEADER.pack(b"LOGG", FILE_HEADER_SIZE, APPLICATION_ID, 0, 0, 0, 2, 6, 8, 1, file_size,
-                                         self.uncompressed_size, self.object_count, 0, *_systemtime(self.start),
-                                         *_systemtime(self.last)))
+                                         self.uncompressed_size, self.object_count, 0,
+                                         *_systemtime(self._dated(self.start)), *_systemtime(self._dated(self.last))))
         self.file.write(b"\x00" * (FILE_HEADER_SIZE - FILE_HEADER.size))
+
+    def _dated(self, ts: float | None) -> float | None:
+        return ts + self.started if ts is not None and ts < UNIX_TIME_FROM else ts
 
     def stop(self) -> None:
         if self.file.closed:

@@ -9,7 +9,7 @@ import can
 
 from firmware_model.protocol import frame_shape
 
-from hil.records.blf import FastBLFWriter
+from hil.records.blf import UNIX_TIME_FROM, FastBLFWriter
 
 BLF_COMPRESSION = 1  # zlib level of the BLF containers (level 6, the default, cost 1 µs more a frame)
 
@@ -27,13 +27,18 @@ class BusLog:
     received and the ones it built to send, and neither is touched again).
     """
 
-    def __init__(self, path: Path, blf: str = "fast"):
+    def __init__(self, path: Path, blf: str = "fast", started: float | None = None):
+        """``started``: the run's wall-clock start (time.time()), the date the log's header
+        carries (its measurement start, which CANoe and python-can's tools show), while the
+        frames' own times stay on the run's clock from 0 (decision, issue 24: the log's
+        start was the epoch, 1970). A reader adds the header's start to every frame's time
+        (python-can's BLFReader does); hil.records.readback.run_frames takes it off again."""
         self.path = Path(path)
         if self.path.suffix == ".blf":
-            self.writer = (FastBLFWriter(self.path, compression_level=BLF_COMPRESSION) if blf == "fast"
-                           else can.BLFWriter(str(self.path), compression_level=BLF_COMPRESSION))
+            self.writer = (FastBLFWriter(self.path, compression_level=BLF_COMPRESSION, started=started)
+                           if blf == "fast" else can.BLFWriter(str(self.path), compression_level=BLF_COMPRESSION))
         elif self.path.suffix == ".asc":
-            self.writer = can.ASCWriter(str(self.path))
+            self.writer = _DatedASCWriter(str(self.path), started)
         else:
             raise ValueError(f"bus log: expected a .asc or .blf path, got {self.path}")
         self._batch: list = []
@@ -85,3 +90,18 @@ class BusLog:
             self.flush()
         finally:
             self.writer.stop()
+
+
+class _DatedASCWriter(can.ASCWriter):
+    """python-can's ASC writer whose "Begin Triggerblock" carries the run's wall-clock start
+    (``started``) for frames stamped on the run's clock: each line's time stays relative to
+    the first frame, as the writer writes it."""
+
+    def __init__(self, path: str, started: float | None):
+        super().__init__(path)
+        self._shift = started or 0.0
+
+    def log_event(self, message: str, timestamp: float | None = None) -> None:
+        if timestamp is not None and timestamp < UNIX_TIME_FROM:
+            timestamp += self._shift
+        super().log_event(message, timestamp)

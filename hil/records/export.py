@@ -94,12 +94,11 @@ def tables(run: str | Path) -> dict[str, dict[str, np.ndarray | list]]:
 
 
 def _bus_tables(log: Path) -> dict[str, dict]:
-    import can
-
     from firmware_model import protocol as P
+    from hil.records.readback import run_frames
     db = P.load_database()
     rows: dict[str, list] = {}
-    for msg in can.LogReader(str(log)):
+    for msg in run_frames(log):
         if msg.is_error_frame:
             continue
         try:

@@ -125,13 +125,30 @@ def rrd_events(path: str | Path, entity: str = "/events") -> list[tuple[float, s
     return sorted(out, key=lambda e: e[0])
 
 
+def run_frames(path: str | Path):
+    """The frames of a .blf/.asc bus log with their times from the log's start: a BLF
+    reader adds the header's start date to every frame (the run's wall-clock start, for a
+    log of this bench: hil.records.buslog.BusLog), which is taken off again; ASC times are
+    read relative to the log's start already. An absolute time of today holds about 0.2 µs
+    (a float of 1.8e9 s), so the difference is rounded to 1 µs: the run's clock to within
+    what its log can say (lock-step samples are 400 µs apart)."""
+    reader = can.LogReader(str(path))
+    start = getattr(reader, "start_timestamp", None) if isinstance(reader, can.BLFReader) else None
+    if not start or start < 631152000:
+        yield from reader
+        return
+    for msg in reader:
+        msg.timestamp = round(msg.timestamp - start, 6)
+        yield msg
+
+
 def bus_frames(path: str | Path, names=("NODE_SENSOR", "BENCH_CMD")) -> dict[str, list[dict]]:
     """Decode a .blf/.asc bus log with the DBC: message name -> list of signal dicts
-    (each with ``_t`` the log timestamp)."""
+    (each with ``_t`` the frame's time from the log's start: the run's clock)."""
     db = P.load_database()
     wanted = {db.get_message_by_name(n).frame_id: n for n in names}
     out: dict[str, list[dict]] = {n: [] for n in names}
-    for msg in can.LogReader(str(path)):
+    for msg in run_frames(path):
         name = wanted.get(msg.arbitration_id)
         if name is None or msg.is_error_frame:
             continue

@@ -28,7 +28,8 @@ class RecordWriter:
 
     def __init__(self, out: Path, trace: Trace, *, run_id: str, name: str, closed: bool, observer: bool,
                  reference: np.ndarray | None, ranges: dict, log_format: str, strict: bool, clock: str,
-                 thresholds=(-0.5, -0.6), blf: str = "fast", zoom: tuple | None = None):
+                 thresholds=(-0.5, -0.6), blf: str = "fast", zoom: tuple | None = None,
+                 started: float | None = None):
         self.out = Path(out)
         self.trace = trace
         self.closed, self.observer, self.clock = closed, observer, clock
@@ -36,7 +37,7 @@ class RecordWriter:
         self.rec = RerunRecorder(self.out / "run.rrd", run_id=run_id, name=name, closed_loop=closed,
                                  observer=observer, strict=strict, ranges=ranges, timing=clock == "realtime",
                                  thresholds=thresholds, zoom=zoom)
-        self.buslog = BusLog(self.out / f"bus.{log_format}", blf=blf)
+        self.buslog = BusLog(self.out / f"bus.{log_format}", blf=blf, started=started)
         self.flushed = 0
 
     def samples(self, k: int) -> None:

@@ -64,8 +64,7 @@ class Run:
         self.spec = parse_bus(self.bus_spec)
         self.out = Path(cfg.out)
         self.run_id = uuid.uuid4().hex
-        self.status = "created"
-        self.error: str | None = None
+        self.status, self.error = "created", None     # error: why the run failed, or what went wrong at its end
         self.closed = cfg.controller != "open-loop"
         self.has_obs = self.closed and cfg.observer != "none"
         self.events: list = []          # (t, text, level) not yet recorded
@@ -103,6 +102,7 @@ class Run:
                   closed=self.closed, observer=self.has_obs, reference=self.profile.values if self.closed else None,
                   ranges=describe.view_ranges(self.profile.peak if self.closed else 8.0, cfg.temperature_c),
                   log_format=cfg.log_format, strict=cfg.strict_rerun, clock=cfg.clock, thresholds=thresholds,
+                  started=self.started_at,
                   zoom=describe.zoom(self.profile.segments, self.n_steps * self.ts) if self.closed else None)
         return self.clock.records(self.out, self.n_steps, self.ts, kw, cfg)
 
