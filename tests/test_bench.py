@@ -597,3 +597,19 @@ def test_a_node_without_a_simulation_channel_is_run_as_a_real_board(tmp_path, ca
     assert any("chamber thermocouples read" in w for w in m["warnings"])
     assert "  warning: the node's chamber thermocouples read" in out          # in the summary, even with --quiet
     assert "(chamber 2" in out.splitlines()[0]
+
+
+def test_the_smo_reads_a_fault_when_cold_partly_because_of_the_wider_cold_hysteresis(tmp_path):
+    # README (Detection): without a fault the SMO's f̂a is about 6(ψ-1)u/(u-h), +0.17 at
+    # 19 °C; the +0.22 it reads there is that and the cold hysteresis broadening, which a
+    # plant without the broadening shows (its f̂a falls to the formula's)
+    from hil.records.readback import rrd_series
+
+    def before_fault(plant):
+        m = run(RunConfig(observer="smo", temperature_c=19.0, duration_s=1.6, plant=plant,
+                          out=str(tmp_path / str(plant)), progress=False))
+        t, f = rrd_series(tmp_path / str(plant) / "run.rrd")["/diagnosis/fault/f_hat"]
+        tf = m["faults"][0]["t_fault_s"]
+        return float(np.mean(f[(t > tf - 0.02) & (t < tf)]))
+    assert before_fault(None) == pytest.approx(0.22, abs=0.01)
+    assert before_fault({"cold_hysteresis_per_c": 0.0}) == pytest.approx(0.176, abs=0.01)
