@@ -444,3 +444,18 @@ def test_independent_steps_run_as_one_batch_and_dependent_ones_after_what_they_n
     camp = load(Path(__file__).resolve().parents[1] / "campaigns" / "paper.toml")
     waves = _waves(camp.steps)
     assert len(waves) == 1 and [n for n, _k, _c in waves[0]] == [n for n, _k, _c in camp.steps]
+
+
+def test_every_shipped_campaign_checks_and_the_p0_sweep_reaches_the_observer(monkeypatch):
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(root)                       # their model paths are the checkout's
+    files = sorted((root / "campaigns").glob("*.toml"))
+    assert len(files) >= 5
+    for f in files:
+        assert load(f).cases, f
+    camp = load(root / "campaigns" / "p0-sweep.toml")
+    p0s = {c.step: c.params["p0"] for c in camp.cases}
+    assert p0s == {"p0-5e4": 5e4, "p0-8.5e4": 8.5e4, "p0-1e5": 1e5, "p0-1.7e5": 1.7e5, "p0-2.8e5": 2.8e5,
+                   "p0-4e5": 4e5}
+    from hil.campaign.cases import run_config
+    assert run_config(camp.cases[0].params, Path("/tmp/x")).p0 == 5e4

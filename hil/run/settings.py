@@ -110,7 +110,8 @@ class RunConfig:
     #: MPC: the weight r_du on command changes (1/V^2; default 2e-5, the paper's 0.01).
     du_weight: float | None = _s(None, flag="--du-weight", unit="1/V²", lo=0.0, hi=1e3, metavar="W", steps=("run",),
                                  help="MPC: weight on command changes, 1/V² (default 2e-5; the paper's is 0.01)")
-    p0: float | None = _s(None, lo=0.0, lo_open=True, hi=1e12)
+    #: The FDeSMO's P0 (trap 5; None: controllers.observers' default 1.7e5).
+    p0: float | None = _s(None, lo=0.0, lo_open=True, hi=1e12, steps=("run",))
     progress: bool = _s(True, flag="--quiet", const=False, help="no progress line")
     strict_rerun: bool = _s(False)
     node_timeout_s: float = _s(2.0, flag="--node-timeout", unit="s", lo=0.0, lo_open=True, hi=3600.0, metavar="S",
