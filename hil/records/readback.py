@@ -132,9 +132,10 @@ def run_frames(path: str | Path):
     read relative to the log's start already. An absolute time of today holds about 0.2 µs
     (a float of 1.8e9 s), so the difference is rounded to 1 µs: the run's clock to within
     what its log can say (lock-step samples are 400 µs apart)."""
+    from hil.records.blf import UNIX_TIME_FROM
     reader = can.LogReader(str(path))
     start = getattr(reader, "start_timestamp", None) if isinstance(reader, can.BLFReader) else None
-    if not start or start < 631152000:
+    if not start or start < UNIX_TIME_FROM:
         yield from reader
         return
     for msg in reader:

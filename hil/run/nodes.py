@@ -76,7 +76,7 @@ class NodeProcess:
 
     def __init__(self, spec: BusSpec | str, *, clock: str | None = None, temperature_c: float | None = None,
                  rt_priority: int | None = None, cpu: int | None = None, spin_us: float | None = None,
-                 sim: str = "127.0.0.1:0", die_with_parent: bool = True):
+                 sim: str = "127.0.0.1:0"):
         """``hil node`` on ``spec`` with its simulation channel at ``sim`` (port 0: one the
         node chooses, read from its first line). None: the node's own default."""
         cmd = [sys.executable, "-m", "hil", "node", "--bus", str(spec), "--sim", sim]
@@ -86,10 +86,9 @@ class NodeProcess:
                             ("--spin-us", None if spin_us is None else repr(float(spin_us)))):
             if value is not None:
                 cmd += [flag, str(value)]
-        env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
-        if die_with_parent:
-            cmd.append("--die-with-parent")
-            env[PARENT_ENV] = str(os.getpid())    # also if this process dies first
+        cmd.append("--die-with-parent")
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1"),
+               PARENT_ENV: str(os.getpid())}      # --die-with-parent: also if this process dies first
         try:
             self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
         except OSError as e:
