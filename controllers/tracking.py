@@ -432,6 +432,7 @@ class MPC:
         self._hi = np.empty(m)
         # the compiled box QP (see the class doc): its scratch, allocated once
         self.active_set = 0
+        self.active_set_first = 0     # of those, settled by its first iteration (the start was the answer)
         self.box_max_iter = 2 * m
         self._act, self._free = np.zeros(m, np.int64), np.zeros(m, np.int64)
         self._z, self._rhs, self._xqp = np.zeros(m), np.zeros(m), np.zeros(m)
@@ -493,11 +494,12 @@ class MPC:
     def _box_step(self) -> float | None:
         """The command from the compiled box QP (``_box_qp``, on the ``w`` this step's closed
         form has just filled), or None when it is not certified (OSQP then solves)."""
-        ok, _ = _box_qp(self.hess, self._gain, self._w, self.u_min - self.integral, self.u_max - self.integral,
+        ok, iterations = _box_qp(self.hess, self._gain, self._w, self.u_min - self.integral, self.u_max - self.integral,
                         self._act, self._free, self._z, self._rhs, self._xqp, self._chol, self.box_max_iter)
         if not ok or not np.isfinite(self._xqp[0]):   # nothing finite to certify: OSQP's path
             return None
         self.active_set += 1
+        self.active_set_first += iterations == 1
         self.last_status = 1
         return self._on_bound(self._xqp[0] + self.integral)
 
@@ -582,9 +584,12 @@ class MPC:
 
     def stats(self) -> dict:
         """The solver's counts: steps by the closed form (``exact``), by the compiled box QP
-        (``active_set``), by OSQP (``solves``), and OSQP's failed and inaccurate solves."""
+        (``active_set``; ``active_set_first`` of them in its first iteration: the bounds the
+        minimiser crosses were the active set), by OSQP (``solves``), and OSQP's failed and
+        inaccurate solves."""
         return {"mpc_failures": self.failures, "mpc_inaccurate": self.inaccurate, "mpc_solves": self.solves,
-                "mpc_exact": self.exact, "mpc_active_set": self.active_set}
+                "mpc_exact": self.exact, "mpc_active_set": self.active_set,
+                "mpc_active_set_first": self.active_set_first}
 
     def applied(self, u: float) -> None:
         """Advance the internal model with the command actually applied."""

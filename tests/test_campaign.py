@@ -459,3 +459,6 @@ def test_every_shipped_campaign_checks_and_the_p0_sweep_reaches_the_observer(mon
                    "p0-4e5": 4e5}
     from hil.campaign.cases import run_config
     assert run_config(camp.cases[0].params, Path("/tmp/x")).p0 == 5e4
+    camp = load(root / "campaigns" / "bumpless.toml")
+    assert {c.step: run_config(c.params, Path("/tmp/x")).bumpless for c in camp.cases} == {"bumpless": True,
+                                                                                         "no-reset": False}

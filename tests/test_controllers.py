@@ -154,6 +154,7 @@ def test_mpc_exact_shortcut_gives_osqps_commands_and_leaves_active_bounds_to_osq
         runs[name] = (closed_loop_on_g(mpc, r), mpc)
     (u_box, box), (u_fast, fast), (u_osqp, osqp_only) = runs["box"], runs["closed+osqp"], runs["osqp"]
     assert box.exact > 0 and box.active_set > 0 and box.solves == 0   # the box QP settled every QP step
+    assert 0 < box.active_set_first <= box.active_set and fast.active_set_first == 0
     assert fast.exact > 0 and fast.active_set == 0 and fast.solves > 0
     assert osqp_only.exact == 0 and osqp_only.active_set == 0 and osqp_only.solves == len(u_osqp)
     assert np.max(np.abs(u_fast - u_osqp)) < 1e-3             # V, over the whole run

@@ -361,3 +361,40 @@ def test_the_hand_over_takes_the_integral_back_to_the_faults_onset():
     assert fh[onset] >= ONSET_F and all(f < ONSET_F for f in fh[onset + 1:k_on])   # the last sample above
     assert integ[-1] == pytest.approx(integ[onset - 1] if onset else 0.0, abs=0.2)   # back where it was
     assert max(integ[onset:k_on]) > integ[-1] + 0.5                # what built up unanswered is gone
+
+
+def test_without_the_bumpless_reset_only_fffbs_100hz_maxe_grows(tmp_path):
+    # README, Recovery after reallocation: in the paper's scenario the 1 Hz breakdown comes
+    # at the 100 V maximum (the anti-windup holds the integral), so taking the reset off
+    # (--no-bumpless, campaigns/bumpless.toml) leaves every convergence time as it was and
+    # grows the FFFB's 100 Hz MAXE (1.24 -> 1.36 µm here). A reset that did nothing would
+    # give identical runs.
+    from hil.commands.run import add_parser, config
+    import argparse
+    sub = argparse.ArgumentParser().add_subparsers()
+    add_parser(sub)
+    cfg = config(sub.choices["run"].parse_args(["--controller", "fffb", "--no-bumpless", "--quiet",
+                                                "--out", str(tmp_path / "off")]))
+    assert cfg.bumpless is False
+    from hil.run import RunConfig, run
+    on = run(RunConfig(controller="fffb", out=str(tmp_path / "on"), progress=False))
+    off = run(cfg)
+    assert (on["run"]["bumpless"], off["run"]["bumpless"]) == (True, False)
+    assert [f["convergence_s"] for f in on["faults"]] == [f["convergence_s"] for f in off["faults"]]
+    seg = {m: {s["name"]: s for s in r["tracking"]["segments"]} for m, r in (("on", on), ("off", off))}
+    assert seg["off"]["100Hz"]["maxe_um"] > seg["on"]["100Hz"]["maxe_um"] + 0.05
+    assert seg["off"]["1Hz"]["maxe_um"] == seg["on"]["1Hz"]["maxe_um"]
+
+
+def test_the_exact_hgo_is_closer_to_the_continuous_observer_than_a_backward_difference():
+    # README trap 6's figure, from benchmarks/hgo_discretisation.py: at 20 Hz the exact
+    # discretisation is within 0.001 µm of the continuous observer's response, a
+    # backward difference 0.0056 µm (6.8x). A discretisation that lagged would fail.
+    import importlib.util
+    from pathlib import Path
+    spec = importlib.util.spec_from_file_location(
+        "hgo_discretisation", Path(__file__).resolve().parents[1] / "benchmarks" / "hgo_discretisation.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    exact, backward = mod.errors(20.0)
+    assert exact < 0.001 and backward > 5 * exact

@@ -9,6 +9,7 @@ Dask cluster. Results do not depend on the executor: every case is seeded.
 from __future__ import annotations
 
 import json
+import time
 import sys
 from pathlib import Path
 
@@ -79,9 +80,14 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
         close()
     failed = summary["failed_cases"]
     if progress:
-        print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed; "
-              f"report: {out / 'report.md'}", file=sys.stderr, flush=True)
+        print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed in "
+              f"{_minutes(time.time() - log.t0)}; report: {out / 'report.md'}", file=sys.stderr, flush=True)
     return summary
+
+
+def _minutes(s: float) -> str:
+    """The campaign's wall time as README states it: "8 min 42 s", "26.1 s"."""
+    return f"{s:.1f} s" if s < 60 else f"{int(s // 60)} min {int(s % 60)} s"
 
 
 def _claim(camp: Campaign, path, out: Path) -> None:

@@ -25,7 +25,8 @@ Kinds:
 
 * ``run``: closed loop, the product temperatures x controllers x observers x fault
   cases x bus-fault cases x seeds; optional reference, duration_s, model (a model file,
-  or the name of an ``identify`` step of this campaign), ki, du_weight (MPC), noise_um, bus_faults (named
+  or the name of an ``identify`` step of this campaign), ki, du_weight (MPC), p0 (the FDeSMO's), bumpless
+  (false: the hand-over without its integral reset), noise_um, bus_faults (named
   lists of ``--bus-fault`` specs; a case id then carries the bus-fault case's name).
 * ``characterize``: open loop, temperatures x drives x seeds (drives as ``--drive``).
 * ``limits`` (run, characterize, montecarlo steps, and [defaults], which every such step

@@ -49,6 +49,7 @@ def rows(ms: list[dict]) -> list[tuple[str, list]]:
            ("temperature °C", [get(m, "run", "temperature_c") for m in ms]),
            ("seed", [get(m, "run", "seed") for m in ms]),
            ("clock", [get(m, "run", "clock") for m in ms]),
+           ("bumpless hand-over", [get(m, "run", "bumpless") for m in ms]),
            ("RMSE µm", [get(m, "tracking", "rmse_um") for m in ms]),
            ("MAXE µm", [get(m, "tracking", "maxe_um") for m in ms])]
     segs = []

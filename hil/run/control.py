@@ -24,7 +24,7 @@ def build_controller(cfg, model: ModelDescription, ts: float):
     else:
         return None
     obs = None if cfg.observer == "none" else cfg.observer
-    return FaultTolerantController(tracking, model=model, ts=ts, observer=obs, p0=cfg.p0)
+    return FaultTolerantController(tracking, model=model, ts=ts, observer=obs, p0=cfg.p0, bumpless=cfg.bumpless)
 
 
 def warm_up(cfg, model, profile, cal, preview: int) -> None:

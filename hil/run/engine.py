@@ -336,15 +336,20 @@ class Run:
     def _run_block(self, k: int) -> dict:
         """metrics.json "run": what the run was asked to do, and where it ran."""
         cfg = self.cfg
-        return {"controller": cfg.controller, "observer": cfg.observer if self.closed else None,
-                "temperature_c": cfg.temperature_c, "measured_temperature_c": self.measured_c,
-                "reference": cfg.reference if self.closed else None,
-                "drive": cfg.drive, "seed": cfg.seed, "clock": cfg.clock, "bus": self.bus_spec,
+        return {**_asked(cfg, self.closed), "measured_temperature_c": self.measured_c, "bus": self.bus_spec,
                 "duration_s": k * self.ts, "planned_duration_s": self.profile.duration_s,
-                "faults_scheduled": [asdict(f) for f in self.faults], "bus_faults": list(cfg.bus_faults or []),
-                "on_missing": cfg.on_missing, "ki": cfg.ki, "du_weight": cfg.du_weight, "run_id": self.run_id,
+                "faults_scheduled": [asdict(f) for f in self.faults], "run_id": self.run_id,
                 "name": describe.recording_name(cfg, self.run_id, self.closed), "started_at": _iso(self.started_at),
                 "model": self.model.source, "versions": versions()}
+
+
+def _asked(cfg, closed: bool) -> dict:
+    """metrics.json "run": the settings the run was asked for (None where they do not apply)."""
+    return {"controller": cfg.controller, "observer": cfg.observer if closed else None,
+            "temperature_c": cfg.temperature_c, "reference": cfg.reference if closed else None,
+            "drive": cfg.drive, "seed": cfg.seed, "clock": cfg.clock, "bus_faults": list(cfg.bus_faults or []),
+            "on_missing": cfg.on_missing, "ki": cfg.ki, "du_weight": cfg.du_weight, "p0": cfg.p0,
+            "bumpless": cfg.bumpless if closed else None}
 
 
 class _StopOnCtrlC:

@@ -112,6 +112,11 @@ class RunConfig:
                                  help="MPC: weight on command changes, 1/V² (default 2e-5; the paper's is 0.01)")
     #: The FDeSMO's P0 (trap 5; None: controllers.observers' default 1.7e5).
     p0: float | None = _s(None, lo=0.0, lo_open=True, hi=1e12, steps=("run",))
+    #: The bumpless hand-over (controllers.ftc): when a backup comes on, the integral goes back
+    #: to its value at the fault's onset. Off only to measure what it changes (README, Recovery).
+    bumpless: bool = _s(True, flag="--no-bumpless", const=False, steps=("run",),
+                        help="hand a fault over without resetting the integral to its value at the fault's onset "
+                             "(the bumpless hand-over is on by default)")
     progress: bool = _s(True, flag="--quiet", const=False, help="no progress line")
     strict_rerun: bool = _s(False)
     node_timeout_s: float = _s(2.0, flag="--node-timeout", unit="s", lo=0.0, lo_open=True, hi=3600.0, metavar="S",

@@ -16,7 +16,8 @@ from hil.scoring import metrics as M
 from hil.scoring.verdict import verdict
 
 #: controller_stats' keys: the MPC's solver counts (null for the other controllers)
-CONTROLLER_STATS = ("mpc_failures", "mpc_inaccurate", "mpc_solves", "mpc_exact", "mpc_active_set")
+CONTROLLER_STATS = ("mpc_failures", "mpc_inaccurate", "mpc_solves", "mpc_exact", "mpc_active_set",
+                    "mpc_active_set_first")
 
 
 @dataclass

@@ -59,7 +59,7 @@ METRICS: dict[str, str] = {
     **{f"timing.latency_us.{k}": u for k, u in _LAT.items()},
     **{f"timing.latency_from_frame_us.{k}": u for k, u in _LAT.items()},
     **{f"controller_stats.{k}": _COUNTS for k in ("mpc_failures", "mpc_inaccurate", "mpc_solves", "mpc_exact",
-                                                  "mpc_active_set")},
+                                                  "mpc_active_set", "mpc_active_set_first")},
     "records.bus_log_frames_lost": _COUNTS,
     "truth.temperature_c": "°C", "truth.psi": "",
     "run.temperature_c": "°C", "run.measured_temperature_c": "°C", "run.duration_s": "s",
