@@ -507,10 +507,11 @@ class SimPort:
             raise SimRequestError(f"when: expected 'now', 'time', 'max' or 'min', got {when!r}")
         if when == "time" and at_s is None:
             raise SimRequestError("at_s: expected a time in seconds for when='time'")
+        # checked whenever given, also where it is not used (when='now'): a NaN is never 'ok'
+        t = _finite("at_s", 0.0 if at_s is None else at_s, 0.0, MAX_FAULT_TIME_S)
         if when == "now":
             self.node.add_fault(PendingFault(layer - 1, "now"))
         else:
-            t = _finite("at_s", 0.0 if at_s is None else at_s, 0.0, MAX_FAULT_TIME_S)
             self.node.add_fault(PendingFault(layer - 1, when, t))
 
     def set_temperature(self, temp_c: float) -> None:

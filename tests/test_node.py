@@ -435,3 +435,78 @@ def test_a_silent_bench_in_lockstep_sends_the_node_to_safe_within_the_timeout():
     assert np.all(node.channel_volts() == 0.0)
     node.handle(control(P.REQ_NONE, timeout=0.0))  # 0 switches nothing off: refused
     assert node.lockstep_timeout_s == 0.5 and node.bad.out_of_range == 1
+
+
+def _valid_payloads():
+    """One valid payload of every DBC message, its signals mid-range (CRC sealed)."""
+    db = P.load_database()
+    out = {}
+    for m in db.messages:
+        c = P.codec(m.name)
+        vals = {}
+        for s in m.signals:
+            lo = s.minimum if s.minimum is not None else 0
+            hi = s.maximum if s.maximum is not None else lo
+            vals[s.name] = s.scale * round(((lo + hi) / 2 - s.offset) / s.scale) + s.offset if s.scale != 1 else \
+                int((lo + hi) // 2)
+        out[m.name] = (m.frame_id, c, c.encode(vals))
+    return out
+
+
+def test_every_single_bit_flip_of_every_message_is_refused_by_its_crc():
+    # issue 25: a fuzzer counted 2 frames with one flipped bit that still changed the channel
+    # codes. CRC-16/CCITT detects every single-bit error, over the payload (before and after
+    # the Crc field), the Crc itself and the data ID; so, exhaustively: every bit of every
+    # message, and every bit of the id of the two messages the node takes.
+    payloads = _valid_payloads()
+    assert set(payloads) == {"NODE_CONTROL", "BENCH_CMD", "NODE_SENSOR", "NODE_STATUS", "NODE_TEMPS"}
+    flips = 0
+    for name, (fid, c, data) in payloads.items():
+        assert c.crc_offset is not None and c.crc_ok(data), name     # every message carries a Crc
+        for bit in range(8 * len(data)):
+            bad = bytearray(data)
+            bad[bit // 8] ^= 1 << (bit % 8)
+            assert not c.crc_ok(bytes(bad)), (name, bit)
+            flips += 1
+    assert flips == 8 * (8 + 20 + 12 + 24 + 12)
+    # into a running node: a command with other codes than the one it holds, each of its
+    # bits flipped in turn (and each bit of its id): refused and counted, codes unchanged.
+    # What the fuzzer's tally counted: on the lock-step clock a refused command costs its
+    # sample (hil.run.period), so 26 of them in a row are 26 periods without a valid command
+    # and the 25-period watchdog sends the node safe, codes to 0: the safe state, not a
+    # flipped frame taken. A valid command every 10 flips keeps the watchdog from it.
+    node = running_node()
+    counter = [0]
+
+    def keep():
+        counter[0] = (counter[0] + 1) & 0xFF
+        node.handle(cmd(counter[0], [20000] * 8))
+        assert list(node.codes) == [20000] * 8
+    keep()
+    cases = [(P.ID_CMD, lambda: cmd(counter[0] + 1, [41000 + i for i in range(8)]).data, 20 * 8),
+             (P.ID_CONTROL, lambda: payloads["NODE_CONTROL"][2], 8 * 8)]
+    for fid, make, nbits in cases:
+        for bit in range(nbits + 11):
+            if bit % 10 == 0:
+                keep()
+            data = make()
+            refused = sum(node.bad.as_dict().values())
+            if bit < nbits:                      # a payload bit
+                bad = bytearray(data)
+                bad[bit // 8] ^= 1 << (bit % 8)
+                before = node.bad.crc
+                node.handle(frame(fid, bytes(bad)))
+                assert node.bad.crc == before + 1, (fid, bit)
+            else:                                # an id bit
+                node.handle(frame(fid ^ (1 << (bit - nbits)), data))
+            assert sum(node.bad.as_dict().values()) > refused, (fid, bit)
+            assert list(node.codes) == [20000] * 8 and node.state == P.STATE_RUNNING, (fid, bit)
+    keep()
+    fresh = cmd(counter[0] + 1, [41000 + i for i in range(8)])
+    node.handle(fresh)                           # the frame itself, unflipped, is taken
+    assert list(node.codes) == [41000 + i for i in range(8)]
+    bad = bytearray(fresh.data)
+    bad[3] ^= 1
+    for _ in range(26):                          # the tally's case: the watchdog's safe state
+        node.handle(frame(P.ID_CMD, bytes(bad)))
+    assert node.state == P.STATE_SAFE and node.watchdog_trips == 1 and not node.codes.any()

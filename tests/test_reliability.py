@@ -122,6 +122,19 @@ def test_commands_the_node_refuses_are_counted_by_the_node(tmp_path):
     assert m["truth"]["bad_frames"]["error_frames"] == m["bus_faults"][1]["count"]
 
 
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_node_whose_sensor_frames_are_lost_is_told_from_a_silent_one(clock, tmp_path):
+    # issue 25: every end without readings said "the node is gone", also where only the
+    # NODE_SENSOR frames were lost and the node's heartbeat kept coming
+    kw = dict(reference="sine:10:1:6", faults=[], duration_s=2.5, node_timeout_s=0.5, progress=False,
+              clock=clock)
+    m = run(RunConfig(bus_faults=["drop:sensor@1.0-2.5"], out=str(tmp_path / "drop"), **kw))
+    assert m["status"] == "failed"
+    assert "NODE_STATUS/NODE_TEMPS frames still arrive" in m["error"] and "the node is alive" in m["error"], m["error"]
+    m = run(RunConfig(bus_faults=["silent:sensor@1.0"], out=str(tmp_path / "silent"), **kw))
+    assert m["status"] == "failed" and "silent on this bus" in m["error"], m["error"]
+
+
 def test_silence_and_bus_off_are_bridged_without_a_false_diagnosis(tmp_path):
     for spec in ("silent:sensor@1.0-1.2", "bus-off:sensor@2.0", "silent:cmd@1.0-1.2"):
         m = faulty(tmp_path / spec.replace(":", "_"), spec)
@@ -137,7 +150,8 @@ def test_a_node_that_is_gone_ends_the_run_with_stop_and_the_reason(tmp_path, cap
     rc = main(["run", "--quiet", "--bus-fault", "silent:sensor@1.0", "--out", str(tmp_path)])
     assert rc == 1
     out, err = capsys.readouterr()
-    assert "the node is gone" in err and "failed" in out and "verdict: FAIL: the run did not complete" in out
+    assert "nor any other frame from it" in err and "silent on this bus" in err and "failed" in out
+    assert "verdict: FAIL: the run did not complete" in out
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["status"] == "failed" and m["timing"]["steps"] == 2500
     stops = [f for f in bus_frames(tmp_path / "bus.blf", names=("NODE_CONTROL",))["NODE_CONTROL"]
@@ -245,10 +259,17 @@ def test_the_simulation_channel_refuses_bad_requests_and_the_node_keeps_running(
                            ({"op": "break_layer", "layer": 9}, "layer"),
                            ({"op": "break_layer", "layer": 2, "when": "time", "at_s": float("inf")}, "at_s"),
                            ({"op": "reset", "seed": -1}, "seed"), ({"op": "set_noise", "nois_um": 1}, "unknown key"),
-                           ({"op": "shutdown"}, "op"), (b"[1, 2]", "JSON object"), (b"{not json", "Error")):
+                           ({"op": "shutdown"}, "op"), (b"[1, 2]", "JSON object"), (b"{not json", "Error"),
+                           # issue 25: each of these was answered ok or with a raw TypeError
+                           (b'{"op": "break_layer", "layer": 3, "at_s": NaN}', "at_s: expected a finite"),
+                           ({"op": "break_layer", "layer": 3, "at_s": 1e308}, "at_s: expected 0..1e+06"),
+                           ({"op": ["ping"]}, "op: expected one of"),
+                           ({"op": "set_temperature"}, "temp_c: required"),
+                           ({"op": "break_layer"}, "layer: required"),
+                           ({"op": "fast_forward"}, "seconds: required")):
             ans = _line(srv, req)
             assert ans["ok"] is False and field in ans["error"], (req, ans)
-        assert node.state == P.STATE_RUNNING and node.plant.noise_um == 0.003
+        assert node.state == P.STATE_RUNNING and node.plant.noise_um == 0.003 and not node.pending_faults
         cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
         node.handle(can.Message(arbitration_id=P.ID_CMD, is_fd=True, bitrate_switch=True, is_extended_id=False,
                                 data=cmd.pack(1, 0x7E, *([30000] * 8))))
@@ -282,6 +303,103 @@ def test_the_simulation_channel_is_loopback_only_unless_asked_and_bounds_a_line(
         c.close()
     finally:
         srv.close()
+
+
+def test_a_client_that_never_reads_is_disconnected_and_never_holds_up_the_others(capsys):
+    # issue 25: one poll answered every line of a 64 KiB read (about 4,000 requests) before
+    # sending any answer, each send waiting up to 0.5 s for a client that does not read.
+    # Now each poll answers one request (or a 200 µs budget's worth) without waiting, and a
+    # client whose unread answers outgrow the outbox is dropped: counted, said, and the
+    # client that reads is served in between throughout.
+    from firmware_model import simserver
+    srv = SimServer("127.0.0.1", 0, _Holder())
+    flood = socket.create_connection(srv.server_address, timeout=5)
+    flood.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    reader = socket.create_connection(srv.server_address, timeout=5)
+    flood.setblocking(False)
+    line = b'{"op": "truth"}\n'
+    try:
+        polls, answered, pings, sent = 0, [], 0, 0
+        while srv.dropped_clients == 0 and polls < 200_000:
+            try:
+                sent += flood.send(line * 256)
+            except (BlockingIOError, InterruptedError):
+                pass
+            except OSError:
+                break
+            if polls % 50 == 0:                      # the other client: one ping, answered in turn
+                reader.sendall(b'{"op": "ping"}\n')
+                pings += 1
+            answered.append(srv.poll(0.0))
+            polls += 1
+        assert srv.dropped_clients == 1, (polls, sent)
+        assert max(answered) < 1000     # a 200 µs budget per poll, not a 64 KiB read's 4,096 lines
+        for _ in range(2000):
+            srv.poll(0.0)
+        reader.settimeout(2)
+        got = b""
+        while got.count(b"\n") < pings:
+            got += reader.recv(65536)
+        assert got.count(b'"pong"') == pings            # every ping answered, none lost to the flood
+        assert "disconnected" in capsys.readouterr().err
+        ans = srv.handle_line(b'{"op": "truth"}')
+        assert ans["result"]["sim_channel"]["dropped_clients"] == 1
+        assert len(srv._clients) == 1 and simserver.MAX_OUTBOX < 1 << 20
+    finally:
+        flood.close()
+        reader.close()
+        srv.close()
+
+
+def test_four_clients_that_never_read_leave_the_realtime_node_its_frame_rate():
+    # issue 25: four loopback clients writing truth requests without reading took a
+    # real-time node from 7,415 NODE_SENSOR frames in 3 s to 27 in 6 s. Counted on the bus,
+    # before and while they flood (a rate, compared within this run: no absolute speed).
+    import threading
+    from hil.interfaces.spec import open_bus, parse_bus
+    from hil.run.nodes import NodeProcess
+    spec = "hil-ipc:t-flood-" + str(time.monotonic_ns())
+    node = NodeProcess(parse_bus(spec), clock="realtime", temperature_c=22.0)
+    node.wait_ready()
+    bus = open_bus(parse_bus(spec))
+    stop = threading.Event()
+
+    def sensor_frames(seconds):
+        n, end = 0, time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = bus.recv(0.05)
+            n += m is not None and m.arbitration_id == P.ID_SENSOR
+        return n
+
+    def flood():
+        host, port = node.sim_address.rsplit(":", 1)
+        with socket.create_connection((host, int(port)), timeout=0.2) as c:
+            while not stop.is_set():
+                try:
+                    c.sendall(b'{"op": "truth"}\n' * 512)
+                except (TimeoutError, socket.timeout):
+                    pass
+                except OSError:             # disconnected by the node
+                    return
+    threads = [threading.Thread(target=flood, daemon=True) for _ in range(4)]
+    try:
+        sensor_frames(0.5)
+        before = sensor_frames(1.5) / 1.5
+        for t in threads:
+            t.start()
+        during = sensor_frames(3.0) / 3.0
+        stop.set()
+        for t in threads:
+            t.join(5)
+        truth = node.sim.truth()                   # the reading client is served after it all
+    finally:
+        stop.set()
+        bus.shutdown()
+        err = node.close()
+    assert before > 500, before                    # the node samples on its own clock (2,500/s)
+    assert during > 0.5 * before, (before, during)
+    assert truth["sim_channel"]["dropped_clients"] == 4, truth["sim_channel"]
+    assert err.count("disconnected") == 4, err
 
 
 def test_hil_node_refuses_a_remote_simulation_channel_without_the_flag(capsys):

@@ -120,9 +120,7 @@ def lockstep(period, link, *, n: int, node_timeout_s: float, answer_timeout_s: f
         else:
             if period.sample0 is not None:
                 if time.monotonic() - last_rx > node_timeout_s or link.periods - rx_period > gone_periods:
-                    raise BusTimeoutError(f"no NODE_SENSOR frame (id 0x{P.ID_SENSOR:03x}) from the node for "
-                                          f"{node_timeout_s:g} s (of wall or of sample time) on "
-                                          f"{link.bus.channel_info}; the node is gone")
+                    raise link.silent_error(node_timeout_s, " (of wall or of sample time)")
                 j = period.next_index()
                 if j >= n or link.periods >= 2 * n:
                     return
@@ -201,8 +199,7 @@ def realtime(period, link, *, n: int, node_timeout_s: float, periodic, latency, 
             if t_rx < due:
                 continue     # only frames that brought no new sample: the reading is not late yet
             if t_rx - last_rx > node_timeout_s:
-                raise BusTimeoutError(f"no NODE_SENSOR frame (id 0x{P.ID_SENSOR:03x}) from the node for "
-                                      f"{node_timeout_s:g} s on {link.bus.channel_info}; the node is gone")
+                raise link.silent_error(node_timeout_s)
             j = min(period.k + int((t_rx - last_rx) / ts), n - 1)   # the sample the node is at by now
             link.send(period.fallback(j), 0.0)
             next_kick = t_rx + ts

@@ -22,6 +22,7 @@ import time
 import can
 
 from firmware_model import protocol as P
+from hil.errors import BusTimeoutError
 
 
 class LockstepTime:
@@ -105,6 +106,20 @@ class Link:
         self.periods = 0           # commands sent (the bus faults' clock on lock-step)
         self.pending: list = []    # STATUS/TEMPS frames deferred to after()
         self.stamps: list = []     # the bus timestamp of each reading of the last take (frame latency)
+        self.heard_after = 0       # NODE_STATUS/NODE_TEMPS frames since the last reading
+
+    def silent_error(self, node_timeout_s: float, what: str = "") -> BusTimeoutError:
+        """The run's end when no NODE_SENSOR frame came for ``node_timeout_s``: a node whose
+        heartbeat (NODE_STATUS, NODE_TEMPS) still arrives is alive and only its sensor frames
+        are missing (a bus fault, a filter, a gateway); one that sends nothing is gone."""
+        head = (f"no NODE_SENSOR frame (id 0x{P.ID_SENSOR:03x}) from the node for {node_timeout_s:g} s{what} "
+                f"on {self.bus.channel_info}")
+        if self.heard_after:
+            return BusTimeoutError(f"{head}, while its NODE_STATUS/NODE_TEMPS frames still arrive ({self.heard_after} "
+                                   f"since its last reading): the node is alive and only its sensor frames are "
+                                   f"missing (a bus fault, a filter or a gateway dropping id 0x{P.ID_SENSOR:03x})")
+        return BusTimeoutError(f"{head}, nor any other frame from it (no NODE_STATUS heartbeat either): the node is "
+                               "silent on this bus (stopped, disconnected, or all its frames blocked)")
 
     def clock(self) -> float:
         """The run's time, for the bus-fault wrapper."""
@@ -198,6 +213,7 @@ class Link:
                 self.stats.bad_crc += 1
                 msg.timestamp = self.time.frame(msg)
             else:
+                self.heard_after = 0
                 self.stamps.append(msg.timestamp)
                 msg.timestamp = self.time.reading(msg, v, sample0)
                 out.append(v)
@@ -208,6 +224,7 @@ class Link:
             self.log(msg)
             self.stats.error_frames += 1
         elif fid in (P.ID_STATUS, P.ID_TEMPS):
+            self.heard_after += 1
             if self.time.defer_others:
                 self.pending.append(msg)
             else:
