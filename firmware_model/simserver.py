@@ -51,7 +51,7 @@ OPS = {"break_layer": ({"layer"}, {"at_s", "when"}), "set_temperature": ({"temp_
        "truth": (set(), set()), "reset": (set(), {"seed", "clock", "temperature_c"}), "ping": (set(), set())}
 MAX_LINE = 1 << 20      # bytes of one request line
 MAX_OUTBOX = 1 << 16    # bytes of answers a client may leave unread beyond its socket's buffer
-SEND_BUFFER = 1 << 16   # SO_SNDBUF of a client's socket
+SEND_BUFFER = 1 << 14   # SO_SNDBUF of a client's socket (the kernel doubles it)
 POLL_BUDGET_S = 200e-6  # one poll answers requests for this long (at least one)
 MAX_CLIENTS = 64
 LOOPBACK = ("127.0.0.1", "::1", "localhost")

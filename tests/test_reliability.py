@@ -373,7 +373,10 @@ def test_four_clients_that_never_read_leave_the_realtime_node_its_frame_rate():
 
     def flood():
         host, port = node.sim_address.rsplit(":", 1)
-        with socket.create_connection((host, int(port)), timeout=0.2) as c:
+        with socket.socket() as c:
+            c.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)   # a small window: it fills in a second
+            c.settimeout(0.2)
+            c.connect((host, int(port)))
             while not stop.is_set():
                 try:
                     c.sendall(b'{"op": "truth"}\n' * 512)
