@@ -118,6 +118,17 @@ def machine_cpus() -> list[int]:
 PARENT_ENV = "HIL_PARENT_PID"
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` lives on this machine (one of another user counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def die_with_parent(parent: int | None = None) -> bool:
     """Linux: ask the kernel to send SIGTERM to this process when its parent dies, so a
     child the bench started never outlives it (also after kill -9 of the bench).

@@ -10,6 +10,11 @@ one thread (benchmarks/bench_identify.py), and the bench loop gains nothing. The
 command therefore asks for one BLAS thread per process, before numpy loads, unless the
 user set a count; ``--jobs N`` then gives N busy processes on N cores, not N x cores
 threads. Code that imports the packages directly keeps its own setting.
+
+rerun's file sink (decision, issue 25): its own log lines ("Failed to write log stream
+to run.rrd: No space left on device") came before the bench's and said less; the command
+turns that crate's logging off (``RUST_LOG=re_log_encoding=off`` unless the user set
+RUST_LOG) and the bench says in one line what was kept and what was lost.
 """
 from __future__ import annotations
 
@@ -17,6 +22,7 @@ import os
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+os.environ.setdefault("RUST_LOG", "re_log_encoding=off")
 
 import argparse  # noqa: E402
 import importlib  # noqa: E402
@@ -24,7 +30,7 @@ import sys  # noqa: E402
 
 from hil.errors import ConfigError, HilError  # noqa: E402
 
-SUBCOMMANDS = ("run", "node", "view", "campaign", "identify", "export", "compare")
+SUBCOMMANDS = ("run", "node", "view", "campaign", "identify", "export", "compare", "salvage")
 
 
 def build_parser() -> argparse.ArgumentParser:

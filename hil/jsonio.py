@@ -35,14 +35,20 @@ def json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write ``data`` to ``path`` through a temporary file fsync'ed and renamed over it, so
-    the file is the old or the new document, never half of one."""
+def write_json_atomic(path: Path, data: dict, fsync: bool = True) -> None:
+    """Write ``data`` to ``path`` through a temporary file (fsync'ed unless told not to)
+    renamed over it, so the file is the old or the new document, never half of one. A
+    write that fails (a full disk) leaves no temporary file behind."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    with tmp.open("w") as fh:
-        json.dump(data, fh, indent=2, default=json_default)
-        fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with tmp.open("w") as fh:
+            json.dump(data, fh, indent=2, default=json_default)
+            fh.write("\n")
+            fh.flush()
+            if fsync:
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

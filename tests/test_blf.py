@@ -98,3 +98,19 @@ def test_a_run_log_starts_at_the_run_s_wall_clock_start_and_its_frames_on_the_ru
     assert str(datetime.datetime.fromtimestamp(started).year) in block and "1970" not in block
     sensors = bus_frames(log)["NODE_SENSOR"]                           # the run's clock, from 0
     assert [s["_t"] for s in sensors[:3]] == pytest.approx([0.0, 0.0004, 0.0008], abs=1e-6)
+
+
+def test_a_write_that_fails_leaves_no_writer_thread(tmp_path, monkeypatch):
+    # a full disk: the container write raises on the writer thread; stop() raises it and
+    # still ends the thread (the leak fixture fails a test that leaves it)
+    import can
+    from hil.records import blf
+    w = blf.FastBLFWriter(tmp_path / "x.blf")
+
+    def full(raw):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(w, "_write_container", full)
+    w.write([can.Message(arbitration_id=0x101, data=bytes(12), is_fd=True, timestamp=0.1)] * 3000)
+    import pytest as _pytest
+    with _pytest.raises(OSError, match="No space"):
+        w.stop()

@@ -78,13 +78,20 @@ def test_a_read_only_or_full_disk_gets_one_line_and_keeps_what_was_recorded(caps
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=400k", "tmpfs", str(full)]).returncode:
         pytest.skip("cannot mount a tmpfs here")
     try:
-        rc = main(["run", "--quiet", "--out", str(full / "run")])
-        _out, err = capsys.readouterr()
-        assert rc == 1 and "Traceback" not in err
+        # its own process, as a user runs it (rerun's logging is set up when rerun loads:
+        # in this process another test has loaded it long before)
+        env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"}
+        r = subprocess.run([sys.executable, "-m", "hil", "run", "--quiet", "--out", str(full / "run")],
+                           capture_output=True, text=True, env=env)
+        err = r.stderr
+        assert r.returncode == 1 and "Traceback" not in err
+        # issue 25: rerun's own ERROR line came first; now the bench's one line alone, naming
+        # what was kept and what was lost
         assert len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
-        assert "No space left" in err or "space" in err
+        assert "No space left" in err and "kept:" in err and "lost:" in err and "hil salvage" in err, err
         m = json.loads((full / "run" / "metrics.json").read_text())   # valid JSON, and not a lie
         assert m["status"] in ("running", "failed")
+        assert not [p.name for p in (full / "run").iterdir() if p.name.endswith(".tmp")]   # nothing half-written left
     finally:
         subprocess.run(["umount", str(full)])
 

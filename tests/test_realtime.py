@@ -6,6 +6,7 @@ import signal
 import threading
 import time
 
+import can
 import numpy as np
 import pytest
 
@@ -54,6 +55,11 @@ def test_every_sample_is_answered_skipped_or_lost_and_the_records_agree(tmp_path
     # the bus log is on the run's clock: the receive time from the first reading
     t_s = [f["_t"] for f in frames["NODE_SENSOR"] if f["State"] == 2]
     assert t_s[0] == 0.0 and np.all(np.diff(t_s) >= 0)        # the first reading is the origin
+    # ... and dated with the run's wall-clock start, as the lock-step log (issue 24: the
+    # real-time records process wrote it with python-can's writer, which dated it 1970)
+    import datetime
+    started = datetime.datetime.fromisoformat(m["run"]["started_at"].replace("Z", "+00:00")).timestamp()
+    assert abs(can.BLFReader(str(tmp_path / "bus.blf")).start_timestamp - started) < 30.0
 
 
 def test_a_real_time_breakdown_happens_and_is_scored_at_its_run_time(tmp_path):

@@ -14,7 +14,11 @@ def add_parser(sub) -> None:
 
 
 def main(args) -> int:
+    import sys
     from hil.records.compare import compare
+    from hil.records.salvage import salvage_if_killed
+    for r in args.runs:
+        salvage_if_killed(r, say=lambda s: print(f"hil compare: {s}", file=sys.stderr))
     text, rrd = compare(args.runs, None if args.no_recording else args.out)
     print(text)
     if rrd is not None:

@@ -15,7 +15,10 @@ def add_parser(sub) -> None:
 
 
 def main(args) -> int:
+    import sys
     from hil.records.export import export
+    from hil.records.salvage import salvage_if_killed
+    salvage_if_killed(args.run, say=lambda s: print(f"hil export: {s}", file=sys.stderr))
     files = export(args.run, args.format, args.out)
     for f in files:
         print(f)

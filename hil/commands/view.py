@@ -73,11 +73,13 @@ def _rerun() -> str:
 
 
 def collect(paths) -> list[Path]:
+    from hil.records.salvage import salvage_if_killed
     files = []
     for p in map(Path, paths):
         if p.is_dir() and (p / "results.jsonl").is_file():
             files.append(campaign_recording(p, _rerun()))
         elif p.is_dir():
+            salvage_if_killed(p, say=lambda s: print(f"hil view: {s}", file=sys.stderr))
             found = sorted(f for f in p.rglob("*.rrd") if f.name != MERGED)
             if not found:
                 raise ConfigError(f"{p}: no .rrd recordings in this folder")

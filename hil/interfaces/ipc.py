@@ -50,6 +50,7 @@ import can
 from can import BusABC, CanInitializationError, CanOperationError
 
 from firmware_model.protocol import Frame
+from firmware_model.rt import pid_alive
 
 _HEAD = struct.Struct("<dIBB")
 REFRESH_S = 0.05
@@ -83,16 +84,6 @@ def _announce(gen: mmap.mmap) -> None:
     """A new generation: every participant re-reads the folder before its next send (the
     value only has to differ from every one read before: the clock's nanoseconds and pid)."""
     struct.pack_into("<Q", gen, 0, (time.monotonic_ns() ^ (os.getpid() << 40)) & 0xFFFFFFFFFFFFFFFF)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def encode(msg: can.Message, timestamp: float | None = None) -> bytes:
@@ -190,7 +181,7 @@ class IpcBus(BusABC):
                 pid, _, port = p.stem.partition("-")
                 if not (pid.isdigit() and port.isdigit()):
                     continue
-                if not _alive(int(pid)):
+                if not pid_alive(int(pid)):
                     try:
                         p.unlink()        # a participant that was killed
                     except OSError:

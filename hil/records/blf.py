@@ -16,8 +16,12 @@ V1 header (timestamp in ns from the file's start, flag TIME_ONE_NANS). Frames ar
 CAN_MESSAGE (type 1), CAN_FD_MESSAGE (type 100) and CAN_ERROR_EXT (type 73).
 Containers hold at most 128 KiB uncompressed and an object may continue in the next
 container. The header is rewritten with the sizes and counts on ``stop()``; a killed
-run leaves every full container readable (the header then still says 0 objects,
-which the reader does not need).
+run leaves every container written readable (the header then still says 0 objects,
+which the reader does not need). A flight recorder (issue 25): what has come in is
+written as a container, full or not, at least every ``FLUSH_EVERY_S`` of wall time, so
+a run killed at any moment loses at most about its last second of frames (a lock-step
+run fills a container in about 0.1 s, a real-time one in about 0.2 s; a slow or quiet
+bus would otherwise keep up to 128 KiB, seconds of frames, in memory).
 
 Full containers are deflated and written by one background thread, in order: zlib
 releases the GIL, so compression runs on the other core while the loop goes on. An
@@ -27,6 +31,7 @@ from __future__ import annotations
 
 import datetime
 import struct
+import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -49,6 +54,7 @@ EXT_ID = 0x80000000
 REMOTE, DIR = 0x80, 0x1
 EDL, BRS, ESI = 0x1, 0x2, 0x4
 MAX_CONTAINER = 128 * 1024
+FLUSH_EVERY_S = 1.0     # wall seconds between containers, at the most
 # CAN FD data length -> DLC code
 _FD_DLC = [n if n <= 8 else next(i for i, L in enumerate((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
                                   if L >= n) for n in range(65)]
@@ -87,6 +93,7 @@ class FastBLFWriter:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="blf-writer")
         self._pool.submit(int)   # start the writer thread now, not in the middle of a run's loop
         self._pending: list = []
+        self._container_at = time.monotonic()
         self._write_header(FILE_HEADER_SIZE)
         self.file.flush()   # a run killed before its first container still leaves a BLF file
 
@@ -135,15 +142,24 @@ class FastBLFWriter:
         self._size = size
         if size >= MAX_CONTAINER:
             self._flush()
+        else:
+            self.sync()
 
-    def _flush(self) -> None:
-        """Hand full containers (and, when closing, the rest) to the writer thread."""
+    def sync(self) -> None:
+        """Write what has come in as a container if the last was written ``FLUSH_EVERY_S``
+        ago or more (BusLog calls it at every flush, frames or none)."""
+        if self._size and time.monotonic() - self._container_at >= FLUSH_EVERY_S:
+            self._flush(partial=True)
+
+    def _flush(self, partial: bool = False) -> None:
+        """Hand full containers (and, when closing or ``partial``, the rest) to the writer thread."""
         if not self._size:
             return
+        self._container_at = time.monotonic()
         buf = b"".join(self._parts)
         while buf:
             raw, buf = buf[:MAX_CONTAINER], buf[MAX_CONTAINER:]
-            if len(raw) < MAX_CONTAINER and not self._closing:
+            if len(raw) < MAX_CONTAINER and not (self._closing or partial):
                 buf = raw   # keep a partial container for later
                 break
             self._check()
@@ -181,8 +197,10 @@ class FastBLFWriter:
             return
         self._closing = True
         try:
-            self._flush()
-            self._pool.shutdown(wait=True)
+            try:
+                self._flush()
+            finally:             # a write that failed (a full disk) must not leave the thread behind
+                self._pool.shutdown(wait=True)
             for f in self._pending:
                 f.result()
             size = self.file.tell()

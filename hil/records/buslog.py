@@ -23,7 +23,9 @@ class BusLog:
     writes what was collected. The loop flushes every 256 periods, with every
     recording chunk and on any exit, so a killed run loses at most the last ~0.2 s:
     writing a batch in one tight loop cost far less than writing each frame in the
-    middle of the control period (MPC loop: ~5 µs a period less, measured). Logged frames must not change afterwards (the bench logs the frames it
+    middle of the control period (MPC loop: ~5 µs a period less, measured). The BLF
+    writer puts what it holds on disk at least once a second (hil.records.blf); the ASC
+    file is flushed at every flush. Logged frames must not change afterwards (the bench logs the frames it
     received and the ones it built to send, and neither is touched again).
     """
 
@@ -81,6 +83,8 @@ class BusLog:
                 self.frames += len(batch)
             finally:
                 batch.clear()
+        elif isinstance(self.writer, FastBLFWriter):
+            self.writer.sync()
         f = getattr(self.writer, "file", None)
         if f is not None and hasattr(f, "flush") and self.path.suffix == ".asc":
             f.flush()

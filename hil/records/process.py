@@ -212,13 +212,16 @@ class _Backlog:
         if self.ok and self.idle:
             self._set(False)
 
-    def update(self) -> None:
+    def update(self, overdue: bool = False) -> None:
+        """``overdue``: a chunk has waited more than a second (issue 25: the records on disk
+        must trail the run by about a second at most, and a writer that a busy machine left
+        no idle time wrote nothing until the run ended): normal scheduling until written."""
         if not self.ok:
             return
         backlog = int(self.ring.head[0]) - int(self.ring.head[1])
-        if self.idle and backlog > self.ring.capacity // 2:
+        if self.idle and (overdue or backlog > self.ring.capacity // 2):
             self._set(False)
-        elif not self.idle and backlog < self.ring.capacity // 8:
+        elif not self.idle and not overdue and backlog < self.ring.capacity // 8:
             self._set(True)
 
 
@@ -227,6 +230,10 @@ def _affinity(cpus) -> None:
         os.sched_setaffinity(0, cpus)
     except OSError:
         pass
+
+
+#: a chunk waited this long (wall seconds): the writer leaves SCHED_IDLE to write it
+OVERDUE_S = 0.8
 
 
 def _follow(conn, writer, trace, ring, take_items, mem, policy, stop) -> tuple[int | None, bool]:
@@ -249,11 +256,11 @@ def _follow(conn, writer, trace, ring, take_items, mem, policy, stop) -> tuple[i
         except (EOFError, OSError):
             orphan = True
             break      # the bench is gone: write what it published and close
-        policy.update()
-        take_items()
-        writer.frames(ring.take())
         k = int(trace.progress[0])
         now = time.monotonic()
+        policy.update(overdue=k > writer.flushed and now - last_flush > OVERDUE_S)
+        take_items()
+        writer.frames(ring.take())
         if k - writer.flushed >= chunk or (k > writer.flushed and now - last_flush > 1.0):
             writer.samples(k)
             last_flush = now
@@ -295,6 +302,8 @@ def _writer_main(fd: int) -> None:
             for b in items.take():
                 writer.apply(pickle.loads(b))
         writer = RecordWriter(Path(out), trace, **kw)
+        from hil.records.salvage import RunLock
+        RunLock(Path(out))     # the run's lock, shared with the bench, for as long as this process lives
         # Started on any CPU: the bench waits for "ready", so its CPU is free (pinned to the
         # node's, whose SCHED_FIFO polling leaves a quarter of it, the writer took 6.4 s to
         # start and 4 s to close a 0.4 s run, against about 1 s). During the run, SCHED_IDLE

@@ -1,11 +1,12 @@
 """Records of a run: rerun recording (run.rrd), bus log (bus.asc/.blf), metrics.json.
 
 The rerun recording is written as the run goes: samples are sent in chunks
-(hil.run.engine.CHUNK: 0.5 s of samples in real time, 2 s in lock-step) with
-``send_columns`` on the ``time`` duration timeline (no per-sample log calls); rerun writes them from its own thread, and the stream is
-flushed to disk at least once a second of wall time (``FLUSH_EVERY_S``), so a killed
-run still leaves a readable file up to about its last second. These flushes start
-rerun's writer without waiting for it (only closing waits). The blueprint opens on the views an engineer
+(hil.records.writer.CHUNK: 1 s of run time, and at least one a second of wall time on
+the lock-step clock) with ``send_columns`` on the ``time`` duration timeline (no
+per-sample log calls); rerun writes them from its own thread, and the stream is flushed
+with every chunk, so a killed run still leaves a readable file up to about its last
+second (``hil salvage`` then gives it its footer: hil.records.salvage). These flushes
+start rerun's writer without waiting for it (only closing waits). The blueprint opens on the views an engineer
 reads: tracking, error, channel voltages, fault estimate with r1/r2, p-hat, backups,
 temperatures and the fault markers.
 """
@@ -19,8 +20,6 @@ import numpy as np
 
 
 EVENT_LINES = 40     # events the events table shows (the last ones; the text log keeps all)
-FLUSH_EVERY_S = 1.0  # wall seconds between flushes of the rerun stream to disk
-
 CHANNEL_WIDTHS = [5.0, 4.4, 3.8, 3.2, 2.6, 2.0, 1.4, 1.0]
 CHANNEL_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
                   (140, 86, 75), (227, 119, 194), (127, 127, 127)]
@@ -221,9 +220,9 @@ class RerunRecorder:
 
     def flush(self, force: bool = True) -> None:
         """Send buffered temperatures; write the stream to disk: with ``force``, now and
-        waiting until it is written (closing); else, once FLUSH_EVERY_S of wall time have
-        passed, started on rerun's writer thread without waiting for it (waiting held the
-        control loop for 10-20 ms a flush)."""
+        waiting until it is written (closing); else (with each chunk) started on rerun's
+        writer thread without waiting for it (waiting held the control loop for 10-20 ms a
+        flush)."""
         rr, rec = self.rr, self.rec
         if self._temps:
             arr = np.asarray(self._temps)
@@ -237,7 +236,7 @@ class RerunRecorder:
         if force:
             rec.flush(timeout_sec=10.0)
             self._flushed_at = now
-        elif now - self._flushed_at >= FLUSH_EVERY_S:
+        else:
             rec.flush(timeout_sec=0.0)   # 0: start the flush, do not wait for it
             self._flushed_at = now
 

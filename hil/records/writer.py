@@ -10,17 +10,23 @@ Both give the run the same calls (the records sink): ``trace``, ``log(frame)``,
 """
 from __future__ import annotations
 
+import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+
+from hil.jsonio import write_json_atomic
 
 from hil.records.buslog import BusLog
 from hil.records.recording import RerunRecorder
 from hil.records.trace import Trace
 
-#: samples per recording chunk: 2 s on the lock-step clock (written between periods), 1 s
-#: on the real-time clock (rerun keeps about 0.5 kB per chunk for the file's footer)
-CHUNK = {"realtime": 2500, "lockstep": 5000}
+#: samples per recording chunk: 1 s of run time on both clocks (rerun keeps about 0.5 kB per
+#: chunk for the file's footer). With each chunk the recording's stream is flushed and
+#: metrics.json's progress written, so a killed run's recording, bus log and progress agree
+#: to about a second of run time (issue 25; the lock-step clock had 2 s chunks)
+CHUNK = {"realtime": 2500, "lockstep": 2250}   # lock-step: taken every 256 periods, so every 2304 (0.92 s)
 
 
 class RecordWriter:
@@ -29,8 +35,11 @@ class RecordWriter:
     def __init__(self, out: Path, trace: Trace, *, run_id: str, name: str, closed: bool, observer: bool,
                  reference: np.ndarray | None, ranges: dict, log_format: str, strict: bool, clock: str,
                  thresholds=(-0.5, -0.6), blf: str = "fast", zoom: tuple | None = None,
-                 started: float | None = None):
+                 started: float | None = None, running: dict | None = None):
+        """``running``: the run's metrics.json while it runs (status running); with each
+        chunk, at most once a second, it is rewritten with ``progress`` (see ``samples``)."""
         self.out = Path(out)
+        self.running = running
         self.trace = trace
         self.closed, self.observer, self.clock = closed, observer, clock
         self.reference = reference
@@ -62,6 +71,19 @@ class RecordWriter:
             self.rec.columns(tr.t[sl], cols)
             self.flushed = k
         self.buslog.flush()
+        self.progress(k)
+
+    def progress(self, k: int) -> None:
+        """metrics.json, while the run runs: how far it got (issue 25: a killed run's folder
+        said ``running`` and nothing more), with every chunk. ``samples``: the samples
+        handed to the recording and the bus log by now. Not fsync'ed (a killed process's
+        writes are the kernel's; a power loss keeps the one before)."""
+        if self.running is None:
+            return
+        write_json_atomic(self.out / "metrics.json", fsync=False, data={
+            **self.running, "progress": {
+                "samples": int(k), "run_time_s": float(k * self.trace.ts), "bus_log_frames": self.buslog.frames,
+                "updated_at": datetime.now(timezone.utc).isoformat(timespec="milliseconds")}})
 
     def frames(self, batch) -> None:
         for m in batch:
@@ -104,14 +126,18 @@ class LocalRecords:
         self.apply = self.writer.apply
         self._written = 0
         self._chunk = CHUNK["lockstep"]
+        self._chunk_at = time.monotonic()
 
     def start(self) -> None:
         pass
 
     def between(self, k: int) -> None:
-        if k - self._written >= self._chunk:
+        """A chunk every CHUNK samples or every second of wall time, whichever comes first
+        (a run slower than real time still puts a chunk on disk every second)."""
+        now = time.monotonic()
+        if k > self._written and (k - self._written >= self._chunk or now - self._chunk_at >= 1.0):
             self.writer.samples(k)
-            self._written = k
+            self._written, self._chunk_at = k, now
         else:
             self.writer.buslog.flush()
 

@@ -273,7 +273,7 @@ class Realtime:
         from firmware_model.rt import machine_cpus
         from hil.records.process import RecordProcess
         cpus = machine_cpus()
-        return RecordProcess(out, n, ts, {**kw, "blf": "python-can"},
+        return RecordProcess(out, n, ts, kw,
                              cpu=cpus[-1] if cfg.pin_cpus and len(cpus) >= 2 else None)
 
     def place_node(self, cfg, spec, warm_up):

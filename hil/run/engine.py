@@ -14,6 +14,7 @@ psi) comes through the simulation channel after the run, for scoring only.
 """
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import threading
@@ -78,22 +79,8 @@ class Run:
 
     # -- set-up -----------------------------------------------------------------------------
     def _claim_folder(self) -> None:
-        """A run folder holds one run: before anything in it is replaced, metrics.json says
-        that this run has it (status running), so a run killed at any moment never leaves
-        another run's metrics beside its recording. A bus log of the other format left by
-        an earlier run would pass for this run's: it goes."""
-        from hil import validate as V
-        V.writable_folder("--out", self.out)
-        self.started_at = time.time()
-        try:
-            write_json_atomic(self.out / "metrics.json", {"schema": M.SCHEMA, "status": "running",
-                                                          "run": {**asdict(self.cfg), "bus": self.bus_spec,
-                                                                  "run_id": self.run_id}})
-        except OSError as e:
-            raise ConfigError(f"--out {self.out}: cannot write metrics.json there: {e.strerror}") from None
-        for other in ("blf", "asc"):
-            if other != self.cfg.log_format:
-                (self.out / f"bus.{other}").unlink(missing_ok=True)
+        """hil.run.engine.claim_folder: the folder this run's, its lock held."""
+        self._lock, self.started_at, self._running = claim_folder(self.out, self.cfg, self.bus_spec, self.run_id)
 
     def _records(self):
         cfg = self.cfg
@@ -102,7 +89,7 @@ class Run:
                   closed=self.closed, observer=self.has_obs, reference=self.profile.values if self.closed else None,
                   ranges=describe.view_ranges(self.profile.peak if self.closed else 8.0, cfg.temperature_c),
                   log_format=cfg.log_format, strict=cfg.strict_rerun, clock=cfg.clock, thresholds=thresholds,
-                  started=self.started_at,
+                  started=self.started_at, running=json_safe(self._running),
                   zoom=describe.zoom(self.profile.segments, self.n_steps * self.ts) if self.closed else None)
         return self.clock.records(self.out, self.n_steps, self.ts, kw, cfg)
 
@@ -160,6 +147,15 @@ class Run:
 
     # -- the run ----------------------------------------------------------------------------
     def execute(self) -> dict:
+        try:
+            return self._execute()
+        finally:
+            if self._lock is not None:
+                self._lock.release()
+
+    _lock = None
+
+    def _execute(self) -> dict:
         cfg = self.cfg
         self._claim_folder()
         self.records = self._records()
@@ -279,8 +275,8 @@ class Run:
         except OSError as e:   # a full or read-only disk: the caller learns it in one line
             metrics["status"] = "failed"
             metrics["error"] = ((metrics.get("error") or "") + f"; metrics.json not written: {e.strerror}").lstrip("; ")
-            raise RecordsError(f"{self.out}/metrics.json could not be written ({e.strerror}); the records before it "
-                               f"are in {self.out}", metrics) from None
+            k = self.period.k if getattr(self, "period", None) is not None else 0
+            raise RecordsError(_unwritten(self.out, e.strerror, k * self.ts, self.n_steps * self.ts), metrics) from None
         return metrics
 
     def _close(self, truth: dict, k: int) -> None:
@@ -341,6 +337,48 @@ class Run:
                 "faults_scheduled": [asdict(f) for f in self.faults], "run_id": self.run_id,
                 "name": describe.recording_name(cfg, self.run_id, self.closed), "started_at": _iso(self.started_at),
                 "model": self.model.source, "versions": versions()}
+
+
+def claim_folder(out: Path, cfg, bus_spec: str, run_id: str):
+    """A run folder holds one run: before anything in it is replaced, metrics.json says
+    that this run has it (status running), so a run killed at any moment never leaves
+    another run's metrics beside its recording; and the run holds the folder's lock
+    (hil.records.salvage.RunLock) while it lives, so a folder saying running with nobody
+    holding it is a killed run's. A bus log of the other format left by an earlier run
+    would pass for this run's: it goes. Returns (the lock, the wall-clock start, the
+    running document)."""
+    from hil import validate as V
+    from hil.records.salvage import RunLock
+    V.writable_folder("--out", out)
+    try:
+        lock = RunLock(out, owner=True)
+    except OSError as e:
+        raise ConfigError(f"--out {out}: cannot write there: {e.strerror}") from None
+    started_at = time.time()
+    running = {"schema": M.SCHEMA, "status": "running",
+               "run": {**asdict(cfg), "bus": bus_spec, "run_id": run_id, "started_at": _iso(started_at)}}
+    try:
+        write_json_atomic(out / "metrics.json", running)
+    except OSError as e:
+        lock.release()
+        raise ConfigError(f"--out {out}: cannot write metrics.json there: {e.strerror}") from None
+    for other in ("blf", "asc"):
+        if other != cfg.log_format:
+            (out / f"bus.{other}").unlink(missing_ok=True)
+    return lock, started_at, running
+
+
+def _unwritten(out: Path, why: str, at_s: float, planned_s: float) -> str:
+    """The one line for records the disk did not take: what was kept, what was lost."""
+    try:
+        p = (json.loads((out / "metrics.json").read_text()).get("progress") or {}).get("run_time_s")
+    except (OSError, ValueError):
+        p = None
+    kept = (f"metrics.json as last written (status running, progress {p:.2f} s)" if p is not None
+            else "metrics.json as the run started it (status running)")
+    return (f"{out}: the records could not be finished ({why}): the run stopped at {at_s:.2f} s of {planned_s:.2f} s; "
+            f"kept: run.rrd and the bus log as far as they reached the disk, {kept}; lost: the rest, and the final "
+            f"metrics (make room, then 'hil salvage {out}' finishes the records)")
 
 
 def _asked(cfg, closed: bool) -> dict:

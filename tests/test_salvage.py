@@ -1,0 +1,60 @@
+"""A killed run's folder (issue 25): the records trail the run by about a second at most,
+``hil salvage`` (and ``hil export``/``view``/``compare`` by themselves) finish them, and a
+live run's folder is never touched. The script with more kills, on both clocks, is
+benchmarks/kill_run.py."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import kill_run  # noqa: E402
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_lockstep_run_killed_at_a_random_moment_is_salvaged_to_within_a_second(tmp_path, seed):
+    r = kill_run.trial(tmp_path / "run", clock="lockstep", seed=seed)
+    assert r["killed_after_progress"], r          # the kill came during the run, not before or after it
+    assert r["verify_before"] is not None          # rerun refused the killed file as it was
+    assert r["verify_after"] is None, r            # and takes the salvaged one
+    assert r["status"] == "killed" and r["survivors"] == 0, r
+    # recording, bus log and progress each cover all but at most about a second of the others
+    assert r["spread_s"] <= kill_run.ALLOWED_S, r
+    assert r["recording_samples"] > 0 and r["bus_log_frames"] > 0
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["tracking"]["samples"] == r["recording_samples"] and m["verdict"]["passed"] is False
+    assert not list((tmp_path / "run").glob("*.tmp"))
+
+
+def test_a_command_that_opens_a_killed_runs_folder_salvages_it_in_one_line(tmp_path):
+    kill_run.trial(tmp_path / "run", clock="lockstep", seed=3, salvage=False)
+    from hil.records.salvage import killed
+    assert killed(tmp_path / "run")
+    r = subprocess.run([sys.executable, "-m", "hil", "export", str(tmp_path / "run"), "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True, env={**os.environ, "CI": "1"})
+    assert r.returncode == 0, r.stderr
+    notes = [ln for ln in r.stderr.splitlines() if "killed run" in ln]
+    assert len(notes) == 1 and notes[0].startswith("hil export: note:"), r.stderr
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["status"] == "killed"
+    assert not killed(tmp_path / "run")
+    r = subprocess.run([sys.executable, "-m", "hil", "salvage", str(tmp_path / "run")], capture_output=True, text=True)
+    assert r.returncode == 1 and "not a killed one" in r.stderr     # once is enough, and said
+
+
+def test_a_live_runs_folder_is_not_salvaged(tmp_path):
+    from hil.errors import RecordsError
+    from hil.records.salvage import RunLock, killed, salvage
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.json").write_text(json.dumps({"schema": 1, "status": "running", "run": {}}))
+    lock = RunLock(out, owner=True)               # this process: alive
+    try:
+        assert not killed(out)
+        with pytest.raises(RecordsError, match="still running"):
+            salvage(out)
+    finally:
+        lock.release()
+    assert killed(out)                            # let go (as a killed process's lock is): killed
