@@ -58,3 +58,25 @@ def test_a_live_runs_folder_is_not_salvaged(tmp_path):
     finally:
         lock.release()
     assert killed(out)                            # let go (as a killed process's lock is): killed
+
+
+def test_a_resumed_campaign_salvages_its_killed_cases_folder_before_running_it_again(tmp_path, capsys):
+    # a case cut off by a kill: its folder says running, nobody holds it, and results.jsonl
+    # has no line for it. The resume finishes the folder (one note), then runs the case.
+    from hil.campaign import run_campaign
+    camp = tmp_path / "c.toml"
+    camp.write_text('[campaign]\nname = "k"\n[[steps]]\nname = "a"\nkind = "run"\ntemperatures = [23]\n'
+                    'controllers = ["pid"]\nobservers = ["fdesmo"]\nfaults = { none = [] }\n'
+                    'reference = "sine:5:1:6"\nduration_s = 0.3\n')
+    out = tmp_path / "out"
+    run_campaign(camp, out, progress=False)
+    case = next((out / "cases").rglob("metrics.json")).parent
+    (out / "results.jsonl").write_text("")                       # as if killed before its line
+    doc = json.loads((case / "metrics.json").read_text())
+    (case / "metrics.json").write_text(json.dumps({"schema": 1, "status": "running", "run": doc["run"],
+                                                   "progress": {"samples": 500, "run_time_s": 0.2}}))
+    summary = run_campaign(camp, out, progress=True)
+    err = capsys.readouterr().err
+    notes = [ln for ln in err.splitlines() if "killed run" in ln]
+    assert len(notes) == 1 and "it runs again" in notes[0], err
+    assert summary["failed_cases"] == [] and json.loads((case / "metrics.json").read_text())["status"] == "completed"

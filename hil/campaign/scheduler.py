@@ -48,6 +48,7 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
         if stale:
             print(f"campaign {camp.name}: {len(stale)} finished case(s) changed in the file since they ran "
                   f"(e.g. {stale[0].id}); running them again", file=sys.stderr, flush=True)
+    _salvage_killed(out, todo, progress)
     pool, close = make_executor(jobs, executor, len(todo))
     close = close or pool
     waves = _waves(camp.steps)
@@ -83,6 +84,22 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
         print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed in "
               f"{_minutes(time.time() - log.t0)}; report: {out / 'report.md'}", file=sys.stderr, flush=True)
     return summary
+
+
+def _salvage_killed(out: Path, todo, progress: bool) -> None:
+    """A resumed campaign's cases that a kill cut off mid-run: their folders finished as
+    ``hil salvage`` does (hil.records.salvage) before the cases run again, so a folder is
+    never left half-written between the kill and the case's rerun, and the note says which."""
+    from hil.errors import RecordsError
+    from hil.records.salvage import salvage_if_killed
+    for c in todo:
+        folder = out / "cases" / c.id
+        if (folder / "metrics.json").is_file():
+            try:
+                salvage_if_killed(folder, say=(lambda s: print(f"campaign: {s}; it runs again", file=sys.stderr,
+                                                               flush=True)) if progress else (lambda s: None))
+            except RecordsError as e:
+                print(f"campaign: {folder}: {e}", file=sys.stderr, flush=True)
 
 
 def _minutes(s: float) -> str:
