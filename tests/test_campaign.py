@@ -462,3 +462,23 @@ def test_every_shipped_campaign_checks_and_the_p0_sweep_reaches_the_observer(mon
     camp = load(root / "campaigns" / "bumpless.toml")
     assert {c.step: run_config(c.params, Path("/tmp/x")).bumpless for c in camp.cases} == {"bumpless": True,
                                                                                          "no-reset": False}
+
+
+def test_a_campaigns_files_are_found_from_any_folder_and_carried_absolute(tmp_path, monkeypatch):
+    # issue 26: paper.toml's model path was the working folder's, so Dask workers in
+    # another folder failed 4 of its 40 cases after the client's check had passed
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(tmp_path)                    # neither the checkout nor the campaign's folder
+    camp = load(root / "campaigns" / "paper.toml")
+    models = {c.params["model"] for c in camp.cases if "model" in c.params}
+    assert models == {str((root / "models" / "node-psi.toml").resolve())}
+    (tmp_path / "ref.csv").write_text("0,1\n1,2\n")
+    f = tmp_path / "sub" / "c.toml"
+    f.parent.mkdir()
+    f.write_text('[campaign]\nname = "x"\n[[steps]]\nname = "a"\nkind = "run"\ntemperatures = [23]\n'
+                 'controllers = ["pid"]\nreference = "csv:../ref.csv"\nfaults = { none = [] }\n')
+    (case,) = load(f).cases
+    assert case.params["reference"] == "csv:" + str((tmp_path / "ref.csv").resolve())
+    f.write_text(f.read_text().replace("../ref.csv", "nowhere.csv"))
+    with pytest.raises(ConfigError, match="reference: csv:nowhere.csv: no such file"):
+        load(f)

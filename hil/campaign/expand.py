@@ -38,9 +38,12 @@ def _model(step: Step):
         if step.names[model] != "identify":
             raise step.err(f"model: step '{model}' is a {step.names[model]} step, expected identify")
         return None, model
-    if not isinstance(model, str) or not Path(model).is_file():
-        raise step.err(f"model: expected a model file or the name of an earlier identify step, got {model!r}")
-    return str(model), None
+    path = step.file("model", model)
+    if path is None:
+        raise step.err(f"model: expected a model file or the name of an earlier identify step, got {model!r} "
+                       f"(a relative path is the campaign file's folder's, {step.path.parent}, or the working "
+                       "folder's)")
+    return path, None
 
 
 def expand_run(step: Step) -> list[Case]:
@@ -57,7 +60,7 @@ def expand_run(step: Step) -> list[Case]:
                               parse_bus_faults)
     model, needs = _model(step)
     base = {k: st.get(k, defaults.get(k)) for k in setting_keys("run") if k != "model"}
-    base["reference"] = base["reference"] or "paper"
+    base["reference"] = step.csv("reference", base["reference"] or "paper")
     named_bus = "bus_faults" in st
     cases = []
     for t, c, o, (fname, specs), (bname, bspecs), s in product(temps, ctrls, obss, faults.items(),
@@ -84,7 +87,8 @@ def expand_characterize(step: Step) -> list[Case]:
         raise step.err("plant: expected a table of node plant parameters")
     cases = []
     for t, d, s in product(temps, drives, seeds):
-        params = {"controller": "open-loop", "drive": d, "temperature_c": t, "faults": [], "seed": s}
+        params = {"controller": "open-loop", "drive": step.csv("drives", d), "temperature_c": t, "faults": [],
+                  "seed": s}
         for k, v in own.items():
             params[k] = dict(v) if k == "plant" else float(v) if isinstance(v, int) and not isinstance(v, bool) else v
         cases.append(Case(f"{step.name}/{slug(d)}-{t:g}C-s{s}", step.name, "characterize", params))
@@ -129,8 +133,11 @@ def expand_montecarlo(step: Step) -> list[Case]:
         raise step.err(f"cases: expected an integer 1-{V.MAX_CASES}, got {n!r}")
     obss = step.list("observers", str, [o for o in OBSERVERS if o != "none"], default=["fdesmo", "smo"])
     mc_model = st.get("model")
-    if mc_model is not None and (not isinstance(mc_model, str) or not Path(mc_model).is_file()):
-        raise step.err(f"model: expected a model file, got {mc_model!r}")
+    if mc_model is not None:
+        mc_model = step.file("model", mc_model)
+        if mc_model is None:
+            raise step.err(f"model: expected a model file, got {st.get('model')!r} (a relative path is the "
+                           f"campaign file's folder's, {step.path.parent}, or the working folder's)")
     ctrl = st.get("controller", "mpc")
     if ctrl not in CONTROLLERS or ctrl == "open-loop":
         raise step.err(f"controller: expected pid, mpc or fffb, got {ctrl!r}")
@@ -141,7 +148,7 @@ def expand_montecarlo(step: Step) -> list[Case]:
     if when not in ("time", "max", "min"):
         raise step.err(f"when: expected time, max or min, got {when!r}")
     rng = np.random.default_rng([step.seed, 7919])
-    ref = st.get("reference", defaults.get("reference", "paper"))
+    ref = step.csv("reference", st.get("reference", defaults.get("reference", "paper")))
     dur = st.get("duration_s", defaults.get("duration_s"))
     after = st.get("after_fault_s")
     if after is not None and (isinstance(after, bool) or not isinstance(after, (int, float)) or not after > 0):

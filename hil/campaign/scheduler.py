@@ -25,7 +25,7 @@ from hil.jsonio import json_default
 def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: str | None = None,
                  progress: bool = True, retry_failed: bool = False, limits: list[str] | None = None) -> dict:
     camp = load(path, limits)
-    out = Path(out)
+    out = Path(out).absolute()     # the cases' folders go to workers as absolute paths (a Dask worker's cwd is its own)
     from hil import validate as V
     V.writable_folder("--out", out)
     lock = FolderLock(out, camp.name)

@@ -118,6 +118,31 @@ class Step:
     def err(self, msg: str) -> ConfigError:
         return ConfigError(f"{self.path}: {self.where}: {msg}")
 
+    def file(self, key: str, value) -> str | None:
+        """A file the step names (a model, a csv: reference or drive), as an absolute path,
+        or None where there is none. Decision (issue 26: a case ran on a Dask worker in
+        another folder could not find models/node-psi.toml, which the client's check had
+        found): a relative path is the campaign file's folder's, or else the folder the
+        command runs in (where the shipped campaigns' paths were written for); the case
+        carries it absolute, so any worker that sees the same files finds it."""
+        if not isinstance(value, str) or not value:
+            return None
+        p = Path(value).expanduser()
+        for cand in ([p] if p.is_absolute() else [self.path.parent / p, Path.cwd() / p]):
+            if cand.is_file():
+                return str(cand.resolve())
+        return None
+
+    def csv(self, key: str, spec):
+        """``csv:PATH`` with PATH made absolute (``file``); any other spec as it is."""
+        if not isinstance(spec, str) or not spec.startswith("csv:"):
+            return spec
+        path = self.file(key, spec[4:])
+        if path is None:
+            raise self.err(f"{key}: {spec}: no such file (relative paths are the campaign file's folder's "
+                           f"{self.path.parent}, or the working folder's)")
+        return "csv:" + path
+
     def list(self, key, kind=float, allowed=None, default=None) -> list:
         v = self.table.get(key, default)
         if v is None:
