@@ -482,3 +482,68 @@ def test_a_campaigns_files_are_found_from_any_folder_and_carried_absolute(tmp_pa
     f.write_text(f.read_text().replace("../ref.csv", "nowhere.csv"))
     with pytest.raises(ConfigError, match="reference: csv:nowhere.csv: no such file"):
         load(f)
+
+
+def test_an_unknown_executor_is_refused_before_the_folder_is_touched(tmp_path):
+    # issue 26: '--executor foo' was refused after campaign.toml and .campaign.lock were written
+    camp = write(tmp_path, SMALL)
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError, match="--executor: expected a Dask cluster"):
+        run_campaign(camp, out, executor="foo", progress=False)
+    assert not out.exists()
+    with pytest.raises(ConfigError, match="no scheduler file"):
+        run_campaign(camp, out, executor=str(tmp_path / "nowhere.json"), progress=False)
+    assert not out.exists()
+
+
+def test_a_cluster_started_with_dasks_own_cli_runs_a_campaign_from_its_scheduler_file(tmp_path, capsys):
+    # issue 26: Dask's tcp:// addresses and scheduler files (dask-jobqueue, SLURM) were
+    # refused, and a scheduler without workers hung in silence. A real cluster from the
+    # dask CLI: the scheduler first, the campaign waiting (and saying so), then a worker
+    # started in another folder; the results equal a serial run's.
+    pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
+    import subprocess
+    import threading
+    import time
+    dask = Path(sys.executable).with_name("dask")
+    if not dask.exists():
+        pytest.skip("no dask CLI next to this Python")
+    camp = write(tmp_path, SMALL)
+    run_campaign(camp, tmp_path / "serial", progress=False)
+    sched_file = tmp_path / "scheduler.json"
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    sched = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                              "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, env=env)
+    workers = []
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+
+    def start_worker_later():
+        time.sleep(2.0)          # after the campaign has found no worker
+        workers.append(subprocess.Popen([str(dask), "worker", "--scheduler-file", str(sched_file), "--nworkers", "1",
+                                         "--nthreads", "1", "--no-dashboard"], cwd=elsewhere,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+    try:
+        for _ in range(300):
+            if sched_file.exists() and sched_file.stat().st_size:
+                break
+            time.sleep(0.1)
+        th = threading.Thread(target=start_worker_later)
+        th.start()
+        run_campaign(camp, tmp_path / "dask", executor=f"scheduler-file:{sched_file}", progress=True)
+        th.join()
+    finally:
+        for p in workers + [sched]:
+            p.terminate()
+        for p in workers + [sched]:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    err = capsys.readouterr().err
+    assert "has no worker yet" in err and "dask worker" in err, err
+    load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
+                             .splitlines())
+    assert load_("serial") == load_("dask")

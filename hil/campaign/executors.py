@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import CancelledError, ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 
 from hil.errors import ConfigError, HilError
@@ -21,28 +21,110 @@ from hil.errors import ConfigError, HilError
 WORKER_CASES = 200
 
 
+EXECUTOR_HELP = ("a Dask cluster: dask://HOST:PORT or Dask's own tcp://HOST:PORT or tls://HOST:PORT (TLS as "
+                 "the Dask configuration sets it), or the scheduler file a cluster wrote (dask scheduler "
+                 "--scheduler-file, dask-jobqueue): scheduler-file:PATH or PATH.json")
+
+
+def dask_address(executor: str) -> dict:
+    """``--executor`` as the arguments of ``distributed.Client``: refused (ConfigError,
+    before the campaign touches its folder) unless it is one of EXECUTOR_HELP's forms."""
+    from pathlib import Path
+    if executor.startswith("dask://"):
+        return {"address": "tcp://" + executor[len("dask://"):]}
+    if executor.startswith(("tcp://", "tls://")):
+        return {"address": executor}
+    path = executor[len("scheduler-file:"):] if executor.startswith("scheduler-file:") else (
+        executor if executor.endswith(".json") else None)
+    if path is not None:
+        if not Path(path).is_file():
+            raise ConfigError(f"--executor {executor}: no scheduler file at {path}")
+        return {"scheduler_file": path}
+    raise ConfigError(f"--executor: expected {EXECUTOR_HELP}; got {executor!r}")
+
+
+#: seconds between the notes while a scheduler has no worker
+WAIT_NOTE_S = 15.0
+
+
 def make_executor(jobs: int, executor: str | None, n_cases: int = 0):
     """A concurrent.futures-like executor: local processes, or a Dask cluster (None: run
     the cases in this process)."""
     if executor:
-        if not executor.startswith("dask://"):
-            raise ConfigError(f"--executor: expected dask://HOST:PORT, got {executor!r}")
+        kw = dask_address(executor)
         try:
             from distributed import Client
         except ImportError:
             raise HilError("--executor dask://: needs the 'distributed' package (pip install -e '.[dask]')") from None
-        addr = "tcp://" + executor[len("dask://"):]
+        where = kw.get("address") or kw["scheduler_file"]
         try:
-            client = Client(addr, timeout=10)
+            client = Client(**kw, timeout=10)
         except OSError as e:
-            raise HilError(f"cannot reach the Dask scheduler at {addr}: {e}") from None
+            raise HilError(f"cannot reach the Dask scheduler at {where}: {e}") from None
         except Exception as e:   # something answered, but not a Dask scheduler
-            raise HilError(f"--executor {executor}: {addr} did not answer as a Dask scheduler "
+            raise HilError(f"--executor {executor}: {where} did not answer as a Dask scheduler "
                            f"({type(e).__name__}: {str(e)[:120]})") from None
-        return client.get_executor(pure=False), client.close
+        pool = DaskPool(client, where)
+        pool.wait_for_workers()
+        return pool, client.close
     if jobs <= 1 and n_cases <= WORKER_CASES:
         return None, lambda: None
     return LocalPool(max(jobs, 1)), None
+
+
+class DaskPool:
+    """The cases on a Dask cluster: each a task named by its case id (the dashboard lists
+    them so), a scheduler without workers said every WAIT_NOTE_S instead of a silent wait,
+    and a scheduler that goes away one HilError with how to resume."""
+
+    def __init__(self, client, where: str):
+        self.client, self.where = client, where
+
+    def dashboard(self) -> str | None:
+        try:
+            return self.client.dashboard_link
+        except Exception:
+            return None
+
+    def wait_for_workers(self) -> None:
+        import time
+        t0 = time.monotonic()
+        while not self.client.scheduler_info().get("workers"):
+            print(f"campaign: the Dask scheduler at {self.where} has no worker yet ({time.monotonic() - t0:.0f} s); "
+                  f"start one: dask worker {self.client.scheduler.address}", file=sys.stderr, flush=True)
+            try:
+                self.client.wait_for_workers(1, timeout=WAIT_NOTE_S)
+            except (TimeoutError, OSError):
+                continue
+            except Exception as e:
+                if type(e).__name__ != "TimeoutError":
+                    raise HilError(f"the Dask scheduler at {self.where}: {type(e).__name__}: {e}") from None
+
+    def submit(self, fn, *args, key: str | None = None):
+        import uuid
+        return self.client.submit(fn, *args, pure=False,
+                                  key=f"{key or getattr(fn, '__name__', 'task')}-{uuid.uuid4().hex[:8]}")
+
+    def results(self, fn, payloads):
+        from distributed import as_completed as dask_completed
+        futs = [self.submit(fn, *p, key=_case_key(p)) for p in payloads]
+        try:
+            for f in dask_completed(futs):
+                yield f.result()
+        except (OSError, CancelledError) as e:
+            raise HilError(f"the Dask scheduler at {self.where} went away ({type(e).__name__}); the cases that "
+                           "finished are kept: the same command resumes the campaign") from None
+        except Exception as e:
+            if type(e).__module__.startswith("distributed") or "Cancelled" in type(e).__name__:
+                raise HilError(f"the Dask cluster at {self.where} failed ({type(e).__name__}: {str(e)[:120]}); the "
+                               "cases that finished are kept: the same command resumes the campaign") from None
+            raise
+
+
+def _case_key(payload) -> str:
+    """A Dask key from a case's id ("tracking/mpc-fdesmo-40C-paper-s0" -> "tracking.mpc-...")."""
+    case = payload[0] if payload and isinstance(payload[0], dict) else {}
+    return str(case.get("id", "case")).replace("/", ".")
 
 
 class LocalPool:
@@ -120,4 +202,6 @@ def results_of(pool, fn, payloads):
     """The results of ``fn(*payload)`` for every payload on ``pool``, as they finish."""
     if isinstance(pool, LocalPool):
         return pool.map_unordered(fn, payloads)
+    if isinstance(pool, DaskPool):
+        return pool.results(fn, payloads)
     return (f.result() for f in as_completed([pool.submit(fn, *p) for p in payloads]))

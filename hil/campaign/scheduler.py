@@ -27,6 +27,9 @@ def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: 
     camp = load(path, limits)
     out = Path(out).absolute()     # the cases' folders go to workers as absolute paths (a Dask worker's cwd is its own)
     from hil import validate as V
+    if executor:
+        from hil.campaign.executors import dask_address
+        dask_address(executor)          # refused before the folder is touched
     V.writable_folder("--out", out)
     lock = FolderLock(out, camp.name)
     try:
@@ -51,6 +54,10 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
     _salvage_killed(out, todo, progress)
     pool, close = make_executor(jobs, executor, len(todo))
     close = close or pool
+    dash = getattr(pool, "dashboard", lambda: None)()
+    if progress and dash:
+        print(f"campaign {camp.name}: the Dask dashboard: {dash} (each case's task is named by its id)",
+              file=sys.stderr, flush=True)
     waves = _waves(camp.steps)
     try:
         for i_wave, wave in enumerate(waves):

@@ -11,7 +11,8 @@ def add_parser(sub) -> None:
     r.add_argument("file", help="campaign TOML file, e.g. campaigns/paper.toml")
     r.add_argument("--out", required=True, help="campaign folder (resume: the same folder)")
     r.add_argument("--jobs", type=int, default=1, help="parallel cases on local processes (default 1)")
-    r.add_argument("--executor", default=None, help="dask://HOST:PORT to run the cases on a Dask cluster")
+    from hil.campaign.executors import EXECUTOR_HELP
+    r.add_argument("--executor", default=None, metavar="ADDRESS", help="run the cases on " + EXECUTOR_HELP)
     r.add_argument("--retry-failed", action="store_true", help="run failed cases again")
     r.add_argument("--limit", action="append", default=None, metavar="EXPR",
                    help="a limit checked into every run case's verdict (repeatable; as hil run --limit, added to "
