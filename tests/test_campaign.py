@@ -123,23 +123,32 @@ def _recording_names(path):
     return names
 
 
-def test_hil_view_of_a_campaign_opens_one_file_with_every_case_named(tmp_path, capsys):
+def test_hil_view_of_a_campaign_serves_its_cases_as_one_catalog_dataset(tmp_path, capsys):
+    # issue 25: the merged cases.rrd did not open in rerun 0.41's viewer ("Data source
+    # finished without loading a recording"). A campaign is now a dataset of rerun's
+    # catalog server, one segment per case recording, each named by its case id (seen in
+    # the web viewer: the dataset's table lists every case). The folder it serves holds the
+    # case recordings themselves (hard links: rerun's server follows no symlink).
     from hil.cli import main as cli_main
     out = tmp_path / "out"
     run_campaign(write(tmp_path, SMALL), out, progress=False)
     assert cli_main(["view", "--print-only", str(out)]) == 0
-    assert capsys.readouterr().out.strip() == f"rerun {out / 'cases.rrd'}"     # one path, not one per case
-    names = sorted(_recording_names(out / "cases.rrd"))
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith(f"rerun server --host 127.0.0.1 -p 51234 -d out={out / 'view'}")
+    assert lines[1] == "rerun rerun+http://127.0.0.1:51234"
+    served = sorted((out / "view").iterdir())
+    cases = sorted((out / "cases" / "runs").glob("*/run.rrd"))
+    assert len(served) == len(cases) == 2 and not any(f.is_symlink() for f in served)
+    assert {f.stat().st_ino for f in served} == {c.stat().st_ino for c in cases}     # the same files, no copies
+    names = sorted(n for f in served for n in _recording_names(f))
     assert [n.split(":")[0] for n in names] == ["runs/pid-fdesmo-23C-one-s0", "runs/pid-fdesmo-40C-one-s0"]
     assert "pid+fdesmo 40°C seed 0" in names[1]
-    before = (out / "cases.rrd").stat().st_mtime_ns
-    assert cli_main(["view", "--print-only", str(out)]) == 0          # up to date: not merged again
-    assert "merging" not in capsys.readouterr().err and (out / "cases.rrd").stat().st_mtime_ns == before
-    case = out / "cases" / "runs" / "pid-fdesmo-23C-one-s0" / "run.rrd"
-    os.utime(case, ns=(before + 10**9, before + 10**9))                  # a case rerun after the merge
-    assert cli_main(["view", "--print-only", str(out)]) == 0
-    assert "merging 2 case recordings" in capsys.readouterr().err
-    assert len(_recording_names(out / "cases.rrd")) == 2
+    import rerun as rr
+    server = rr.server.Server(host="127.0.0.1", datasets={"out": str(out / "view")})    # what hil view starts
+    try:
+        assert server.is_running() and server.url().startswith("rerun+http://127.0.0.1:")
+    finally:
+        server.shutdown()
 
 
 def test_identify_then_control_in_one_campaign_file(tmp_path):

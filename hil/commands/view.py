@@ -1,9 +1,15 @@
 """``hil view PATH...``: open run recordings in the rerun viewer.
 
-A campaign folder (one with results.jsonl) opens as one file, ``CAMPAIGN/cases.rrd``:
-its cases' recordings merged with ``rerun rrd merge``, each still its own recording,
-listed in the viewer by its case id. It is written on first view and
-again whenever a case's recording is newer."""
+A campaign folder (one with results.jsonl) opens as a dataset of rerun's catalog, one
+segment per case, each its own recording named by its case id and selectable (decision,
+issue 25: the cases merged into one file, ``rerun rrd merge``, which rerun 0.41's viewer
+refused with "Data source finished without loading a recording", natively and in the
+web viewer; so did the case files passed to it together). ``CAMPAIGN/view/`` holds a
+hard link to every case's recording (rerun's server follows no symlink; a copy where
+links cannot be made, a salvaged copy for a recording a kill cut); ``hil view`` serves
+it with rerun's catalog server on loopback (``rr.server.Server``) for as long as the
+viewer it starts is open, and ``--print-only`` prints the two commands that do the same
+(``rerun server -d NAME=CAMPAIGN/view``, then ``rerun rerun+http://...``)."""
 from __future__ import annotations
 
 import os
@@ -23,7 +29,8 @@ def add_parser(sub) -> None:
     p.set_defaults(func=main)
 
 
-MERGED = "cases.rrd"
+VIEW = "view"
+CATALOG_PORT = 51234     # rerun server's own default, for the printed commands
 
 
 def campaign_cases(folder: Path) -> list[Path]:
@@ -41,31 +48,29 @@ def campaign_cases(folder: Path) -> list[Path]:
     return files
 
 
-def campaign_recording(folder: Path, rerun: str) -> Path:
-    """``folder/cases.rrd``, (re)written from the cases' recordings when missing or older
-    than one of them. Cases cut by a kill are merged up to their last complete message."""
-    from hil.records.readback import recording_problem
+def campaign_view(folder: Path) -> Path:
+    """``folder/view``, (re)made: a link per case recording named by its case id, or a
+    salvaged copy of a recording a kill cut inside a message."""
+    from hil.campaign.schema import slug
+    from hil.records.readback import recording_problem, salvage_recording
     cases = campaign_cases(folder)
     if not cases:
         raise ConfigError(f"{folder}: a campaign folder without case recordings (results.jsonl lists none "
                           f"with a run.rrd)")
-    merged = folder / MERGED
-    if merged.is_file() and merged.stat().st_mtime >= max(c.stat().st_mtime for c in cases):
-        return merged
-    print(f"hil view: merging {len(cases)} case recordings of {folder} into {merged}", file=sys.stderr)
-    tmp = merged.with_suffix(".rrd.part")
-    cmd = [rerun, "rrd", "merge", *(["--continue-on-error"] if any(recording_problem(c) for c in cases) else []),
-           *map(str, cases), "-o", str(tmp)]
-    try:
-        res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "RERUN_LOG": "warn"})
-    except OSError as e:
-        raise ConfigError(f"{folder}: could not run 'rerun rrd merge' ({e})") from None
-    if res.returncode != 0 or not tmp.is_file():
-        tmp.unlink(missing_ok=True)
-        raise ConfigError(f"{folder}: 'rerun rrd merge' of the case recordings failed: "
-                          f"{(res.stderr or res.stdout).strip().splitlines()[-1:] or res.returncode}")
-    tmp.replace(merged)
-    return merged
+    view = folder / VIEW
+    if view.exists():
+        shutil.rmtree(view)
+    view.mkdir()
+    for i, rrd in enumerate(cases):
+        name = view / f"{i:05d}-{slug(rrd.parent.relative_to(folder / 'cases'))}.rrd"
+        if recording_problem(rrd):
+            salvage_recording(rrd, name)
+        else:
+            try:
+                os.link(rrd, name)       # a hard link (rerun's server does not follow symlinks): no copy
+            except OSError:
+                shutil.copy2(rrd, name)
+    return view
 
 
 def _rerun() -> str:
@@ -77,10 +82,10 @@ def collect(paths) -> list[Path]:
     files = []
     for p in map(Path, paths):
         if p.is_dir() and (p / "results.jsonl").is_file():
-            files.append(campaign_recording(p, _rerun()))
+            files.append(campaign_view(p))
         elif p.is_dir():
             salvage_if_killed(p, say=lambda s: print(f"hil view: {s}", file=sys.stderr))
-            found = sorted(f for f in p.rglob("*.rrd") if f.name != MERGED)
+            found = sorted(p.rglob("*.rrd"))
             if not found:
                 raise ConfigError(f"{p}: no .rrd recordings in this folder")
             files += found
@@ -93,15 +98,21 @@ def collect(paths) -> list[Path]:
 
 def main(args) -> int:
     from hil.records.readback import recording_problem, salvage_recording
-    files = collect(args.paths)
+    paths = collect(args.paths)
+    datasets = {f.parent.name: f for f in paths if f.is_dir()}     # campaign views: NAME -> folder
+    files = [f for f in paths if not f.is_dir()]
     # a run killed while rerun was writing ends inside a message, and the viewer refuses
     # the whole file: open a copy of its complete messages instead (in a folder that
     # lives as long as the viewer), and say so
     cut = [f for f in files if recording_problem(f)]
     rerun = _rerun()
-    advice = "\n  ".join([f"rerun rrd merge --continue-on-error {f} -o {f.with_suffix('.salvaged.rrd')}" for f in cut]
-                         + ["rerun " + " ".join(str(f.with_suffix(".salvaged.rrd") if f in cut else f)
-                                                for f in files)])
+    url = f"rerun+http://127.0.0.1:{CATALOG_PORT}"
+    advice = "\n  ".join(
+        [f"rerun rrd merge --continue-on-error {f} -o {f.with_suffix('.salvaged.rrd')}" for f in cut]
+        + ([f"rerun server --host 127.0.0.1 -p {CATALOG_PORT} " + " ".join(f"-d {n}={d}" for n, d in datasets.items())
+            + "   # the campaign's catalog: leave it running"] if datasets else [])
+        + ["rerun " + " ".join([url] * bool(datasets) + [str(f.with_suffix(".salvaged.rrd") if f in cut else f)
+                                                        for f in files])])
     if args.print_only:
         print(advice.replace("\n  ", "\n"))
         return 0
@@ -111,18 +122,28 @@ def main(args) -> int:
         print(f"hil view: no display here (DISPLAY and WAYLAND_DISPLAY are unset), so the viewer cannot open.\n"
               f"Run this where a display is available:\n  {advice}", file=sys.stderr)
         return 1
+    server = None
     with tempfile.TemporaryDirectory(prefix="hil-view-") as tmp:
-        opened = list(files)
+        opened = list(map(str, files))
         for i, f in enumerate(cut):
-            opened[files.index(f)] = fixed = salvage_recording(f, Path(tmp) / f"{i}-{f.name}")
+            opened[files.index(f)] = str(fixed := salvage_recording(f, Path(tmp) / f"{i}-{f.name}"))
             print(f"hil view: {f} ends inside a message (the run was killed while it was being written); "
                   f"opening its complete messages ({fixed})", file=sys.stderr)
         try:
-            rc = subprocess.Popen([rerun, *map(str, opened)]).wait()
+            if datasets:
+                import rerun as rr
+                server = rr.server.Server(host="127.0.0.1", datasets={n: str(d) for n, d in datasets.items()})
+                opened.insert(0, server.url())
+                print(f"hil view: the campaign's cases as a catalog dataset at {server.url()}: pick a case in its "
+                      f"table", file=sys.stderr)
+            rc = subprocess.Popen([rerun, *opened]).wait()
         except OSError as e:
             print(f"hil view: could not start the rerun viewer ({e}).\nRun this where a display is available:\n  "
                   f"{advice}", file=sys.stderr)
             return 1
+        finally:
+            if server is not None:
+                server.shutdown()
     if rc != 0:
         print(f"hil view: the rerun viewer exited with code {rc} (no display here?).\nRun this where a display "
               f"is available:\n  {advice}", file=sys.stderr)
