@@ -13,8 +13,10 @@ threads. Code that imports the packages directly keeps its own setting.
 
 rerun's file sink (decision, issue 25): its own log lines ("Failed to write log stream
 to run.rrd: No space left on device") came before the bench's and said less; the command
-turns that crate's logging off (``RUST_LOG=re_log_encoding=off`` unless the user set
-RUST_LOG) and the bench says in one line what was kept and what was lost.
+turns the file sink's and the recording stream's logging off and keeps the rest of
+rerun's at warnings (``RUST_LOG=warn,re_log_encoding=off,re_sdk::recording_stream=off``
+unless the user set RUST_LOG), and the bench says in one line what was kept and what
+was lost (the bench checks its records itself, and a test runs rerun in strict mode).
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ import os
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
-os.environ.setdefault("RUST_LOG", "re_log_encoding=off")
+os.environ.setdefault("RUST_LOG", "warn,re_log_encoding=off,re_sdk::recording_stream=off")
 
 import argparse  # noqa: E402
 import importlib  # noqa: E402
