@@ -505,14 +505,14 @@ def test_an_unknown_executor_is_refused_before_the_folder_is_touched(tmp_path):
     assert not out.exists()
 
 
-def test_a_cluster_started_with_dasks_own_cli_runs_a_campaign_from_its_scheduler_file(tmp_path, capsys):
+def test_a_cluster_started_with_dasks_own_cli_runs_a_campaign_from_its_scheduler_file(tmp_path, capsys,
+                                                                                      monkeypatch):
     # issue 26: Dask's tcp:// addresses and scheduler files (dask-jobqueue, SLURM) were
     # refused, and a scheduler without workers hung in silence. A real cluster from the
     # dask CLI: the scheduler first, the campaign waiting (and saying so), then a worker
     # started in another folder; the results equal a serial run's.
     pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
     import subprocess
-    import threading
     import time
     dask = Path(sys.executable).with_name("dask")
     if not dask.exists():
@@ -528,20 +528,23 @@ def test_a_cluster_started_with_dasks_own_cli_runs_a_campaign_from_its_scheduler
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
 
-    def start_worker_later():
-        time.sleep(2.0)          # after the campaign has found no worker
-        workers.append(subprocess.Popen([str(dask), "worker", "--scheduler-file", str(sched_file), "--nworkers", "1",
-                                         "--nthreads", "1", "--no-dashboard"], cwd=elsewhere,
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+    import distributed
+    real_wait = distributed.Client.wait_for_workers
+
+    def wait_then_start_a_worker(client, *a, **kw):
+        # called once the campaign has found no worker and said so: the worker starts now
+        if not workers:
+            workers.append(subprocess.Popen([str(dask), "worker", "--scheduler-file", str(sched_file), "--nworkers",
+                                             "1", "--nthreads", "1", "--no-dashboard"], cwd=elsewhere,
+                                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        return real_wait(client, *a, **kw)
+    monkeypatch.setattr(distributed.Client, "wait_for_workers", wait_then_start_a_worker)
     try:
         for _ in range(300):
             if sched_file.exists() and sched_file.stat().st_size:
                 break
             time.sleep(0.1)
-        th = threading.Thread(target=start_worker_later)
-        th.start()
         run_campaign(camp, tmp_path / "dask", executor=f"scheduler-file:{sched_file}", progress=True)
-        th.join()
     finally:
         for p in workers + [sched]:
             p.terminate()

@@ -13,7 +13,6 @@ temperatures and the fault markers.
 from __future__ import annotations
 
 import bisect
-import time
 from pathlib import Path
 
 import numpy as np
@@ -145,7 +144,6 @@ class RerunRecorder:
         self._temps: list[tuple[float, float, float, float]] = []
         self._events: list[tuple[float, int, str, str]] = []     # (t, order, level, text), sorted
         self._events_new = False
-        self._flushed_at = time.monotonic()
 
     def _styles(self) -> None:
         rr, rec = self.rr, self.rec
@@ -232,13 +230,7 @@ class RerunRecorder:
             self._temps.clear()
         if self._events_new:
             self._events_table()
-        now = time.monotonic()
-        if force:
-            rec.flush(timeout_sec=10.0)
-            self._flushed_at = now
-        else:
-            rec.flush(timeout_sec=0.0)   # 0: start the flush, do not wait for it
-            self._flushed_at = now
+        rec.flush(timeout_sec=10.0 if force else 0.0)   # 0: start the flush, do not wait for it
 
     def close(self) -> None:
         self.flush()
