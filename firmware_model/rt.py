@@ -129,6 +129,19 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+def stop_process(proc, grace_s: float = 5.0) -> None:
+    """End a child ``subprocess.Popen``: SIGTERM, then SIGKILL if it has not exited
+    after ``grace_s``; reaped either way."""
+    import subprocess
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(grace_s)
+
+
 def die_with_parent(parent: int | None = None) -> bool:
     """Linux: ask the kernel to send SIGTERM to this process when its parent dies, so a
     child the bench started never outlives it (also after kill -9 of the bench).

@@ -20,12 +20,22 @@ import tempfile
 from pathlib import Path
 
 from hil.errors import ConfigError
+from hil.records.web import WEB_PORT
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("view", help="open run.rrd recordings (files or run folders) in the rerun viewer")
     p.add_argument("paths", nargs="+", help="run.rrd files, run folders or campaign folders")
     p.add_argument("--print-only", action="store_true", help="only print the viewer command")
+    p.add_argument("--web", action="store_true",
+                   help="serve the recordings with rerun's web viewer and print the page's URL, for a browser "
+                        "on another machine (a headless bench), until Ctrl-C")
+    p.add_argument("--port", type=int, default=WEB_PORT,
+                   help=f"--web: the page's HTTP port (default {WEB_PORT}, rerun's); the recordings' gRPC port is "
+                        f"the next one, a campaign's catalog the one after")
+    p.add_argument("--bind", default="127.0.0.1",
+                   help="--web: the address to listen on (default 127.0.0.1: reach it with the printed ssh -L line; "
+                        "0.0.0.0 serves the recordings to anyone who can reach this machine)")
     p.set_defaults(func=main)
 
 
@@ -116,6 +126,8 @@ def main(args) -> int:
     if args.print_only:
         print(advice.replace("\n  ", "\n"))
         return 0
+    if args.web:
+        return serve_web(files, cut, datasets, args)
     if sys.platform.startswith("linux") and not any(os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY",
                                                                                  "WAYLAND_SOCKET")):
         # no display to open a window on: say so plainly instead of the viewer's own log lines
@@ -143,8 +155,74 @@ def main(args) -> int:
             return 1
         finally:
             if server is not None:
-                server.shutdown()
+                _shutdown(server)
     if rc != 0:
         print(f"hil view: the rerun viewer exited with code {rc} (no display here?).\nRun this where a display "
               f"is available:\n  {advice}", file=sys.stderr)
     return rc
+
+
+def serve_web(files: list[Path], cut: list[Path], datasets: dict[str, Path], args) -> int:
+    """``hil view --web``: rerun's web viewer serving ``files`` (killed ones salvaged
+    first) and the campaigns' catalog, until Ctrl-C or SIGTERM (exit 0: that is how
+    serving ends). The page, the ssh tunnel and the native viewer's line are printed."""
+    import signal
+
+    from hil.records.readback import salvage_recording
+    from hil.records.web import ServeError, check_port, serve
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, stop)
+    catalog = None
+    with tempfile.TemporaryDirectory(prefix="hil-view-") as tmp:
+        opened = list(files)
+        for i, f in enumerate(cut):
+            opened[files.index(f)] = salvage_recording(f, Path(tmp) / f"{i}-{f.name}")
+            print(f"hil view: {f} ends inside a message (the run was killed while it was being written); "
+                  f"serving its complete messages", file=sys.stderr)
+        served = None
+        try:
+            urls, ports = [], []
+            if datasets:
+                import rerun as rr
+                port = args.port + 2
+                check_port(args.bind, port, "--port (a campaign's catalog is on the port after next)")
+                catalog = rr.server.Server(host=args.bind, port=port, datasets={n: str(d) for n, d in datasets.items()})
+                from hil.records.web import _url_host, page_host
+                urls.append(f"rerun+http://{_url_host(page_host(args.bind))}:{port}")
+                ports.append(port)
+            served = serve(opened, urls=urls, other_ports=ports, bind=args.bind, web_port=args.port,
+                           log=Path(tmp) / "rerun.log")
+            what = " and ".join(filter(None, [f"{len(opened)} recording(s)" if opened else "",
+                                              f"{len(datasets)} campaign(s) as a catalog dataset (pick a case in "
+                                              f"its table)" if datasets else ""]))
+            print(f"hil view: serving {what} with rerun's web viewer; open in a browser:\n  {served.url}\n"
+                  f"from another machine (bound to {args.bind}): {served.tunnel()}, then the same URL there"
+                  + (f"\na native viewer instead: rerun rerun+http://127.0.0.1:{served.grpc_port}/proxy"
+                     if served.grpc_port else "")
+                  + "\nCtrl-C stops serving.", flush=True)
+            served.proc.wait()
+            print(f"hil view: rerun's web server exited with code {served.proc.returncode}", file=sys.stderr)
+            return 1
+        except ServeError as e:
+            print(f"hil view: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            return 0
+        finally:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            if served is not None:
+                served.stop()
+            if catalog is not None:
+                _shutdown(catalog)
+
+
+def _shutdown(catalog, wait_s: float = 3.0) -> None:
+    """Stop the catalog server without waiting on its clients: rerun's shutdown waits for
+    every open connection to end, and a browser left on the page never ends its own
+    (hil view hung on SIGTERM with a page open). Past ``wait_s`` the process's exit ends it."""
+    import threading
+    t = threading.Thread(target=catalog.shutdown, daemon=True)
+    t.start()
+    t.join(wait_s)

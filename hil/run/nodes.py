@@ -23,7 +23,7 @@ import subprocess
 import sys
 import time
 
-from firmware_model.rt import PARENT_ENV
+from firmware_model.rt import PARENT_ENV, stop_process
 
 from hil.interfaces.spec import BusSpec, open_bus
 from hil.errors import HilError
@@ -129,13 +129,7 @@ class NodeProcess:
         """Stop the node process (SIGTERM, then SIGKILL after 5 s); returns its stderr."""
         if self.sim is not None:
             self.sim.close()
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        stop_process(self.proc)
         err = b""
         try:
             err = self.proc.stderr.read() or b""
