@@ -7,7 +7,11 @@ of its own, paced at 2.5 kHz, on hil-ipc), for ``--duration`` s each:
 * bare: a pacing loop that answers every reading at once with a fixed command (no
   controller, no records): what the machine, the node and the transport allow;
 * bench: ``hil run --realtime`` itself, MPC + FDeSMO with records on (run.rrd and the BLF
-  log written by its writer process), two breakdowns.
+  log written by its writer process), two breakdowns;
+* live: the same run streaming its recording to a viewer while it runs (``hil run
+  --connect``; the viewer is rerun itself taking the stream and saving it, on loopback),
+  unless ``--no-live``. Target (issue 27): misses at most 1.2x the bench's without it,
+  p99 latency under 150 µs.
 
 Each with normal scheduling (SCHED_OTHER) and with SCHED_FIFO (where permitted: root or
 CAP_SYS_NICE), bench and node pinned to CPUs of their own when there are two. Rounds
@@ -182,16 +186,53 @@ def bare(duration_s: float, sched: str) -> dict:
             "miss_events": miss_events(np.array(missed)), "hygiene": hyg.report}
 
 
-def bench(duration_s: float, sched: str) -> dict:
-    """hil run --realtime: MPC + FDeSMO, records on."""
+def bench(duration_s: float, sched: str, live: str | None = None) -> dict:
+    """hil run --realtime: MPC + FDeSMO, records on; with ``live``, streamed to that viewer too."""
     with tempfile.TemporaryDirectory() as d:
         m = run(RunConfig(clock="realtime", controller="mpc", observer="fdesmo", reference="sine:2:0.7:6.3",
                           duration_s=duration_s, faults=[f"3@{0.3 * duration_s:g}", f"5@{0.7 * duration_s:g}"],
-                          out=d, progress=False, sched=sched, max_miss_rate=1.0))
+                          out=d, progress=False, sched=sched, max_miss_rate=1.0, live=live))
     lat = m["timing"]["latency_us"] or {}
     return {"samples": m["timing"]["steps"], "misses": m["node"]["late_commands"], "status": m["status"],
             "error": m["error"], "latency": lat, "bench_misses": m["timing"]["deadline_misses"],
             "node_timer": m["node"].get("timer"), "hygiene": (m["timing"].get("hygiene") or {}).get("bench")}
+
+
+class Viewer:
+    """A live viewer for the ``live`` side: rerun itself taking the stream on a port and
+    writing what it receives to a scratch file (what a viewer on the laptop does, minus
+    the drawing), for as long as the benchmark runs. At SCHED_IDLE: a user's viewer is
+    on another machine, or (``hil run --serve``) rerun's server, which the bench starts
+    at SCHED_IDLE too."""
+
+    def __enter__(self):
+        import socket
+        import subprocess
+
+        from hil.records.web import idle_priority, rerun_executable
+        self.dir = tempfile.TemporaryDirectory()
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.proc = subprocess.Popen([rerun_executable(), "--port", str(port), "--save", f"{self.dir.name}/got.rrd"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     env=dict(os.environ, RERUN_ANALYTICS="0"), preexec_fn=idle_priority)
+        self.url = f"rerun+http://127.0.0.1:{port}/proxy"
+        for _ in range(200):
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    return self
+            time.sleep(0.1)
+        raise SystemExit("bench_realtime: the live viewer (rerun --save) never listened")
+
+    def received_bytes(self) -> int:
+        p = Path(self.dir.name) / "got.rrd"
+        return p.stat().st_size if p.exists() else 0
+
+    def __exit__(self, *exc):
+        from firmware_model.rt import stop_process
+        stop_process(self.proc)
+        self.dir.cleanup()
 
 
 def _pct(us: np.ndarray) -> dict:
@@ -380,6 +421,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=quick(2, 1), help="alternated rounds per mode (default 2)")
     ap.add_argument("--modes", default=quick("other,fifo", "other"), help="scheduling modes (default other,fifo)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--no-live", dest="live", action="store_false",
+                    help="without the live side (hil run --realtime streaming to a viewer, issue 27)")
     ap.add_argument("--soak", type=float, nargs="?", const=600.0, default=None, metavar="SECONDS",
                     help="soak: the bare loop and then the bench for SECONDS each (default 600; see the module doc)")
     ap.add_argument("--soak-bare", type=float, default=None, help=argparse.SUPPRESS)   # one soak side's process
@@ -401,17 +444,25 @@ def main() -> None:
                                                indent=1))
         return
     results = {}
-    for mode in a.modes.split(","):
-        rs = {"bare": [], "bench": []}
-        for _ in range(a.rounds):
-            rs["bare"].append(bare(a.duration, mode))
-            rs["bench"].append(bench(a.duration, mode))
-        results[mode] = rs
+    sides = ("bare", "bench", "live") if a.live else ("bare", "bench")
+    from contextlib import nullcontext
+    with Viewer() if a.live else nullcontext() as viewer:
+        for mode in a.modes.split(","):
+            rs = {side: [] for side in sides}
+            for _ in range(a.rounds):
+                rs["bare"].append(bare(a.duration, mode))
+                rs["bench"].append(bench(a.duration, mode))
+                if a.live:
+                    before = viewer.received_bytes()
+                    rs["live"].append(bench(a.duration, mode, live=viewer.url))
+                    time.sleep(1.0)        # rerun --save writes what it got within about a second
+                    rs["live"][-1]["received_bytes"] = viewer.received_bytes() - before
+            results[mode] = rs
     rows = []
     summary = {}
     for mode, rs in results.items():
         per = {}
-        for side in ("bare", "bench"):
+        for side in sides:
             r = rs[side]
             m10k = [1e4 * x["misses"] / max(x["samples"], 1) for x in r]
             lat = [x["latency"] for x in r if x["latency"]]
@@ -421,18 +472,27 @@ def main() -> None:
                          "max": max(x["max"] for x in lat) if lat else None,
                          "sched": (r[0].get("hygiene") or {}).get("sched")}
         ratio = per["bench"]["misses_per_1e4"] / max(per["bare"]["misses_per_1e4"], 0.5)
-        for side in ("bare", "bench"):
+        live_ratio = (per["live"]["misses_per_1e4"] / max(per["bench"]["misses_per_1e4"], 0.5)) if a.live else None
+        for side in sides:
             p = per[side]
+            vs = {"bench": f"{ratio:.2f} (bench/bare)", "live": f"{live_ratio:.2f} (live/bench)" if a.live else ""}
             rows.append([mode, side, p["sched"], f"{p['misses_per_1e4']:.1f}",
                          " ".join(f"{x:.0f}" for x in p["all"]),
                          f"{p['p50']:.0f}" if p["p50"] else "-", f"{p['p99']:.0f}" if p["p99"] else "-",
-                         f"{p['max']:.0f}" if p["max"] else "-", f"{ratio:.2f}" if side == "bench" else ""])
-        summary[mode] = {**per, "ratio": ratio}
+                         f"{p['max']:.0f}" if p["max"] else "-", vs.get(side, "")])
+        summary[mode] = {**per, "ratio": ratio, "live_ratio": live_ratio}
+        if a.live:
+            got = [x.get("received_bytes", 0) for x in rs["live"]]
+            summary[mode]["live_received_bytes"] = got
+            if not all(got):
+                print(f"bench_realtime: the live viewer received nothing in a round ({got}): the live side is void")
     print(table(rows, ["mode", "side", "scheduling", "misses/1e4 (median)", "per round", "p50 µs", "p99 µs", "max µs",
-                       "bench/bare"]))
+                       "ratio"]))
     print(f"\n{a.rounds} alternated rounds of {a.duration:g} s per side and mode; misses: the node's count of samples "
           "with no new command; latency: reading received -> command sent in the bench process; the ratio uses the "
-          "medians (a bare median of 0 counts as 0.5). Targets: bench/bare <= 2, bench p99 < 150 µs.")
+          "medians (a median of 0 counts as 0.5). Targets: bench/bare <= 2, bench p99 < 150 µs"
+          + ("; live (the same run streaming its recording to a viewer, rerun --save on loopback): live/bench <= 1.2, "
+             "live p99 < 150 µs." if a.live else "."))
     rows = []
     for mode, s in summary.items():
         sched = s["bench"]["sched"] or mode
@@ -440,6 +500,11 @@ def main() -> None:
                   "target": "<= 2"},
                  {"figure": f"{sched}: bench misses", "value": s["bench"]["misses_per_1e4"], "unit": "per 1e4"},
                  {"figure": f"{sched}: bench latency p99", "value": s["bench"]["p99"], "unit": "µs", "target": "<= 150"}]
+        if a.live:
+            rows += [{"figure": f"{sched}: misses streaming live / without", "value": s["live_ratio"], "unit": "x",
+                      "target": "<= 1.2"},
+                     {"figure": f"{sched}: live latency p99", "value": s["live"]["p99"], "unit": "µs",
+                      "target": "<= 150"}]
     figures("realtime", rows)
     if a.json:
         Path(a.json).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "duration_s": a.duration,

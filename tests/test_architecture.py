@@ -107,6 +107,7 @@ REFUSALS = [
     ("external-fault-no-sim", dict(node="external", faults=["3@1.0"])),
     ("list", dict(faults="3@1.0")),
     ("bool", dict(strict_rerun="yes")),
+    ("live-url", dict(live="http://viewer:9876")),
     ("sim-address", dict(node="external", sim="nohost", faults=[])),
     ("plant-table", dict(controller="open-loop", drive="sine:1:0:100", plant=5)),
     ("plant-unknown", dict(controller="open-loop", drive="sine:1:0:100", plant={"nope": 1})),

@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import sys
 
+from hil.records.web import WEB_PORT
 from hil.run.settings import RunConfig, settings
 from hil.text import fmt
 
@@ -28,7 +29,25 @@ def add_parser(sub) -> None:
         p.add_argument(st.flag, **kw)
     p.add_argument("--junit", default=None, metavar="FILE",
                    help="write the verdict as JUnit XML (one test case per check) for CI servers")
+    live = p.add_argument_group("live viewing (the recording streamed while the run writes it, as rerun's scripts do)")
+    live.add_argument("--connect", nargs="?", const=DEFAULT_VIEWER, default=None, metavar="URL",
+                      help=f"stream to a running rerun viewer (default {DEFAULT_VIEWER}, a viewer on this machine)")
+    live.add_argument("--url", default=None, help="the viewer's URL for --connect (as rerun's scripts take it)")
+    live.add_argument("--serve", action="store_true",
+                      help="host the stream on this machine with rerun's web viewer beside it; prints the page's URL "
+                           "and the line for a native viewer")
+    live.add_argument("--serve-port", type=int, default=WEB_PORT, metavar="PORT",
+                      help=f"--serve: the web page's port (default {WEB_PORT}); the stream's gRPC port is the next")
+    live.add_argument("--serve-bind", default="127.0.0.1", metavar="ADDR",
+                      help="--serve: the address to listen on (default 127.0.0.1; 0.0.0.0 serves anyone who can "
+                           "reach this machine)")
+    live.add_argument("--serve-memory", default="1GiB", metavar="SIZE",
+                      help="--serve: how much the server keeps for a viewer that connects late (default 1GiB; "
+                           "beyond it the oldest goes)")
     p.set_defaults(func=main)
+
+
+DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"     # rerun's own viewer's default address
 
 
 def config(args) -> RunConfig:
@@ -36,8 +55,27 @@ def config(args) -> RunConfig:
     return RunConfig(**{name: getattr(args, name) for name, _k, _d, st in settings() if st.flag is not None})
 
 
+def live_url(args) -> str | None:
+    """The viewer's URL of --connect/--url (None: no live view)."""
+    if args.url is not None and args.connect is None and not args.serve:
+        args.connect = args.url
+    if args.connect is not None and args.serve:
+        from hil.errors import ConfigError
+        raise ConfigError("--connect and --serve: pick one (--serve hosts the stream here, --connect sends it to a "
+                          "viewer elsewhere)")
+    return args.url or args.connect
+
+
 def main(args) -> int:
-    cfg = config(args)
+    from dataclasses import replace
+    cfg = replace(config(args), live=live_url(args))
+    cfg.validate()
+    served = None
+    if args.serve:
+        served = serve_live(args, idle=cfg.clock == "realtime")
+        if served is None:
+            return 2
+        cfg = replace(cfg, live=served.local_stream_url)
     from hil.errors import RecordsError
     from hil.run import run  # the controllers, node and rerun: not needed for --help
     try:
@@ -47,6 +85,11 @@ def main(args) -> int:
             print(summary(e.metrics, args.out))
         print(f"hil run: error: {e}", file=sys.stderr)
         return 1
+    finally:
+        if served is not None:
+            served.stop()
+            print(f"hil run: live view: the server stopped with the run; a viewer keeps what it got, and "
+                  f"`hil view {args.out} --web` serves the whole run", file=sys.stderr)
     print(summary(m, args.out))
     if args.junit:
         from hil.scoring.junit import run_junit
@@ -198,3 +241,23 @@ def _verdict(m: dict) -> list[str]:
             why.insert(0, f"the run did not complete ({m.get('status')})")
         lines = ["  verdict: FAIL: " + "; ".join(why)]
     return lines + [f"    {'pass' if c['passed'] else 'FAIL'}  {said(c)}" for c in checks]
+
+
+def serve_live(args, idle: bool):
+    """--serve: rerun's web server with an empty gRPC proxy the run streams into; the
+    page and the native viewer's line printed before the run starts (None: refused)."""
+    import tempfile
+    from pathlib import Path
+
+    from hil.records.web import ServeError, serve
+    log = Path(tempfile.mkdtemp(prefix="hil-serve-")) / "rerun.log"
+    try:
+        served = serve([], live=True, bind=args.serve_bind, web_port=args.serve_port, memory_limit=args.serve_memory,
+                       log=log, option="--serve-port", idle=idle)
+    except ServeError as e:
+        print(f"hil run: --serve: {e}", file=sys.stderr)
+        return None
+    print(f"hil run: live view: open in a browser:\n  {served.url}\n"
+          f"  from another machine: {served.tunnel()}, then the same URL there\n"
+          f"  a native viewer: rerun {served.stream_url}", file=sys.stderr, flush=True)
+    return served

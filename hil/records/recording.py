@@ -129,14 +129,20 @@ class RerunRecorder:
 
     def __init__(self, path: Path, *, run_id: str, closed_loop: bool, observer: bool,
                  thresholds=(-0.5, -0.6), strict: bool = False, ranges: dict | None = None, name: str | None = None,
-                 timing: bool = False, zoom: tuple | None = None):
+                 timing: bool = False, zoom: tuple | None = None, live: str | None = None):
+        """``live``: a rerun+http URL that also gets the recording as it is written
+        (hil.records.live; run.rrd is the same either way)."""
         import rerun as rr
         self.rr = rr
         self.path = Path(path)
         self.rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
         if strict:
             rr.set_strict_mode(True)
-        self.rec.save(str(self.path), default_blueprint=blueprint(closed_loop, observer, ranges, timing, zoom))
+        bp = blueprint(closed_loop, observer, ranges, timing, zoom)
+        self.rec.save(str(self.path), default_blueprint=bp)
+        if live:
+            from hil.records.live import LiveStream, Tee
+            self.rec = Tee(self.rec, LiveStream(live, run_id=run_id, blueprint=bp))
         if name:
             self.rec.send_recording_name(name)   # the viewer lists the run by it
         self.closed_loop, self.observer, self.thresholds = closed_loop, observer, thresholds

@@ -33,6 +33,11 @@ class ServeError(Exception):
     """A port taken or out of range, or rerun's server that did not start: one line."""
 
 
+def local_host(bind: str) -> str:
+    """The host this machine names to reach its own server bound to ``bind``."""
+    return "127.0.0.1" if bind in WILDCARD else bind
+
+
 def page_host(bind: str) -> str:
     """The host a browser names to reach a server bound to ``bind``."""
     return socket.getfqdn() if bind in WILDCARD else bind
@@ -89,6 +94,18 @@ class Served:
     log: Path
     other_ports: list[int] = field(default_factory=list)     # servers the page also reaches (a catalog)
 
+    bind: str = "127.0.0.1"
+
+    @property
+    def stream_url(self) -> str:
+        """The gRPC proxy's URL as another machine names it."""
+        return f"rerun+http://{_url_host(page_host(self.bind))}:{self.grpc_port}/proxy"
+
+    @property
+    def local_stream_url(self) -> str:
+        """The same as this machine names it (what a run streams into)."""
+        return f"rerun+http://{_url_host(local_host(self.bind))}:{self.grpc_port}/proxy"
+
     def tunnel(self) -> str:
         """The ssh line that brings every port the page reaches to a laptop's loopback."""
         ports = [self.web_port] + [p for p in (self.grpc_port, *self.other_ports) if p]
@@ -102,23 +119,45 @@ class Served:
         stop_process(self.proc)
 
 
-def _die_with_parent() -> None:     # runs in the child before exec: no server outlives hil view
+def _die_with_parent() -> None:
+    """Runs in the child before exec: no server outlives the hil command that started it."""
     from firmware_model.rt import die_with_parent
     die_with_parent()
 
 
-def serve(files: list[Path], *, urls: list[str] = (), other_ports: list[int] = (), bind: str = "127.0.0.1", web_port: int = WEB_PORT,
-          grpc_port: int | None = None, memory_limit: str | None = None, log: Path,
-          start_timeout_s: float = 20.0) -> Served:
+def _die_with_parent_idle() -> None:
+    """The same, and the server takes only CPU time nothing else wants (SCHED_IDLE): beside
+    a real-time run, serving a viewer must not take the loop's CPU. (Not beside a lock-step
+    run: there it would starve, the run taking a CPU whole and not needing one left.)"""
+    _die_with_parent()
+    idle_priority()
+
+
+def idle_priority() -> None:
+    """This process at SCHED_IDLE where Linux has it (else the lowest nice)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        try:
+            os.nice(19)
+        except OSError:
+            pass
+
+
+def serve(files: list[Path], *, urls: list[str] = (), other_ports: list[int] = (), bind: str = "127.0.0.1",
+          web_port: int = WEB_PORT, grpc_port: int | None = None, memory_limit: str | None = None, log: Path,
+          live: bool = False, idle: bool = False, option: str = "--port", start_timeout_s: float = 20.0) -> Served:
     """Start ``rerun --serve-web``: ``files`` loaded into its gRPC proxy on ``grpc_port``
-    (default the port after ``web_port``), ``urls`` (servers of their own) opened by the
-    page as they are. Returns once the page answers; ``ServeError`` if it does not."""
-    check_port(bind, web_port, "--port")
+    (default the port after ``web_port``), or with ``live`` the proxy empty, for a run to
+    stream into; ``urls`` (servers of their own) opened by the page as they are. Returns
+    once the page answers; ``ServeError`` if it does not (``option`` names the port's).
+    ``idle``: the server at SCHED_IDLE (beside a real-time run)."""
+    check_port(bind, web_port, option)
     cmd = [rerun_executable(), "--serve-web", "--bind", bind or "0.0.0.0", "--web-viewer-port", str(web_port)]
     sources = list(urls)
-    if files:
+    if files or live:
         grpc_port = grpc_port or web_port + 1
-        check_port(bind, grpc_port, "--port (its gRPC port is the next one)")
+        check_port(bind, grpc_port, f"{option} (its gRPC port is the next one)")
         cmd += ["--port", str(grpc_port)]
         if memory_limit:
             cmd += ["--server-memory-limit", memory_limit]
@@ -132,12 +171,13 @@ def serve(files: list[Path], *, urls: list[str] = (), other_ports: list[int] = (
     logf = open(log, "wb")
     try:
         proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                                preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+                                preexec_fn=(_die_with_parent_idle if idle else _die_with_parent)
+                                if sys.platform.startswith("linux") else None)
     except OSError as e:
         raise ServeError(f"could not start rerun's web server ({cmd[0]}: {e})") from None
     finally:
         logf.close()
-    served = Served(page_url(bind, web_port, sources), web_port, grpc_port, proc, log, list(other_ports))
+    served = Served(page_url(bind, web_port, sources), web_port, grpc_port, proc, log, list(other_ports), bind)
     deadline = time.monotonic() + start_timeout_s
     probe = "127.0.0.1" if bind in WILDCARD else bind
     while time.monotonic() < deadline:

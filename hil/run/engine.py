@@ -89,7 +89,7 @@ class Run:
                   closed=self.closed, observer=self.has_obs, reference=self.profile.values if self.closed else None,
                   ranges=describe.view_ranges(self.profile.peak if self.closed else 8.0, cfg.temperature_c),
                   log_format=cfg.log_format, strict=cfg.strict_rerun, clock=cfg.clock, thresholds=thresholds,
-                  started=self.started_at, running=json_safe(self._running),
+                  started=self.started_at, running=json_safe(self._running), live=cfg.live,
                   zoom=describe.zoom(self.profile.segments, self.n_steps * self.ts) if self.closed else None)
         return self.clock.records(self.out, self.n_steps, self.ts, kw, cfg)
 

@@ -183,6 +183,9 @@ class RunConfig:
     #: A name put before the recording's own (controller, observer, temperature, seed):
     #: campaigns give each case its id (step/case), so a viewer holding all cases lists them by it.
     label: str | None = _s(None)
+    #: A rerun+http(s) URL that gets the recording while the run writes it (``hil run
+    #: --connect``/``--serve`` set it; hil.records.live): a viewer, or rerun's proxy.
+    live: str | None = _s(None)
 
     def validate(self) -> None:
         """Every field held to its ``Setting`` (type, finiteness, bounds, choices), then the
@@ -196,6 +199,10 @@ class RunConfig:
                 continue
             with about(name):
                 _check(st, kind, v, label(name))
+        with about("live"):
+            if self.live is not None and not (isinstance(self.live, str) and self.live.startswith(
+                    ("rerun+http://", "rerun+https://"))):
+                raise ConfigError(f"--connect: {self.live!r}: expected a viewer's URL, rerun+http://HOST:PORT/proxy")
         with about("duration_s"):
             if self.duration_s is not None:
                 V.number("--duration", self.duration_s, lo=0, lo_open=True, hi=self.max_duration_s,

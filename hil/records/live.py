@@ -1,0 +1,128 @@
+"""A run's recording streamed to a viewer while it runs (``hil run --connect/--serve``).
+
+The recording's calls (log, send_columns, set_time, the recording's name) go to run.rrd
+as always and, through a bounded queue, to a second recording stream with the same
+recording id, on a thread of its own, whose sink is rerun's gRPC client to ``url``
+(a viewer, or the proxy ``hil run --serve`` starts). It runs wherever the records are
+written: between periods on the lock-step clock, in the records writer process on the
+real-time one, never in the control loop.
+
+Decisions (rerun 0.41's gRPC sink, measured: setting it blocks 5 s while it cannot
+connect, and a flush raises "gRPC has been unable to connect for 6s"):
+- nothing the run does waits for the viewer: the queue is put to without blocking, and
+  a full queue (a viewer slower than the run, a receiver that stops reading) drops the
+  newest calls and counts them; the thread does the connecting and the sending;
+- a viewer that cannot be reached, or is lost, ends the live stream for the rest of the
+  run, with one line that says so; run.rrd and the run are not touched;
+- a viewer that connects late to ``--serve``'s proxy gets what the proxy buffered
+  (``--serve-memory``), which is rerun's server's own behaviour.
+"""
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+
+#: calls held for the viewer: about 25 s of run at one batch of columns a second (with
+#: temperatures, events and markers between)
+QUEUE = 1024
+FORWARDED = ("log", "send_columns", "set_time", "send_recording_name")
+
+
+class LiveStream:
+    """The thread that sends a copy of the recording to ``url`` (see module doc)."""
+
+    def __init__(self, url: str, *, run_id: str, blueprint, say=None):
+        self.url = url
+        self.q: queue.Queue = queue.Queue(QUEUE)
+        self.dropped = 0
+        self.sent = 0
+        self.lost: str | None = None
+        self._say = say or (lambda s: print(f"hil run: {s}", file=sys.stderr, flush=True))
+        self._t = threading.Thread(target=self._main, args=(run_id, blueprint), name="hil-live", daemon=True)
+        self._t.start()
+
+    def put(self, call: tuple) -> None:
+        if self.lost is not None:
+            return
+        try:
+            self.q.put_nowait(call)
+        except queue.Full:
+            self.dropped += 1
+
+    def _main(self, run_id: str, blueprint) -> None:
+        import rerun as rr
+        rec = None
+        try:
+            rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
+            rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=blueprint)
+            while True:
+                call = self.q.get()
+                if call is None:
+                    rec.flush(timeout_sec=5.0)
+                    break
+                name, args, kw = call
+                if name == "flush":
+                    rec.flush(timeout_sec=0.0)
+                else:
+                    getattr(rec, name)(*args, **kw)
+                    self.sent += 1
+        except Exception as e:       # the viewer unreachable or gone: the live stream ends, the run goes on
+            self.lost = f"{type(e).__name__}: {e}"
+            self._say(f"live view: the stream to {self.url} ended ({self.lost}); the run and its records go on")
+            while True:              # let close() find the end marker
+                try:
+                    if self.q.get_nowait() is None:
+                        break
+                except queue.Empty:
+                    break
+        finally:
+            if rec is not None:
+                try:
+                    rec.disconnect()
+                except Exception:
+                    pass
+
+    def close(self, wait_s: float = 3.0) -> dict:
+        """End the stream (what is queued is sent first, for up to ``wait_s``); returns
+        what happened: sent, dropped, lost (None: the viewer got everything queued)."""
+        try:
+            self.q.put(None, timeout=wait_s)
+        except queue.Full:
+            pass
+        self._t.join(wait_s)
+        if self._t.is_alive() and self.lost is None:
+            self.lost = f"still sending after {wait_s:.0f} s at the end of the run"
+        if self.dropped:
+            self._say(f"live view: {self.dropped} recording call(s) not sent to {self.url} (the viewer fell behind "
+                      f"the run; run.rrd has them all)")
+        return {"url": self.url, "sent": self.sent, "dropped": self.dropped, "lost": self.lost}
+
+
+class Tee:
+    """A rerun recording stream that also feeds a ``LiveStream``: every call of
+    ``FORWARDED`` goes to both, ``flush`` to the file now and to the viewer's thread
+    without waiting, anything else to the file's stream only."""
+
+    def __init__(self, rec, live: LiveStream):
+        self._rec, self.live = rec, live
+
+    def __getattr__(self, name):
+        attr = getattr(self._rec, name)
+        if name not in FORWARDED:
+            return attr
+
+        def both(*args, **kw):
+            out = attr(*args, **kw)
+            self.live.put((name, args, kw))
+            return out
+        return both
+
+    def flush(self, *args, **kw):
+        out = self._rec.flush(*args, **kw)
+        self.live.put(("flush", (), {}))
+        return out
+
+    def disconnect(self):
+        self._rec.disconnect()
+        self.summary = self.live.close()

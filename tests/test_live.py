@@ -1,0 +1,133 @@
+"""``hil run --connect/--serve``: the recording streamed to a viewer while the run writes
+it (hil.records.live), on both clocks, and a viewer that cannot keep up never holding
+the run."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from browser import Browser, needs_browser, series_pixels, start_hil, wait_for
+from hil.cli import main as cli_main
+from hil.records.readback import rrd_series
+from hil.records.web import rerun_executable
+from hil.run import RunConfig, run
+from test_web import free_ports
+
+
+def receiver(tmp_path, port: int):
+    """rerun itself, as a viewer stand-in: it takes the SDK's stream on ``port`` and
+    writes what it received to a file."""
+    got = tmp_path / "received.rrd"
+    proc = subprocess.Popen([rerun_executable(), "--port", str(port), "--save", str(got)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=dict(os.environ, RERUN_ANALYTICS="0"))
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return proc, got
+        time.sleep(0.1)        # rerun is opening its port: nothing else to wait on
+    proc.kill()
+    raise AssertionError("the receiver never listened")
+
+
+def stop(proc) -> None:
+    proc.send_signal(signal.SIGINT)          # rerun --save finishes its file on Ctrl-C
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")      # rerun --save's file has none
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_the_viewer_gets_the_whole_recording(tmp_path, clock):
+    port = free_ports(1)
+    proc, got = receiver(tmp_path, port)
+    try:
+        kw = dict(clock="realtime", reference="sine:10:1:6", max_miss_rate=1.0) if clock == "realtime" else {}
+        m = run(RunConfig(duration_s=1.0, out=str(tmp_path / "run"), progress=False,
+                          live=f"rerun+http://127.0.0.1:{port}/proxy", **kw))
+    finally:
+        stop(proc)
+    assert m["status"] == "completed"
+    names = ["/tracking/sensor", "/voltages/ch2"]
+    mine, theirs = rrd_series(tmp_path / "run" / "run.rrd", names), rrd_series(got, names)
+    for e in names:
+        assert len(mine[e][0]) == 2500                       # 1 s at 2.5 kHz
+        np.testing.assert_array_equal(theirs[e][0], mine[e][0])
+        np.testing.assert_array_equal(theirs[e][1], mine[e][1])
+
+
+def test_a_viewer_that_never_reads_does_not_hold_the_run(tmp_path, capsys):
+    # a peer that accepts the connection and never reads nor answers (a stalled viewer):
+    # the run completes, its records whole, and one line says the live view ended
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        m = run(RunConfig(duration_s=1.0, out=str(tmp_path / "run"), progress=False,
+                          live=f"rerun+http://127.0.0.1:{port}/proxy"))
+        peer = s.accept()[0]              # the sink did connect: then nothing was read
+        peer.close()
+    assert m["status"] == "completed"
+    assert len(rrd_series(tmp_path / "run" / "run.rrd", ["/tracking/sensor"])["/tracking/sensor"][0]) == 2500
+    err = capsys.readouterr().err
+    assert f"live view: the stream to rerun+http://127.0.0.1:{port}/proxy ended" in err, err
+
+
+def test_connect_and_serve_are_checked_before_the_run(tmp_path, capsys):
+    assert cli_main(["run", "--connect", "http://x:1", "--out", str(tmp_path / "a")]) == 2
+    assert "--connect: 'http://x:1': expected a viewer's URL, rerun+http://HOST:PORT/proxy" in capsys.readouterr().err
+    assert cli_main(["run", "--connect", "--serve", "--out", str(tmp_path / "b")]) == 2
+    assert "--connect and --serve: pick one" in capsys.readouterr().err
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert cli_main(["run", "--serve", "--serve-port", str(port), "--out", str(tmp_path / "c")]) == 2
+    assert f"--serve-port: port {port} on 127.0.0.1 is taken" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "c").exists()
+
+
+@needs_browser
+def test_hil_run_serve_shows_the_run_in_the_browser_while_it_runs(tmp_path):
+    # issue 27: the page shows the run's plots before the run has ended. The run is long
+    # (600 s of lock-step run, 2-3 min here) so that the page loads during it whatever the
+    # machine's load; once the page shows the run, it is stopped with Ctrl-C.
+    port = free_ports(2)
+    proc, url, printed = start_hil(["run", "--serve", "--serve-port", str(port), "--duration", "600",
+                                    "--fault", "none", "--quiet", "--out", str(tmp_path / "run")])
+    b = Browser()
+    try:
+        assert url == f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{port + 1}%2Fproxy"
+        page = b.page(url)
+        png = wait_for(page, lambda p: series_pixels(p) > 1000 or proc.poll() is not None, timeout_s=150)
+        running = proc.poll() is None
+        (tmp_path / "live.png").write_bytes(png)
+        assert series_pixels(png) > 1000, f"the page showed no plot (screenshot: {tmp_path / 'live.png'})"
+        assert running, "the page showed the run only after it had ended"
+    finally:
+        b.close()
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    text = "".join(printed)
+    assert proc.returncode == 130, text                       # interrupted: the records up to the stop kept
+    assert f"a native viewer: rerun rerun+http://127.0.0.1:{port + 1}/proxy" in text
+    assert "the server stopped with the run" in text
+    assert not _listening(port) and not _listening(port + 1)
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
