@@ -559,3 +559,90 @@ def test_a_cluster_started_with_dasks_own_cli_runs_a_campaign_from_its_scheduler
     load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
                              .splitlines())
     assert load_("serial") == load_("dask")
+
+
+RECORDS = """
+[campaign]
+name = "records"
+records = "faults"
+
+[[steps]]
+name = "quiet"
+kind = "run"
+temperatures = [23]
+controllers = ["pid"]
+faults = { one = ["3@0.3"] }
+reference = "sine:5:1:6"
+duration_s = 0.5
+
+[[steps]]
+name = "late"
+kind = "run"
+temperatures = [23]
+controllers = ["pid"]
+faults = { one = ["3@0.3"] }
+reference = "sine:5:1:6"
+duration_s = 0.5
+limits = ["faults[*].detection_delay_s < 0.000001"]
+
+[[steps]]
+name = "everything"
+kind = "run"
+records = "all"
+temperatures = [23]
+controllers = ["pid"]
+faults = { none = [] }
+reference = "sine:5:1:6"
+duration_s = 0.5
+"""
+
+
+def test_a_records_policy_keeps_the_recordings_of_the_cases_worth_a_look(tmp_path):
+    # issue 26: 3,000 Monte Carlo cases of 2.7 MB each; records = "faults" keeps a case's
+    # recording and bus log only where a breakdown was missed or late (a failing check,
+    # here a detection-delay limit no run can meet) or a false alarm was raised
+    out = tmp_path / "out"
+    run_campaign(write(tmp_path, RECORDS), out, progress=False)
+    res = {r["id"]: r for r in Results(out / "results.jsonl").done.values()}
+    quiet, late, every = (out / "cases" / res[i]["id"] for i in
+                          ("quiet/pid-fdesmo-23C-one-s0", "late/pid-fdesmo-23C-one-s0",
+                           "everything/pid-fdesmo-23C-none-s0"))
+    assert res["quiet/pid-fdesmo-23C-one-s0"]["metrics"]["diagnosis"]["missed"] == 0
+    assert not (quiet / "run.rrd").exists() and not (quiet / "bus.blf").exists()
+    m = json.loads((quiet / "metrics.json").read_text())                  # metrics always kept
+    assert m["status"] == "completed" and m["records"]["rrd"] is None and m["records"]["bus_log"] is None
+    assert m["records"]["removed"] == {"files": ["run.rrd", "bus.blf"], "why": "campaign records = 'faults'"}
+    assert not res["late/pid-fdesmo-23C-one-s0"]["metrics"]["verdict"]["passed"]
+    assert (late / "run.rrd").is_file() and (late / "bus.blf").is_file()
+    assert (every / "run.rrd").is_file() and (every / "bus.blf").is_file()
+    report = (out / "report.md").read_text()
+    assert "not kept (campaign records = 'faults')" in report
+    assert "[run.rrd](cases/late/pid-fdesmo-23C-one-s0/run.rrd)" in report
+    from hil.commands.view import campaign_cases
+    assert sorted(p.parent.name for p in campaign_cases(out)) == ["pid-fdesmo-23C-none-s0", "pid-fdesmo-23C-one-s0"]
+
+
+def test_records_policies_are_checked_with_the_key_named(tmp_path):
+    bad = RECORDS.replace('records = "all"', 'records = "some"')
+    with pytest.raises(ConfigError, match=r"steps\[2\] \('everything'\): records: expected one of 'all', 'failed', "
+                                          r"'faults', 'none', got 'some'"):
+        load(write(tmp_path, bad))
+    ident = """
+[campaign]
+name = "i"
+[[steps]]
+name = "sweeps"
+kind = "characterize"
+temperatures = [22]
+drives = ["sine:1:0:100"]
+records = "none"
+[[steps]]
+name = "model"
+kind = "identify"
+from = "sweeps"
+"""
+    with pytest.raises(ConfigError, match="from: step 'sweeps' keeps records = 'none', but this step reads the bus logs"):
+        load(write(tmp_path, ident, "i.toml"))
+    mc = load(Path(__file__).resolve().parents[1] / "campaigns" / "montecarlo.toml")
+    assert {c.records for c in mc.cases} == {"faults"}                     # the Monte Carlo default
+    assert {c.records for c in load(write(tmp_path, SMALL, "s.toml")).cases} == {"all"}

@@ -80,3 +80,21 @@ def test_a_resumed_campaign_salvages_its_killed_cases_folder_before_running_it_a
     notes = [ln for ln in err.splitlines() if "killed run" in ln]
     assert len(notes) == 1 and "it runs again" in notes[0], err
     assert summary["failed_cases"] == [] and json.loads((case / "metrics.json").read_text())["status"] == "completed"
+
+
+@pytest.mark.parametrize("keep", [12, 300])
+def test_a_run_killed_before_its_recording_held_anything_is_salvaged_as_empty(tmp_path, keep):
+    # a campaign's resume crashed on such a folder ("ValueError: No recording store found
+    # in RRD file", rerun's reader on a file cut before its first store's first message)
+    from hil.records.salvage import killed, salvage
+    from hil.run import RunConfig, run
+    whole = tmp_path / "whole"
+    run(RunConfig(duration_s=0.2, out=str(whole), progress=False))
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.rrd").write_bytes((whole / "run.rrd").read_bytes()[:keep])
+    (out / "metrics.json").write_text(json.dumps({"schema": 1, "status": "running", "run": {}}))
+    assert killed(out)
+    salvage(out)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "killed" and not m["tracking"]

@@ -33,6 +33,7 @@ def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
             res["metrics"] = m
             res["status"] = "completed" if m["status"] == "completed" else "failed"
             res["error"] = m.get("error")
+            keep_records(res, out, case.get("records", "all"))
         elif case["kind"] == "soak":
             res["metrics"] = soak(**case["params"])
             res["status"] = "completed"
@@ -49,6 +50,45 @@ def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
         res["traceback"] = traceback.format_exc(limit=6)
     res["wall_s"] = time.time() - t0
     return res
+
+
+def worth_keeping(res: dict, policy: str) -> bool:
+    """Whether a run case's recording and bus log stay under the campaign's ``records``
+    policy (hil.campaign.schema). Decisions: ``faults`` keeps failed cases too (nothing
+    scored them: their records are all there is), and says "late" through the verdict: a
+    case whose checks failed (a limit on detection delay is how a campaign says what
+    late is) is kept."""
+    m = res.get("metrics") or {}
+    failed = res["status"] != "completed" or not (m.get("verdict") or {}).get("passed", True)
+    if policy == "all":
+        return True
+    if policy == "none":
+        return False
+    if policy == "failed":
+        return failed
+    d = m.get("diagnosis") or {}
+    return failed or any(d.get(k) for k in ("missed", "false_alarms", "unrecovered"))
+
+
+def keep_records(res: dict, out: Path, policy: str) -> None:
+    """Apply the ``records`` policy to a finished run case: the recording and the bus log
+    removed where it says so, and metrics.json (kept always) saying which were removed
+    and why, so that it names no file that is not there."""
+    from hil.jsonio import json_safe, write_json_atomic
+    m = res.get("metrics")
+    if m is None or worth_keeping(res, policy):
+        return
+    rec = m.setdefault("records", {})
+    removed = []
+    for key in ("rrd", "bus_log"):
+        name = rec.get(key)
+        if name and (out / name).is_file():
+            (out / name).unlink()
+            removed.append(name)
+        rec[key] = None
+    rec["removed"] = {"files": removed, "why": f"campaign records = {policy!r}"}
+    write_json_atomic(out / "metrics.json", json_safe(m))
+    res["records_removed"] = removed
 
 
 def soak(temperature_c: float, start_c: float, tolerance_c: float, max_hours: float) -> dict:

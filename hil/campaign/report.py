@@ -118,7 +118,9 @@ def tables(cases: list[dict]) -> dict:
 def _case_row(out: Path, c: dict) -> tuple:
     v = (c.get("metrics") or {}).get("verdict") if c.get("status") == "completed" else None
     rel = f"cases/{c['id']}"
-    rrd = f"[run.rrd]({rel}/run.rrd)" if (out / rel / "run.rrd").is_file() else "-"
+    removed = ((c.get("metrics") or {}).get("records") or {}).get("removed")
+    rrd = (f"[run.rrd]({rel}/run.rrd)" if (out / rel / "run.rrd").is_file()
+           else f"not kept ({removed['why']})" if removed else "-")
     return (c["id"], c["status"], "-" if not v else ("PASS" if v.get("passed") else "FAIL"), f"[{rel}]({rel})", rrd)
 
 

@@ -155,7 +155,7 @@ def _payloads(camp: Campaign, wave, todo, results: Results, log: CaseLog, out: P
     payloads = []
     for _name, kind, cases in wave:
         for c in (c for c in cases if c in todo):
-            d = {"id": c.id, "step": c.step, "kind": c.kind, "params": dict(c.params)}
+            d = {"id": c.id, "step": c.step, "kind": c.kind, "params": dict(c.params), "records": c.records}
             model = None
             if c.needs:
                 model = _identified_model(results, camp, c.needs)

@@ -36,6 +36,13 @@ Kinds:
   idle soak fast-forwarded on the lock-step clock; records the settling time.
 * ``identify``: ``from`` = a characterize step; identifies a model from its bus logs,
   writes ``DIR/<name>/model.toml``.
+* ``records`` (in [campaign] for every step, or in a run, characterize or montecarlo
+  step for its own cases): which cases keep their recording and bus log; metrics.json
+  is always kept. ``all`` (default), ``failed`` (cases that failed or whose verdict
+  failed), ``faults`` (cases whose breakdown was missed, left unrecovered or flagged by
+  a failing check, e.g. a detection-delay limit, or that raised a false alarm; and
+  failed cases), ``none``. A montecarlo step defaults to ``faults``. A characterize step
+  an identify step reads keeps ``all`` (the identification reads its bus logs).
 * ``montecarlo``: ``cases`` random breakdowns (time in ``fault_time_s`` = [lo, hi],
   layer from ``layers``, temperature in ``temperature_c`` = [lo, hi]), for each of the
   ``observers`` (``scheduled`` needs ``model``, a file with a psi table), drawn from the
@@ -53,6 +60,7 @@ from hil.errors import ConfigError
 from hil.run.settings import settings
 
 KINDS = ("run", "characterize", "soak", "identify", "montecarlo")
+RECORDS = ("all", "failed", "faults", "none")
 COMMON = {"name", "kind", "description"}
 
 
@@ -63,15 +71,16 @@ def setting_keys(kind: str) -> list[str]:
 
 
 KEYS = {
-    "run": COMMON | {"temperatures", "controllers", "observers", "faults", "seeds", "bus_faults", "limits"}
+    "run": COMMON | {"temperatures", "controllers", "observers", "faults", "seeds", "bus_faults", "limits",
+            "records"}
     | set(setting_keys("run")),
-    "characterize": COMMON | {"temperatures", "drives", "seeds", "limits"} | set(setting_keys("characterize")),
+    "characterize": COMMON | {"temperatures", "drives", "seeds", "limits", "records"} | set(setting_keys("characterize")),
     "soak": COMMON | {"temperatures", "start_c", "tolerance_c", "max_hours"},
     "identify": COMMON | {"from", "thresholds"},
     "montecarlo": COMMON | {"cases", "observers", "controller", "temperature_c", "fault_time_s", "layers", "when",
-                            "after_fault_s", "limits"} | set(setting_keys("montecarlo")),
+                            "after_fault_s", "limits", "records"} | set(setting_keys("montecarlo")),
 }
-CAMPAIGN_KEYS = {"name", "description", "seed"}
+CAMPAIGN_KEYS = {"name", "description", "seed", "records"}
 #: [defaults]: the run step's own settings but its model (a model is a step's choice), seeds and limits
 DEFAULT_KEYS = (set(setting_keys("run")) - {"model"}) | {"seeds", "limits"}
 LIMITED = ("run", "characterize", "montecarlo")   # kinds whose cases are runs with a verdict
@@ -84,6 +93,7 @@ class Case:
     kind: str
     params: dict
     needs: str | None = None     # identify step whose model this case uses
+    records: str = "all"         # which of its records the case keeps (see ``records`` above)
 
 
 @dataclass
@@ -202,7 +212,9 @@ def load(path: str | Path, limits: list[str] | None = None) -> Campaign:
         raise err("steps", "expected at least one [[steps]] table")
     seed = V.number("seed", head.get("seed", 0), lo=0, hi=V.SEED_MAX, integer=True, where=f"{path}: [campaign]: ")
     camp = Campaign(path, str(head["name"]), str(head.get("description", "")), seed)
+    camp_records = _records(path, "[campaign]", head.get("records"))
     names: dict[str, str] = {}
+    policies: dict[str, str] = {}
     for i, st in enumerate(steps):
         name = st.get("name")
         where = f"steps[{i}]" + (f" ('{name}')" if name else "")
@@ -225,12 +237,30 @@ def load(path: str | Path, limits: list[str] | None = None) -> Campaign:
                 for c in cases:
                     c.params["limits"] = lims
             check_cases(step, cases)
+        policy = _records(path, where, st.get("records")) or camp_records or (
+            "faults" if kind == "montecarlo" else "all")
+        if kind in LIMITED:
+            for c in cases:
+                c.records = policy
+        if kind == "identify" and policies.get(st.get("from")) != "all":
+            src = st.get("from")
+            raise err(where, f"from: step '{src}' keeps records = '{policies[src]}', but this step reads the bus logs "
+                             f"of all its cases; expected records = \"all\" in step '{src}' (or in [campaign])")
         names[name] = kind
+        policies[name] = policy
         camp.steps.append((name, kind, cases))
         if sum(len(c) for _n, _k, c in camp.steps) > V.MAX_CASES:
             raise err(where, f"the campaign would have more than {V.MAX_CASES} cases; expected a smaller "
                              "matrix (or split it into several campaigns)")
     return camp
+
+
+def _records(path, where, value) -> str | None:
+    if value is None:
+        return None
+    if value not in RECORDS:
+        raise ConfigError(f"{path}: {where}: records: expected one of {', '.join(map(repr, RECORDS))}, got {value!r}")
+    return value
 
 
 def _limits(path, where, value) -> list[str]:

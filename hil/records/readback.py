@@ -47,14 +47,24 @@ def recording_problem(path: str | Path) -> str | None:
 def _chunks(path: str | Path) -> list:
     """Every chunk of the recording's first store, with ``rerun.chunk.RrdReader``.
 
-    A file without a footer (a killed run) reads as it is. A run killed while rerun was
+    A file without a footer (a killed run) reads as it is, one killed before its first
+    store's first message as no chunks (issue 25: a campaign's resume crashed on such a
+    case folder with "No recording store found"). A run killed while rerun was
     writing can also leave half a message at the end, which rerun's reader refuses as a
     whole; then the complete messages are salvaged into a temporary copy
     (``salvage_recording``), that copy is read, and a ``TruncatedRecordingWarning``
     says so."""
     from rerun.chunk import RrdReader
+
+    def read(p):
+        try:
+            return RrdReader(str(p)).stream().to_chunks()
+        except ValueError as e:      # killed before rerun wrote any of the recording: nothing in it
+            if "No recording store" in str(e):
+                return []
+            raise
     try:
-        return RrdReader(str(path)).stream().to_chunks()
+        return read(path)
     except RuntimeError as e:
         first = e
     with tempfile.TemporaryDirectory() as d:
@@ -67,7 +77,7 @@ def _chunks(path: str | Path) -> list:
                       stacklevel=3)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")   # the salvaged copy's own notes are not the caller's
-            return RrdReader(str(fixed)).stream().to_chunks()
+            return read(fixed)
 
 
 def _timed_batches(path: str | Path, entities=None):
