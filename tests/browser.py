@@ -46,10 +46,14 @@ if skip_reason() and os.environ.get("HIL_REQUIRE_BROWSER"):
 needs_browser = pytest.mark.skipif(skip_reason() is not None, reason=skip_reason() or "")
 
 
-def colour_pixels(png: bytes, colour, tol: int = 12) -> int:
-    """How many pixels of a screenshot lie within ``tol`` of ``colour`` in every channel."""
+def colour_pixels(png: bytes, colour, tol: int = 12, box=None) -> int:
+    """How many pixels of a screenshot lie within ``tol`` of ``colour`` in every channel
+    (within ``box`` = (x0, y0, x1, y1) if given)."""
     from PIL import Image
     a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.int16)
+    if box is not None:
+        x0, y0, x1, y1 = box
+        a = a[y0:y1, x0:x1]
     return int((np.abs(a - np.asarray(colour, np.int16)) <= tol).all(axis=2).sum())
 
 

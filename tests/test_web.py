@@ -102,14 +102,15 @@ def test_the_campaign_view_opens_a_case_in_the_browser(tmp_path, browser):
         assert url == f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{port + 2}"
         page = browser.page(url)
         selected = (24, 106, 221)                         # the viewer's selection, behind the dataset's name
+        row = (10, 114, 90, 131)                          # the sources panel's third row: the dataset's
         deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:                # the catalog lists the dataset once the page loaded
-            page.mouse.click(98, 122)
+        while time.monotonic() < deadline:                # the panel lists it once the page has loaded
+            page.mouse.click(50, 122)
             table = screenshot(page)
-            if colour_pixels(table, selected, tol=6) > 500:
+            if colour_pixels(table, selected, tol=6, box=row) > 600:
                 break
             time.sleep(1)
-        assert colour_pixels(table, selected, tol=6) > 500, "the catalog's dataset never showed"
+        assert colour_pixels(table, selected, tol=6, box=row) > 600, "the catalog's dataset never showed"
         time.sleep(2)
         table = screenshot(page)
         assert series_pixels(table) < 100                     # a table, no plot yet

@@ -21,8 +21,11 @@ def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
     """Run one case in this process; never raises (a failure is a result)."""
     t0 = time.time()
     out = Path(out_dir)
+    import os
+    import socket
     res = {"id": case["id"], "step": case["step"], "kind": case["kind"], "params": case["params"],
-           "dir": str(out), "status": "failed", "error": None, "metrics": None}
+           "dir": str(out), "status": "failed", "error": None, "metrics": None,
+           "worker": {"host": socket.gethostname(), "pid": os.getpid()}}    # which machine and process ran it
     try:
         out.mkdir(parents=True, exist_ok=True)
         if case["kind"] in ("run", "characterize", "montecarlo"):
