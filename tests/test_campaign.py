@@ -311,26 +311,27 @@ def test_dask_executor_on_a_local_cluster_gives_the_same_results(tmp_path):
     assert load_("serial") == load_("dask")
 
 
-def test_dask_workers_bounded_by_their_lifetime_lose_and_repeat_no_case(tmp_path):
+def test_dask_workers_are_restarted_after_their_cases_and_lose_or_repeat_none(tmp_path, monkeypatch):
     # issue 26: a Dask worker grew 418 -> 514 MB over 20 cases (rerun's native memory per
-    # closed recording, see WORKER_CASES). On Dask the bound is Dask's own: workers
-    # started with --lifetime and --lifetime-restart (the README's cluster section). Here
-    # workers live 4-6 s, a few 3 s cases each (about 8 s of cases a worker here): workers
-    # are replaced during the campaign, a
-    # case cut by its worker's end runs again elsewhere, and each case is in the results
-    # once, with the metrics of a serial campaign.
+    # closed recording, see WORKER_CASES). A Dask worker is restarted by its nanny after
+    # WORKER_CASES cases, as a local one is replaced; with as many cases in flight as
+    # the cluster has threads, it has no case left when it is. Here after 3 cases: every
+    # worker is restarted during the campaign, each case is in the results once, with
+    # the metrics of a serial campaign.
     distributed = pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
-    camp = write(tmp_path, SMALL.replace("temperatures = [23, 40]", "temperatures = [19, 21, 23, 25, 27, 30, 35, 40]")
-                 .replace('controllers = ["pid"]', 'controllers = ["pid", "mpc"]').replace("duration_s = 0.5",
-                                                                                           "duration_s = 3.0"))
+    from hil.campaign import executors
+    camp = write(tmp_path, SMALL.replace("temperatures = [23, 40]", "temperatures = [19, 23, 31, 40]")
+                 .replace('controllers = ["pid"]', 'controllers = ["pid", "mpc"]'))
     run_campaign(camp, tmp_path / "serial", progress=False)
+    monkeypatch.setattr(executors, "WORKER_CASES", 3)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None, lifetime="5s", lifetime_stagger="1s",
-                                  lifetime_restart=True, silence_logs=50) as cluster:
+                                  dashboard_address=None, silence_logs=50) as cluster:
         run_campaign(camp, tmp_path / "dask", executor=cluster.scheduler_address, progress=False)
     rows = [json.loads(x) for x in (tmp_path / "dask" / "results.jsonl").read_text().splitlines()]
-    assert len(rows) == 16 and len({r["id"] for r in rows}) == 16
-    assert len({r["worker"]["pid"] for r in rows}) > 2, "no worker was replaced: the test proves nothing"
+    assert len(rows) == 8 and len({r["id"] for r in rows}) == 8
+    pids = [r["worker"]["pid"] for r in rows]
+    assert len(set(pids)) >= 3, pids                            # a worker restarted at least once
+    assert max(pids.count(p) for p in set(pids)) <= 3, pids    # none ran more than 3 cases
     load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
                              .splitlines())
     assert load_("serial") == load_("dask")

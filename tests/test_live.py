@@ -3,6 +3,7 @@ it (hil.records.live), on both clocks, and a viewer that cannot keep up never ho
 the run."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -131,3 +132,37 @@ def test_hil_run_serve_shows_the_run_in_the_browser_while_it_runs(tmp_path):
 def _listening(port: int) -> bool:
     with socket.socket() as s:
         return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_a_campaign_streams_its_progress_tables_and_each_case(tmp_path):
+    # issue 27: hil campaign run --connect --live-cases: a recording of the campaign (cases
+    # done, the step's table filling in) and, beside it, each finished case's own recording
+    from rerun.chunk import RrdReader
+
+    from hil.campaign import run_campaign
+    from hil.campaign.live import APP_ID
+    from test_campaign import SMALL, write
+    port = free_ports(1)
+    proc, got = receiver(tmp_path, port)
+    try:
+        run_campaign(write(tmp_path, SMALL), tmp_path / "out", progress=False,
+                     live=f"rerun+http://127.0.0.1:{port}/proxy", live_cases=True)
+    finally:
+        stop(proc)
+    stores = RrdReader(str(got)).recordings()
+    camp = [s for s in stores if s.application_id == APP_ID]
+    cases = {s.recording_id for s in stores if s.application_id == "piezo-hil"}
+    assert len(camp) == 1
+    ids = {json.loads((d / "metrics.json").read_text())["run"]["run_id"]
+           for d in (tmp_path / "out" / "cases" / "runs").iterdir()}
+    assert cases == ids and len(ids) == 2                       # every case's recording, by its own id
+    chunks = RrdReader(str(got)).stream(store=camp[0]).to_chunks()
+    done = [c for c in chunks if str(c.entity_path) == "/progress/done" and not c.is_static]
+    values = sorted(v for c in done for v in np.asarray(
+        c.to_record_batch().column("Scalars:scalars").flatten().to_numpy(zero_copy_only=False)))
+    assert values == [1.0, 2.0]
+    texts = [c.to_record_batch() for c in chunks if str(c.entity_path) == "/tables/runs"]
+    last = [t for rb in texts for t in rb.column("TextDocument:text").to_pylist()][-1]
+    last = last[0] if isinstance(last, list) else last
+    assert "**2 case(s) finished in step runs**" in last and "runs/pid-fdesmo-40C-one-s0 | completed" in last

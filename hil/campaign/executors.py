@@ -105,12 +105,33 @@ class DaskPool:
         return self.client.submit(fn, *args, pure=False,
                                   key=f"{key or getattr(fn, '__name__', 'task')}-{uuid.uuid4().hex[:8]}")
 
-    def results(self, fn, payloads):
-        from distributed import as_completed as dask_completed
-        futs = [self.submit(fn, *p, key=_case_key(p)) for p in payloads]
+    def threads(self) -> int:
         try:
-            for f in dask_completed(futs):
-                yield f.result()
+            return max(1, sum(w.get("nthreads", 1) for w in self.client.scheduler_info()["workers"].values()))
+        except Exception:
+            return 1
+
+    def results(self, fn, payloads):
+        """The cases' results as they finish. As many cases in flight as the cluster has
+        threads (asked again as workers come and go), so that a worker that has run
+        WORKER_CASES cases has none left when it is restarted (by its nanny, as dask
+        worker starts it): the bound local workers have (a Dask worker grew from 418 to
+        514 MB over 20 cases), without cutting a case short."""
+        from distributed import as_completed as dask_completed
+        todo = list(payloads)[::-1]
+        ac = dask_completed()
+        inflight = 0
+        try:
+            while todo or inflight:
+                while todo and inflight < self.threads():
+                    p = todo.pop()
+                    ac.add(self.submit(_counted, fn, *p, key=_case_key(p)))
+                    inflight += 1
+                f = next(ac)
+                inflight -= 1
+                out = f.result()
+                self._aged(out.get("worker"))
+                yield out["result"]
         except (OSError, CancelledError) as e:
             raise HilError(f"the Dask scheduler at {self.where} went away ({type(e).__name__}); the cases that "
                            "finished are kept: the same command resumes the campaign") from None
@@ -119,6 +140,36 @@ class DaskPool:
                 raise HilError(f"the Dask cluster at {self.where} failed ({type(e).__name__}: {str(e)[:120]}); the "
                                "cases that finished are kept: the same command resumes the campaign") from None
             raise
+
+    def _aged(self, worker: str | None) -> None:
+        """Count a case on ``worker``; restart it once it has run WORKER_CASES (it has no
+        case in flight then: see ``results``)."""
+        if worker is None:
+            return
+        self.cases = getattr(self, "cases", {})
+        self.cases[worker] = self.cases.get(worker, 0) + 1
+        if self.cases[worker] < WORKER_CASES:
+            return
+        del self.cases[worker]
+        try:
+            status = self.client.restart_workers([worker], timeout=120, raise_for_error=False)
+        except Exception as e:
+            status = {worker: f"{type(e).__name__}: {e}"}
+        if status.get(worker) != "OK" and not getattr(self, "_said", False):
+            self._said = True
+            print(f"campaign: could not restart the Dask worker {worker} after {WORKER_CASES} cases "
+                  f"({status.get(worker)}): workers without a nanny (dask worker --no-nanny) keep growing; "
+                  f"bound them with dask worker --lifetime", file=sys.stderr, flush=True)
+
+
+def _counted(fn, *args) -> dict:
+    """``fn(*args)`` on a Dask worker, with the worker's address (for its case count)."""
+    try:
+        from distributed import get_worker
+        worker = get_worker().address
+    except Exception:
+        worker = None
+    return {"result": fn(*args), "worker": worker}
 
 
 def _case_key(payload) -> str:

@@ -23,7 +23,10 @@ from hil.jsonio import json_default
 
 
 def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: str | None = None,
-                 progress: bool = True, retry_failed: bool = False, limits: list[str] | None = None) -> dict:
+                 progress: bool = True, retry_failed: bool = False, limits: list[str] | None = None,
+                 live: str | None = None, live_cases: bool = False) -> dict:
+    """``live``: a viewer's rerun+http URL that is shown the campaign as it runs
+    (hil.campaign.live), with ``live_cases`` each finished case's recording too."""
     camp = load(path, limits)
     out = Path(out).absolute()     # the cases' folders go to workers as absolute paths (a Dask worker's cwd is its own)
     from hil import validate as V
@@ -34,13 +37,13 @@ def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: 
     lock = FolderLock(out, camp.name)
     try:
         return _run_campaign(camp, path, out, jobs=jobs, executor=executor, progress=progress,
-                             retry_failed=retry_failed)
+                             retry_failed=retry_failed, live=live, live_cases=live_cases)
     finally:
         lock.release()
 
 
 def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, progress: bool,
-                  retry_failed: bool) -> dict:
+                  retry_failed: bool, live: str | None = None, live_cases: bool = False) -> dict:
     _claim(camp, path, out)
     results = Results(out / "results.jsonl")
     todo, stale = _todo(camp, results, retry_failed)
@@ -52,6 +55,16 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
             print(f"campaign {camp.name}: {len(stale)} finished case(s) changed in the file since they ran "
                   f"(e.g. {stale[0].id}); running them again", file=sys.stderr, flush=True)
     _salvage_killed(out, todo, progress)
+    watch = None
+    if live:
+        from hil.campaign.live import CampaignLive
+        watch = CampaignLive(live, camp, len(camp.cases), cases=live_cases)
+
+    def finished(res):
+        results.append(res)
+        log.case(res)
+        if watch is not None:
+            watch.case(res)
     pool, close = make_executor(jobs, executor, len(todo))
     close = close or pool
     dash = getattr(pool, "dashboard", lambda: None)()
@@ -61,22 +74,19 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
     waves = _waves(camp.steps)
     try:
         for i_wave, wave in enumerate(waves):
-            payloads = _payloads(camp, wave, todo, results, log, out)
+            payloads = _payloads(camp, wave, todo, results, finished, out)
             if not payloads:
                 continue
             if pool is None:
                 for p in payloads:
-                    res = C.run_case(*p)
-                    results.append(res)
-                    log.case(res)
+                    finished(C.run_case(*p))
                 continue
             # the report's matplotlib is loaded once a local worker has no case left to run:
             # on the core it leaves idle, while the others finish theirs
             preload_at = len(payloads) - pool.jobs + 1 if isinstance(pool, LocalPool) and \
                 i_wave == len(waves) - 1 else None
             for n_done, res in enumerate(results_of(pool, C.run_case, payloads), 1):
-                results.append(res)
-                log.case(res)
+                finished(res)
                 if n_done == preload_at:
                     from hil.campaign.report import preload_plotting
                     preload_plotting()
@@ -86,6 +96,8 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
         summary = write_report(out, camp, results.done, submit=live_submit(pool))
     finally:
         close()
+        if watch is not None:
+            watch.close()
     failed = summary["failed_cases"]
     if progress:
         print(f"campaign {camp.name}: {len(camp.cases) - len(failed)} completed, {len(failed)} failed in "
@@ -149,7 +161,7 @@ def _todo(camp: Campaign, results: Results, retry_failed: bool) -> tuple[list[Ca
     return todo, stale
 
 
-def _payloads(camp: Campaign, wave, todo, results: Results, log: CaseLog, out: Path) -> list[tuple]:
+def _payloads(camp: Campaign, wave, todo, results: Results, finished, out: Path) -> list[tuple]:
     """(case, folder, model) of every case of the wave left to run; a case whose identify
     step made no model is a failed result at once."""
     payloads = []
@@ -163,8 +175,7 @@ def _payloads(camp: Campaign, wave, todo, results: Results, log: CaseLog, out: P
                     res = {"id": c.id, "step": c.step, "kind": c.kind, "params": c.params,
                            "status": "failed", "error": f"model step '{c.needs}' has no model (it failed)",
                            "metrics": None, "wall_s": 0.0, "dir": str(out / "cases" / c.id)}
-                    results.append(res)
-                    log.case(res)
+                    finished(res)
                     continue
             if kind == "identify":
                 d["params"]["logs"] = _logs_of(results, camp, c.params["from"])

@@ -20,6 +20,11 @@ def add_parser(sub) -> None:
     r.add_argument("--junit", default=None, metavar="FILE",
                    help="write the cases' verdicts as JUnit XML (one test case per case) for CI servers")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
+    from hil.commands.run import add_live_options
+    add_live_options(r, "campaign")
+    r.add_argument("--live-cases", action="store_true",
+                   help="with --connect/--serve: each finished case's recording to the viewer too (the viewer then "
+                        "shows each as it arrives)")
     r.set_defaults(func=main)
     c = csub.add_parser("check", help="validate a campaign file, every case as its run would, and count its cases "
                                       "per step")
@@ -33,8 +38,26 @@ def main(args) -> int:
     if args.jobs < 1:
         print("hil campaign: --jobs: expected >= 1", file=sys.stderr)
         return 2
-    summary = run_campaign(args.file, args.out, jobs=args.jobs, executor=args.executor, progress=not args.quiet,
-                           retry_failed=args.retry_failed, limits=args.limit)
+    from hil.commands.run import live_url, serve_live
+    from hil.errors import ConfigError
+    live = live_url(args)
+    if live is not None and not live.startswith(("rerun+http://", "rerun+https://")):
+        raise ConfigError(f"--connect: {live!r}: expected a viewer's URL, rerun+http://HOST:PORT/proxy")
+    served = None
+    if args.serve:
+        served = serve_live(args, idle=False, who="hil campaign")
+        if served is None:
+            return 2
+        live = served.local_stream_url
+    try:
+        summary = run_campaign(args.file, args.out, jobs=args.jobs, executor=args.executor, progress=not args.quiet,
+                               retry_failed=args.retry_failed, limits=args.limit, live=live,
+                               live_cases=args.live_cases)
+    finally:
+        if served is not None:
+            served.stop()
+            print(f"hil campaign: live view: the server stopped with the campaign; `hil view {args.out} --web` "
+                  f"serves its cases", file=sys.stderr)
     print(f"report: {args.out}/report.md   tables: {args.out}/tables.json   results: {args.out}/results.jsonl")
     if args.junit:
         from pathlib import Path

@@ -29,7 +29,16 @@ def add_parser(sub) -> None:
         p.add_argument(st.flag, **kw)
     p.add_argument("--junit", default=None, metavar="FILE",
                    help="write the verdict as JUnit XML (one test case per check) for CI servers")
-    live = p.add_argument_group("live viewing (the recording streamed while the run writes it, as rerun's scripts do)")
+    add_live_options(p, "run")
+    p.set_defaults(func=main)
+
+
+DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"     # rerun's own viewer's default address
+
+
+def add_live_options(p, what: str) -> None:
+    """--connect/--url/--serve and --serve-*, as ``hil run`` and ``hil campaign run`` take them."""
+    live = p.add_argument_group(f"live viewing (the {what} streamed to a viewer while it runs, as rerun's scripts do)")
     live.add_argument("--connect", nargs="?", const=DEFAULT_VIEWER, default=None, metavar="URL",
                       help=f"stream to a running rerun viewer (default {DEFAULT_VIEWER}, a viewer on this machine)")
     live.add_argument("--url", default=None, help="the viewer's URL for --connect (as rerun's scripts take it)")
@@ -44,10 +53,6 @@ def add_parser(sub) -> None:
     live.add_argument("--serve-memory", default="1GiB", metavar="SIZE",
                       help="--serve: how much the server keeps for a viewer that connects late (default 1GiB; "
                            "beyond it the oldest goes)")
-    p.set_defaults(func=main)
-
-
-DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"     # rerun's own viewer's default address
 
 
 def config(args) -> RunConfig:
@@ -243,7 +248,7 @@ def _verdict(m: dict) -> list[str]:
     return lines + [f"    {'pass' if c['passed'] else 'FAIL'}  {said(c)}" for c in checks]
 
 
-def serve_live(args, idle: bool):
+def serve_live(args, idle: bool, who: str = "hil run"):
     """--serve: rerun's web server with an empty gRPC proxy the run streams into; the
     page and the native viewer's line printed before the run starts (None: refused)."""
     import tempfile
@@ -255,9 +260,9 @@ def serve_live(args, idle: bool):
         served = serve([], live=True, bind=args.serve_bind, web_port=args.serve_port, memory_limit=args.serve_memory,
                        log=log, option="--serve-port", idle=idle)
     except ServeError as e:
-        print(f"hil run: --serve: {e}", file=sys.stderr)
+        print(f"{who}: --serve: {e}", file=sys.stderr)
         return None
-    print(f"hil run: live view: open in a browser:\n  {served.url}\n"
+    print(f"{who}: live view: open in a browser:\n  {served.url}\n"
           f"  from another machine: {served.tunnel()}, then the same URL there\n"
           f"  a native viewer: rerun {served.stream_url}", file=sys.stderr, flush=True)
     return served

@@ -32,14 +32,14 @@ FORWARDED = ("log", "send_columns", "set_time", "send_recording_name")
 class LiveStream:
     """The thread that sends a copy of the recording to ``url`` (see module doc)."""
 
-    def __init__(self, url: str, *, run_id: str, blueprint, say=None):
+    def __init__(self, url: str, *, run_id: str, blueprint, say=None, app_id: str = "piezo-hil"):
         self.url = url
         self.q: queue.Queue = queue.Queue(QUEUE)
         self.dropped = 0
         self.sent = 0
         self.lost: str | None = None
         self._say = say or (lambda s: print(f"hil run: {s}", file=sys.stderr, flush=True))
-        self._t = threading.Thread(target=self._main, args=(run_id, blueprint), name="hil-live", daemon=True)
+        self._t = threading.Thread(target=self._main, args=(app_id, run_id, blueprint), name="hil-live", daemon=True)
         self._t.start()
 
     def put(self, call: tuple) -> None:
@@ -50,11 +50,11 @@ class LiveStream:
         except queue.Full:
             self.dropped += 1
 
-    def _main(self, run_id: str, blueprint) -> None:
+    def _main(self, app_id: str, run_id: str, blueprint) -> None:
         import rerun as rr
         rec = None
         try:
-            rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
+            rec = rr.RecordingStream(app_id, recording_id=run_id)
             rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=blueprint)
             while True:
                 call = self.q.get()
