@@ -1,5 +1,6 @@
-"""Wall time of campaigns/paper.toml with 1 and 2 local jobs, and on a Dask LocalCluster of
-2 worker processes (when distributed is installed: the test and dask extras), measured in
+"""Wall time of campaigns/paper.toml with 1 and 2 local jobs, and on Dask LocalClusters of
+1 and 2 worker processes (when distributed is installed: the test and dask extras; target:
+Dask with 2 workers at least 0.9x as fast as --jobs 2, issue 26), measured in
 the same run: each a whole ``hil campaign run`` process, as a user waits for it (timed in
 this process, a 1-job campaign after the first would find its imports and kernels
 loaded, while 2 jobs start fresh workers: the speed-up read 1.29x so, and 1.53x as whole
@@ -23,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import figures, quick  # noqa: E402
+from _util import figures, quick, table  # noqa: E402
 
 from hil.campaign import load  # noqa: E402
 
@@ -89,13 +90,19 @@ def main() -> None:
     except ImportError:
         print("(distributed not installed: pip install -e '.[dask]' for the Dask LocalCluster figure)")
     else:
-        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                      dashboard_address=None) as cluster, tempfile.TemporaryDirectory() as d:
-            addr = cluster.scheduler_address.replace("tcp://", "dask://")
-            times["dask"] = campaign_process(path, d, "--executor", addr)
-        print(f"{path.name}, {n} cases, Dask LocalCluster of 2 workers: {times['dask']:.1f} s "
-              f"({times[1] / times['dask']:.2f}x the 1-job time)")
-        rows = [{"figure": "Dask LocalCluster of 2 workers / 1 job, speed-up", "value": times[1] / times["dask"],
+        for workers in (1, 2):     # a cluster each, started before its timing (its start-up is not the campaign's)
+            with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                          dashboard_address=None) as cluster, tempfile.TemporaryDirectory() as d:
+                times[f"dask{workers}"] = campaign_process(path, d, "--executor", cluster.scheduler_address)
+        print(table([[f"--jobs {j}", f"{times[j]:.1f}", f"{n / times[j]:.2f}"] for j in (1, 2)]
+                    + [[f"Dask, {w} worker(s)", f"{times[f'dask{w}']:.1f}", f"{n / times[f'dask{w}']:.2f}"]
+                       for w in (1, 2)], ["executor", "wall s", "cases/s"]))
+        r1, r2 = times[1] / times["dask1"], times[2] / times["dask2"]
+        print(f"Dask 1 worker / --jobs 1: {r1:.2f}x as fast; Dask 2 workers / --jobs 2: {r2:.2f}x as fast "
+              f"(target >= 0.9; the Dask sides one run each, the local ones medians)")
+        rows = [{"figure": "Dask 2 workers / --jobs 2, speed", "value": r2, "unit": "x", "target": ">= 0.9"},
+                {"figure": "Dask 1 worker / --jobs 1, speed", "value": r1, "unit": "x"},
+                {"figure": "Dask LocalCluster of 2 workers / 1 job, speed-up", "value": times[1] / times["dask2"],
                  "unit": "x"}]
     figures("campaign", [{"figure": f"{path.name} ({n} cases), 1 job", "value": times[1], "unit": "s"},
                          {"figure": f"{path.name} ({n} cases), 2 jobs", "value": times[2], "unit": "s"},
