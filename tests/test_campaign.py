@@ -587,6 +587,56 @@ def test_a_cluster_started_with_dasks_own_cli_runs_a_campaign_from_its_scheduler
     assert load_("serial") == load_("dask")
 
 
+def test_a_worker_that_cannot_see_the_campaign_folder_is_refused_before_any_case(tmp_path):
+    # issue 26: the case folders went to each worker's own disk, unsaid. A worker in a
+    # mount namespace of its own, where a tmpfs hides the folder the campaign writes to
+    # (as on a machine without the shared storage): refused in one line, no case run.
+    pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
+    import shutil
+    import subprocess
+    import time
+    from hil.errors import HilError
+    dask = Path(sys.executable).with_name("dask")
+    if not dask.exists() or not shutil.which("unshare") or os.geteuid() != 0:
+        pytest.skip("needs the dask CLI, unshare and root (a mount namespace for the worker)")
+    hidden = tmp_path / "shared"
+    hidden.mkdir()
+    sched_file = tmp_path / "scheduler.json"
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    sched = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                              "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, env=env)
+    worker = None
+    try:
+        for _ in range(300):
+            if sched_file.exists() and sched_file.stat().st_size:
+                break
+            time.sleep(0.1)            # the scheduler writes its file once it listens
+        address = json.loads(sched_file.read_text())["address"]
+        worker = subprocess.Popen(["unshare", "-m", "--propagation", "private", "sh", "-c",
+                                   f"mount -t tmpfs none {hidden} && exec {dask} worker {address} --nworkers 1 "
+                                   f"--nthreads 1 --no-dashboard"], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL, env=env)
+        out = hidden / "camp"
+        with pytest.raises(HilError) as e:
+            run_campaign(write(tmp_path, SMALL), out, executor=address, progress=False)
+    finally:
+        for p in [worker, sched]:
+            if p is not None:
+                p.terminate()
+        for p in [worker, sched]:
+            if p is not None:
+                try:
+                    p.wait(20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    msg = str(e.value)
+    assert msg.startswith(f"--out {out}: 1 of 1 Dask worker(s) cannot use it (e.g. tcp://"), msg
+    assert f"cannot read {out / '.hil-probe'}" in msg and "storage every worker sees" in msg
+    assert not (out / "cases").exists() and not (out / ".hil-probe").exists()
+
+
 RECORDS = """
 [campaign]
 name = "records"

@@ -105,6 +105,27 @@ class DaskPool:
         return self.client.submit(fn, *args, pure=False,
                                   key=f"{key or getattr(fn, '__name__', 'task')}-{uuid.uuid4().hex[:8]}")
 
+    def check_storage(self, out) -> None:
+        """Every worker sees the campaign's folder ``out`` as the client does: it reads
+        the probe file the client wrote there and writes one of its own (issue 26: a
+        relative --out put the case folders in each worker's own working folder). A
+        worker that cannot is refused in one line before any case runs."""
+        import uuid
+        from pathlib import Path
+        token = uuid.uuid4().hex
+        probe = Path(out) / PROBE
+        probe.write_text(token)
+        try:
+            answers = self.client.run(_probe, str(out), token)
+        finally:
+            probe.unlink(missing_ok=True)
+        bad = {w: why for w, why in answers.items() if why}
+        if bad:
+            w, why = next(iter(bad.items()))
+            raise HilError(f"--out {out}: {len(bad)} of {len(answers)} Dask worker(s) cannot use it (e.g. {w}: {why}); "
+                           f"a campaign on a cluster needs --out on storage every worker sees at the same path "
+                           f"(see docs/clusters.md)")
+
     def threads(self) -> int:
         try:
             return max(1, sum(w.get("nthreads", 1) for w in self.client.scheduler_info()["workers"].values()))
@@ -160,6 +181,30 @@ class DaskPool:
             print(f"campaign: could not restart the Dask worker {worker} after {WORKER_CASES} cases "
                   f"({status.get(worker)}): workers without a nanny (dask worker --no-nanny) keep growing; "
                   f"bound them with dask worker --lifetime", file=sys.stderr, flush=True)
+
+
+PROBE = ".hil-probe"
+
+
+def _probe(folder: str, token: str) -> str | None:
+    """On a worker: None if ``folder`` holds the client's probe (``token``) and takes a
+    file of this worker's, else what is wrong."""
+    import os
+    from pathlib import Path
+    p = Path(folder)
+    try:
+        if (p / PROBE).read_text() != token:
+            return f"{p / PROBE} is not the client's (another folder at the same path)"
+    except OSError as e:
+        return f"cannot read {p / PROBE} ({e.strerror or e})"
+    mine = p / f"{PROBE}-{os.getpid()}"
+    try:
+        mine.write_text(token)
+        ok = mine.read_text() == token
+        mine.unlink()
+    except OSError as e:
+        return f"cannot write in {p} ({e.strerror or e})"
+    return None if ok else f"what it wrote in {p} read back differently"
 
 
 def _counted(fn, *args) -> dict:

@@ -67,6 +67,13 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
             watch.case(res)
     pool, close = make_executor(jobs, executor, len(todo))
     close = close or pool
+    from hil.campaign.executors import DaskPool
+    if isinstance(pool, DaskPool):
+        try:
+            pool.check_storage(out)
+        except BaseException:
+            close()
+            raise
     dash = getattr(pool, "dashboard", lambda: None)()
     if progress and dash:
         print(f"campaign {camp.name}: the Dask dashboard: {dash} (each case's task is named by its id)",
