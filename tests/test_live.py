@@ -8,6 +8,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -166,3 +167,35 @@ def test_a_campaign_streams_its_progress_tables_and_each_case(tmp_path):
     last = [t for rb in texts for t in rb.column("TextDocument:text").to_pylist()][-1]
     last = last[0] if isinstance(last, list) else last
     assert "**2 case(s) finished in step runs**" in last and "runs/pid-fdesmo-40C-one-s0 | completed" in last
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_on_the_real_time_clock_the_viewer_gets_the_run_while_it_runs(tmp_path):
+    # issue 27: data arrives during the run at the records' cadence, not only at its end:
+    # the receiver's file holds the run's first seconds while the run is still running
+    port = free_ports(1)
+    proc, got = receiver(tmp_path, port)
+    run_proc = subprocess.Popen([sys.executable, "-m", "hil", "run", "--realtime", "--reference", "sine:10:1:6",
+                                 "--fault", "none", "--duration", "8", "--max-miss-rate", "1", "--quiet",
+                                 "--connect", f"rerun+http://127.0.0.1:{port}/proxy", "--out", str(tmp_path / "run")],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=dict(os.environ, CI="1"))
+    seen = 0.0
+    try:
+        deadline = time.monotonic() + 120
+        while run_proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.5)           # the run is a process of its own: look at what the viewer got meanwhile
+            if got.exists() and got.stat().st_size > 100_000:
+                t, _ = rrd_series(got, ["/tracking/sensor"]).get("/tracking/sensor", (np.array([]), None))
+                if t.size and run_proc.poll() is None:
+                    seen = max(seen, float(t[-1]))
+                    if seen >= 2.0:
+                        break
+    finally:
+        try:
+            err = run_proc.communicate(timeout=120)[1].decode()
+        except subprocess.TimeoutExpired:
+            run_proc.kill()
+            err = run_proc.communicate()[1].decode()
+        stop(proc)
+    assert run_proc.returncode in (0, 3), err
+    assert seen >= 2.0, f"the viewer had {seen:.1f} s of the run before it ended"
