@@ -637,6 +637,104 @@ def test_a_worker_that_cannot_see_the_campaign_folder_is_refused_before_any_case
     assert not (out / "cases").exists() and not (out / ".hil-probe").exists()
 
 
+def test_a_scheduler_killed_mid_campaign_ends_it_in_one_line_and_the_same_command_resumes(tmp_path):
+    # issue 26: a lost scheduler printed distributed's ERROR traceback and a Python one
+    # ending in CancelledError. A real `dask scheduler` killed once a case has finished:
+    # one line saying the same command resumes; a new scheduler at the same address and
+    # the same command finish the campaign with every case once.
+    pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
+    import socket
+    import subprocess
+    import time
+    dask = Path(sys.executable).with_name("dask")
+    if not dask.exists():
+        pytest.skip("no dask CLI next to this Python")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False", "CI": "1"}
+
+    def cluster():
+        sched = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                  "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        worker = subprocess.Popen([str(dask), "worker", address, "--nworkers", "1", "--nthreads", "1",
+                                   "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        return [sched, worker]
+
+    def end(procs):
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait(20)
+    camp = write(tmp_path, SMALL.replace("temperatures = [23, 40]", "temperatures = [19, 23, 27, 31, 35, 40]"))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "hil", "campaign", "run", str(camp), "--out", str(out), "--executor", address,
+           "--quiet"]
+    procs = cluster()
+    try:
+        run = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        res = out / "results.jsonl"
+        deadline = time.monotonic() + 180
+        while run.poll() is None and time.monotonic() < deadline and not (res.exists() and res.read_text().strip()):
+            time.sleep(0.1)          # the first case's result: the campaign is under way
+        procs[0].kill()              # the scheduler goes
+        _, err = run.communicate(timeout=120)
+    finally:
+        end(procs)
+    assert run.returncode == 1, err
+    lines = [ln for ln in err.splitlines() if ln.strip() and "has no worker yet" not in ln]  # the worker's start
+    assert len(lines) == 1 and "went away" in lines[0] and "the same command resumes the campaign" in lines[0], err
+    done = len(res.read_text().splitlines())
+    assert 1 <= done < 6
+    procs = cluster()
+    try:
+        again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    finally:
+        end(procs)
+    assert again.returncode in (0, 3), again.stderr
+    rows = [json.loads(x) for x in res.read_text().splitlines()]
+    assert len(rows) == 6 and len({r["id"] for r in rows}) == 6
+
+
+def test_a_campaign_on_a_tls_cluster_with_daskss_own_security_config(tmp_path):
+    # issue 26: tls:// as a secured cluster's users start it: the scheduler and workers
+    # with certificates, the client with the certificates of Dask's configuration
+    # (distributed.comm.tls.*); without them the client is refused in one line
+    distributed = pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
+    import shutil
+    import subprocess
+
+    import dask
+    from distributed.security import Security
+
+    from hil.errors import HilError
+    if not shutil.which("openssl"):
+        pytest.skip("no openssl to make a certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+                    "-days", "1", "-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
+                   check=True, capture_output=True)
+    sec = Security(tls_ca_file=str(cert), tls_scheduler_cert=str(cert), tls_scheduler_key=str(key),
+                   tls_worker_cert=str(cert), tls_worker_key=str(key), tls_client_cert=str(cert),
+                   tls_client_key=str(key), require_encryption=True)
+    camp = write(tmp_path, SMALL)
+    run_campaign(camp, tmp_path / "serial", progress=False)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  protocol="tls://", security=sec, dashboard_address=None,
+                                  silence_logs=50) as cluster:
+        address = cluster.scheduler_address
+        assert address.startswith("tls://")
+        with pytest.raises(HilError, match=f"{address}"):
+            run_campaign(camp, tmp_path / "refused", executor=address, progress=False)
+        with dask.config.set({"distributed.comm.tls.ca-file": str(cert), "distributed.comm.tls.client.cert": str(cert),
+                              "distributed.comm.tls.client.key": str(key)}):
+            run_campaign(camp, tmp_path / "tls", executor=address, progress=False)
+    load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
+                             .splitlines())
+    assert load_("serial") == load_("tls")
+
+
 RECORDS = """
 [campaign]
 name = "records"

@@ -64,9 +64,29 @@ def make_executor(jobs: int, executor: str | None, n_cases: int = 0):
         except Exception as e:   # something answered, but not a Dask scheduler
             raise HilError(f"--executor {executor}: {where} did not answer as a Dask scheduler "
                            f"({type(e).__name__}: {str(e)[:120]})") from None
+        # distributed's own client log prints a traceback when the scheduler goes (issue
+        # 26); the campaign says that itself in one line (DaskPool.results): keep the
+        # client's log to what it cannot say, for as long as the campaign's client lives
+        import logging
+        names = ["distributed", "distributed.client"] + [n for n in logging.root.manager.loggerDict
+                                                         if n.startswith("distributed.")]
+        levels = {n: logging.getLogger(n).level for n in names}     # distributed sets some of its own
+        for n in names:
+            logging.getLogger(n).setLevel(logging.CRITICAL)
+
+        def close():
+            try:
+                client.close()
+            finally:
+                for n, lv in levels.items():
+                    logging.getLogger(n).setLevel(lv)
         pool = DaskPool(client, where)
-        pool.wait_for_workers()
-        return pool, client.close
+        try:
+            pool.wait_for_workers()
+        except BaseException:
+            close()
+            raise
+        return pool, close
     if jobs <= 1 and n_cases <= WORKER_CASES:
         return None, lambda: None
     return LocalPool(max(jobs, 1)), None
