@@ -735,6 +735,23 @@ def test_a_campaign_on_a_tls_cluster_with_daskss_own_security_config(tmp_path):
     assert load_("serial") == load_("tls")
 
 
+def test_a_scheduler_without_workers_is_refused_after_the_worker_timeout(tmp_path, capsys):
+    distributed = pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
+    from hil.cli import main as cli_main
+    camp = write(tmp_path, SMALL)
+    with distributed.LocalCluster(n_workers=0, processes=True, host="127.0.0.1", dashboard_address=None,
+                                  silence_logs=50) as cluster:
+        rc = cli_main(["campaign", "run", str(camp), "--out", str(tmp_path / "out"), "--executor",
+                       cluster.scheduler_address, "--worker-timeout", "1.5"])
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    assert f"has no worker yet (0 s of at most 1.5); start one: dask worker {cluster.scheduler_address}" in err
+    assert f"error: no Dask worker joined the scheduler at {cluster.scheduler_address} within 1.5 s" in err
+    assert not (tmp_path / "out" / "cases").exists()
+    assert cli_main(["campaign", "run", str(camp), "--out", str(tmp_path / "o2"), "--worker-timeout", "0"]) == 2
+    assert "--worker-timeout: expected seconds > 0, got 0" in capsys.readouterr().err
+
+
 RECORDS = """
 [campaign]
 name = "records"

@@ -47,7 +47,7 @@ def dask_address(executor: str) -> dict:
 WAIT_NOTE_S = 15.0
 
 
-def make_executor(jobs: int, executor: str | None, n_cases: int = 0):
+def make_executor(jobs: int, executor: str | None, n_cases: int = 0, worker_timeout_s: float = 600.0):
     """A concurrent.futures-like executor: local processes, or a Dask cluster (None: run
     the cases in this process)."""
     if executor:
@@ -82,7 +82,7 @@ def make_executor(jobs: int, executor: str | None, n_cases: int = 0):
                     logging.getLogger(n).setLevel(lv)
         pool = DaskPool(client, where)
         try:
-            pool.wait_for_workers()
+            pool.wait_for_workers(worker_timeout_s)
         except BaseException:
             close()
             raise
@@ -106,14 +106,23 @@ class DaskPool:
         except Exception:
             return None
 
-    def wait_for_workers(self) -> None:
+    def wait_for_workers(self, timeout_s: float = 600.0) -> None:
+        """Until a worker has joined, saying so every WAIT_NOTE_S; refused (HilError)
+        after ``timeout_s`` without one (the campaign's folder keeps what it had: the
+        same command resumes)."""
         import time
         t0 = time.monotonic()
         while not self.client.scheduler_info().get("workers"):
-            print(f"campaign: the Dask scheduler at {self.where} has no worker yet ({time.monotonic() - t0:.0f} s); "
-                  f"start one: dask worker {self.client.scheduler.address}", file=sys.stderr, flush=True)
+            waited = time.monotonic() - t0
+            if waited >= timeout_s:
+                raise HilError(f"no Dask worker joined the scheduler at {self.where} within {timeout_s:g} s; start "
+                               f"one (dask worker {self.client.scheduler.address}) and run the same command, or "
+                               f"wait longer with --worker-timeout")
+            print(f"campaign: the Dask scheduler at {self.where} has no worker yet ({waited:.0f} s of at most "
+                  f"{timeout_s:g}); start one: dask worker {self.client.scheduler.address}", file=sys.stderr,
+                  flush=True)
             try:
-                self.client.wait_for_workers(1, timeout=WAIT_NOTE_S)
+                self.client.wait_for_workers(1, timeout=min(WAIT_NOTE_S, max(0.1, timeout_s - waited)))
             except (TimeoutError, OSError):
                 continue
             except Exception as e:

@@ -24,7 +24,7 @@ from hil.jsonio import json_default
 
 def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: str | None = None,
                  progress: bool = True, retry_failed: bool = False, limits: list[str] | None = None,
-                 live: str | None = None, live_cases: bool = False) -> dict:
+                 live: str | None = None, live_cases: bool = False, worker_timeout_s: float = 600.0) -> dict:
     """``live``: a viewer's rerun+http URL that is shown the campaign as it runs
     (hil.campaign.live), with ``live_cases`` each finished case's recording too."""
     camp = load(path, limits)
@@ -37,13 +37,15 @@ def run_campaign(path: str | Path, out: str | Path, *, jobs: int = 1, executor: 
     lock = FolderLock(out, camp.name)
     try:
         return _run_campaign(camp, path, out, jobs=jobs, executor=executor, progress=progress,
-                             retry_failed=retry_failed, live=live, live_cases=live_cases)
+                             retry_failed=retry_failed, live=live, live_cases=live_cases,
+                             worker_timeout_s=worker_timeout_s)
     finally:
         lock.release()
 
 
 def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, progress: bool,
-                  retry_failed: bool, live: str | None = None, live_cases: bool = False) -> dict:
+                  retry_failed: bool, live: str | None = None, live_cases: bool = False,
+                  worker_timeout_s: float = 600.0) -> dict:
     _claim(camp, path, out)
     results = Results(out / "results.jsonl")
     todo, stale = _todo(camp, results, retry_failed)
@@ -65,7 +67,7 @@ def _run_campaign(camp, path, out: Path, *, jobs: int, executor: str | None, pro
         log.case(res)
         if watch is not None:
             watch.case(res)
-    pool, close = make_executor(jobs, executor, len(todo))
+    pool, close = make_executor(jobs, executor, len(todo), worker_timeout_s)
     close = close or pool
     from hil.campaign.executors import DaskPool
     if isinstance(pool, DaskPool):

@@ -13,6 +13,8 @@ def add_parser(sub) -> None:
     r.add_argument("--jobs", type=int, default=1, help="parallel cases on local processes (default 1)")
     from hil.campaign.executors import EXECUTOR_HELP
     r.add_argument("--executor", default=None, metavar="ADDRESS", help="run the cases on " + EXECUTOR_HELP)
+    r.add_argument("--worker-timeout", type=float, default=600.0, metavar="S",
+                   help="with --executor: how long to wait for a first Dask worker before giving up (default 600 s)")
     r.add_argument("--retry-failed", action="store_true", help="run failed cases again")
     r.add_argument("--limit", action="append", default=None, metavar="EXPR",
                    help="a limit checked into every run case's verdict (repeatable; as hil run --limit, added to "
@@ -38,6 +40,9 @@ def main(args) -> int:
     if args.jobs < 1:
         print("hil campaign: --jobs: expected >= 1", file=sys.stderr)
         return 2
+    if not 0 < args.worker_timeout < 1e7:
+        print(f"hil campaign: --worker-timeout: expected seconds > 0, got {args.worker_timeout:g}", file=sys.stderr)
+        return 2
     from hil.commands.run import live_url, serve_live
     from hil.errors import ConfigError
     live = live_url(args)
@@ -52,7 +57,7 @@ def main(args) -> int:
     try:
         summary = run_campaign(args.file, args.out, jobs=args.jobs, executor=args.executor, progress=not args.quiet,
                                retry_failed=args.retry_failed, limits=args.limit, live=live,
-                               live_cases=args.live_cases)
+                               live_cases=args.live_cases, worker_timeout_s=args.worker_timeout)
     finally:
         if served is not None:
             served.stop()
