@@ -752,6 +752,62 @@ def test_a_scheduler_without_workers_is_refused_after_the_worker_timeout(tmp_pat
     assert "--worker-timeout: expected seconds > 0, got 0" in capsys.readouterr().err
 
 
+def test_the_paper_campaign_on_a_two_worker_cli_cluster_with_a_worker_killed(tmp_path):
+    # issue 26's "done": a real `dask scheduler` and two `dask worker` processes started in
+    # another folder, campaigns/paper.toml from the checkout with a relative --out, one
+    # worker killed mid-campaign: every case once, completed, its folder and recording
+    # where the client said (the client's --out, made absolute)
+    pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
+    import signal as sig
+    import socket
+    import time
+    dask = Path(sys.executable).with_name("dask")
+    if not dask.exists():
+        pytest.skip("no dask CLI next to this Python")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False", "CI": "1"}
+    elsewhere, client = tmp_path / "elsewhere", tmp_path / "client"
+    elsewhere.mkdir()
+    client.mkdir()
+    procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)]
+    procs += [subprocess.Popen([str(dask), "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard"],
+                               cwd=elsewhere, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                               start_new_session=True) for _ in range(2)]
+    paper = Path(__file__).resolve().parents[1] / "campaigns" / "paper.toml"
+    try:
+        run = subprocess.Popen([sys.executable, "-m", "hil", "campaign", "run", str(paper), "--out", "rel",
+                                "--executor", address, "--quiet"], cwd=client, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env=env)
+        res = client / "rel" / "results.jsonl"
+        deadline = time.monotonic() + 300
+        while run.poll() is None and time.monotonic() < deadline and not (
+                res.exists() and len(res.read_text().splitlines()) >= 8):
+            time.sleep(0.2)           # mid-campaign: 8 of its 40 cases done
+        os.killpg(procs[2].pid, sig.SIGKILL)      # one worker, nanny and all, goes
+        out, err = run.communicate(timeout=600)
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, sig.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(20)
+    assert run.returncode == 3, err               # the four 60 °C verdicts of paper.toml, as without a kill
+    rows = [json.loads(x) for x in res.read_text().splitlines()]
+    assert len(rows) == 40 and len({r["id"] for r in rows}) == 40
+    assert {r["status"] for r in rows} == {"completed"}
+    for r in rows:
+        assert Path(r["dir"]) == client / "rel" / "cases" / r["id"]
+        if r["kind"] == "run":                    # (a soak's result is all it has)
+            assert (Path(r["dir"]) / "metrics.json").is_file() and (Path(r["dir"]) / "run.rrd").is_file()
+    assert not (elsewhere / "rel").exists()       # nothing in a worker's own folder
+    assert "[run.rrd](cases/" in (client / "rel" / "report.md").read_text()
+
+
 RECORDS = """
 [campaign]
 name = "records"
