@@ -531,22 +531,36 @@ def test_an_unknown_executor_is_refused_before_the_folder_is_touched(tmp_path):
     assert not out.exists()
 
 
+def dask_cli() -> tuple[Path, dict]:
+    """The dask CLI next to this Python and the environment its processes get (skips the
+    test where there is none)."""
+    pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
+    dask = Path(sys.executable).with_name("dask")
+    if not dask.exists():
+        pytest.skip("no dask CLI next to this Python")
+    return dask, {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False", "CI": "1"}
+
+
+def free_tcp_address() -> tuple[int, str]:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    return port, f"tcp://127.0.0.1:{port}"
+
+
 def test_a_cluster_started_with_dasks_own_cli_runs_a_campaign_from_its_scheduler_file(tmp_path, capsys,
                                                                                       monkeypatch):
     # issue 26: Dask's tcp:// addresses and scheduler files (dask-jobqueue, SLURM) were
     # refused, and a scheduler without workers hung in silence. A real cluster from the
     # dask CLI: the scheduler first, the campaign waiting (and saying so), then a worker
     # started in another folder; the results equal a serial run's.
-    pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
     import subprocess
     import time
-    dask = Path(sys.executable).with_name("dask")
-    if not dask.exists():
-        pytest.skip("no dask CLI next to this Python")
+    dask, env = dask_cli()
     camp = write(tmp_path, SMALL)
     run_campaign(camp, tmp_path / "serial", progress=False)
     sched_file = tmp_path / "scheduler.json"
-    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
     sched = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                               "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL, env=env)
@@ -591,18 +605,16 @@ def test_a_worker_that_cannot_see_the_campaign_folder_is_refused_before_any_case
     # issue 26: the case folders went to each worker's own disk, unsaid. A worker in a
     # mount namespace of its own, where a tmpfs hides the folder the campaign writes to
     # (as on a machine without the shared storage): refused in one line, no case run.
-    pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
     import shutil
     import subprocess
     import time
     from hil.errors import HilError
-    dask = Path(sys.executable).with_name("dask")
-    if not dask.exists() or not shutil.which("unshare") or os.geteuid() != 0:
-        pytest.skip("needs the dask CLI, unshare and root (a mount namespace for the worker)")
+    dask, env = dask_cli()
+    if not shutil.which("unshare") or os.geteuid() != 0:
+        pytest.skip("needs unshare and root (a mount namespace for the worker)")
     hidden = tmp_path / "shared"
     hidden.mkdir()
     sched_file = tmp_path / "scheduler.json"
-    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
     sched = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                               "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL, env=env)
@@ -642,18 +654,10 @@ def test_a_scheduler_killed_mid_campaign_ends_it_in_one_line_and_the_same_comman
     # ending in CancelledError. A real `dask scheduler` killed once a case has finished:
     # one line saying the same command resumes; a new scheduler at the same address and
     # the same command finish the campaign with every case once.
-    pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
-    import socket
     import subprocess
     import time
-    dask = Path(sys.executable).with_name("dask")
-    if not dask.exists():
-        pytest.skip("no dask CLI next to this Python")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    address = f"tcp://127.0.0.1:{port}"
-    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False", "CI": "1"}
+    dask, env = dask_cli()
+    port, address = free_tcp_address()
 
     def cluster():
         sched = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port),
@@ -757,18 +761,10 @@ def test_the_paper_campaign_on_a_two_worker_cli_cluster_with_a_worker_killed(tmp
     # another folder, campaigns/paper.toml from the checkout with a relative --out, one
     # worker killed mid-campaign: every case once, completed, its folder and recording
     # where the client said (the client's --out, made absolute)
-    pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
     import signal as sig
-    import socket
     import time
-    dask = Path(sys.executable).with_name("dask")
-    if not dask.exists():
-        pytest.skip("no dask CLI next to this Python")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    address = f"tcp://127.0.0.1:{port}"
-    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False", "CI": "1"}
+    dask, env = dask_cli()
+    port, address = free_tcp_address()
     elsewhere, client = tmp_path / "elsewhere", tmp_path / "client"
     elsewhere.mkdir()
     client.mkdir()

@@ -164,6 +164,8 @@ class CampaignLive:
         """Each finished case's recording, sent to the viewer as a recording of its own."""
         rr = self.rr
         from rerun.chunk import RrdReader
+
+        from hil.records.live import disconnect
         while True:
             item = self.forward.get()
             if item is None:
@@ -182,11 +184,7 @@ class CampaignLive:
                 self.forward_lost = f"{type(e).__name__}: {e}"
                 self.say(f"live view: the case recordings no longer go to {self.url} ({self.forward_lost})")
             finally:
-                if rec is not None:
-                    try:
-                        rec.disconnect()
-                    except Exception:
-                        pass
+                disconnect(rec)
 
     def close(self, wait_s: float = 10.0) -> dict:
         try:

@@ -29,6 +29,15 @@ QUEUE = 1024
 FORWARDED = ("log", "send_columns", "set_time", "send_recording_name")
 
 
+def disconnect(rec) -> None:
+    """End a live recording stream whatever state its viewer left it in."""
+    if rec is not None:
+        try:
+            rec.disconnect()
+        except Exception:
+            pass
+
+
 class LiveStream:
     """The thread that sends a copy of the recording to ``url`` (see module doc)."""
 
@@ -77,11 +86,7 @@ class LiveStream:
                 except queue.Empty:
                     break
         finally:
-            if rec is not None:
-                try:
-                    rec.disconnect()
-                except Exception:
-                    pass
+            disconnect(rec)
 
     def close(self, wait_s: float = 3.0) -> dict:
         """End the stream (what is queued is sent first, for up to ``wait_s``); returns
