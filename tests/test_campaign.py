@@ -583,7 +583,7 @@ def test_a_cluster_started_with_dasks_own_cli_runs_a_campaign_from_its_scheduler
         for _ in range(300):
             if sched_file.exists() and sched_file.stat().st_size:
                 break
-            time.sleep(0.1)
+            time.sleep(0.1)            # the scheduler (another process) writes its file once it listens
         run_campaign(camp, tmp_path / "dask", executor=f"scheduler-file:{sched_file}", progress=True)
     finally:
         for p in workers + [sched]:

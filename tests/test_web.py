@@ -109,9 +109,9 @@ def test_the_campaign_view_opens_a_case_in_the_browser(tmp_path, browser):
             table = screenshot(page)
             if colour_pixels(table, selected, tol=6, box=row) > 600:
                 break
-            time.sleep(1)
+            time.sleep(1)                                 # a canvas gives no event to wait on: look again
         assert colour_pixels(table, selected, tol=6, box=row) > 600, "the catalog's dataset never showed"
-        time.sleep(2)
+        time.sleep(2)         # the dataset's table drawn after its selection (no event either): then no plot in it
         table = screenshot(page)
         assert series_pixels(table) < 100                     # a table, no plot yet
         page.mouse.dblclick(330, 245)                          # the first case's row

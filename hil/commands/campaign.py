@@ -46,8 +46,9 @@ def main(args) -> int:
     from hil.commands.run import live_url, serve_live
     from hil.errors import ConfigError
     live = live_url(args)
-    if live is not None and not live.startswith(("rerun+http://", "rerun+https://")):
-        raise ConfigError(f"--connect: {live!r}: expected a viewer's URL, rerun+http://HOST:PORT/proxy")
+    from hil.records.live import url_problem
+    if live is not None and url_problem(live):
+        raise ConfigError(url_problem(live))
     served = None
     if args.serve:
         served = serve_live(args, idle=False, who="hil campaign")

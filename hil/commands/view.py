@@ -189,8 +189,8 @@ def serve_web(files: list[Path], cut: list[Path], datasets: dict[str, Path], arg
                 port = args.port + 2
                 check_port(args.bind, port, "--port (a campaign's catalog is on the port after next)")
                 catalog = rr.server.Server(host=args.bind, port=port, datasets={n: str(d) for n, d in datasets.items()})
-                from hil.records.web import _url_host, page_host
-                urls.append(f"rerun+http://{_url_host(page_host(args.bind))}:{port}")
+                from hil.records.web import server_url
+                urls.append(server_url(args.bind, port))
                 ports.append(port)
             served = serve(opened, urls=urls, other_ports=ports, bind=args.bind, web_port=args.port,
                            log=Path(tmp) / "rerun.log")

@@ -38,6 +38,13 @@ def disconnect(rec) -> None:
             pass
 
 
+def url_problem(url) -> str | None:
+    """Why ``url`` cannot be a live viewer's address (None: it can)."""
+    if isinstance(url, str) and url.startswith(("rerun+http://", "rerun+https://")):
+        return None
+    return f"--connect: {url!r}: expected a viewer's URL, rerun+http://HOST:PORT/proxy"
+
+
 class LiveStream:
     """The thread that sends a copy of the recording to ``url`` (see module doc)."""
 

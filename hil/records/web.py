@@ -47,6 +47,11 @@ def _url_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
+def server_url(bind: str, port: int) -> str:
+    """A rerun server's URL on ``port`` as a browser or viewer elsewhere names it."""
+    return f"rerun+http://{_url_host(page_host(bind))}:{port}"
+
+
 def port_free(bind: str, port: int) -> bool:
     family = socket.AF_INET6 if ":" in bind else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
@@ -99,7 +104,7 @@ class Served:
     @property
     def stream_url(self) -> str:
         """The gRPC proxy's URL as another machine names it."""
-        return f"rerun+http://{_url_host(page_host(self.bind))}:{self.grpc_port}/proxy"
+        return f"{server_url(self.bind, self.grpc_port)}/proxy"
 
     @property
     def local_stream_url(self) -> str:
@@ -162,7 +167,7 @@ def serve(files: list[Path], *, urls: list[str] = (), other_ports: list[int] = (
         if memory_limit:
             cmd += ["--server-memory-limit", memory_limit]
         cmd += [str(f) for f in files]
-        sources.insert(0, f"rerun+http://{_url_host(page_host(bind))}:{grpc_port}/proxy")
+        sources.insert(0, f"{server_url(bind, grpc_port)}/proxy")
     else:
         grpc_port = None
         cmd += sources

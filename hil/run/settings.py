@@ -200,9 +200,9 @@ class RunConfig:
             with about(name):
                 _check(st, kind, v, label(name))
         with about("live"):
-            if self.live is not None and not (isinstance(self.live, str) and self.live.startswith(
-                    ("rerun+http://", "rerun+https://"))):
-                raise ConfigError(f"--connect: {self.live!r}: expected a viewer's URL, rerun+http://HOST:PORT/proxy")
+            from hil.records.live import url_problem
+            if self.live is not None and url_problem(self.live):
+                raise ConfigError(url_problem(self.live))
         with about("duration_s"):
             if self.duration_s is not None:
                 V.number("--duration", self.duration_s, lo=0, lo_open=True, hi=self.max_duration_s,
