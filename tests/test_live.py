@@ -101,16 +101,17 @@ def test_connect_and_serve_are_checked_before_the_run(tmp_path, capsys):
 @needs_browser
 def test_hil_run_serve_shows_the_run_in_the_browser_while_it_runs(tmp_path):
     # issue 27: the page shows the run's plots before the run has ended. The run is long
-    # (600 s of lock-step run, 2-3 min here) so that the page loads during it whatever the
-    # machine's load; once the page shows the run, it is stopped with Ctrl-C.
+    # (3600 s of lock-step run, 13 min here) so that the page loads during it whatever the
+    # machine's load (600 s ended first once, on a loaded machine); once the page shows
+    # the run, it is stopped with Ctrl-C.
     port = free_ports(2)
-    proc, url, printed = start_hil(["run", "--serve", "--serve-port", str(port), "--duration", "600",
+    proc, url, printed = start_hil(["run", "--serve", "--serve-port", str(port), "--duration", "3600", "--max-duration", "3600",
                                     "--fault", "none", "--quiet", "--out", str(tmp_path / "run")])
     b = Browser()
     try:
         assert url == f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{port + 1}%2Fproxy"
         page = b.page(url)
-        png = wait_for(page, lambda p: series_pixels(p) > 1000 or proc.poll() is not None, timeout_s=150)
+        png = wait_for(page, lambda p: series_pixels(p) > 1000 or proc.poll() is not None, timeout_s=300)
         running = proc.poll() is None
         (tmp_path / "live.png").write_bytes(png)
         assert series_pixels(png) > 1000, f"the page showed no plot (screenshot: {tmp_path / 'live.png'})"
@@ -173,10 +174,11 @@ def test_a_campaign_streams_its_progress_tables_and_each_case(tmp_path):
 def test_on_the_real_time_clock_the_viewer_gets_the_run_while_it_runs(tmp_path):
     # issue 27: data arrives during the run at the records' cadence, not only at its end:
     # the receiver's file holds the run's first seconds while the run is still running
+    # (a 60 s run, stopped with Ctrl-C once they are there: a loaded machine has time)
     port = free_ports(1)
     proc, got = receiver(tmp_path, port)
     run_proc = subprocess.Popen([sys.executable, "-m", "hil", "run", "--realtime", "--reference", "sine:10:1:6",
-                                 "--fault", "none", "--duration", "8", "--max-miss-rate", "1", "--quiet",
+                                 "--fault", "none", "--duration", "60", "--max-miss-rate", "1", "--quiet",
                                  "--connect", f"rerun+http://127.0.0.1:{port}/proxy", "--out", str(tmp_path / "run")],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=dict(os.environ, CI="1"))
     seen = 0.0
@@ -191,11 +193,12 @@ def test_on_the_real_time_clock_the_viewer_gets_the_run_while_it_runs(tmp_path):
                     if seen >= 2.0:
                         break
     finally:
+        run_proc.send_signal(signal.SIGINT)      # seen (or given up): the run need not go on
         try:
             err = run_proc.communicate(timeout=120)[1].decode()
         except subprocess.TimeoutExpired:
             run_proc.kill()
             err = run_proc.communicate()[1].decode()
         stop(proc)
-    assert run_proc.returncode in (0, 3), err
+    assert run_proc.returncode in (0, 3, 130), err
     assert seen >= 2.0, f"the viewer had {seen:.1f} s of the run before it ended"
