@@ -98,3 +98,26 @@ def test_a_run_killed_before_its_recording_held_anything_is_salvaged_as_empty(tm
     salvage(out)
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "killed" and not m["tracking"]
+
+
+@pytest.mark.parametrize("keep", [0, 30])
+def test_a_bus_log_cut_inside_its_file_header_is_salvaged_as_an_empty_log(tmp_path, keep):
+    # a resumed campaign crashed on such a case folder in CI ("struct.error: unpack requires
+    # a buffer of 72 bytes", python-can's BLFReader on a file shorter than its header)
+    import can
+    from hil.records.salvage import salvage
+    from hil.run import RunConfig, run
+    whole = tmp_path / "whole"
+    run(RunConfig(duration_s=0.2, out=str(whole), progress=False))
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.rrd").write_bytes((whole / "run.rrd").read_bytes())
+    (out / "bus.blf").write_bytes((whole / "bus.blf").read_bytes()[:keep])
+    (out / "metrics.json").write_text(json.dumps({"schema": 1, "status": "running", "run": {}}))
+    salvage(out)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "killed" and m["salvaged"]["bus_log_frames"] == 0
+    assert m["salvaged"]["recording_samples"] > 0
+    reader = can.BLFReader(str(out / "bus.blf"))     # the log is a whole, empty BLF file now
+    assert list(reader) == []
+    reader.stop()

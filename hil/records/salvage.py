@@ -208,16 +208,20 @@ def _bus_log(path: Path) -> tuple[int, float | None]:
             pass
         return len(frames), (frames[-1].timestamp - frames[0].timestamp if frames else None)
     from hil.records.blf import UNIX_TIME_FROM, FastBLFWriter
-    reader = can.BLFReader(str(path))
-    start = float(reader.start_timestamp or 0.0)
     frames = []
     try:
-        for m in reader:
-            frames.append(m)
-    except Exception:        # a container cut by the kill: what came before it is whole
-        pass
-    finally:
-        reader.stop()
+        reader = can.BLFReader(str(path))
+    except Exception:        # cut inside its 72-byte file header (killed as it opened): no frame survived
+        start = 0.0
+    else:
+        start = float(reader.start_timestamp or 0.0)
+        try:
+            for m in reader:
+                frames.append(m)
+        except Exception:    # a container cut by the kill: what came before it is whole
+            pass
+        finally:
+            reader.stop()
     shift = start if start >= UNIX_TIME_FROM else 0.0
     for m in frames:
         m.timestamp -= shift
