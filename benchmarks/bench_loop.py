@@ -24,6 +24,7 @@ from _util import figures, quick, table  # noqa: E402
 import can  # noqa: E402
 
 from firmware_model import protocol as P  # noqa: E402
+from firmware_model.node import default_firmware  # noqa: E402
 from hil.run import RunConfig, run  # noqa: E402
 from hil.run.control import build_controller  # noqa: E402
 from hil.records.buslog import BusLog  # noqa: E402
@@ -135,6 +136,7 @@ def main() -> None:
     args = ap.parse_args()
     rows = []
     speeds = {}
+    py_fw = []
     for ctrl in ("pid", "mpc", "fffb", "open-loop"):
         bus, dirs, off = [], [], []
         for _ in range(args.repeats):   # alternated, so a noisy phase of the machine hits both
@@ -145,6 +147,11 @@ def main() -> None:
             dirs.append(direct(ctrl, args.duration))
             if ctrl == "mpc":
                 off.append(records_off(args.duration))
+                if default_firmware() == "c":     # the same loop on the Python firmware, for the ratio
+                    with tempfile.TemporaryDirectory() as d:
+                        m = run(RunConfig(controller=ctrl, duration_s=args.duration, out=d, progress=False,
+                                          firmware="python"))
+                    py_fw.append(m["timing"]["steps"] / m["timing"]["loop_s"])
         best_bus, best_direct = max(bus), max(dirs)
         speeds[ctrl] = (bus, dirs, off)
         rows.append((ctrl, f"{best_bus:,.0f}", f"{best_bus * TS:.2f}x", f"{statistics.median(bus) * TS:.2f}x",
@@ -156,6 +163,10 @@ def main() -> None:
     bus, dirs, off = speeds["mpc"]
     rows.append(("mpc, records not written", f"{max(off):,.0f}", f"{max(off) * TS:.2f}x",
                  f"{statistics.median(off) * TS:.2f}x", "", "", ""))
+    if py_fw:
+        rows.append(("mpc, Python firmware", f"{max(py_fw):,.0f}", f"{max(py_fw) * TS:.2f}x",
+                     f"{statistics.median(py_fw) * TS:.2f}x", "", "", f"{max(py_fw) / max(dirs):.2f}"))
+    print(f"node firmware of the loop rows: {default_firmware()}")
     print(table(rows, ["controller", "bus loop steps/s", "vs real time", "median", "direct steps/s",
                        "vs real time", "bus/direct"]))
     print(f"\nbest of {args.repeats} runs of {args.duration:g} s (median: the middle run). bus loop = hil run "
@@ -172,6 +183,8 @@ def main() -> None:
         {"figure": "MPC lock-step loop, best", "value": max(bus) * TS, "unit": "x real time"},
         {"figure": "MPC loop over its no-bus floor (direct / bus, best)", "value": max(dirs) / max(bus), "unit": "x",
          "target": "<= 2.5"},
+        {"figure": "MPC loop over its no-bus floor, Python firmware (best)",
+         "value": max(dirs) / max(py_fw) if py_fw else None, "unit": "x"},
         {"figure": "MPC loop, records written / not written (best)", "value": max(off) / max(bus), "unit": "x",
          "target": "<= 1.2"},
         {"figure": "open loop (no controller), best", "value": max(speeds["open-loop"][0]) * TS,

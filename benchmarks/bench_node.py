@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _util import best_per_call, figures, quick, table  # noqa: E402
 
 from firmware_model import protocol as P  # noqa: E402
-from firmware_model.node import VirtualNode  # noqa: E402
+from firmware_model.node import C_MISSING, node_class  # noqa: E402
 from firmware_model.params import PlantParams  # noqa: E402
 from firmware_model.physics import DPSAPlant  # noqa: E402
 
@@ -30,11 +30,8 @@ def main() -> None:
         def send(self, msg, timeout=None):
             pass
 
-    node = VirtualNode(NullBus(), seed=0)
-    node.boot()
     ctrl = P.codec("NODE_CONTROL").encode({"Request": 1, "WatchdogPeriods": 25, "ChamberSetpoint": 0,
                                            "SetpointValid": 0, "LockstepTimeout": 2.0})
-    node.handle(can.Message(arbitration_id=P.ID_CONTROL, is_fd=True, is_extended_id=False, data=ctrl))
     cmd_t = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)          # the hot path: raw tuples, CRC sealed
     cmd = P.codec("BENCH_CMD")                                 # the dict path, as cantools
     sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
@@ -43,12 +40,19 @@ def main() -> None:
     sensor_raw = (1, 2, 0, 0, 100000, 12345)
     state = {"k": 0}
 
-    def node_step():
-        state["k"] += 1
-        data = cmd_t.pack(state["k"] & 0xFF, 0x7E, *([32768] * 8))
-        node.handle(P.fd_frame(P.ID_CMD, data))
+    def node_step_of(firmware):
+        node = node_class(firmware)(NullBus(), seed=0)
+        node.boot()
+        node.handle(can.Message(arbitration_id=P.ID_CONTROL, is_fd=True, is_extended_id=False, data=ctrl))
 
-    t_node = best_per_call(node_step, calls)
+        def node_step():
+            state["k"] += 1
+            data = cmd_t.pack(state["k"] & 0xFF, 0x7E, *([32768] * 8))
+            node.handle(P.fd_frame(P.ID_CMD, data))
+        return best_per_call(node_step, calls)
+
+    t_node = node_step_of("python")
+    t_node_c = node_step_of("c") if C_MISSING is None else None
     db = P.load_database()
     m = db.get_message_by_name("BENCH_CMD")
     vals = {"Counter": 1, **P.enable_bits(0x7E), **{f"Ch{i}": 50.0 for i in range(1, 9)}, "Crc": 0}
@@ -61,6 +65,9 @@ def main() -> None:
     rows = [("physics step + sensor sample", f"{t_phys * 1e6:.1f} µs", f"{t_phys / period:.1%}"),
             ("node step: decode CMD, firmware, physics, encode SENSOR", f"{t_node * 1e6:.1f} µs",
              f"{t_node / period:.1%}"),
+            ("the same, C firmware (firmware_model/firmware)",
+             "not built" if t_node_c is None else f"{t_node_c * 1e6:.1f} µs",
+             "" if t_node_c is None else f"{t_node_c / period:.1%}"),
             ("BENCH_CMD encode+decode, cantools", f"{t_cantools * 1e6:.1f} µs", f"{t_cantools / period:.1%}"),
             ("BENCH_CMD encode+decode, FastCodec", f"{t_fast * 1e6:.1f} µs", f"{t_fast / period:.1%}"),
             ("NODE_SENSOR encode+decode, cantools", f"{t_s_cantools * 1e6:.1f} µs", f"{t_s_cantools / period:.1%}"),
@@ -69,7 +76,11 @@ def main() -> None:
     print(table(rows, ["node cost per step", "time", "of a 400 µs period"]))
     print(f"\nFastCodec / cantools: BENCH_CMD dict path {t_fast / t_cantools:.2f}, NODE_SENSOR tuple path "
           f"{t_s_tuple / t_s_cantools:.2f} (same run)")
+    if t_node_c is not None:
+        print(f"node step, C firmware / Python firmware: {t_node_c / t_node:.2f} (same run)")
     figures("node", [{"figure": "node step (decode CMD, firmware, physics, encode SENSOR)", "value": t_node * 1e6,
+                      "unit": "µs"},
+                     {"figure": "node step, C firmware", "value": None if t_node_c is None else t_node_c * 1e6,
                       "unit": "µs"},
                      {"figure": "physics step + sensor sample", "value": t_phys * 1e6, "unit": "µs"},
                      {"figure": "NODE_SENSOR tuple path / cantools", "value": t_s_tuple / t_s_cantools, "unit": "x"}])

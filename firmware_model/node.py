@@ -78,20 +78,31 @@ TEMPERATURE_RANGE_C = (-40.0, 150.0)
 _ENABLE_BITS = np.array([[(m >> i) & 1 for i in range(N_CHANNELS)] for m in range(256)], dtype=float)
 
 
-@njit("boolean(int64[::1], float64[::1], float64, float64[::1])", cache=True, nogil=True)
-def _dac_to_channels(codes, row, v_max, out):  # pragma: no cover - compiled
-    """DAC code x (V per code, 0 where the enable bit is clear) -> volts, clamped to
-    0..v_max always (even a corrupt code register cannot drive a channel outside it).
-    Returns whether an enabled channel was asked for more than v_max."""
+def code_limit(el) -> int:
+    """The highest DAC code whose channel output (code x V per code) is at most
+    ``channel_max_v``: the 0-100 V clamp, on codes, as the C firmware does it (pz_node.c)."""
+    scale = el.dac_full_scale_v * el.amplifier_gain / el.dac_max_code
+    c = min(el.dac_max_code, int(el.channel_max_v / scale))
+    while c > 0 and c * scale > el.channel_max_v:
+        c -= 1
+    while c < el.dac_max_code and (c + 1) * scale <= el.channel_max_v:
+        c += 1
+    return c
+
+
+@njit("boolean(int64[::1], float64[::1], int64, float64[::1])", cache=True, nogil=True)
+def _dac_to_channels(codes, row, limit, out):  # pragma: no cover - compiled
+    """DAC code (at most ``limit``: see code_limit) x V per code (0 where the enable bit is
+    clear) -> volts, never below 0 or above the clamp (even a corrupt code register cannot
+    drive a channel outside it). Returns whether an enabled channel was asked for more."""
     clamped = False
     for c in range(codes.shape[0]):
-        v = codes[c] * row[c]
-        if v > v_max:
-            v = v_max
+        code = codes[c]
+        if code > limit and row[c] > 0.0:
+            code = limit
             clamped = True
-        elif not v > 0.0:
-            v = 0.0
-        out[c] = v
+        v = code * row[c]
+        out[c] = v if v > 0.0 else 0.0
     return clamped
 
 
@@ -125,7 +136,10 @@ class GroundTruth:
 class VirtualNode:
     """Firmware model on a python-can bus. ``bus`` may be None for pure unit tests.
 
-    ``wall`` is the wall clock of the lock-step watchdog (injectable for tests)."""
+    ``wall`` is the wall clock of the lock-step watchdog (injectable for tests). The
+    firmware here is Python; ``CNode`` is the same node with the C firmware."""
+
+    firmware = "python"
 
     def __init__(self, bus: can.BusABC | None, *, config: NodeConfig | None = None, seed: int = 0,
                  clock: str = "lockstep", temperature_c: float = 22.0, wall=time.monotonic):
@@ -142,6 +156,21 @@ class VirtualNode:
         self.chamber = Chamber(self.cfg.chamber, np.random.default_rng(self.rng.integers(2**63)))
         self.chamber.soak_at(temperature_c)
         self.plant.temperature_c = temperature_c
+        self.volts = np.zeros(N_CHANNELS)
+        self.clock_slips = 0     # real time: sample instants the timer missed (set by the runner)
+        self.timer_report = None  # the runner's timer figures (a callable), for ``SimPort.truth``
+        self.pending_faults: list[PendingFault] = []
+        self._arm_t = float("-inf")   # earliest time a pending fault can fire or must be watched
+        self.truth = GroundTruth()
+        self._x_filt = 0.0  # 1 ms low-pass of the true displacement (fault peak detector)
+        self._filt_a = 1.0 - float(np.exp(-el.ts / EXTREMUM_FILTER_S))
+        self._dac_scale = el.dac_full_scale_v * el.amplifier_gain / el.dac_max_code
+        self._code_limit = code_limit(el)
+        self._status_every = self.cfg.status_every
+        self._init_firmware()
+
+    def _init_firmware(self) -> None:
+        """The firmware's own state (the C node keeps it in pz_node instead)."""
         self.state = P.STATE_BOOT
         self.safe_reason = P.SAFE_NONE
         self.watchdog_periods = self.cfg.watchdog_periods
@@ -154,24 +183,15 @@ class VirtualNode:
         self.run_origin = 0
         self.codes = np.zeros(N_CHANNELS, dtype=np.int64)
         self.enable = 0
-        self.volts = np.zeros(N_CHANNELS)
         self.last_counter: int | None = None
         self._resync: tuple[int, int] | None = None   # (last refused counter, run length)
         self.since_valid = 0
-        self._valid_at = wall()
+        self._valid_at = self.wall()
         self.cmd_counter = 0
         self.cmd_fresh = False
         self.late = False
         self.clamped = False
         self.late_commands = 0   # real time: samples with no new command (the previous one held)
-        self.clock_slips = 0     # real time: sample instants the timer missed (set by the runner)
-        self.timer_report = None  # the runner's timer figures (a callable), for ``SimPort.truth``
-        self.pending_faults: list[PendingFault] = []
-        self._arm_t = float("-inf")   # earliest time a pending fault can fire or must be watched
-        self.truth = GroundTruth()
-        self._x_filt = 0.0  # 1 ms low-pass of the true displacement (fault peak detector)
-        self._filt_a = 1.0 - float(np.exp(-el.ts / EXTREMUM_FILTER_S))
-        self._dac_scale = el.dac_full_scale_v * el.amplifier_gain / el.dac_max_code
         self._scale_by_mask = _ENABLE_BITS * self._dac_scale  # enable mask -> per-channel V/code
         self._sensor = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
         self._sensor_pack = self._sensor.raw_pack
@@ -182,9 +202,6 @@ class VirtualNode:
         self._status = P.codec("NODE_STATUS")
         self._temps = P.codec("NODE_TEMPS")
         self.sent = 0
-        # the per-sample path's constants, looked up once (tick runs 2500 times a second)
-        self._v_max = float(el.channel_max_v)
-        self._status_every = self.cfg.status_every
 
     # -- frames in ------------------------------------------------------------------
     def handle(self, msg: can.Message) -> None:
@@ -327,7 +344,7 @@ class VirtualNode:
         # DAC x amplifier x enable, then the clamp, always (compiled: _dac_to_channels)
         if self.enable != self._row_mask:   # the per-channel V/code row of this enable mask
             self._row_mask, self._row = self.enable, self._scale_by_mask[self.enable]
-        self.clamped = _dac_to_channels(self.codes, self._row, self._v_max, self.volts)
+        self.clamped = _dac_to_channels(self.codes, self._row, self._code_limit, self.volts)
         return self.volts
 
     def tick(self) -> None:
@@ -477,6 +494,173 @@ class VirtualNode:
         return SimPort(self)
 
 
+try:
+    from . import _pzfw
+except ImportError as _e:   # not built (no compiler at install): the Python firmware only
+    _pzfw = None
+    C_MISSING = f"the C firmware is not built ({_e}); reinstall with a C compiler (pip install -e .)"
+else:
+    C_MISSING = None
+
+FIRMWARES = ("c", "python")
+_SAID_FALLBACK = False
+
+
+def default_firmware() -> str:
+    """'c' when the C firmware is built, else 'python'."""
+    return "c" if _pzfw is not None else "python"
+
+
+def node_class(firmware: str | None = None) -> type["VirtualNode"]:
+    """The node class of a firmware ('c', 'python'; None: ``default_firmware()``)."""
+    global _SAID_FALLBACK
+    if firmware is None and _pzfw is None and not _SAID_FALLBACK:
+        _SAID_FALLBACK = True     # once per process (a campaign's worker runs many cases)
+        import sys
+        print(f"hil: note: {C_MISSING}; the node runs its Python firmware", file=sys.stderr)
+    firmware = default_firmware() if firmware is None else firmware
+    if firmware == "python":
+        return VirtualNode
+    if firmware == "c":
+        if _pzfw is None:
+            raise ValueError(f"--firmware c: {C_MISSING}")
+        return CNode
+    raise ValueError(f"--firmware: expected one of {', '.join(FIRMWARES)}, got {firmware!r}")
+
+
+class CNode(VirtualNode):
+    """The node with the board's firmware in C (``firmware/pz_node.c``, through the
+    extension ``_pzfw``): E2E checks, counters, watchdogs, state machine, DAC clamp and
+    every frame it sends are the C's. What stays Python is the board's hardware, which
+    the C reaches through its HAL (``firmware/pz_hal.h``): the amplifier (code x V per
+    code), the plant and its ADC, the chamber and its thermocouples, and the simulator
+    around them (fault triggers, ground truth, the simulation channel). Attributes of the
+    firmware's state read the C struct (``bad`` is a snapshot)."""
+
+    firmware = "c"
+
+    def _init_firmware(self) -> None:
+        temps = P.codec("NODE_TEMPS")
+        self._t_scale = {s.name: s.scale for s in temps.signals}
+        sp = next(sg for sg in P.codec("NODE_CONTROL").signals if sg.name == "ChamberSetpoint")
+        self._sp_scale, self._sp_offset = sp.scale, sp.offset
+        ch = self.cfg.chamber
+        # the setpoint range as raw values: exactly the raws whose value lies inside it
+        lo = next(r for r in range(int(ch.setpoint_min_c / sp.scale) - 2, 1 << 15) if r * sp.scale >= ch.setpoint_min_c)
+        hi = next(r for r in range(int(ch.setpoint_max_c / sp.scale) + 2, -(1 << 15), -1)
+                  if r * sp.scale <= ch.setpoint_max_c)
+        self._fw = _pzfw.Firmware(
+            clock=1 if self.clock == "realtime" else 0, watchdog_periods=self.cfg.watchdog_periods,
+            lockstep_timeout_cs=int(round(DEFAULT_LOCKSTEP_TIMEOUT_S * 100)), status_every=self.cfg.status_every,
+            code_limit=code_limit(self.el), setpoint_min_cc=lo, setpoint_max_cc=hi, v_per_code=self._dac_scale,
+            volts=self.volts, send=None if self.bus is None else self._send_frame, step=self._step,
+            measure=self._measure, temps=self._read_temps, heater=self._heater)
+        fw = self._fw
+        self._frame, self._tick = fw.frame, fw.tick
+
+    # -- the HAL's Python half ------------------------------------------------------------
+    def _send_frame(self, frame_id: int, data: bytes) -> bool:
+        try:
+            self.bus.send(P.fd_frame(frame_id, data))
+            return True
+        except can.CanError:
+            return False   # a full queue (or a bus-off) must not crash the node; the bench sees the gap
+
+    def _step(self) -> int:
+        """One sample period of the hardware on the volts the DAC holds: chamber, fault
+        triggers, plant; the ADC code of the reading at its end (the C's pz_hal_adc_read)."""
+        if self._fw.sample % CHAMBER_EVERY == 0:
+            self.plant.temperature_c = self.chamber.step(CHAMBER_EVERY * self.el.ts)
+        if self.pending_faults:
+            self._fault_triggers()
+        x, reading = self.plant.step_measure(self.volts)
+        self._x_filt += (x - self._x_filt) * self._filt_a
+        return self.el.um_to_adc(reading)
+
+    def _measure(self) -> int:
+        # as the Python node: without a bus no frame is sent, so the sensor is not read
+        return self.el.um_to_adc(self.plant.measure()) if self.bus is not None else 0
+
+    def _read_temps(self) -> tuple[int, int, int, int]:
+        """The thermocouples as NODE_TEMPS raws, rounded as the Python node encodes them."""
+        t1, t2, ti = self.chamber.readings()
+        clip = lambda t: min(max(round(t, 2), -50.0), 250.0) if math.isfinite(t) else 0.0  # noqa: E731
+        k = self._t_scale
+        return (int(round(clip(t1) / k["ChamberTc1"])), int(round(clip(t2) / k["ChamberTc2"])),
+                int(round(clip(ti) / k["InternalTc"])), int(round(self.chamber.heater_duty * 100)))
+
+    def _heater(self, raw: int) -> None:
+        self.chamber.set_setpoint(raw * self._sp_scale + self._sp_offset)
+
+    # -- the firmware's entry points ------------------------------------------------------
+    def handle(self, msg: can.Message) -> None:
+        """Process one received frame (pz_on_frame). Never raises on frame contents."""
+        self._frame(msg.arbitration_id,
+                    (1 if msg.is_extended_id else 0) | (2 if msg.is_remote_frame else 0)
+                    | (4 if msg.is_fd else 0) | (8 if msg.is_error_frame else 0),
+                    msg.data, self._now_us())
+
+    def poll(self) -> None:
+        self._fw.poll(self._now_us())
+
+    def _now_us(self) -> int:
+        """The wall clock in whole microseconds (the C firmware's time; never negative)."""
+        t = int(self.wall() * 1e6)
+        return t if t > 0 else 0
+
+    def tick(self) -> None:
+        self._tick()
+
+    def boot(self) -> None:
+        self._fw.boot()
+
+    def channel_volts(self) -> np.ndarray:
+        """The volts the DAC holds (written at the last sample)."""
+        return self.volts
+
+    def send_sensor(self, reading_um=None) -> None:
+        raise NotImplementedError("the C firmware sends its own frames")
+
+    send_status = send_temps = send_sensor
+
+    # -- the firmware's state, read from the C ---------------------------------------------
+    state = property(lambda self: self._fw.state)
+    safe_reason = property(lambda self: self._fw.safe_reason)
+    watchdog_periods = property(lambda self: self._fw.watchdog_periods)
+    lockstep_timeout_s = property(lambda self: self._fw.lockstep_timeout_cs * 0.01)
+    watchdog_trips = property(lambda self: self._fw.watchdog_trips)
+    bad = property(lambda self: BadFrameCounters(*self._fw.bad))
+    run_origin = property(lambda self: self._fw.run_origin)
+    codes = property(lambda self: np.array(self._fw.codes, dtype=np.int64))
+    enable = property(lambda self: self._fw.enable)
+    last_counter = property(lambda self: self._fw.last_counter)
+    _resync = property(lambda self: self._fw.resync)
+    since_valid = property(lambda self: self._fw.since_valid)
+    cmd_counter = property(lambda self: self._fw.cmd_counter)
+    cmd_fresh = property(lambda self: bool(self._fw.cmd_fresh))
+    late = property(lambda self: bool(self._fw.late))
+    clamped = property(lambda self: bool(self._fw.clamped))
+    late_commands = property(lambda self: self._fw.late_commands)
+    sent = property(lambda self: self._fw.sent)
+
+    @property
+    def sample(self) -> int:
+        return self._fw.sample
+
+    @sample.setter
+    def sample(self, v: int) -> None:
+        self._fw.sample = v
+
+    @property
+    def clock_slips(self) -> int:
+        return self._fw.clock_slips if hasattr(self, "_fw") else 0
+
+    @clock_slips.setter
+    def clock_slips(self, v: int) -> None:
+        if hasattr(self, "_fw"):
+            self._fw.clock_slips = v
+
+
 class SimRequestError(ValueError):
     """A simulation-channel request with a bad value (names the field and what was expected)."""
 
@@ -559,4 +743,5 @@ class SimPort:
                 "alive": [int(a) for a in n.plant.alive], "displacement_um": n.plant.displacement_um,
                 "sample": n.sample, "bad_frames": n.bad.as_dict(), "watchdog_trips": n.watchdog_trips,
                 "late_commands": n.late_commands, "clock_slips": n.clock_slips,
-                "timer": n.timer_report() if n.timer_report else None, "state": P.STATE_NAMES[n.state]}
+                "timer": n.timer_report() if n.timer_report else None, "state": P.STATE_NAMES[n.state],
+                "firmware": n.firmware}

@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 
-from .node import VirtualNode
+from .node import VirtualNode, node_class
 from .params import NodeConfig
 
 SPIN_S = 300e-6
@@ -66,8 +66,10 @@ class NodeRunner:
     simulation channel's ``reset``), ``run()`` serves until ``stop()``."""
 
     def __init__(self, bus, *, seed: int = 0, clock: str = "lockstep", temperature_c: float = 22.0,
-                 config: NodeConfig | None = None, hygiene: dict | None = None, spin_s: float = SPIN_S):
+                 config: NodeConfig | None = None, hygiene: dict | None = None, spin_s: float = SPIN_S,
+                 firmware: str | None = None):
         self.bus = bus
+        self.node_class = node_class(firmware)
         self.spin_s = spin_s
         self.config = config
         self.server = None
@@ -83,7 +85,7 @@ class NodeRunner:
     def reset(self, *, seed: int = 0, clock: str = "lockstep", temperature_c: float = 22.0) -> None:
         if clock == "realtime":
             warm_up(self.config)
-        self.node = VirtualNode(self.bus, config=self.config, seed=seed, clock=clock, temperature_c=temperature_c)
+        self.node = self.node_class(self.bus, config=self.config, seed=seed, clock=clock, temperature_c=temperature_c)
         self.node.boot()
         self._hist = np.zeros(_HIST_US + 1, dtype=np.int64)
         self._ticks = 0

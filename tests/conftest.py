@@ -37,6 +37,28 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+def _firmware_param(name: str):
+    """'c' runs where the C firmware is built; HIL_REQUIRE_C=1 (.ci/run) makes its absence an
+    error instead of a skip."""
+    from firmware_model.node import C_MISSING
+    if name == "c" and C_MISSING and not os.environ.get("HIL_REQUIRE_C"):
+        return pytest.param(name, marks=pytest.mark.skip(reason=C_MISSING))
+    return name
+
+
+@pytest.fixture(params=[_firmware_param("python"), _firmware_param("c")])
+def firmware(request) -> str:
+    """Each firmware of the node in turn (the back-to-back tests of issue 28)."""
+    return request.param
+
+
+@pytest.fixture
+def node_cls(firmware):
+    """The node class of ``firmware``."""
+    from firmware_model.node import node_class
+    return node_class(firmware)
+
+
 def open_buses() -> dict[str, int]:
     """Buses open in this process, per interface the bench uses (virtual, hil-local, hil-ipc)."""
     import can.interfaces.virtual as v

@@ -105,6 +105,7 @@ REFUSALS = [
     ("open-loop-no-drive", dict(controller="open-loop")),
     ("drive-closed-loop", dict(drive="sine:1:0:10")),
     ("external-fault-no-sim", dict(node="external", faults=["3@1.0"])),
+    ("firmware-of-an-external-node", dict(node="external", firmware="python")),
     ("list", dict(faults="3@1.0")),
     ("bool", dict(strict_rerun="yes")),
     ("live-url", dict(live="http://viewer:9876")),

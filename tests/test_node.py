@@ -14,6 +14,13 @@ CONTROL = P.codec("NODE_CONTROL")
 SENSOR = P.codec("NODE_SENSOR")
 
 
+@pytest.fixture(autouse=True)
+def _each_firmware(node_cls, monkeypatch):
+    """Every test of this file runs on both firmwares: ``VirtualNode`` below is the node class
+    of the ``firmware`` fixture (Python, or the C of firmware_model/firmware)."""
+    monkeypatch.setitem(globals(), "VirtualNode", node_cls)
+
+
 def frame(fid, data, fd=True):
     return can.Message(arbitration_id=fid, is_extended_id=False, is_fd=fd, bitrate_switch=fd, data=data)
 
@@ -255,7 +262,7 @@ frames = st.builds(
     fd=st.booleans(), ext=st.booleans(), rtr=st.booleans())
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(frames, min_size=1, max_size=40), st.sampled_from(["lockstep", "realtime"]))
 def test_no_frame_crashes_the_node_or_drives_a_channel_outside_0_100_v(msgs, clock):
     node = VirtualNode(None, seed=2, clock=clock)

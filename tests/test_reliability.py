@@ -231,15 +231,16 @@ def _line(srv, obj) -> dict:
 
 
 class _Holder:
-    def __init__(self):
-        self.node = VirtualNode(None, seed=0)
+    def __init__(self, cls=VirtualNode):
+        self.cls = cls
+        self.node = cls(None, seed=0)
         self.node.boot()
 
     def sim(self):
         return self.node.sim()
 
     def reset(self, **kw):
-        self.node = VirtualNode(None, **kw)
+        self.node = self.cls(None, **kw)
         self.node.boot()
 
 
@@ -479,11 +480,12 @@ valid_frames = st.one_of(
               st.integers(0, 1), st.integers(0, 255)))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(valid_frames, min_size=1, max_size=60), st.sampled_from(["lockstep", "realtime"]))
-def test_frames_with_a_valid_crc_and_any_content_never_break_the_node(msgs, clock):
+def test_frames_with_a_valid_crc_and_any_content_never_break_the_node(node_cls, msgs, clock):
+    # on both firmwares (the node_cls fixture: Python, C)
     now = [0.0]
-    node = VirtualNode(None, seed=2, clock=clock, wall=lambda: now[0])
+    node = node_cls(None, seed=2, clock=clock, wall=lambda: now[0])
     node.boot()
     for m in msgs:
         node.handle(m)
@@ -510,10 +512,11 @@ requests = st.one_of(
     st.binary(max_size=200))
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(st.lists(requests, min_size=1, max_size=20))
-def test_any_simulation_channel_line_is_answered_and_never_breaks_the_node(lines):
-    h = _Holder()
+def test_any_simulation_channel_line_is_answered_and_never_breaks_the_node(node_cls, lines):
+    h = _Holder(node_cls)
     srv = SimServer.__new__(SimServer)       # the request handling alone, without a socket
     srv.holder, srv.between = h, None
     for line in lines:

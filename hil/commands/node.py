@@ -37,6 +37,8 @@ def add_parser(sub) -> None:
                    help="real time: run under SCHED_FIFO at this priority where permitted (default: normal "
                         "scheduling)")
     p.add_argument("--cpu", type=int, default=None, help="pin the process to this CPU")
+    p.add_argument("--firmware", default=None, choices=("c", "python"),
+                   help="the node's firmware: c (firmware_model/firmware; the default where it is built) or python")
     p.add_argument("--spin-us", type=float, default=300.0,
                    help="real time: poll (instead of sleeping) this long before each sample instant (default 300)")
     p.add_argument("--die-with-parent", action="store_true",
@@ -64,10 +66,13 @@ def main(args) -> int:
                   cpus=None if args.cpu is None else [args.cpu], gc_off=args.clock == "realtime")
     bus = open_bus(spec)
     try:
+        from firmware_model import c_firmware_missing
+        if args.firmware == "c" and c_firmware_missing():
+            raise ConfigError(f"--firmware c: {c_firmware_missing()}; or run --firmware python")
         if not 0 <= args.spin_us <= 400:
             raise ConfigError(f"--spin-us: expected 0-400 µs (a sample period is 400 µs), got {args.spin_us:g}")
         runner = NodeRunner(bus, seed=args.seed, clock=args.clock, temperature_c=args.temperature,
-                            hygiene=hyg.apply(), spin_s=args.spin_us * 1e-6)
+                            hygiene=hyg.apply(), spin_s=args.spin_us * 1e-6, firmware=args.firmware)
         runner.server = SimServer(host, int(port), runner, allow_remote=args.sim_allow_remote_unauthenticated,
                                   between=runner._drain)
     except SimRequestError as e:

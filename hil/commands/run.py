@@ -135,7 +135,9 @@ def summary(m: dict, out: str) -> str:
     lines = [f"run {str(r.get('run_id', ''))[:8]}  {r.get('controller')}/{r.get('observer') or '-'}  "
              f"{_f(r.get('temperature_c'), '{:g}')} °C" + (f" (chamber {measured:.1f} °C)" if measured is not None
                                                            else "")
-             + f"  {r.get('clock')} on {r.get('bus')}  {m.get('status')}"]
+             + f"  {r.get('clock')} on {r.get('bus')}"
+             + (f" (firmware {fw})" if (fw := (m.get("node") or {}).get("firmware")) else "")
+             + f"  {m.get('status')}"]
     lines += [f"  warning: {w}" for w in m.get("warnings") or []]
     ti = m.get("timing") or {}
     if not ti.get("steps"):   # stopped before the first sample (bus, node): the error says why

@@ -235,7 +235,8 @@ class Lockstep:
 
     def place_node(self, cfg, spec, warm_up):
         from hil.run.nodes import InProcessNode
-        return InProcessNode(spec, seed=cfg.seed, temperature_c=cfg.temperature_c, plant=cfg.plant)
+        return InProcessNode(spec, seed=cfg.seed, temperature_c=cfg.temperature_c, plant=cfg.plant,
+                             firmware=cfg.firmware)
 
     def hygiene(self, cfg):
         return None
@@ -282,7 +283,7 @@ class Realtime:
         from firmware_model.rt import machine_cpus
         from hil.run.nodes import NodeProcess
         cpus = machine_cpus()
-        node = NodeProcess(spec, clock="realtime", temperature_c=cfg.temperature_c,
+        node = NodeProcess(spec, clock="realtime", temperature_c=cfg.temperature_c, firmware=cfg.firmware,
                            rt_priority=60 if cfg.sched == "fifo" else None,
                            cpu=cpus[-1] if cfg.pin_cpus and len(cpus) >= 2 else None)
         warm_up()

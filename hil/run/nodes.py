@@ -33,13 +33,15 @@ from hil.run.simlink import TcpSim
 class InProcessNode:
     """A VirtualNode on its own bus object in this process (lock-step)."""
 
-    def __init__(self, spec: BusSpec, *, seed: int, temperature_c: float, plant: dict | None = None):
-        from firmware_model.node import VirtualNode
+    def __init__(self, spec: BusSpec, *, seed: int, temperature_c: float, plant: dict | None = None,
+                 firmware: str | None = None):
+        from firmware_model.node import node_class
         from firmware_model.params import NodeConfig
         from hil.run.settings import plant_params
         config = NodeConfig(plant=plant_params(plant)) if plant else None
+        cls = node_class(firmware)
         self.bus = open_bus(spec)
-        self.node = VirtualNode(self.bus, config=config, seed=seed, clock="lockstep", temperature_c=temperature_c)
+        self.node = cls(self.bus, config=config, seed=seed, clock="lockstep", temperature_c=temperature_c)
         self.sim = self.node.sim()
         self.node.boot()
         self.pump = self.node.service     # everything queued for the node, after each command
@@ -76,13 +78,13 @@ class NodeProcess:
 
     def __init__(self, spec: BusSpec | str, *, clock: str | None = None, temperature_c: float | None = None,
                  rt_priority: int | None = None, cpu: int | None = None, spin_us: float | None = None,
-                 sim: str = "127.0.0.1:0"):
+                 sim: str = "127.0.0.1:0", firmware: str | None = None):
         """``hil node`` on ``spec`` with its simulation channel at ``sim`` (port 0: one the
         node chooses, read from its first line). None: the node's own default."""
         cmd = [sys.executable, "-m", "hil", "node", "--bus", str(spec), "--sim", sim]
         for flag, value in (("--clock", clock), ("--temperature", None if temperature_c is None
                                                   else repr(float(temperature_c))),
-                            ("--rt-priority", rt_priority), ("--cpu", cpu),
+                            ("--rt-priority", rt_priority), ("--cpu", cpu), ("--firmware", firmware),
                             ("--spin-us", None if spin_us is None else repr(float(spin_us)))):
             if value is not None:
                 cmd += [flag, str(value)]

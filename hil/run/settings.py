@@ -102,6 +102,10 @@ class RunConfig:
                    help="inprocess (default) or external (a 'hil node' process on --bus)")
     #: HOST:PORT of an external node's simulation channel
     sim: str | None = _s(None, flag="--sim", help="HOST:PORT of an external node's simulation channel")
+    #: The virtual node's firmware: the C one (firmware_model/firmware, the default where it is
+    #: built) or the Python one (firmware_model/node.py); None: the default.
+    firmware: str | None = _s(None, flag="--firmware", choices=("c", "python"),
+                              help="the virtual node's firmware: c (default where it is built) or python")
     model: str | None = _s(None, flag="--model", steps=("run", "montecarlo"),
                            help="model file (TOML from 'hil identify') for MPC/FFFB/observers")
     log_format: str = _s("blf", flag="--log-format", choices=("blf", "asc"), help="bus log format (default blf)")
@@ -216,6 +220,16 @@ class RunConfig:
                         checked_limit(text)
                     except ValueError as e:
                         raise ConfigError(f"--limit: {e}") from None
+        with about("firmware"):
+            from firmware_model import c_firmware_missing
+            problem = None
+            if self.firmware is not None and self.node == "external":
+                problem = ("--firmware: the firmware of an external node is its own (start it with hil node "
+                           "--firmware); leave --firmware out with --node external")
+            elif self.firmware == "c" and c_firmware_missing():
+                problem = f"--firmware c: {c_firmware_missing()}; or run --firmware python"
+            if problem:
+                raise ConfigError(problem)
         with about("sim"):
             if self.sim is not None:
                 sim_address(self.sim)

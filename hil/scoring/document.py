@@ -178,6 +178,8 @@ def node_counts(status: dict | None, truth: dict) -> dict:
         out["state"] = truth.get("state")
     if truth.get("timer"):
         out["timer"] = truth["timer"]
+    # which firmware ran (c or python): the virtual node says so; a real board's is its own (None)
+    out["firmware"] = truth.get("firmware")
     return out
 
 
