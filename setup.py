@@ -9,9 +9,10 @@ import sys
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
-# the firmware's own sources are strict C99 (pz_node.c is also built alone with -pedantic
-# and the sanitizers by the tests); the Python glue needs the interpreter's headers
-STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror"]
+# C99 with every warning; not -Werror here, so that another Python's headers warning under
+# -pedantic cannot cost a user the C firmware. tests/test_firmware_c.py builds pz_node.c alone
+# with -Werror -pedantic -ffreestanding, and with the sanitizers.
+STRICT = ["-std=c99", "-Wall", "-Wextra", "-pedantic"]
 
 
 class OptionalBuildExt(build_ext):

@@ -139,6 +139,12 @@ def test_the_firmware_is_strict_freestanding_c99(tmp_path):
     undefined = {s for s in nm if s != "U"}
     assert undefined <= {"pz_hal_can_send", "pz_hal_dac_write", "pz_hal_adc_read", "pz_hal_read_temps",
                          "pz_hal_heater_setpoint", "memset", "memcpy"}, undefined
+    # and the simulator's glue, with this Python's headers, as strictly
+    import sysconfig
+    r = subprocess.run([GCC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fPIC", f"-I{FIRMWARE}",
+                        f"-I{sysconfig.get_paths()['include']}", "-c", str(FIRMWARE / "_pzfw.c"),
+                        "-o", str(tmp_path / "_pzfw.o")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
 
 
 def _corpus_file(path: Path, events) -> None:

@@ -443,12 +443,14 @@ def test_a_lockstep_node_process_gives_the_in_process_run_exactly(tmp_path):
     # bench's wait for that reading; the lock-step clock then sent a fallback command, which a
     # lock-step node takes as one more sample (64 fallbacks and 6 skipped readings in the paper
     # run over hil-ipc, the breakdowns at other times). A node process must give what the node
-    # in this process gives, frame for frame.
+    # in this process gives, frame for frame. Issue 28: the process runs the Python firmware
+    # (hil node --firmware python), this one the default (the C, where built): the same run.
+    from firmware_model.node import default_firmware
     from hil.interfaces.spec import parse_bus
     from hil.run import RunConfig, run
     from hil.run.nodes import NodeProcess
     spec = "hil-ipc:t-ls-" + str(time.monotonic_ns())
-    node = NodeProcess(parse_bus(spec), clock="lockstep", temperature_c=23.0)
+    node = NodeProcess(parse_bus(spec), clock="lockstep", temperature_c=23.0, firmware="python")
     try:
         hello = node.wait_ready()
         sim = hello.split("simulation channel ", 1)[1].split(",", 1)[0].strip()
@@ -458,6 +460,7 @@ def test_a_lockstep_node_process_gives_the_in_process_run_exactly(tmp_path):
         node.close()
     own = run(RunConfig(out=str(tmp_path / "own"), **kw))
     assert ext["status"] == own["status"] == "completed", ext["error"]
+    assert ext["node"]["firmware"] == "python" and own["node"]["firmware"] == default_firmware()
     assert ext["link"]["blind"] == ext["link"]["skipped"] == 0, ext["link"]
     assert ext["tracking"] == own["tracking"] and ext["faults"] == own["faults"]
     assert ext["bus"]["tx_frames"] == own["bus"]["tx_frames"] == 3000 + 2     # the commands, START and STOP

@@ -77,15 +77,22 @@ def test_realtime_run_over_vcan_with_the_node_process_the_run_starts(tmp_path):
     # the real-time split over real SocketCAN: `hil run --realtime --bus socketcan:vcan0` starts
     # its own node process on vcan0 and stops it. No timing is asserted (the VM runs Python ~15x
     # slower): every sample is answered, skipped or lost, the records agree, the node is gone.
+    # A bench at 1/15 of its speed may leave the node 255 periods (0.1 s, the longest watchdog
+    # the DBC allows) without a command as the run starts (seen once in CI: safe at 0.11 s; three
+    # runs of the same in the VM completed, answering 15, 198 and 239 of 500 samples): then the
+    # node goes safe, as a board would, and the run ends failed with that reason. Either way the
+    # accounting must hold for every sample that ran.
     from hil.run import Run
     r = Run(RunConfig(bus="socketcan:vcan0", clock="realtime", controller="pid", reference="sine:5:1:6",
                       duration_s=0.2, faults=[], out=str(tmp_path), progress=False, node_timeout_s=20.0,
                       watchdog_periods=255, max_miss_rate=1.0, **VM_SCHED))
     m = r.execute()
-    assert m["status"] == "completed", m["error"]
+    assert m["status"] == "completed" or "node went to SAFE state" in (m["error"] or ""), m["error"]
     assert m["run"]["bus"] == "socketcan:vcan0"
     link = m["link"]
-    assert link["readings"] + link["lost"] == m["timing"]["steps"] == 500
+    steps = m["timing"]["steps"]
+    assert link["readings"] + link["lost"] == steps and (steps == 500 or m["status"] == "failed")
+    assert m["timing"]["answered"] > 0
     assert m["timing"]["answered"] + link["skipped"] == link["readings"]
     frames = bus_frames(tmp_path / "bus.blf")
     assert len(frames["BENCH_CMD"]) == m["timing"]["answered"] + link["blind"] - link["send_errors"]
