@@ -80,8 +80,9 @@ def main() -> None:
         print(f"node step, C firmware / Python firmware: {t_node_c / t_node:.2f} (same run)")
     figures("node", [{"figure": "node step (decode CMD, firmware, physics, encode SENSOR)", "value": t_node * 1e6,
                       "unit": "µs"},
-                     {"figure": "node step, C firmware", "value": None if t_node_c is None else t_node_c * 1e6,
-                      "unit": "µs"},
+                     *([{"figure": "node step, C firmware", "value": t_node_c * 1e6, "unit": "µs"},
+                        {"figure": "node step, C firmware / Python firmware", "value": t_node_c / t_node, "unit": "x"}]
+                       if t_node_c is not None else []),
                      {"figure": "physics step + sensor sample", "value": t_phys * 1e6, "unit": "µs"},
                      {"figure": "NODE_SENSOR tuple path / cantools", "value": t_s_tuple / t_s_cantools, "unit": "x"}])
     bits = {n: P.frame_bits(db.get_message_by_name(n).length) for n in ("BENCH_CMD", "NODE_SENSOR")}

@@ -178,7 +178,7 @@ def startup(repeats: int) -> str:
 def loop(duration: float) -> str:
     from controllers.ftc import FaultTolerantController
     from controllers.model import ModelDescription
-    from firmware_model.node import VirtualNode
+    from firmware_model.node import VirtualNode, default_firmware
     from hil.run import engine as L
     from hil.run.control import build_controller
     from hil.run.link import Link
@@ -211,7 +211,8 @@ def loop(duration: float) -> str:
     reading = tm.net("reading") - ctrl - tm.calls["ctrl"] * tm.own
     command, send, periodic = tm.net("command"), tm.net("send"), tm.net("periodic")
     rest = loop_net - (node + take + reading + ctrl + command + send + periodic)
-    rows = [("the in-process node (decode BENCH_CMD, firmware, physics, encode NODE_SENSOR)", node),
+    rows = [(f"the in-process node (decode BENCH_CMD, firmware, physics, encode NODE_SENSOR; {default_firmware()} "
+             "firmware)", node),
             ("the bench's receive (hil-local recv, NODE_SENSOR decode, bus log append)", take),
             ("the bench's accounting of the reading (sample number, echo, trace)", reading),
             ("the controller: MPC + FDeSMO + reallocation (FaultTolerantController.step_values)", ctrl),

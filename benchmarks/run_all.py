@@ -10,7 +10,8 @@ shows. Every ratio in it is measured within one benchmark's run, against the flo
 names, so it holds on a noisy shared machine where absolute times move by ±30 %.
 
 ``--quick`` runs every benchmark on tiny sizes: the test suite does that to check that
-each still runs and reports (its figures mean nothing). A full pass takes about 13 minutes
+each still runs and reports (its figures mean nothing), ``--jobs 2`` two at a time (for a
+quick pass only: a measuring pass runs alone). A full pass takes about 13 minutes
 on 2 cores; keep the machine otherwise idle for it.
 """
 from __future__ import annotations
@@ -33,6 +34,7 @@ BENCHMARKS = {
     "loop": "bench_loop.py",
     "transport": "bench_transport.py",
     "node": "bench_node.py",
+    "firmware": "bench_firmware.py",
     "controllers": "bench_controllers.py",
     "identify": "bench_identify.py",
     "campaign": "bench_campaign.py",
@@ -71,7 +73,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "runs" / "benchmarks"), help="folder for the tables and logs")
     ap.add_argument("--only", default=None, help=f"comma-separated names (of {', '.join(BENCHMARKS)})")
     ap.add_argument("--quick", action="store_true", help="tiny sizes: check that every benchmark runs")
+    ap.add_argument("--jobs", type=int, default=1, help="benchmarks run at a time (more than 1 with --quick only)")
     a = ap.parse_args(argv)
+    if a.jobs < 1 or (a.jobs > 1 and not a.quick):
+        print(f"run_all: --jobs {a.jobs}: expected 1, or more with --quick (a measuring pass runs one benchmark at "
+              "a time, on an otherwise idle machine)", file=sys.stderr)
+        return 2
     names = list(BENCHMARKS) if not a.only else [n.strip() for n in a.only.split(",")]
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:
@@ -80,10 +87,9 @@ def main(argv=None) -> int:
         return 2
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    results = []
     t_all = time.perf_counter()
-    for i, name in enumerate(names, 1):
-        print(f"[{i}/{len(names)}] {name} ...", end="", flush=True)
+
+    def one(name: str) -> dict:
         log = out / f"{name}.txt"
         with tempfile.TemporaryDirectory() as d:
             fig = Path(d) / "figures.json"
@@ -96,9 +102,22 @@ def main(argv=None) -> int:
             wall = time.perf_counter() - t0
             got = json.loads(fig.read_text()) if fig.is_file() else None
         status = "ok" if rc == 0 and got else (f"exit code {rc}" if rc else "no figures")
-        results.append({"benchmark": name, "status": status, "wall_s": wall, "log": str(log),
-                        "figures": (got or {}).get("figures", [])})
-        print(f" {status}, {wall:.0f} s")
+        return {"benchmark": name, "status": status, "wall_s": wall, "log": str(log),
+                "figures": (got or {}).get("figures", [])}
+
+    if a.jobs == 1:
+        results = []
+        for i, name in enumerate(names, 1):
+            print(f"[{i}/{len(names)}] {name} ...", end="", flush=True)
+            results.append(one(name))
+            print(f" {results[-1]['status']}, {results[-1]['wall_s']:.0f} s")
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(a.jobs) as pool:
+            results = []
+            for i, r in enumerate(pool.map(one, names), 1):   # in the table's order
+                print(f"[{i}/{len(names)}] {r['benchmark']}: {r['status']}, {r['wall_s']:.0f} s", flush=True)
+                results.append(r)
     date = time.strftime("%Y-%m-%d")
     (out / "results.json").write_text(json.dumps({"date": date, "quick": a.quick, "machine_cpus": os.cpu_count(),
                                                   "results": results}, indent=1))

@@ -497,9 +497,9 @@ class VirtualNode:
 try:
     from . import _pzfw
 except ImportError as _e:   # not built (no compiler at install): the Python firmware only
-    from importlib.util import find_spec as _find
     _pzfw = None
-    C_MISSING = (f"the C firmware is not built ({'no C compiler at install?' if _find('firmware_model._pzfw') is None else _e}); "
+    C_MISSING = (f"the C firmware is not built "
+                 f"({'no C compiler at install?' if isinstance(_e, ModuleNotFoundError) else _e}); "
                  "reinstall with a C compiler (pip install -e .)")
 else:
     C_MISSING = None

@@ -19,7 +19,9 @@ from run_all import BENCHMARKS  # noqa: E402
 @pytest.fixture(scope="module")
 def quick_pass(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run_all.py"), "--quick", "--out", str(out)],
+    # two at a time: a quick pass measures nothing, and takes half as long so
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run_all.py"), "--quick", "--jobs", "2", "--out",
+                        str(out)],
                        cwd=ROOT, capture_output=True, text=True, timeout=900)
     return out, r
 

@@ -110,12 +110,13 @@ def test_the_streams_reach_every_state_and_every_bad_frame_class():
 
 
 @needs_c
-def test_the_paper_run_bus_log_is_the_same_on_both_firmwares(tmp_path):
+@pytest.mark.parametrize("bus_faults", [None, ["corrupt:cmd:2%", "dup:cmd:2%"]], ids=["paper", "corrupt-dup"])
+def test_the_paper_run_bus_log_is_the_same_on_both_firmwares(tmp_path, bus_faults):
     from hil.records.readback import run_frames
     from hil.run import RunConfig, run
     frames, raw, doc = {}, {}, {}
     for fw in ("python", "c"):
-        m = run(RunConfig(out=str(tmp_path / fw), firmware=fw, progress=False))
+        m = run(RunConfig(out=str(tmp_path / fw), firmware=fw, progress=False, bus_faults=bus_faults))
         doc[fw] = m
         frames[fw] = [(f.timestamp, f.arbitration_id, bytes(f.data), f.is_rx, f.is_fd)
                       for f in run_frames(tmp_path / fw / "bus.blf")]
@@ -126,7 +127,10 @@ def test_the_paper_run_bus_log_is_the_same_on_both_firmwares(tmp_path):
     a, b = raw["c"], raw["python"]
     assert len(a) == len(b)
     assert {i for i in range(len(a)) if a[i] != b[i]} <= set(range(48, 80))
-    assert doc["c"]["tracking"] == doc["python"]["tracking"]
+    assert doc["c"]["tracking"] == doc["python"]["tracking"] and doc["c"]["node"] == {**doc["python"]["node"],
+                                                                                        "firmware": "c"}
+    if bus_faults:      # the faults reached the node: it refused the corrupt ones and the repeats
+        assert doc["c"]["node"]["bad_crc"] > 50 and doc["c"]["node"]["bad_counter"] > 50, doc["c"]["node"]
 
 
 @needs_gcc
@@ -215,3 +219,29 @@ def test_without_the_c_build_the_node_falls_back_to_python_with_one_line(monkeyp
         RunConfig(firmware="c", out=str(tmp_path)).validate()
     with pytest.raises(ValueError, match="--firmware: expected one of c, python, got 'rust'"):
         N.node_class("rust")
+
+
+def test_the_package_imports_and_runs_with_the_extension_absent(tmp_path):
+    """The fallback for real: a process in which firmware_model._pzfw cannot be imported
+    (as after an install without a compiler) runs hil run on the Python firmware, says so
+    in one line, and records it."""
+    import json
+    import sys
+    code = ("import sys\n"
+            "class Absent:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'firmware_model._pzfw':\n"
+            "            raise ModuleNotFoundError('no _pzfw here', name=name)\n"
+            "sys.meta_path.insert(0, Absent())\n"
+            "from hil.cli import main\n"
+            f"sys.exit(main(['run', '--duration', '0.3', '--out', {str(tmp_path / 'run')!r}, '--quiet']))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    notes = [line for line in r.stderr.splitlines() if "firmware" in line]
+    assert len(notes) == 1 and notes[0].startswith("hil: note: the C firmware is not built") and \
+        notes[0].endswith("the node runs its Python firmware"), r.stderr
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["status"] == "completed" and m["node"]["firmware"] == "python"
+    bad = subprocess.run([sys.executable, "-c", code.replace("'--quiet'", "'--quiet', '--firmware', 'c'")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "--firmware c: the C firmware is not built" in bad.stderr
