@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import struct
 import subprocess
 import sys
 import tempfile
@@ -23,26 +22,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT / "tests"))
 from _util import figures, quick, table  # noqa: E402
-from firmware_streams import STREAMS, stream  # noqa: E402
+from firmware_streams import STREAMS, corpus_file, stream  # noqa: E402
 
 FW = ROOT / "firmware_model" / "firmware"
-
-
-def corpus(path: Path, events) -> None:
-    now_us = 100_000_000
-    with path.open("wb") as fh:
-        for ev in events:
-            if ev[0] == "frame":
-                m = ev[1]
-                flags = (1 if m.is_extended_id else 0) | (2 if m.is_remote_frame else 0) | \
-                        (4 if m.is_fd else 0) | (8 if m.is_error_frame else 0)
-                fh.write(struct.pack("<BIBBQ", 0, m.arbitration_id, flags, len(m.data), now_us) + bytes(m.data))
-            elif ev[0] == "tick":
-                fh.write(struct.pack("<BIBBQ", 1, 0, 0, 0, now_us))
-            elif ev[0] == "wall":
-                now_us += int(round(ev[1] * 1e6))
-            elif ev[0] == "poll":
-                fh.write(struct.pack("<BIBBQ", 2, 0, 0, 0, now_us))
 
 
 def main() -> None:
@@ -75,7 +57,7 @@ def main() -> None:
             for seed in range(4):
                 events += stream("fuzz", clock, seed=100 + seed)
             path = d / f"{clock}.bin"
-            corpus(path, events)
+            corpus_file(path, events)
             rounds = []
             for _ in range(args.rounds):
                 out = subprocess.run([str(exe), "--time", clock, str(path)], capture_output=True, text=True,

@@ -186,3 +186,23 @@ def stream(kind: str, clock: str, seed: int = 0) -> list:
 
 STREAMS = ("fuzz", "drop", "dup", "delay", "reorder", "corrupt", "error-frame", "silent", "bus-off", "babble",
            "replay", "watchdog", "clamp")
+
+
+def corpus_file(path, events) -> None:
+    """Write ``events`` as the replay harness's input (tests/c/pz_replay.c): one record per
+    event but the wall clock's steps, which go into the records' times."""
+    now_us = 100_000_000
+    with open(path, "wb") as fh:
+        for ev in events:
+            if ev[0] == "frame":
+                m = ev[1]
+                flags = (1 if m.is_extended_id else 0) | (2 if m.is_remote_frame else 0) | \
+                        (4 if m.is_fd else 0) | (8 if m.is_error_frame else 0)
+                data = bytes(m.data)
+                fh.write(struct.pack("<BIBBQ", 0, m.arbitration_id, flags, len(data), now_us) + data)
+            elif ev[0] == "tick":
+                fh.write(struct.pack("<BIBBQ", 1, 0, 0, 0, now_us))
+            elif ev[0] == "wall":
+                now_us += int(round(ev[1] * 1e6))
+            elif ev[0] == "poll":
+                fh.write(struct.pack("<BIBBQ", 2, 0, 0, 0, now_us))

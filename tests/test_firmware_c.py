@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import struct
 import subprocess
 from binascii import crc_hqx
 from pathlib import Path
@@ -19,7 +18,7 @@ import pytest
 
 from firmware_model import protocol as P
 from firmware_model.node import C_MISSING, CNode, VirtualNode
-from firmware_streams import STREAMS, stream
+from firmware_streams import STREAMS, corpus_file, stream
 
 FIRMWARE = Path(__file__).resolve().parent.parent / "firmware_model" / "firmware"
 needs_c = pytest.mark.skipif(bool(C_MISSING) and not os.environ.get("HIL_REQUIRE_C"), reason=str(C_MISSING))
@@ -151,25 +150,6 @@ def test_the_firmware_is_strict_freestanding_c99(tmp_path):
     assert r.returncode == 0, r.stderr
 
 
-def _corpus_file(path: Path, events) -> None:
-    """The replay harness's input: one record per event (tests/c/pz_replay.c)."""
-    now_us = 100_000_000
-    with path.open("wb") as fh:
-        for ev in events:
-            if ev[0] == "frame":
-                m = ev[1]
-                flags = (1 if m.is_extended_id else 0) | (2 if m.is_remote_frame else 0) | \
-                        (4 if m.is_fd else 0) | (8 if m.is_error_frame else 0)
-                data = bytes(m.data)
-                fh.write(struct.pack("<BIBBQ", 0, m.arbitration_id, flags, len(data), now_us) + data)
-            elif ev[0] == "tick":
-                fh.write(struct.pack("<BIBBQ", 1, 0, 0, 0, now_us))
-            elif ev[0] == "wall":
-                now_us += int(round(ev[1] * 1e6))
-            elif ev[0] == "poll":
-                fh.write(struct.pack("<BIBBQ", 2, 0, 0, 0, now_us))
-
-
 @needs_gcc
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_the_fuzz_corpus_runs_clean_under_address_and_undefined_behaviour_sanitizers(tmp_path, clock):
@@ -184,7 +164,7 @@ def test_the_fuzz_corpus_runs_clean_under_address_and_undefined_behaviour_saniti
     for seed in range(4):
         events += stream("fuzz", clock, seed=100 + seed)
     corpus = tmp_path / "corpus.bin"
-    _corpus_file(corpus, events)
+    corpus_file(corpus, events)
     run = subprocess.run([str(exe), "realtime" if clock == "realtime" else "lockstep", str(corpus)],
                          capture_output=True, text=True, env={**os.environ, "ASAN_OPTIONS": "detect_leaks=1",
                                                               "UBSAN_OPTIONS": "print_stacktrace=1"})
