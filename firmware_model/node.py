@@ -10,7 +10,11 @@ State machine::
 * In ``ready`` and ``safe`` every channel is at 0 V whatever is commanded.
 * In ``running`` each valid BENCH_CMD refreshes the watchdog and sets the channel
   codes; channels whose enable bit is clear are 0 V; every channel is clamped to
-  0-100 V after the DAC/amplifier model.
+  0-100 V on its DAC code: a code above ``code_limit`` (the highest the amplifier turns
+  into at most 100 V; 65535 with the default electronics) is limited to it and sets
+  Clamped. (It was a clamp of the volts after the DAC/amplifier model, which gives the
+  same volts for every 16-bit code with the default electronics; on codes is what the C
+  firmware, firmware/pz_node.c, can do with integers, and both do the same.)
 * Watchdog: ``watchdog_periods`` sample periods without a valid command put the node
   in ``safe`` (SafeReason watchdog). In real time the periods are the node's clock;
   in lock-step a period is one received command frame, so a run of invalid or stale

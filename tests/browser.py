@@ -109,13 +109,15 @@ def screenshot(page, tries: int = 5) -> bytes:
             time.sleep(1)
 
 
-def start_hil(args: list[str], timeout_s: float = 60.0):
+def start_hil(args: list[str], timeout_s: float = 60.0, nice: int = 0):
     """``hil ARGS`` as a process of its own; returns it, the first URL it prints, and the
-    list its output keeps filling (a thread reads it: a pipe nobody reads would block it)."""
+    list its output keeps filling (a thread reads it: a pipe nobody reads would block it).
+    ``nice``: its scheduling niceness (a lock-step run streaming to a browser on the same
+    two cores, niced, leaves the software renderer the CPU it needs to draw)."""
     import queue
     import threading
     proc = subprocess.Popen([sys.executable, "-m", "hil", *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, env=dict(os.environ, CI="1"))
+                            text=True, env=dict(os.environ, CI="1"), preexec_fn=(lambda: os.nice(nice)) if nice else None)
     seen: list[str] = []
     lines: queue.Queue = queue.Queue()
 

@@ -253,14 +253,16 @@ reference = "sine:5:1:6"
     with pytest.raises(ConfigError, match=r"case broken/mpc-fdesmo-23C-none-s0: model: .*k_m: expected a finite"):
         run_campaign(camp, out, progress=False)
     assert not (out / "results.jsonl").exists()
-    # broken while the campaign runs (after the check, before its case): that case fails, the rest runs
+    # broken after the check (the model the case carries, as a worker gets it): that case
+    # fails, the rest runs
     bad_model.write_text("k_m = 1e7\n")
     from hil.campaign import cases as C
     orig = C.run_case
 
     def breaking(case, out_dir, model=None):
         if case["step"] == "broken":
-            bad_model.write_text("k_m = -5\n")
+            assert case["files"]["model"] == ["bad.toml", "k_m = 1e7\n"]     # shipped as the client read it
+            case = dict(case, files={**case["files"], "model": ["bad.toml", "k_m = -5\n"]})
         return orig(case, out_dir, model)
     monkeypatch.setattr(C, "run_case", breaking)
     summary = run_campaign(camp, out, progress=False)
@@ -889,3 +891,34 @@ from = "sweeps"
     mc = load(Path(__file__).resolve().parents[1] / "campaigns" / "montecarlo.toml")
     assert {c.records for c in mc.cases} == {"faults"}                     # the Monte Carlo default
     assert {c.records for c in load(write(tmp_path, SMALL, "s.toml")).cases} == {"all"}
+
+
+def test_a_case_carries_its_model_and_csv_so_a_worker_needs_none_of_the_clients_files(tmp_path):
+    # issue 26: paths were resolved on the workers ("--model: models/node-psi.toml: no such
+    # model file" on workers outside the checkout). The client now ships the small files a
+    # case reads; the worker writes them into the case's folder (inputs/) and runs on those.
+    from hil.campaign import cases as C
+    src = tmp_path / "client"
+    src.mkdir()
+    model = src / "node-psi.toml"
+    model.write_text((Path(__file__).resolve().parents[1] / "models" / "node-psi.toml").read_text())
+    ref = src / "ref.csv"
+    ref.write_text("t_s,reference_um\n0,1.0\n0.2,3.0\n0.3,3.0\n")
+    params = {"controller": "mpc", "observer": "fdesmo", "temperature_c": 23.0, "reference": f"csv:{ref}",
+              "model": str(model), "faults": [], "seed": 0}
+    case = {"id": "s/0", "step": "s", "kind": "run", "params": params, "records": "all",
+            "files": C.ship_inputs(params, None)}
+    assert set(case["files"]) == {"model", "reference"}
+    bare = dict(case, files={})
+    model.rename(src / "gone.toml")                  # the worker's machine has none of the client's files
+    ref.rename(src / "gone.csv")
+    res = C.run_case(case, str(tmp_path / "cases" / "s-0"))
+    assert res["status"] == "completed", res["error"]
+    m = res["metrics"]
+    assert m["run"]["model"].startswith("psi(T) identified")                # the shipped model ran, not the default
+    assert sorted(p.name for p in (tmp_path / "cases" / "s-0" / "inputs").iterdir()) == \
+        ["model-node-psi.toml", "reference-ref.csv"]
+    assert m["timing"]["steps"] == 750                                     # the csv's 0.3 s
+    assert res["params"] == params                                         # the result keeps the client's names
+    without = C.run_case(bare, str(tmp_path / "cases" / "s-1"))            # what a worker got before
+    assert without["status"] == "failed" and "no such model file" in without["error"]

@@ -103,10 +103,12 @@ def test_hil_run_serve_shows_the_run_in_the_browser_while_it_runs(tmp_path):
     # issue 27: the page shows the run's plots before the run has ended. The run is long
     # (3600 s of lock-step run, 13 min here) so that the page loads during it whatever the
     # machine's load (600 s ended first once, on a loaded machine); once the page shows
-    # the run, it is stopped with Ctrl-C.
+    # the run, it is stopped with Ctrl-C. The run is niced: at full lock-step speed its stream
+    # kept chromium's software renderer so busy that a screenshot timed out (30 s, 5 times)
+    # in CI once.
     port = free_ports(2)
     proc, url, printed = start_hil(["run", "--serve", "--serve-port", str(port), "--duration", "3600", "--max-duration", "3600",
-                                    "--fault", "none", "--quiet", "--out", str(tmp_path / "run")])
+                                    "--fault", "none", "--quiet", "--out", str(tmp_path / "run")], nice=19)
     b = Browser()
     try:
         assert url == f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{port + 1}%2Fproxy"

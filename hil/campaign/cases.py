@@ -9,6 +9,57 @@ from pathlib import Path
 from hil.run.settings import RunConfig
 
 
+#: Input files up to this size travel inside the case (``ship_inputs``); a larger one is
+#: read from its path, which the worker must then see (shared storage).
+SHIP_MAX_BYTES = 4 << 20
+
+
+def ship_inputs(params: dict, model: str | None) -> dict:
+    """The small files a case reads, for the case to carry: ``{role: [file name, text]}``
+    for its model (the step's ``model`` or an identify step's) and a ``csv:`` reference or
+    drive. The client reads them when it hands the case out, so a worker needs only the
+    installed package, not the checkout or the client's files (decision, issue 26: outputs
+    still go to the campaign folder, which every worker must see; inputs need not)."""
+    files = {}
+    wanted = {"model": model or params.get("model")}
+    for key in ("reference", "drive"):
+        v = params.get(key)
+        if isinstance(v, str) and v.startswith("csv:"):
+            wanted[key] = v[4:]
+    for role, path in wanted.items():
+        if not path:
+            continue
+        p = Path(path)
+        try:
+            if p.stat().st_size <= SHIP_MAX_BYTES:
+                files[role] = [p.name, p.read_text(encoding="utf-8")]
+        except (OSError, UnicodeDecodeError):
+            pass     # the run names the missing or unreadable file itself, as without shipping
+    return files
+
+
+def _unpack_inputs(case: dict, out: Path, model: str | None) -> tuple[dict, str | None]:
+    """Write the files the case carries into ``out/inputs`` and point its parameters at
+    them; (params, model) as the run takes them."""
+    params = dict(case["params"])
+    files = case.get("files") or {}
+    if not files:
+        return params, model
+    d = out / "inputs"
+    d.mkdir(parents=True, exist_ok=True)
+    for role, (name, text) in files.items():
+        path = d / f"{role}-{Path(name).name}"
+        path.write_text(text, encoding="utf-8")
+        if role == "model":
+            if model is not None:
+                model = str(path)
+            else:
+                params["model"] = str(path)
+        else:
+            params[role] = "csv:" + str(path)
+    return params, model
+
+
 def run_config(params: dict, out: Path, model: str | None = None) -> RunConfig:
     """The RunConfig of a case's parameters (its names of fault cases dropped)."""
     p = {k: v for k, v in params.items() if k not in ("fault_case", "bus_fault_case")}
@@ -30,7 +81,8 @@ def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         if case["kind"] in ("run", "characterize", "montecarlo"):
             from hil.run import run
-            cfg = run_config(case["params"], out, model)
+            params, model = _unpack_inputs(case, out, model)
+            cfg = run_config(params, out, model)
             cfg.label = case["id"]
             m = run(cfg)
             res["metrics"] = m

@@ -188,6 +188,8 @@ def _payloads(camp: Campaign, wave, todo, results: Results, finished, out: Path)
                     continue
             if kind == "identify":
                 d["params"]["logs"] = _logs_of(results, camp, c.params["from"])
+            else:
+                d["files"] = C.ship_inputs(d["params"], model)    # a worker needs none of the client's files
             payloads.append((d, str(out / "cases" / c.id), model))
     return payloads
 
