@@ -179,7 +179,8 @@ def test_a_campaign_with_failed_cases_exits_non_zero_and_says_how_many(capsys, t
 
     def flaky(case, out_dir, model=None):
         if case["params"]["temperature_c"] == 40:
-            case = {**case, "params": {**case["params"], "model": str(tmp_path / "gone.toml")}}
+            # (and not shipped with the case: hil.campaign.cases.ship_inputs)
+            case = {**case, "files": {}, "params": {**case["params"], "model": str(tmp_path / "gone.toml")}}
         return orig(case, out_dir, model)
     C.run_case = flaky
     try:
