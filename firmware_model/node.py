@@ -82,6 +82,12 @@ TEMPERATURE_RANGE_C = (-40.0, 150.0)
 _ENABLE_BITS = np.array([[(m >> i) & 1 for i in range(N_CHANNELS)] for m in range(256)], dtype=float)
 
 
+def _temp(t: float) -> float:
+    """A thermocouple reading as NODE_TEMPS carries it: 0.01 °C, inside the DBC's -50..250 °C
+    (a reading that is not a number goes as 0)."""
+    return min(max(round(t, 2), -50.0), 250.0) if math.isfinite(t) else 0.0
+
+
 def code_limit(el) -> int:
     """The highest DAC code whose channel output (code x V per code) is at most
     ``channel_max_v``: the 0-100 V clamp, on codes, as the C firmware does it (pz_node.c)."""
@@ -460,8 +466,7 @@ class VirtualNode:
 
     def send_temps(self) -> None:
         t1, t2, ti = self.chamber.readings()
-        clip = lambda t: min(max(round(t, 2), -50.0), 250.0) if math.isfinite(t) else 0.0  # noqa: E731
-        self._send(self._temps, {"ChamberTc1": clip(t1), "ChamberTc2": clip(t2), "InternalTc": clip(ti),
+        self._send(self._temps, {"ChamberTc1": _temp(t1), "ChamberTc2": _temp(t2), "InternalTc": _temp(ti),
                                  "HeaterDuty": int(round(self.chamber.heater_duty * 100))})
 
     # -- running ----------------------------------------------------------------------
@@ -590,10 +595,9 @@ class CNode(VirtualNode):
     def _read_temps(self) -> tuple[int, int, int, int]:
         """The thermocouples as NODE_TEMPS raws, rounded as the Python node encodes them."""
         t1, t2, ti = self.chamber.readings()
-        clip = lambda t: min(max(round(t, 2), -50.0), 250.0) if math.isfinite(t) else 0.0  # noqa: E731
         k = self._t_scale
-        return (int(round(clip(t1) / k["ChamberTc1"])), int(round(clip(t2) / k["ChamberTc2"])),
-                int(round(clip(ti) / k["InternalTc"])), int(round(self.chamber.heater_duty * 100)))
+        return (int(round(_temp(t1) / k["ChamberTc1"])), int(round(_temp(t2) / k["ChamberTc2"])),
+                int(round(_temp(ti) / k["InternalTc"])), int(round(self.chamber.heater_duty * 100)))
 
     def _heater(self, raw: int) -> None:
         self.chamber.set_setpoint(raw * self._sp_scale + self._sp_offset)

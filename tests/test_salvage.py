@@ -82,18 +82,28 @@ def test_a_resumed_campaign_salvages_its_killed_cases_folder_before_running_it_a
     assert summary["failed_cases"] == [] and json.loads((case / "metrics.json").read_text())["status"] == "completed"
 
 
-@pytest.mark.parametrize("keep", [12, 300])
-def test_a_run_killed_before_its_recording_held_anything_is_salvaged_as_empty(tmp_path, keep):
-    # a campaign's resume crashed on such a folder ("ValueError: No recording store found
-    # in RRD file", rerun's reader on a file cut before its first store's first message)
-    from hil.records.salvage import killed, salvage
+def _cut_run(tmp_path, rrd_bytes=None, blf_bytes=None):
+    """The folder of a run killed while running: a whole 0.2 s run's files, each cut to its
+    first ``*_bytes`` (None: whole; no bus log when blf_bytes is None), and its metrics.json
+    still 'running'."""
     from hil.run import RunConfig, run
     whole = tmp_path / "whole"
     run(RunConfig(duration_s=0.2, out=str(whole), progress=False))
     out = tmp_path / "run"
     out.mkdir()
-    (out / "run.rrd").write_bytes((whole / "run.rrd").read_bytes()[:keep])
+    (out / "run.rrd").write_bytes((whole / "run.rrd").read_bytes()[:rrd_bytes])
+    if blf_bytes is not None:
+        (out / "bus.blf").write_bytes((whole / "bus.blf").read_bytes()[:blf_bytes])
     (out / "metrics.json").write_text(json.dumps({"schema": 1, "status": "running", "run": {}}))
+    return out
+
+
+@pytest.mark.parametrize("keep", [12, 300])
+def test_a_run_killed_before_its_recording_held_anything_is_salvaged_as_empty(tmp_path, keep):
+    # a campaign's resume crashed on such a folder ("ValueError: No recording store found
+    # in RRD file", rerun's reader on a file cut before its first store's first message)
+    from hil.records.salvage import killed, salvage
+    out = _cut_run(tmp_path, rrd_bytes=keep)
     assert killed(out)
     salvage(out)
     m = json.loads((out / "metrics.json").read_text())
@@ -106,14 +116,7 @@ def test_a_bus_log_cut_inside_its_file_header_is_salvaged_as_an_empty_log(tmp_pa
     # a buffer of 72 bytes", python-can's BLFReader on a file shorter than its header)
     import can
     from hil.records.salvage import salvage
-    from hil.run import RunConfig, run
-    whole = tmp_path / "whole"
-    run(RunConfig(duration_s=0.2, out=str(whole), progress=False))
-    out = tmp_path / "run"
-    out.mkdir()
-    (out / "run.rrd").write_bytes((whole / "run.rrd").read_bytes())
-    (out / "bus.blf").write_bytes((whole / "bus.blf").read_bytes()[:keep])
-    (out / "metrics.json").write_text(json.dumps({"schema": 1, "status": "running", "run": {}}))
+    out = _cut_run(tmp_path, blf_bytes=keep)
     salvage(out)
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "killed" and m["salvaged"]["bus_log_frames"] == 0
