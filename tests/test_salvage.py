@@ -124,3 +124,15 @@ def test_a_bus_log_cut_inside_its_file_header_is_salvaged_as_an_empty_log(tmp_pa
     reader = can.BLFReader(str(out / "bus.blf"))     # the log is a whole, empty BLF file now
     assert list(reader) == []
     reader.stop()
+
+
+def test_a_kill_between_two_series_chunks_scores_only_the_samples_both_hold():
+    # CI: a kill between the recording's chunks of /tracking/sensor and /error/tracking left
+    # the error one chunk (2304 samples) shorter or longer; the tracking is scored over the
+    # samples every series holds, the count salvage reports as recorded
+    import numpy as np
+
+    from hil.records.salvage import _tracking
+    e = np.r_[np.full(2304, 0.1), np.full(2304, 5.0)]          # a chunk the sensor series lacks
+    tr = _tracking({"/error/tracking": (np.arange(4608) / 2500, e)}, 2304)
+    assert tr["samples"] == 2304 and abs(tr["rmse_um"] - 0.1) < 1e-12

@@ -148,7 +148,7 @@ def salvage(out: str | Path) -> dict:
                     "recording_samples": rec["samples"], "recording_run_time_s": rec["run_time_s"],
                     "bus_log_frames": frames, "bus_log_run_time_s": log_t}
         p = doc.get("progress") or {}
-        doc.update(status="killed", salvaged=salvaged, tracking=_tracking(rec["series"]),
+        doc.update(status="killed", salvaged=salvaged, tracking=_tracking(rec["series"], rec["samples"]),
                    error=f"the run ended without finishing its records (killed, or its disk full) after "
                          f"{p.get('samples', 'an unknown number of')} samples, "
                          f"{_secs(p.get('run_time_s'))} of run time); salvaged by hil salvage",
@@ -182,7 +182,11 @@ def _recording(rrd: Path) -> dict:
         return {"samples": 0, "run_time_s": None, "series": {}}
     series = rrd_series(rrd)
     t, _v = series.get("/tracking/sensor", (np.zeros(0), np.zeros(0)))
-    return {"samples": int(len(t)), "run_time_s": float(t[-1]) if len(t) else None, "series": series}
+    # a kill between two series' chunks leaves one a chunk shorter: the samples recorded are
+    # those every tracking series holds (the shortest), and only those are scored
+    te = series.get("/error/tracking", (None, None))[0]
+    n = int(len(t)) if te is None else int(min(len(t), len(te)))
+    return {"samples": n, "run_time_s": float(t[n - 1]) if n else None, "series": series}
 
 
 def _verify(rrd: Path) -> str | None:
@@ -234,13 +238,13 @@ def _bus_log(path: Path) -> tuple[int, float | None]:
     return len(frames), (frames[-1].timestamp if frames else None)
 
 
-def _tracking(series: dict) -> dict | None:
+def _tracking(series: dict, samples: int) -> dict | None:
     """What the recorded samples alone score: the tracking error (reference - sensor) of
-    every sample with a reading, overall."""
+    every sample with a reading among the first ``samples`` (those every series holds)."""
     t, e = series.get("/error/tracking", (None, None))
     if e is None or not len(e):
         return None
-    e = np.asarray(e, float)
+    e = np.asarray(e, float)[:samples]
     e = e[np.isfinite(e)]
     if not len(e):
         return None
