@@ -1,11 +1,11 @@
 """Wall time of campaigns/paper.toml with 1 and 2 local jobs, and on Dask LocalClusters of
 1 and 2 worker processes (when distributed is installed: the test and dask extras; target:
-Dask with 2 workers at least 0.9x as fast as --jobs 2, issue 26), measured in
-the same run: each a whole ``hil campaign run`` process, as a user waits for it (timed in
-this process, a 1-job campaign after the first would find its imports and kernels
-loaded, while 2 jobs start fresh workers: the speed-up read 1.29x so, and 1.53x as whole
-processes, in the same hour). The cluster is started before its timing starts: its start-up is not the
-campaign's.
+Dask with 2 workers at least 0.9x as fast as --jobs 2, issue 26), measured in the same
+run, in rounds of all four in turn: each a whole ``hil campaign run`` process, as a user
+waits for it (timed in this process, a 1-job campaign after the first would find its
+imports and kernels loaded, while 2 jobs start fresh workers: the speed-up read 1.29x
+so, and 1.53x as whole processes, in the same hour). A cluster is started before its
+timing starts: its start-up is not the campaign's.
 
     .venv/bin/python benchmarks/bench_campaign.py
 """
@@ -58,6 +58,16 @@ def campaign_process(path: Path, out: str, *args: str) -> float:
     return time.perf_counter() - t0
 
 
+def _dask_process(path: Path, workers: int) -> float:
+    """One campaign on a fresh Dask LocalCluster of ``workers`` worker processes, started
+    before the timing (its start-up is not the campaign's: a cluster's workers are up
+    before its users' campaigns come)."""
+    import distributed
+    with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster, tempfile.TemporaryDirectory() as d:
+        return campaign_process(path, d, "--executor", cluster.scheduler_address)
+
+
 def main() -> None:
     tmp = tempfile.TemporaryDirectory()
     path = quick(ROOT / "campaigns" / "paper.toml", Path(tmp.name) / "quick.toml")
@@ -65,48 +75,55 @@ def main() -> None:
         path.write_text(QUICK)
     n = len(load(path).cases)
     rounds = quick(3, 1)
-    runs = {1: [], 2: []}
+    try:
+        import distributed  # noqa: F401
+        sides = ["jobs1", "dask1", "jobs2", "dask2"]
+    except ImportError:
+        print("(distributed not installed: pip install -e '.[dask]' for the Dask LocalCluster figures)")
+        sides = ["jobs1", "jobs2"]
+    runs = {s: [] for s in sides}
     overhead = []     # a run case's wall time in the campaign beyond its loop, in % of the loop
-    for _ in range(rounds):       # interleaved pairs: a noisy phase of the shared machine hits both
-        for jobs in (1, 2):
+    # rounds of every side in turn: the shared machine's speed drifts by 1.5x within
+    # minutes (paper.toml with 1 job took 19.4-26.6 s in one quarter hour), so a side
+    # measured once, or all its runs in a row, reads that drift as its own speed;
+    # each ratio below is taken within a round and the rounds' median reported
+    for _ in range(rounds):
+        for side in sides:
+            if side.startswith("dask"):
+                runs[side].append(_dask_process(path, int(side[-1])))
+                continue
             with tempfile.TemporaryDirectory() as d:
-                runs[jobs].append(campaign_process(path, d, "--jobs", str(jobs)))
-                if jobs == 1:
+                runs[side].append(campaign_process(path, d, "--jobs", side[-1]))
+                if side == "jobs1":
                     for line in (Path(d) / "results.jsonl").read_text().splitlines():
                         r = json.loads(line)
                         if r["kind"] == "run" and r["status"] == "completed":
                             loop = r["metrics"]["timing"]["loop_s"]
                             overhead.append(100.0 * (r["wall_s"] - loop) / loop)
-    times = {jobs: statistics.median(v) for jobs, v in runs.items()}
-    for jobs, v in runs.items():
-        print(f"{path.name}, {n} cases, jobs {jobs}: median {times[jobs]:.1f} s ({', '.join(f'{x:.1f}' for x in v)})")
-    print(f"speed-up with 2 jobs: {times[1] / times[2]:.2f}x (medians of {rounds} interleaved pairs; 2 cores, "
-          "shared machine)")
+    times = {s: statistics.median(v) for s, v in runs.items()}
+
+    def ratio(a: str, b: str) -> float:
+        """How many times as fast ``b`` is as ``a``: the median of the rounds' own ratios."""
+        return statistics.median(x / y for x, y in zip(runs[a], runs[b]))
+    label = {"jobs1": "--jobs 1", "jobs2": "--jobs 2", "dask1": "Dask, 1 worker", "dask2": "Dask, 2 workers"}
+    print(table([[label[s], f"{times[s]:.1f}", ", ".join(f"{x:.1f}" for x in runs[s]), f"{n / times[s]:.2f}"]
+                 for s in sides], ["executor", "median s", "rounds s", "cases/s"]))
+    print(f"{path.name}, {n} cases, {rounds} round(s) of every executor in turn (2 cores, shared machine)")
+    print(f"speed-up with 2 jobs: {ratio('jobs1', 'jobs2'):.2f}x")
     print(f"per-case overhead (1 job): median {statistics.median(overhead):.1f} % of the case's loop time (set-up, "
           "records, metrics and the campaign's own work)")
     rows = []
-    try:
-        import distributed
-    except ImportError:
-        print("(distributed not installed: pip install -e '.[dask]' for the Dask LocalCluster figure)")
-    else:
-        for workers in (1, 2):     # a cluster each, started before its timing (its start-up is not the campaign's)
-            with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                          dashboard_address=None) as cluster, tempfile.TemporaryDirectory() as d:
-                times[f"dask{workers}"] = campaign_process(path, d, "--executor", cluster.scheduler_address)
-        print(table([[f"--jobs {j}", f"{times[j]:.1f}", f"{n / times[j]:.2f}"] for j in (1, 2)]
-                    + [[f"Dask, {w} worker(s)", f"{times[f'dask{w}']:.1f}", f"{n / times[f'dask{w}']:.2f}"]
-                       for w in (1, 2)], ["executor", "wall s", "cases/s"]))
-        r1, r2 = times[1] / times["dask1"], times[2] / times["dask2"]
+    if "dask2" in runs:
+        r1, r2 = ratio("jobs1", "dask1"), ratio("jobs2", "dask2")
         print(f"Dask 1 worker / --jobs 1: {r1:.2f}x as fast; Dask 2 workers / --jobs 2: {r2:.2f}x as fast "
-              f"(target >= 0.9; the Dask sides one run each, the local ones medians)")
+              f"(target >= 0.9; medians of the rounds' ratios)")
         rows = [{"figure": "Dask 2 workers / --jobs 2, speed", "value": r2, "unit": "x", "target": ">= 0.9"},
                 {"figure": "Dask 1 worker / --jobs 1, speed", "value": r1, "unit": "x"},
-                {"figure": "Dask LocalCluster of 2 workers / 1 job, speed-up", "value": times[1] / times["dask2"],
+                {"figure": "Dask LocalCluster of 2 workers / 1 job, speed-up", "value": ratio("jobs1", "dask2"),
                  "unit": "x"}]
-    figures("campaign", [{"figure": f"{path.name} ({n} cases), 1 job", "value": times[1], "unit": "s"},
-                         {"figure": f"{path.name} ({n} cases), 2 jobs", "value": times[2], "unit": "s"},
-                         {"figure": "speed-up with 2 jobs", "value": times[1] / times[2], "unit": "x",
+    figures("campaign", [{"figure": f"{path.name} ({n} cases), 1 job", "value": times["jobs1"], "unit": "s"},
+                         {"figure": f"{path.name} ({n} cases), 2 jobs", "value": times["jobs2"], "unit": "s"},
+                         {"figure": "speed-up with 2 jobs", "value": ratio("jobs1", "jobs2"), "unit": "x",
                           "target": ">= 1.7"},
                          {"figure": "per-case overhead beyond the loop (1 job, median)",
                           "value": statistics.median(overhead), "unit": "% of loop", "target": "<= 5"}] + rows)

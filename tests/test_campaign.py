@@ -313,13 +313,14 @@ def test_dask_executor_on_a_local_cluster_gives_the_same_results(tmp_path):
     assert load_("serial") == load_("dask")
 
 
-def test_dask_workers_are_restarted_after_their_cases_and_lose_or_repeat_none(tmp_path, monkeypatch):
+def test_dask_cases_run_in_hosts_replaced_after_their_cases_and_lose_or_repeat_none(tmp_path, monkeypatch):
     # issue 26: a Dask worker grew 418 -> 514 MB over 20 cases (rerun's native memory per
-    # closed recording, see WORKER_CASES). A Dask worker is restarted by its nanny after
-    # WORKER_CASES cases, as a local one is replaced; with as many cases in flight as
-    # the cluster has threads, it has no case left when it is. Here after 3 cases: every
-    # worker is restarted during the campaign, each case is in the results once, with
-    # the metrics of a serial campaign.
+    # closed recording, see WORKER_CASES), and a case in the worker's own thread shared
+    # the GIL with its event loop. A case now runs in a case host, a child process of
+    # the worker replaced after WORKER_CASES cases (the client's, sent with each case),
+    # as a local worker is replaced. Here after 3: every host replaced during the
+    # campaign, no worker restarted, each case in the results once, with the metrics of
+    # a serial campaign.
     distributed = pytest.importorskip("distributed", reason="pip install -e '.[dask]' for the Dask executor")
     from hil.campaign import executors
     camp = write(tmp_path, SMALL.replace("temperatures = [23, 40]", "temperatures = [19, 23, 31, 40]")
@@ -328,12 +329,16 @@ def test_dask_workers_are_restarted_after_their_cases_and_lose_or_repeat_none(tm
     monkeypatch.setattr(executors, "WORKER_CASES", 3)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None, silence_logs=50) as cluster:
-        run_campaign(camp, tmp_path / "dask", executor=cluster.scheduler_address, progress=False)
+        with distributed.Client(cluster) as client:
+            worker_pids = set(client.run(os.getpid).values())
+            run_campaign(camp, tmp_path / "dask", executor=cluster.scheduler_address, progress=False)
+            assert set(client.run(os.getpid).values()) == worker_pids      # no worker restarted
     rows = [json.loads(x) for x in (tmp_path / "dask" / "results.jsonl").read_text().splitlines()]
     assert len(rows) == 8 and len({r["id"] for r in rows}) == 8
     pids = [r["worker"]["pid"] for r in rows]
-    assert len(set(pids)) >= 3, pids                            # a worker restarted at least once
+    assert len(set(pids)) >= 3, pids                            # a host replaced at least once
     assert max(pids.count(p) for p in set(pids)) <= 3, pids    # none ran more than 3 cases
+    assert len(worker_pids) == 2 and not set(pids) & worker_pids      # in hosts, not in the workers
     load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
                              .splitlines())
     assert load_("serial") == load_("dask")

@@ -45,6 +45,8 @@ def dask_address(executor: str) -> dict:
 
 #: seconds between the notes while a scheduler has no worker
 WAIT_NOTE_S = 15.0
+#: seconds between two asks of a Dask cluster's thread count (workers come and go)
+THREADS_EVERY_S = 1.0
 
 
 def make_executor(jobs: int, executor: str | None, n_cases: int = 0, worker_timeout_s: float = 600.0):
@@ -156,32 +158,41 @@ class DaskPool:
                            f"(see docs/clusters.md)")
 
     def threads(self) -> int:
-        try:
-            return max(1, sum(w.get("nthreads", 1) for w in self.client.scheduler_info()["workers"].values()))
-        except Exception:
-            return 1
+        """The cluster's worker threads, asked at most once every THREADS_EVERY_S: the
+        scheduler's ``ncores`` (a number per worker), not ``scheduler_info()``, whose
+        every call has the scheduler build each worker's identity with its metrics (one
+        call per finished case: the scheduler's and client's CPU on the cores the cases
+        run on, and per case on a cluster of hundreds of workers)."""
+        import time
+        now = time.monotonic()
+        if now - getattr(self, "_threads_at", -1e9) >= THREADS_EVERY_S:
+            try:
+                self._threads = max(1, sum(self.client.nthreads().values()))
+            except Exception:
+                self._threads = getattr(self, "_threads", 1)
+            self._threads_at = now
+        return self._threads
 
     def results(self, fn, payloads):
-        """The cases' results as they finish. As many cases in flight as the cluster has
-        threads (asked again as workers come and go), so that a worker that has run
-        WORKER_CASES cases has none left when it is restarted (by its nanny, as dask
-        worker starts it): the bound local workers have (a Dask worker grew from 418 to
-        514 MB over 20 cases), without cutting a case short."""
+        """The cases' results as they finish. Each case runs in a case host of its worker
+        (hil.campaign.host: a child process, replaced after WORKER_CASES cases, which
+        bounds the memory rerun leaves per recording as local workers are bounded; a
+        Dask worker grew from 418 to 514 MB over 20 cases in its own thread). One case
+        more in flight than the cluster has threads (asked again as workers come and go),
+        so a worker never waits for the client's round trip between two cases."""
         from distributed import as_completed as dask_completed
         todo = list(payloads)[::-1]
         ac = dask_completed()
         inflight = 0
         try:
             while todo or inflight:
-                while todo and inflight < self.threads():
+                while todo and inflight < self.threads() + 1:
                     p = todo.pop()
-                    ac.add(self.submit(_counted, fn, *p, key=_case_key(p)))
+                    ac.add(self.submit(_hosted, WORKER_CASES, fn, *p, key=_case_key(p)))
                     inflight += 1
                 f = next(ac)
                 inflight -= 1
-                out = f.result()
-                self._aged(out.get("worker"))
-                yield out["result"]
+                yield f.result()
         except (OSError, CancelledError) as e:
             raise HilError(f"the Dask scheduler at {self.where} went away ({type(e).__name__}); the cases that "
                            "finished are kept: the same command resumes the campaign") from None
@@ -190,26 +201,6 @@ class DaskPool:
                 raise HilError(f"the Dask cluster at {self.where} failed ({type(e).__name__}: {str(e)[:120]}); the "
                                "cases that finished are kept: the same command resumes the campaign") from None
             raise
-
-    def _aged(self, worker: str | None) -> None:
-        """Count a case on ``worker``; restart it once it has run WORKER_CASES (it has no
-        case in flight then: see ``results``)."""
-        if worker is None:
-            return
-        self.cases = getattr(self, "cases", {})
-        self.cases[worker] = self.cases.get(worker, 0) + 1
-        if self.cases[worker] < WORKER_CASES:
-            return
-        del self.cases[worker]
-        try:
-            status = self.client.restart_workers([worker], timeout=120, raise_for_error=False)
-        except Exception as e:
-            status = {worker: f"{type(e).__name__}: {e}"}
-        if status.get(worker) != "OK" and not getattr(self, "_said", False):
-            self._said = True
-            print(f"campaign: could not restart the Dask worker {worker} after {WORKER_CASES} cases "
-                  f"({status.get(worker)}): workers without a nanny (dask worker --no-nanny) keep growing; "
-                  f"bound them with dask worker --lifetime", file=sys.stderr, flush=True)
 
 
 PROBE = ".hil-probe"
@@ -236,14 +227,11 @@ def _probe(folder: str, token: str) -> str | None:
     return None if ok else f"what it wrote in {p} read back differently"
 
 
-def _counted(fn, *args) -> dict:
-    """``fn(*args)`` on a Dask worker, with the worker's address (for its case count)."""
-    try:
-        from distributed import get_worker
-        worker = get_worker().address
-    except Exception:
-        worker = None
-    return {"result": fn(*args), "worker": worker}
+def _hosted(limit: int, fn, *args):
+    """``fn(*args)`` on a Dask worker, in its thread's case host (hil.campaign.host),
+    replaced after ``limit`` cases: the client's WORKER_CASES, sent with every case."""
+    from hil.campaign.host import hosted
+    return hosted(limit, fn, *args)
 
 
 def _case_key(payload) -> str:
@@ -320,6 +308,8 @@ def live_submit(pool):
         return None
     if isinstance(pool, LocalPool):
         return pool.pool.submit if pool.pool is not None else None
+    if isinstance(pool, DaskPool):     # in the case hosts, which have rerun loaded (the workers need not)
+        return lambda fn, *args: pool.submit(_hosted, WORKER_CASES, fn, *args, key=getattr(fn, "__name__", None))
     return pool.submit
 
 

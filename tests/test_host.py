@@ -1,0 +1,75 @@
+"""The case host of a Dask worker (hil.campaign.host): a child that runs case after case,
+replaced after its limit, and a host that dies in a case making that case a failed
+result while the next case gets a fresh host."""
+import os
+import signal
+import threading
+import time
+
+import pytest
+
+from hil.campaign import host as H
+
+
+def _in_thread(fn, *args):
+    """``fn(*args)`` in a thread of its own (a host belongs to the thread that started it)."""
+    out = {}
+
+    def target():
+        try:
+            out["value"] = fn(*args)
+        except BaseException as e:
+            out["error"] = e
+    t = threading.Thread(target=target)
+    t.start()
+    return t, out
+
+
+def test_calls_run_in_a_child_replaced_after_its_limit_and_errors_come_back():
+    def calls():
+        pids = [H.hosted(2, os.getpid) for _ in range(5)]
+        with pytest.raises(ZeroDivisionError):
+            H.hosted(10, divmod, 1, 0)                 # what the call raised, raised here
+        return pids
+    t, out = _in_thread(calls)
+    t.join(120)
+    pids = out["value"]
+    assert os.getpid() not in pids
+    assert pids[0] == pids[1] != pids[2] == pids[3] != pids[4], pids      # a fresh host every 2 calls
+
+
+def _host_children() -> list[int]:
+    found = []
+    for pid in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == os.getpid() and b"hil.campaign.host" in cmd:
+            found.append(int(pid))
+    return found
+
+
+def test_a_host_killed_in_a_case_makes_it_a_failed_case_and_the_next_runs_on_a_fresh_one(tmp_path):
+    from hil.campaign.cases import run_case
+    case = {"id": "runs/pid-23C", "step": "runs", "kind": "run", "records": "all",
+            "params": {"controller": "pid", "observer": "fdesmo", "temperature_c": 23.0, "duration_s": 30.0,
+                       "reference": "sine:5:1:6"}}
+    t, out = _in_thread(lambda: (H.hosted(10, run_case, case, str(tmp_path / "a")),
+                                 H.hosted(10, run_case, dict(case, params={**case["params"], "duration_s": 0.1}),
+                                          str(tmp_path / "b"))))
+    deadline = time.monotonic() + 60
+    while not (kids := _host_children()) and time.monotonic() < deadline:
+        time.sleep(0.05)           # another process's start: nothing to wait on but /proc
+    assert kids, "no case host started"
+    os.kill(kids[0], signal.SIGKILL)          # a 30 s case: it is still running (or not yet asked)
+    t.join(180)
+    first, second = out["value"]
+    assert first["status"] == "failed" and first["id"] == "runs/pid-23C"
+    assert "ended in the case (signal 9: killed, out of memory?)" in first["error"]
+    assert first["wall_s"] >= 0
+    assert second["status"] == "completed", second.get("error")
+    assert second["worker"]["pid"] != kids[0]
