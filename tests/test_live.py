@@ -204,3 +204,63 @@ def test_on_the_real_time_clock_the_viewer_gets_the_run_while_it_runs(tmp_path):
         stop(proc)
     assert run_proc.returncode in (0, 3, 130), err
     assert seen >= 2.0, f"the viewer had {seen:.1f} s of the run before it ended"
+
+
+def _progress(run_dir) -> int:
+    """The samples a running run's metrics.json says it has recorded (0 before it says)."""
+    try:
+        return int((json.loads((run_dir / "metrics.json").read_text()).get("progress") or {}).get("samples") or 0)
+    except (OSError, ValueError):
+        return 0                     # not written yet, or being replaced
+
+
+def _poll(cond, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.1)          # another process's progress: a file to look at, no event
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+@pytest.mark.parametrize("memory, kept_from_start", [(None, True), ("2MiB", False)])
+def test_a_viewer_that_connects_late_gets_what_the_server_kept(tmp_path, memory, kept_from_start):
+    # issue 27: a viewer that connects to `hil run --serve` after the run has logged 40,000
+    # samples gets them from the server's buffer: with the default (1 GiB) from the run's
+    # first sample on; with --serve-memory 2MiB only the newest (the oldest went). The
+    # late viewer is rerun itself (`rerun --save FILE --connect URL`, the native viewer's
+    # way in, writing what it receives); the run is stopped with Ctrl-C once the viewer
+    # has received some of it, which ends the stream and the viewer's file.
+    port = free_ports(2)
+    run_dir = tmp_path / "run"
+    args = ["run", "--serve", "--serve-port", str(port), "--duration", "3600", "--max-duration", "3600",
+            "--fault", "none", "--quiet", "--out", str(run_dir)] + (["--serve-memory", memory] if memory else [])
+    proc, url, printed = start_hil(args)
+    got = tmp_path / "late.rrd"
+    viewer = None
+    try:
+        _poll(lambda: _progress(run_dir) >= 40_000 or proc.poll() is not None, 120, "the run never got to 40,000")
+        at_connect = _progress(run_dir)
+        viewer = subprocess.Popen([rerun_executable(), "--save", str(got), "--connect",
+                                   f"rerun+http://127.0.0.1:{port + 1}/proxy"], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL, env=dict(os.environ, RERUN_ANALYTICS="0"))
+        _poll(lambda: got.exists() and got.stat().st_size > 1_000_000 or proc.poll() is not None, 120,
+              "the late viewer received nothing")
+        assert proc.poll() is None, "".join(printed)            # still running: the viewer was late, not last
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(60)
+        if viewer is not None:
+            try:
+                viewer.wait(30)                  # the stream ended with the run: it saves and leaves
+            except subprocess.TimeoutExpired:
+                stop(viewer)
+    assert proc.returncode == 130, "".join(printed)
+    t = rrd_series(got, ["/tracking/sensor"])["/tracking/sensor"][0]
+    mine = rrd_series(run_dir / "run.rrd", ["/tracking/sensor"])["/tracking/sensor"][0]
+    assert at_connect >= 40_000 and len(mine) > at_connect
+    if kept_from_start:
+        assert t[0] == 0.0 and len(t) == len(mine)          # everything, the part before it connected included
+        np.testing.assert_array_equal(t, mine)
+    else:
+        assert t[0] > at_connect * 0.0004 * 0.5 and len(t) < len(mine) / 2, (t[0], len(t), len(mine))
+        np.testing.assert_array_equal(t, mine[-len(t):])   # the newest, as the run recorded them
