@@ -245,6 +245,58 @@ def test_every_reading_is_answered_or_skipped_when_the_last_batch_runs_past_the_
         assert st.answered + st.skipped == st.readings, clock.__name__
 
 
+def test_a_run_the_node_stops_accounts_for_every_sample_on_both_clocks():
+    # issue 22: a run that the node stopped (SAFE: its watchdog tripped) counted the SAFE
+    # reading as a reading but neither answered nor skipped (hil-ipc, real time: 44 answered
+    # + 7 skipped of 52 readings). It is taken and stepped, never answered: skipped. With a
+    # gap before it (the VM's slow bench: 252 readings lost), every sample is a reading or
+    # lost, and every reading answered or skipped.
+    from firmware_model import protocol as P
+    from hil.calibration import Calibration
+    from hil.errors import NodeStateError
+    from hil.run.clocks import lockstep, realtime
+    from hil.run.period import Period, Trace
+    codec = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
+
+    class FakeLink:
+        ts = 4e-4
+        pump = None
+        periods = 0
+        bus = type("B", (), {"channel_info": "fake"})()
+
+        def __init__(self, batches):
+            self.batches = list(batches)
+            self.sent = 0
+            self.time = LockstepTime(self.ts)
+
+        def take(self, *a):
+            return [codec.raw_unpack(codec.raw_pack(self.sent & 0xFF, state, 0, 0, 1000, k))
+                    for k, state in self.batches.pop(0)] if self.batches else []
+
+        def send(self, frame, t):
+            self.sent += 1
+            self.periods += 1
+
+        def after(self):
+            pass
+    R, S = P.STATE_RUNNING, P.STATE_SAFE
+    for batches, k_stop in (([[(0, R)], [(1, R)], [(2, S)]], 3),
+                            ([[(0, R)], [(1, R)], [(2, R), (3, R)], [(260, S)]], 261)):
+        for clock in (realtime, lockstep):
+            p = Period(trace=Trace(500, 4e-4), ctrl=None, reference=None, drive=np.full(502, 10.0),
+                       cal=Calibration(), preview=0)
+            link = FakeLink(batches)
+            kw = dict(n=500, node_timeout_s=1.0, periodic=lambda k: False, restart=lambda: None)
+            with pytest.raises(NodeStateError, match="SAFE"):
+                if clock is realtime:
+                    clock(p, link, latency=np.zeros(500), **kw)
+                else:
+                    clock(p, link, answer_timeout_s=0.01, **kw)
+            st = p.stats
+            assert p.k == k_stop and st.readings + st.lost == p.k, (clock.__name__, st.as_dict())
+            assert st.answered + st.skipped == st.readings == link.sent + st.skipped, (clock.__name__, st.as_dict())
+
+
 def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and_its_log(tmp_path, monkeypatch):
     # issue 15: a real-time run.rrd with missed samples (NaN) crashed inside least_squares.
     # Stall the bench so that samples are skipped; both records must identify the node.

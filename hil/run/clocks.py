@@ -82,8 +82,13 @@ def _through(period, vs: list):
     return newest
 
 
-def _check_state(v: tuple, k: int, ts: float) -> None:
+def _check_state(period, v: tuple, k: int, ts: float) -> None:
+    """Stop the run at a reading that says the node is SAFE. That reading was taken and
+    stepped through (it is one of the readings) but is never answered: it counts as
+    skipped, so answered + skipped = readings holds for a run the node stopped too (it
+    was one short: 44 + 7 of 52 on hil-ipc with the node's watchdog tripped)."""
     if v[1] == P.STATE_SAFE:
+        period.stats.skipped += 1
         raise NodeStateError(f"node went to SAFE state at t = {k * ts:.4f} s (watchdog or fault); the run stops, "
                              "records so far are kept")
 
@@ -112,7 +117,7 @@ def lockstep(period, link, *, n: int, node_timeout_s: float, answer_timeout_s: f
             rx_period = link.periods
             if v[0] != period.counter and k and not pumped:
                 continue   # an extra reading (a duplicated command): the answer to our latest comes next
-            _check_state(v, k, ts)
+            _check_state(period, v, k, ts)
             link.time.now = k * ts
             link.send(period.command(k), k * ts)
             if k + 1 >= n or link.periods >= 2 * n:
@@ -182,7 +187,7 @@ def realtime(period, link, *, n: int, node_timeout_s: float, periodic, latency, 
             return
         if newest is not None:
             k, v, i = newest
-            _check_state(v, k, ts)
+            _check_state(period, v, k, ts)
             link.send(period.command(k), 0.0)
             latency[k] = perf() - t_rx
             if latency_frame is not None:
