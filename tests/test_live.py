@@ -161,6 +161,9 @@ def test_a_campaign_streams_its_progress_tables_and_each_case(tmp_path):
     ids = {json.loads((d / "metrics.json").read_text())["run"]["run_id"]
            for d in (tmp_path / "out" / "cases" / "runs").iterdir()}
     assert cases == ids and len(ids) == 2                       # every case's recording, by its own id
+    # each with the run's layout (its blueprint, rebuilt from the case's metrics), not
+    # the viewer's own guess: a blueprint store of the runs' application
+    assert [b for b in RrdReader(str(got)).blueprints() if b.application_id == "piezo-hil"]
     chunks = RrdReader(str(got)).stream(store=camp[0]).to_chunks()
     done = [c for c in chunks if str(c.entity_path) == "/progress/done" and not c.is_static]
     values = sorted(v for c in done for v in np.asarray(

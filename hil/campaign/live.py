@@ -5,9 +5,8 @@ campaign never waits for it): cases done and failed, each run case's tracking RM
 step and controller, its detection delays and the missed breakdowns and false alarms per
 observer (cumulative), a table per step that fills in as cases finish, and one log line
 per case. With ``cases``, each finished case's own recording follows it to the same
-viewer, from its run.rrd, as a recording of its own (the viewer lists it by the case id;
-in the viewer's own layout, since the run's blueprint is not part of what is forwarded),
-on a thread of its own that drops what it cannot send in time. Decision: not by default,
+viewer, from its run.rrd, as a recording of its own (the viewer lists it by the case id),
+with the run's layout rebuilt from its metrics (``case_blueprint``), on a thread of its own that drops what it cannot send in time. Decision: not by default,
 because rerun's viewer makes each recording that arrives the one it shows (seen in the
 web viewer: the campaign's own view gave way to every new case); the campaign's tables
 name each case's folder, and ``hil view CAMPAIGN --web`` serves them all.
@@ -49,6 +48,26 @@ def blueprint(steps: list[str]):
 CONTROLLER_COLORS = {"pid": (31, 119, 180), "mpc": (214, 39, 40), "fffb": (44, 160, 44), "open-loop": (127, 127, 127)}
 OBSERVER_COLORS = {"fdesmo": (148, 103, 189), "smo": (255, 127, 14), "scheduled": (23, 190, 207),
                    "none": (127, 127, 127)}
+
+
+def case_blueprint(m: dict):
+    """A forwarded case's blueprint, rebuilt from its metrics.json: the run's own layout
+    (hil.records.recording.blueprint) with its y ranges from the reference's peak and the
+    temperature, as the run set them. Decision: without the run's zoom views of short fast
+    segments (their times are not in the metrics; the run's own file has them, and rerun's
+    SDK cannot send a file's blueprint store as a blueprint). None for a case that is not a
+    run (the viewer's own layout)."""
+    from hil.records.recording import blueprint
+    from hil.run.describe import view_ranges
+    run = m.get("run") or {}
+    if not run:
+        return None
+    closed = run.get("controller") != "open-loop"
+    peak = (m.get("tracking") or {}).get("reference_peak_um") if closed else None
+    temp = run.get("temperature_c")
+    ranges = view_ranges(peak if peak else 8.0, temp if temp is not None else 23.0)
+    return blueprint(closed, closed and run.get("observer") not in (None, "none"), ranges,
+                     run.get("clock") == "realtime", None)
 
 
 def _lighter(c, k=0.55):
@@ -156,7 +175,8 @@ class CampaignLive:
             path = Path(res["dir"]) / rrd
             if path.is_file():
                 try:
-                    self.forward.put_nowait((path, (m.get("run") or {}).get("run_id") or uuid.uuid4().hex))
+                    self.forward.put_nowait((path, (m.get("run") or {}).get("run_id") or uuid.uuid4().hex,
+                                             case_blueprint(m)))
                 except queue.Full:
                     self.forward_dropped += 1
 
@@ -170,13 +190,13 @@ class CampaignLive:
             item = self.forward.get()
             if item is None:
                 return
-            path, run_id = item
+            path, run_id, bp = item
             if self.forward_lost is not None:
                 continue
             rec = None
             try:
                 rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
-                rec.set_sinks(rr.GrpcSink(self.url))
+                rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=bp)
                 rec.send_chunks(RrdReader(str(path)).stream())
                 rec.flush(timeout_sec=10.0)
                 self.forwarded += 1
