@@ -198,39 +198,42 @@ def test_a_reading_past_the_end_closes_the_run_in_any_batch():
         assert p.stats.readings + p.stats.lost == 4
 
 
+class FakeLink:
+    """A link whose ``take`` hands out the given batches of NODE_SENSOR readings, each a
+    sample number (a running node's) or (sample, state); each reading echoes the last
+    command sent (counters run 1, 2, ...)."""
+    ts = 4e-4
+    pump = None
+    periods = 0
+    bus = type("B", (), {"channel_info": "fake"})()
+
+    def __init__(self, batches):
+        from firmware_model import protocol as P
+        self.codec, self.running = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS), P.STATE_RUNNING
+        self.batches = list(batches)
+        self.sent = 0
+        self.time = LockstepTime(self.ts)
+
+    def take(self, *a):
+        c = self.codec
+        return [c.raw_unpack(c.raw_pack(self.sent & 0xFF, *((r[1], 0, 0, 1000, r[0]) if isinstance(r, tuple)
+                                                            else (self.running, 0, 0, 1000, r))))
+                for r in self.batches.pop(0)] if self.batches else []
+
+    def send(self, frame, t):
+        self.sent += 1
+        self.periods += 1
+
+    def after(self):
+        pass
+
+
 def test_every_reading_is_answered_or_skipped_when_the_last_batch_runs_past_the_end():
     # the VM's slow bench took the last readings and one past the end in one batch: the
     # reading it could not answer any more counts as skipped (answered + skipped = readings)
-    from firmware_model import protocol as P
     from hil.calibration import Calibration
     from hil.run.clocks import lockstep, realtime
     from hil.run.period import Period, Trace
-    unpack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack
-    pack = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_pack
-
-    class FakeLink:
-        ts = 4e-4
-        pump = None
-        periods = 0
-        bus = type("B", (), {"channel_info": "fake"})()
-
-        def __init__(self, batches):
-            self.batches = list(batches)
-            self.sent = 0
-            self.time = LockstepTime(self.ts)
-
-        def take(self, *a):
-            # each reading echoes the last command sent (counters run 1, 2, ...)
-            return [unpack(pack(self.sent & 0xFF, P.STATE_RUNNING, 0, 0, 1000, k)) for k in self.batches.pop(0)] \
-                if self.batches else []
-
-        def send(self, frame, t):
-            self.sent += 1
-            self.periods += 1
-
-        def after(self):
-            pass
-
     for clock in (realtime, lockstep):
         p = Period(trace=Trace(6, 4e-4), ctrl=None, reference=None, drive=np.full(8, 10.0), cal=Calibration(),
                    preview=0)
@@ -256,32 +259,8 @@ def test_a_run_the_node_stops_accounts_for_every_sample_on_both_clocks():
     from hil.errors import NodeStateError
     from hil.run.clocks import lockstep, realtime
     from hil.run.period import Period, Trace
-    codec = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
-
-    class FakeLink:
-        ts = 4e-4
-        pump = None
-        periods = 0
-        bus = type("B", (), {"channel_info": "fake"})()
-
-        def __init__(self, batches):
-            self.batches = list(batches)
-            self.sent = 0
-            self.time = LockstepTime(self.ts)
-
-        def take(self, *a):
-            return [codec.raw_unpack(codec.raw_pack(self.sent & 0xFF, state, 0, 0, 1000, k))
-                    for k, state in self.batches.pop(0)] if self.batches else []
-
-        def send(self, frame, t):
-            self.sent += 1
-            self.periods += 1
-
-        def after(self):
-            pass
-    R, S = P.STATE_RUNNING, P.STATE_SAFE
-    for batches, k_stop in (([[(0, R)], [(1, R)], [(2, S)]], 3),
-                            ([[(0, R)], [(1, R)], [(2, R), (3, R)], [(260, S)]], 261)):
+    S = P.STATE_SAFE
+    for batches, k_stop in (([[0], [1], [(2, S)]], 3), ([[0], [1], [2, 3], [(260, S)]], 261)):
         for clock in (realtime, lockstep):
             p = Period(trace=Trace(500, 4e-4), ctrl=None, reference=None, drive=np.full(502, 10.0),
                        cal=Calibration(), preview=0)
