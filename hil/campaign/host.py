@@ -63,7 +63,8 @@ class CaseHost:
     def __init__(self):
         to_child_r, self._to_child = os.pipe()
         self._from_child, from_child_w = os.pipe()
-        env = {**os.environ, "HIL_PARENT_PID": str(os.getpid())}
+        from firmware_model.rt import PARENT_ENV
+        env = {**os.environ, PARENT_ENV: str(os.getpid())}     # the child checks its parent is still there
         self.proc = subprocess.Popen([sys.executable, "-m", "hil.campaign.host", str(to_child_r), str(from_child_w)],
                                      pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL, env=env)
         os.close(to_child_r)
