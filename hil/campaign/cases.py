@@ -68,15 +68,22 @@ def run_config(params: dict, out: Path, model: str | None = None) -> RunConfig:
     return RunConfig(out=str(out), progress=False, **p)
 
 
+def failed_result(case: dict, out_dir: str, error: str | None = None) -> dict:
+    """A case's result before it has run: failed, with ``error``, naming the machine and
+    process that ran it (``worker``); run_case fills it in, a case host that died in the
+    case returns it as it is (hil.campaign.host)."""
+    import os
+    import socket
+    return {"id": case["id"], "step": case["step"], "kind": case["kind"], "params": case["params"],
+            "dir": str(Path(out_dir)), "status": "failed", "error": error, "metrics": None,
+            "worker": {"host": socket.gethostname(), "pid": os.getpid()}}
+
+
 def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
     """Run one case in this process; never raises (a failure is a result)."""
     t0 = time.time()
     out = Path(out_dir)
-    import os
-    import socket
-    res = {"id": case["id"], "step": case["step"], "kind": case["kind"], "params": case["params"],
-           "dir": str(out), "status": "failed", "error": None, "metrics": None,
-           "worker": {"host": socket.gethostname(), "pid": os.getpid()}}    # which machine and process ran it
+    res = failed_result(case, out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
         if case["kind"] in ("run", "characterize", "montecarlo"):

@@ -101,6 +101,7 @@ class DaskPool:
 
     def __init__(self, client, where: str):
         self.client, self.where = client, where
+        self._threads, self._threads_at = 1, float("-inf")     # the cluster's threads, and when asked
 
     def dashboard(self) -> str | None:
         try:
@@ -165,11 +166,11 @@ class DaskPool:
         run on, and per case on a cluster of hundreds of workers)."""
         import time
         now = time.monotonic()
-        if now - getattr(self, "_threads_at", -1e9) >= THREADS_EVERY_S:
+        if now - self._threads_at >= THREADS_EVERY_S:
             try:
                 self._threads = max(1, sum(self.client.nthreads().values()))
             except Exception:
-                self._threads = getattr(self, "_threads", 1)
+                pass           # the last count stands
             self._threads_at = now
         return self._threads
 
@@ -178,8 +179,8 @@ class DaskPool:
         (hil.campaign.host: a child process, replaced after WORKER_CASES cases, which
         bounds the memory rerun leaves per recording as local workers are bounded; a
         Dask worker grew from 418 to 514 MB over 20 cases in its own thread). One case
-        more in flight than the cluster has threads (asked again as workers come and go),
-        so a worker never waits for the client's round trip between two cases."""
+        more in flight than the cluster has threads (asked again as workers come and go):
+        the next case is already submitted when one finishes."""
         from distributed import as_completed as dask_completed
         todo = list(payloads)[::-1]
         ac = dask_completed()

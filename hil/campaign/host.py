@@ -116,23 +116,14 @@ def hosted(limit: int, fn, *args):
     except HostDied as e:
         _local.host = None
         host.close()
-        from hil.campaign.cases import run_case
-        if fn is run_case and args and isinstance(args[0], dict):
-            return _died(args, str(e), time.time() - t0)
+        from hil.campaign.cases import failed_result, run_case
+        if fn is run_case and len(args) > 1 and isinstance(args[0], dict):
+            return {**failed_result(args[0], args[1], str(e)), "wall_s": time.time() - t0}
         raise
     finally:
         if _local.host is host and host.calls >= limit:
             _local.host = None
             host.close()
-
-
-def _died(args, why: str, wall_s: float) -> dict:
-    """The failed result of a case whose host died (the fields of run_case's)."""
-    import socket
-    case = args[0]
-    return {"id": case["id"], "step": case["step"], "kind": case["kind"], "params": case["params"],
-            "dir": str(args[1]) if len(args) > 1 else None, "status": "failed", "error": why, "metrics": None,
-            "worker": {"host": socket.gethostname(), "pid": os.getpid()}, "wall_s": wall_s}
 
 
 def main(argv: list[str]) -> int:
