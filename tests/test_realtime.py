@@ -9,6 +9,7 @@ import time
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from hil.run import period as period_mod
 from hil.run.link import LockstepTime
@@ -179,6 +180,32 @@ def test_an_in_process_bus_cannot_carry_a_realtime_run(tmp_path):
     from hil.errors import ConfigError
     with pytest.raises(ConfigError, match="a process of its own"):
         Run(RunConfig(clock="realtime", bus="virtual", out=str(tmp_path)))
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(origin=st.integers(0, 0xFFFFFFFF),
+       steps=st.lists(st.integers(-300, 300), min_size=1, max_size=60),
+       echoes=st.lists(st.integers(0, 255), min_size=60, max_size=60))
+def test_every_sample_up_to_the_last_is_a_reading_or_counted_lost(origin, steps, echoes):
+    # Issue 22's open lead (the VM once showed 8 readings + 252 lost of 261 steps): whatever
+    # sample numbers arrive (gaps, duplicates, reordered or stale ones, 32-bit wraps, past the
+    # end) and whatever command each echoes, every index below the period's k is either a
+    # reading or counted lost, after every reading -- so a stopped run's k is accounted for too.
+    from firmware_model import protocol as P
+    from hil.calibration import Calibration
+    from hil.run.period import Period, Trace
+    codec = P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)
+    n = 400
+    p = Period(trace=Trace(n, 4e-4), ctrl=None, reference=None, drive=np.full(n, 10.0), cal=Calibration(),
+               preview=0)
+    p.sample0 = origin
+    sample = origin
+    for step, echo in zip(steps, echoes):
+        sample = (sample + step) & 0xFFFFFFFF
+        p.reading(codec.raw_unpack(codec.raw_pack(echo, P.STATE_RUNNING, 0, 0, 1000, sample)))
+        assert p.stats.readings + p.stats.lost == p.k <= n, p.stats.as_dict()
+        if p.past_end:
+            break
 
 
 def test_a_reading_past_the_end_closes_the_run_in_any_batch():
