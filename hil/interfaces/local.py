@@ -101,9 +101,15 @@ class LocalBus(BusABC):
         return (q.popleft(), False) if q else (None, False)
 
     def recv(self, timeout: float | None = None):
-        """BusABC.recv; without filters a queued frame is returned at once."""
-        if self._filters is None and self._queue and self._open:
-            return self._queue.popleft()
+        """BusABC.recv; without filters a queued frame is returned at once, and a poll
+        (timeout 0) of an empty queue returns None at once (every lock-step period ends
+        both sides' drain with one such poll)."""
+        if self._filters is None and self._open:
+            q = self._queue
+            if q:
+                return q.popleft()
+            if timeout is not None and timeout <= 0:
+                return None
         return super().recv(timeout)
 
     def shutdown(self) -> None:
