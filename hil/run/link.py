@@ -155,11 +155,16 @@ class Link:
         before the node's watchdog trips). The bus timestamp of each reading returned is in
         ``stamps`` (same order)."""
         bus = self.bus
-        if self.pump is not None:
-            self.pump()
-            timeout = 0.0
         out = []
         self.stamps.clear()
+        if self.pump is not None:    # lock-step, the node in this process: pumped, then what it sent
+            self.pump()
+            recv, one = bus.recv, self._one
+            msg = recv(0.0)
+            while msg is not None:
+                one(msg, out, sample0)
+                msg = recv(0.0)
+            return out
         perf = time.perf_counter
         end = perf() + timeout
 
