@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hil.campaign import load, run_campaign
-from hil.campaign.results import Results
+from hil.campaign.results import Results, compact
 from hil.errors import ConfigError
 
 SMALL = """
@@ -342,6 +342,48 @@ def test_dask_cases_run_in_hosts_replaced_after_their_cases_and_lose_or_repeat_n
     load_ = lambda d: sorted(comparable(json.loads(x)) for x in (tmp_path / d / "results.jsonl").read_text()  # noqa
                              .splitlines())
     assert load_("serial") == load_("dask")
+
+
+def _result(i: int) -> dict:
+    """A finished case's result shaped like a run's (nested sections of named figures),
+    built fresh each time, as each arrives from a worker or a line of results.jsonl."""
+    # the mix of a run's metrics.json: small counts, units and states, a float in four, nulls
+    def value(s, f):
+        return ((i + f) % 7, "µm" if f % 2 else "completed", (i * 7 + s * 13 + f) / 17, None, f % 3 == 0)[f % 5]
+    metrics = {f"section_{s}": {f"figure_{f}_of_the_run": value(s, f) for f in range(8)} for s in range(20)}
+    metrics["verdict"] = {"passed": i % 3 != 0, "checks": [{"name": "missed breakdowns", "status": "completed"}]}
+    return json.loads(json.dumps({"id": f"mc/{i:03d}", "step": "mc", "kind": "montecarlo", "status": "completed",
+                                  "error": None, "metrics": metrics, "params": {"layer": i % 8}}))
+
+
+def test_results_kept_in_memory_share_their_keys_and_lose_nothing(tmp_path):
+    # issue 26's soak: the client held 21 kB a finished case (3000 cases, 95 -> 152 MB), each
+    # result with its own copies of the same keys; interned, about half (a 100,000-case sweep)
+    import tracemalloc
+    path = tmp_path / "results.jsonl"
+    store = Results(path)
+    for i in range(3):
+        store.append(_result(i))
+    a, b = store.done["mc/000"], store.done["mc/001"]
+    assert a == _result(0) and b == _result(1)
+    ka = next(k for k in a["metrics"]["section_3"])
+    kb = next(k for k in b["metrics"]["section_3"])
+    assert ka == kb and ka is kb                       # one key object for every result
+    assert a["status"] is b["status"]
+    again = Results(path)                               # resumed: read back the same
+    assert again.done == {r["id"]: r for r in (_result(0), _result(1), _result(2))}
+    fresh = [_result(i) for i in range(200)]
+    tracemalloc.start()
+    plain = [json.loads(json.dumps(r)) for r in fresh]
+    plain_bytes = tracemalloc.get_traced_memory()[0]
+    del plain
+    tracemalloc.stop()
+    tracemalloc.start()
+    kept = [compact(json.loads(json.dumps(r))) for r in fresh]
+    kept_bytes = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    assert kept == fresh
+    assert kept_bytes < 0.7 * plain_bytes, (kept_bytes, plain_bytes)
 
 
 def test_killed_campaign_resumes_with_the_same_command_and_loses_nothing(tmp_path):
