@@ -19,12 +19,15 @@ from hil.errors import ConfigError
 from hil.jsonio import json_default
 
 
+SHORT = 40   # characters: the longest string interned (ids, units, statuses; not error texts)
+
+
 def compact(o):
     """A result as the client keeps it in memory: equal, with every dict key and every
     short string interned, so that the thousands of results of a campaign share their
     keys ("tracking", "rmse_um", "completed", ...) instead of each holding its own copies.
-    The 3000-case Monte Carlo soak (issue 26) held 21.4 kB a result this way, 10.9 kB
-    (tracemalloc, its results.jsonl loaded both ways): a 100,000-case sweep's client 1 GB
+    The 3000-case Monte Carlo soak's results.jsonl (issue 26), loaded by ``Results``: 21.4
+    kB a result before, 11.1 kB so (tracemalloc): a 100,000-case sweep's client about 1 GB
     instead of 2."""
     if isinstance(o, dict):
         return {sys.intern(k) if type(k) is str else k: compact(v) for k, v in o.items()}
@@ -33,9 +36,6 @@ def compact(o):
     if type(o) is str and len(o) <= SHORT:
         return sys.intern(o)
     return o
-
-
-SHORT = 40   # characters: the longest string interned (ids, units, statuses; not error texts)
 
 
 class Results:

@@ -152,8 +152,9 @@ class Link:
         until ``spin_s`` before the timeout, then poll (a blocked receiver's wake-up is most
         of the round trip: hil.run.clocks). ``max_frames``: return after that many frames
         even if more are queued (a bench that cannot keep up must still answer something
-        before the node's watchdog trips). The bus timestamp of each reading returned is in
-        ``stamps`` (same order)."""
+        before the node's watchdog trips; a pumped take, lock-step, takes all the node sent
+        for the one command). The bus timestamp of each reading returned is in ``stamps``
+        (same order)."""
         bus = self.bus
         out = []
         self.stamps.clear()
