@@ -805,6 +805,27 @@ def test_a_scheduler_without_workers_is_refused_after_the_worker_timeout(tmp_pat
     assert "--worker-timeout: expected seconds > 0, got 0" in capsys.readouterr().err
 
 
+def _hosts_under(root: int) -> list[int]:
+    """The case hosts (python -m hil.campaign.host) among the descendants of ``root``."""
+    parent, cmd = {}, {}
+    for pid in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                parent[int(pid)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd[int(pid)] = f.read()
+        except (OSError, ValueError, IndexError):
+            continue
+    found = []
+    for pid, c in cmd.items():
+        p, seen = parent.get(pid), 0
+        while p and p != root and seen < 64:
+            p, seen = parent.get(p), seen + 1
+        if p == root and b"hil.campaign.host" in c:
+            found.append(pid)
+    return found
+
+
 def test_the_paper_campaign_on_a_two_worker_cli_cluster_with_a_worker_killed(tmp_path):
     # issue 26's "done": a real `dask scheduler` and two `dask worker` processes started in
     # another folder, campaigns/paper.toml from the checkout with a relative --out, one
@@ -819,11 +840,20 @@ def test_the_paper_campaign_on_a_two_worker_cli_cluster_with_a_worker_killed(tmp
     client.mkdir()
     procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)]
-    procs += [subprocess.Popen([str(dask), "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard"],
-                               cwd=elsewhere, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
-                               start_new_session=True) for _ in range(2)]
+    # the first worker as docs/clusters.md starts a campaign's workers (its case host
+    # started with it, Dask's profiler off), the second with Dask's defaults (killed)
+    procs += [subprocess.Popen([str(dask), "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard",
+                                *extra], cwd=elsewhere, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               env={**env, **more}, start_new_session=True)
+              for extra, more in ((["--preload", "hil.campaign.host"], {"DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED":
+                                                                         "False"}), ([], {}))]
     paper = Path(__file__).resolve().parents[1] / "campaigns" / "paper.toml"
     try:
+        deadline = time.monotonic() + 120
+        while not _hosts_under(procs[1].pid) and time.monotonic() < deadline:
+            time.sleep(0.2)           # the worker's start: nothing to wait on but /proc
+        assert _hosts_under(procs[1].pid), "the preloaded worker started no case host before any case"
+        assert not _hosts_under(procs[2].pid)     # the other starts one at its first case
         run = subprocess.Popen([sys.executable, "-m", "hil", "campaign", "run", str(paper), "--out", "rel",
                                 "--executor", address, "--quiet"], cwd=client, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=env)

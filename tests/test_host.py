@@ -11,8 +11,16 @@ import pytest
 from hil.campaign import host as H
 
 
+@pytest.fixture(autouse=True)
+def _no_hosts_left():
+    """Every test starts and ends with no idle host and no starter thread in this process."""
+    H.shutdown()
+    yield
+    H.shutdown()
+
+
 def _in_thread(fn, *args):
-    """``fn(*args)`` in a thread of its own (a host belongs to the thread that started it)."""
+    """``fn(*args)`` in a thread of its own (as a Dask worker's task thread calls it)."""
     out = {}
 
     def target():
@@ -36,6 +44,37 @@ def test_calls_run_in_a_child_replaced_after_its_limit_and_errors_come_back():
     pids = out["value"]
     assert os.getpid() not in pids
     assert pids[0] == pids[1] != pids[2] == pids[3] != pids[4], pids      # a fresh host every 2 calls
+
+
+#: asked in a host (the call must pickle by reference: a builtin)
+LOADED = "'hil.run.engine' in __import__('sys').modules"
+
+
+def test_a_warm_host_has_a_cases_imports_before_its_first_call_and_serves_any_thread():
+    class Worker:                      # what dask_setup reads of a Dask worker
+        class state:
+            nthreads = 2
+    H.dask_setup(Worker())
+    assert H.warm(2) == 0                                  # two already: none more
+    assert len(_host_children_eventually(2)) == 2
+    t, out = _in_thread(lambda: H.hosted(10, eval, LOADED))
+    t.join(120)
+    assert out["value"] is True, out           # imported by the host's start, not by the call
+    first = out
+    t, out = _in_thread(lambda: H.hosted(10, os.getpid))
+    t.join(60)
+    pid = out["value"]
+    assert pid in _host_children()
+    # the thread that used it has ended: the host is not ended with it, and serves this one
+    assert H.hosted(10, os.getpid) in (pid, *_host_children())
+    assert first["value"] is True and len(_host_children()) == 2
+
+
+def _host_children_eventually(n: int) -> list[int]:
+    deadline = time.monotonic() + 30
+    while len(kids := _host_children()) < n and time.monotonic() < deadline:
+        time.sleep(0.05)           # other processes' start: nothing to wait on but /proc
+    return kids
 
 
 def _host_children() -> list[int]:
@@ -62,10 +101,11 @@ def test_a_host_killed_in_a_case_makes_it_a_failed_case_and_the_next_runs_on_a_f
                                  H.hosted(10, run_case, dict(case, params={**case["params"], "duration_s": 0.1}),
                                           str(tmp_path / "b"))))
     deadline = time.monotonic() + 60
-    while not (kids := _host_children()) and time.monotonic() < deadline:
-        time.sleep(0.05)           # another process's start: nothing to wait on but /proc
-    assert kids, "no case host started"
-    os.kill(kids[0], signal.SIGKILL)          # a 30 s case: it is still running (or not yet asked)
+    while not (tmp_path / "a").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)           # another process's case: nothing to wait on but its folder
+    kids = _host_children()
+    assert (tmp_path / "a").exists() and len(kids) == 1, kids
+    os.kill(kids[0], signal.SIGKILL)          # in its 30 s case (a host killed while idle is replaced)
     t.join(180)
     first, second = out["value"]
     assert first["status"] == "failed" and first["id"] == "runs/pid-23C"
@@ -73,3 +113,14 @@ def test_a_host_killed_in_a_case_makes_it_a_failed_case_and_the_next_runs_on_a_f
     assert first["wall_s"] >= 0
     assert second["status"] == "completed", second.get("error")
     assert second["worker"]["pid"] != kids[0]
+
+
+def test_an_idle_host_that_ended_is_replaced_without_failing_the_next_call():
+    H.warm(1)
+    (idle,) = _host_children_eventually(1)
+    os.kill(idle, signal.SIGKILL)
+    deadline = time.monotonic() + 30
+    while idle in _host_children() and time.monotonic() < deadline:
+        time.sleep(0.05)           # its end, seen in /proc
+    pid = H.hosted(10, os.getpid)
+    assert pid != idle and pid in _host_children()

@@ -79,6 +79,19 @@ def failed_result(case: dict, out_dir: str, error: str | None = None) -> dict:
             "worker": {"host": socket.gethostname(), "pid": os.getpid()}}
 
 
+def warm_up() -> None:
+    """Import what a run case needs (the loop, the node, the controllers, the recording's
+    rerun): 1.3 s of a process's first case here, 0.2 s left after this (measured on
+    2026-12-18: a first 0.01 s MPC case 1.38 s cold, 0.19 s after warm_up, 0.04 s
+    the second). A case host calls it as it starts (hil.campaign.host)."""
+    import rerun.blueprint  # noqa: F401
+    import controllers.ftc  # noqa: F401
+    import controllers.tracking  # noqa: F401
+    import hil.records.recording  # noqa: F401
+    import hil.run.engine  # noqa: F401
+    import hil.scoring  # noqa: F401
+
+
 def run_case(case: dict, out_dir: str, model: str | None = None) -> dict:
     """Run one case in this process; never raises (a failure is a result)."""
     t0 = time.time()

@@ -88,6 +88,7 @@ def make_executor(jobs: int, executor: str | None, n_cases: int = 0, worker_time
         except BaseException:
             close()
             raise
+        pool.warm()
         return pool, close
     if jobs <= 1 and n_cases <= WORKER_CASES:
         return None, lambda: None
@@ -131,6 +132,17 @@ class DaskPool:
             except Exception as e:
                 if type(e).__name__ != "TimeoutError":
                     raise HilError(f"the Dask scheduler at {self.where}: {type(e).__name__}: {e}") from None
+
+    def warm(self) -> None:
+        """Ask every worker to start one case host per thread now, not at its first case
+        (hil.campaign.host.warm): their imports run while the client checks the storage
+        and hands the cases out. Not waited for; a worker started with
+        ``--preload hil.campaign.host`` has its hosts already, and one that cannot is
+        served when its first case comes, as without this."""
+        try:
+            self.client.run(_warm_hosts, wait=False)
+        except Exception:
+            pass
 
     def submit(self, fn, *args, key: str | None = None):
         import uuid
@@ -228,8 +240,15 @@ def _probe(folder: str, token: str) -> str | None:
     return None if ok else f"what it wrote in {p} read back differently"
 
 
+async def _warm_hosts(dask_worker=None) -> None:
+    """On a Dask worker (``client.run``, in its event loop: ``wait=False`` takes only a
+    coroutine, and starting hosts does not block): one warm case host per worker thread."""
+    from hil.campaign.host import dask_setup
+    dask_setup(dask_worker)
+
+
 def _hosted(limit: int, fn, *args):
-    """``fn(*args)`` on a Dask worker, in its thread's case host (hil.campaign.host),
+    """``fn(*args)`` on a Dask worker, in one of its case hosts (hil.campaign.host),
     replaced after ``limit`` cases: the client's WORKER_CASES, sent with every case."""
     from hil.campaign.host import hosted
     return hosted(limit, fn, *args)

@@ -10,10 +10,21 @@ loop whenever it wakes; and rerun keeps native memory per closed recording (see
 The host is replaced by a fresh one after ``limit`` cases, bounding that memory without
 restarting the Dask worker (the scheduler keeps the worker and its queue).
 
+The hosts of a worker process are a pool shared by its task threads: a task takes an idle
+host (or starts one), runs its case there and hands the host back. A host is started by
+one long-lived thread of the worker (the *starter*), because the kernel ends a child
+with the thread that started it (Linux PR_SET_PDEATHSIG, which the host asks for: a
+worker killed leaves no host behind), and a host of a task thread that ended would die
+under the next task that took it. A host imports what a case needs as it starts, before
+it reads its first call, so a host started ahead of its case (``warm``) has the case's
+imports behind it when the case comes: a retired host's successor is started at once,
+the campaign's client warms one host per worker thread as it connects, and
+``dask worker --preload hil.campaign.host`` warms them as the worker starts
+(``dask_setup``), so the first cases of a campaign do not wait for their imports
+(about 1.3 s a process here: benchmarks/bench_campaign.py measures both).
+
 The protocol is two pipes that are not the child's stdout (a case may print): the parent
 writes ``len + pickle((fn, args))``, the child answers ``len + pickle((ok, value))``.
-The child dies with the thread that started it (Linux PR_SET_PDEATHSIG: a worker killed
-leaves no host behind); one host per worker thread, started in that thread.
 
 A host that dies in a case (killed, out of memory) raises ``HostDied``; the case is then
 a failed result of the campaign's own (``hosted``), and the next case gets a fresh host."""
@@ -98,31 +109,103 @@ class CaseHost:
             self.proc.wait()
 
 
-_local = threading.local()
+_lock = threading.Lock()
+_idle: list = []           # hosts (or the starter's futures of hosts) no call holds
+_busy = 0                  # hosts a call holds
+_starter = None            # the thread that starts every host (see the module doc)
+
+
+def _start():
+    """A future of a new host, started by the starter thread."""
+    global _starter
+    if _starter is None:
+        from concurrent.futures import ThreadPoolExecutor
+        _starter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="case-host-starter")
+    return _starter.submit(CaseHost)
+
+
+def _take() -> CaseHost:
+    """An idle host that is still alive (the oldest first), else a new one."""
+    global _busy
+    while True:
+        with _lock:
+            item = _idle.pop(0) if _idle else None
+            _busy += 1
+        try:
+            host = (item if isinstance(item, CaseHost) else item.result()) if item is not None else _start().result()
+        except BaseException:
+            with _lock:
+                _busy -= 1
+            raise
+        if host.proc.poll() is None:
+            return host
+        with _lock:
+            _busy -= 1
+        host.close()          # it ended while idle (killed): the next one
+
+
+def warm(n: int) -> int:
+    """Start hosts until this process has ``n`` (idle or in a call), without waiting for
+    them; returns how many were started. A host's imports then run while the worker waits
+    for its cases."""
+    with _lock:
+        missing = max(0, n - len(_idle) - _busy)
+        _idle.extend(_start() for _ in range(missing))
+    return missing
+
+
+def shutdown() -> None:
+    """Close every idle host and stop the starter thread (tests; a worker's hosts otherwise
+    end with it). Hosts in a call are their callers'; a later call starts afresh."""
+    global _starter
+    with _lock:
+        items = list(_idle)
+        _idle.clear()
+        starter, _starter = _starter, None
+    for item in items:
+        try:
+            (item if isinstance(item, CaseHost) else item.result()).close()
+        except OSError:
+            pass
+    if starter is not None:
+        starter.shutdown(wait=True)
+
+
+def dask_setup(worker) -> None:
+    """``dask worker --preload hil.campaign.host``: one warm host per worker thread as the
+    worker starts (see the module doc)."""
+    state = getattr(worker, "state", None)
+    warm(int(getattr(state, "nthreads", None) or getattr(worker, "nthreads", 1) or 1))
 
 
 def hosted(limit: int, fn, *args):
-    """``fn(*args)`` in this thread's case host, which is replaced after ``limit`` calls
-    (and after one it died in). A host that dies in ``run_case`` makes that case a failed
-    result (run_case never raises, and neither does this for it); for other functions
-    ``HostDied`` is raised."""
+    """``fn(*args)`` in an idle case host of this process, which is replaced after
+    ``limit`` calls (its successor started at once) and after one it died in. A host
+    that dies in ``run_case`` makes that case a failed result (run_case never raises, and
+    neither does this for it); for other functions ``HostDied`` is raised."""
+    global _busy
     import time
     t0 = time.time()
-    host = getattr(_local, "host", None)
-    if host is None or host.proc.poll() is not None:
-        host = _local.host = CaseHost()
+    host = _take()
+    keep = True
     try:
         return host.call(fn, *args)
     except HostDied as e:
-        _local.host = None
+        keep = False
         host.close()
         from hil.campaign.cases import failed_result, run_case
         if fn is run_case and len(args) > 1 and isinstance(args[0], dict):
             return {**failed_result(args[0], args[1], str(e)), "wall_s": time.time() - t0}
         raise
     finally:
-        if _local.host is host and host.calls >= limit:
-            _local.host = None
+        retire = keep and host.calls >= limit
+        with _lock:
+            _busy -= 1
+            if retire:
+                _idle.append(_start())      # its successor imports while the caller goes on
+            elif keep:
+                _idle.append(host)
+        if retire:
             host.close()
 
 
@@ -133,7 +216,8 @@ def main(argv: list[str]) -> int:
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the campaign's to handle
     rd, wr = int(argv[0]), int(argv[1])
-    import hil.campaign.cases  # noqa: F401  (warm: the first case's imports before it is asked)
+    from hil.campaign.cases import warm_up
+    warm_up()          # a case's imports, before its first call is read (see the module doc)
     while True:
         try:
             fn, args = _receive(rd)
