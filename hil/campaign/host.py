@@ -115,13 +115,17 @@ _busy = 0                  # hosts a call holds
 _starter = None            # the thread that starts every host (see the module doc)
 
 
+_starter_lock = threading.Lock()     # creating the starter (``_start`` is also called under _lock)
+
+
 def _start():
     """A future of a new host, started by the starter thread."""
     global _starter
-    if _starter is None:
-        from concurrent.futures import ThreadPoolExecutor
-        _starter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="case-host-starter")
-    return _starter.submit(CaseHost)
+    with _starter_lock:
+        if _starter is None:
+            from concurrent.futures import ThreadPoolExecutor
+            _starter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="case-host-starter")
+        return _starter.submit(CaseHost)
 
 
 def _take() -> CaseHost:
@@ -158,7 +162,7 @@ def shutdown() -> None:
     """Close every idle host and stop the starter thread (tests; a worker's hosts otherwise
     end with it). Hosts in a call are their callers'; a later call starts afresh."""
     global _starter
-    with _lock:
+    with _lock, _starter_lock:
         items = list(_idle)
         _idle.clear()
         starter, _starter = _starter, None
