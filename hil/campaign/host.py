@@ -113,9 +113,12 @@ _lock = threading.Lock()
 _idle: list = []           # hosts (or the starter's futures of hosts) no call holds
 _busy = 0                  # hosts a call holds
 _starter = None            # the thread that starts every host (see the module doc)
-
-
 _starter_lock = threading.Lock()     # creating the starter (``_start`` is also called under _lock)
+
+
+def _host_of(item) -> CaseHost:
+    """An entry of ``_idle`` as a host (a future of one waits for its start)."""
+    return item if isinstance(item, CaseHost) else item.result()
 
 
 def _start():
@@ -136,7 +139,7 @@ def _take() -> CaseHost:
             item = _idle.pop(0) if _idle else None
             _busy += 1
         try:
-            host = (item if isinstance(item, CaseHost) else item.result()) if item is not None else _start().result()
+            host = _host_of(item if item is not None else _start())
         except BaseException:
             with _lock:
                 _busy -= 1
@@ -168,7 +171,7 @@ def shutdown() -> None:
         starter, _starter = _starter, None
     for item in items:
         try:
-            (item if isinstance(item, CaseHost) else item.result()).close()
+            _host_of(item).close()
         except OSError:
             pass
     if starter is not None:
