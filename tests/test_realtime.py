@@ -591,3 +591,26 @@ def test_a_bus_log_that_lost_frames_says_so_in_the_summary():
     assert "the bus log lost 188543 frames" in summary(m, "runs/x")
     m["records"]["bus_log_frames_lost"] = 0
     assert "lost" not in summary(m, "runs/x")
+
+
+@pytest.mark.parametrize("user", [None, "25"])
+def test_the_writer_process_gives_freed_memory_back_at_once_unless_the_user_says(tmp_path, monkeypatch, user):
+    # issue 22: the writer grew 12.9 % from 1 min to the end of a 10-minute soak (target
+    # under 10 %), mostly pages rerun's allocator (mimalloc) had freed but not yet given
+    # back: its purge delay is 0 in the writer's environment, and a value the user set wins
+    from hil.records.process import RecordProcess
+    if user is None:
+        monkeypatch.delenv("MIMALLOC_PURGE_DELAY", raising=False)
+    else:
+        monkeypatch.setenv("MIMALLOC_PURGE_DELAY", user)
+    kw = dict(run_id="b" * 32, name="env", closed=False, observer=False, reference=None, ranges={},
+              log_format="blf", strict=False, clock="realtime")
+    rp = RecordProcess(tmp_path, 100, 4e-4, kw)
+    try:
+        rp.wait_ready()
+        env = dict(kv.split("=", 1) for kv in
+                   open(f"/proc/{rp.proc.pid}/environ", "rb").read().decode().split("\0") if "=" in kv)
+    finally:
+        rp.close(0)
+    assert env["MIMALLOC_PURGE_DELAY"] == ("0" if user is None else user)
+    assert env["HIL_PARENT_PID"] == str(os.getpid())            # and the bench's pid, as before
