@@ -64,8 +64,9 @@ def campaign_process(path: Path, out: str, *args: str) -> float:
 #: and the case hosts started with the worker (``--preload hil.campaign.host``)
 CAMPAIGN_WORKERS = {"config": {"distributed.worker.profile.enabled": False}, "preload": ["hil.campaign.host"]}
 #: seconds a fresh cluster is given before the campaign: a cluster's workers are up
-#: before its users' campaigns come (a host's imports take about 1.5 s here)
-SETTLE_S = 5.0
+#: before its users' campaigns come (a host's imports take about 1.5 s here); a quick pass
+#: measures nothing and does not wait
+SETTLE_S = quick(5.0, 0.0)
 
 
 def _dask_process(path: Path, workers: int, setup: dict | None = None) -> float:

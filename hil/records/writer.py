@@ -22,7 +22,7 @@ from hil.records.buslog import BusLog
 from hil.records.recording import RerunRecorder
 from hil.records.trace import Trace
 
-#: samples per recording chunk: 1 s of run time on both clocks (rerun keeps about 0.5 kB per
+#: samples per recording chunk: 1 s of run time on both clocks (rerun keeps about 0.25 kB per
 #: chunk for the file's footer). With each chunk the recording's stream is flushed and
 #: metrics.json's progress written, so a killed run's recording, bus log and progress agree
 #: to about a second of run time (issue 25; the lock-step clock had 2 s chunks)
