@@ -168,9 +168,9 @@ def writer_env(environ) -> dict:
     (``MIMALLOC_PURGE_DELAY=0``, unless the user set it). With mimalloc's default delay the
     writer of a real-time run grew 6.9 MB from 1 min to 4 min, and 20.5 MB (12.9 %) from
     1 min to the end of a 10-minute soak; with no delay 2.7 MB over the same 4-minute run
-    (issue 22: growth under 10 %). Freed pages wait for the next call into the allocator of
-    the thread that owns them before the delay is looked at, and rerun's threads are idle
-    between chunks, so they piled up."""
+    (issue 22: growth under 10 %), and 8.6 MB (5.9 %) over a 10-minute soak. Why pages freed
+    a second apart were not given back under the default delay (mimalloc purges lazily, from
+    later calls into it) was not measured; what the setting changes was."""
     env = {**environ, PARENT_ENV: str(os.getpid())}
     env.setdefault("MIMALLOC_PURGE_DELAY", "0")
     return env
