@@ -1,8 +1,10 @@
-"""Build of the node's C firmware (firmware_model/firmware/, see docs/firmware.md).
+"""Build of the node's C firmware (firmware_model/firmware/, see docs/firmware.md) and of the
+DBC codec's compiled path (firmware_model/codec/).
 
-Everything else is in pyproject.toml. The extension is optional: where no C compiler (or
+Everything else is in pyproject.toml. Both extensions are optional: where no C compiler (or
 no Python headers) is found the install goes on with one line saying so, and the node runs
-its Python firmware (``hil run --firmware python``, the default when the C one is missing).
+its Python firmware (``hil run --firmware python``, the default when the C one is missing);
+the codec then runs its generated Python (the same frames, slower).
 """
 import sys
 
@@ -15,23 +17,26 @@ from setuptools.command.build_ext import build_ext
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-pedantic"]
 
 
+WITHOUT = {"firmware_model._pzfw": "the node runs its Python firmware (hil run --firmware python)",
+           "firmware_model._pzcodec": "the DBC codec runs its generated Python (the same frames, slower)"}
+
+
 class OptionalBuildExt(build_ext):
     def run(self):
         try:
             super().run()
         except Exception as e:   # no compiler at all (DistutilsPlatformError and kin)
-            self._skip(e)
+            self._skip("the C extensions were", e, "; ".join(WITHOUT.values()))
 
     def build_extension(self, ext):
         try:
             super().build_extension(ext)
         except Exception as e:   # CompileError, LinkError: a compiler that failed
-            self._skip(e)
+            self._skip(f"{ext.name} was", e, WITHOUT.get(ext.name, ""))
 
     @staticmethod
-    def _skip(e):
-        print(f"piezo-hil: the C firmware was not built ({type(e).__name__}: {str(e).strip()[:200]}); "
-              "the node runs its Python firmware (hil run --firmware python)", file=sys.stderr)
+    def _skip(what, e, then):
+        print(f"piezo-hil: {what} not built ({type(e).__name__}: {str(e).strip()[:200]}); {then}", file=sys.stderr)
 
 
 setup(
@@ -39,6 +44,9 @@ setup(
                            sources=["firmware_model/firmware/pz_node.c", "firmware_model/firmware/_pzfw.c"],
                            include_dirs=["firmware_model/firmware"],
                            depends=["firmware_model/firmware/pz_node.h", "firmware_model/firmware/pz_hal.h"],
+                           extra_compile_args=STRICT, optional=True),
+                 # the DBC codec's compiled path (firmware_model.protocol.FastCodec; Python without it)
+                 Extension("firmware_model._pzcodec", sources=["firmware_model/codec/_pzcodec.c"],
                            extra_compile_args=STRICT, optional=True)],
     cmdclass={"build_ext": OptionalBuildExt},
 )

@@ -12,6 +12,7 @@ with bit-rate switch, stuff bits counted worst case (see ``frame_bits``).
 from __future__ import annotations
 
 import math
+import os
 from binascii import crc_hqx
 from collections import Counter
 from collections.abc import Mapping
@@ -22,6 +23,13 @@ from importlib import resources
 
 import can
 import cantools
+
+try:
+    if os.environ.get("PIEZO_HIL_PY_CODEC"):
+        raise ImportError("PIEZO_HIL_PY_CODEC is set")
+    from firmware_model import _pzcodec
+except ImportError:
+    _pzcodec = None
 
 DBC_NAME = "piezo_hil.dbc"
 
@@ -179,7 +187,20 @@ class FastCodec:
         self.fields = tuple(fields)
         # (start bit, width, signed bit, lo, hi) per field
         self._fields = tuple(self._field(f, by_name) for f in self.fields)
-        self._pack, self._unpack = self._generated()
+        self.py_pack, self.py_unpack = self._generated()
+        self._pack, self._unpack = self._compiled() or (self.py_pack, self.py_unpack)
+
+    def _compiled(self):
+        """The C pack/unpack over the same plan (firmware_model/codec/_pzcodec.c): 0.2 µs
+        where the generated Python takes about 1 µs to pack BENCH_CMD and 0.7 µs to unpack
+        NODE_SENSOR. None without the extension (an install without a compiler) or with
+        ``PIEZO_HIL_PY_CODEC=1``; the generated functions stay ``py_pack``/``py_unpack``,
+        and the tests check both give the same frames and errors."""
+        if _pzcodec is None or any(w > 63 for _s, w, *_r in self._fields):
+            return None
+        c = _pzcodec.Codec(self.length, self._fields, -1 if self.crc_offset is None else self.crc_offset,
+                           self.frame_id)
+        return c.pack, c.unpack
 
     def _field(self, f: str, by_name: dict) -> tuple:
         if f.endswith("*"):

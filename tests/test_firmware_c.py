@@ -148,6 +148,11 @@ def test_the_firmware_is_strict_freestanding_c99(tmp_path):
                         f"-I{sysconfig.get_paths()['include']}", "-c", str(FIRMWARE / "_pzfw.c"),
                         "-o", str(tmp_path / "_pzfw.o")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+    codec = FIRMWARE.parent / "codec" / "_pzcodec.c"    # the DBC codec's compiled path, as strictly
+    r = subprocess.run([GCC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fPIC",
+                        f"-I{sysconfig.get_paths()['include']}", "-c", str(codec), "-o", str(tmp_path / "_pzcodec.o")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
 
 
 @needs_gcc
@@ -202,16 +207,17 @@ def test_without_the_c_build_the_node_falls_back_to_python_with_one_line(monkeyp
 
 
 def test_the_package_imports_and_runs_with_the_extension_absent(tmp_path):
-    """The fallback for real: a process in which firmware_model._pzfw cannot be imported
-    (as after an install without a compiler) runs hil run on the Python firmware, says so
-    in one line, and records it."""
+    """The fallback for real: a process in which neither C extension (firmware_model._pzfw,
+    firmware_model._pzcodec) can be imported, as after an install without a compiler, runs
+    hil run on the Python firmware and the generated codec, says so in one line, and
+    records it."""
     import json
     import sys
     code = ("import sys\n"
             "class Absent:\n"
             "    def find_spec(self, name, path=None, target=None):\n"
-            "        if name == 'firmware_model._pzfw':\n"
-            "            raise ModuleNotFoundError('no _pzfw here', name=name)\n"
+            "        if name in ('firmware_model._pzfw', 'firmware_model._pzcodec'):\n"
+            "            raise ModuleNotFoundError('not built here', name=name)\n"
             "sys.meta_path.insert(0, Absent())\n"
             "from hil.cli import main\n"
             f"sys.exit(main(['run', '--duration', '0.3', '--out', {str(tmp_path / 'run')!r}, '--quiet']))\n")

@@ -1,4 +1,6 @@
 """The node's firmware: protocol, clamping, watchdog, bad frames, fault injection."""
+import os
+
 import can
 import numpy as np
 import pytest
@@ -110,6 +112,55 @@ def test_fast_codec_rejects_out_of_range_and_wrong_length():
         P.tuple_codec("NODE_SENSOR", ("Counter", "AdcCode"))   # a renamed signal is refused by name
     with pytest.raises(P.ProtocolError, match="one-bit signals Counter1"):
         P.tuple_codec("BENCH_CMD", ("Counter*",))
+
+
+def _codecs():
+    """Every DBC message's codec, and the two tuple codecs of the period's frames."""
+    return [P.codec(m.name) for m in P.load_database().messages] + [CMD_T, P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS)]
+
+
+@pytest.mark.skipif(P._pzcodec is None and not os.environ.get("HIL_REQUIRE_C"),
+                    reason="the codec's C extension is not built (the generated Python is tested alone)")
+def test_the_compiled_codec_gives_the_generated_pythons_frames_values_and_errors():
+    rng = np.random.default_rng(7)
+    for c in _codecs():
+        assert c._pack is not c.py_pack and c._unpack is not c.py_unpack, c.name   # the C path is in use
+        for _ in range(3000):
+            raws = tuple(int(rng.integers(lo, hi, endpoint=True)) for _st, _w, _sb, lo, hi in c._fields)
+            data = c._pack(*raws)
+            assert data == c.py_pack(*raws), (c.name, raws)
+            assert c._unpack(data) == c.py_unpack(data) == raws
+            bad = bytearray(data)                                  # one flipped bit, or any bytes at all
+            bad[int(rng.integers(len(bad)))] ^= 1 << int(rng.integers(8))
+            noise = rng.integers(0, 256, len(data), dtype=np.uint8).tobytes()
+            for d in (bytes(bad), noise, bytearray(noise)):
+                assert c._unpack(d) == c.py_unpack(d), (c.name, d)
+        lo, hi = c._fields[0][3], c._fields[0][4]
+        rest = [f[3] for f in c._fields[1:]]
+        for v, err in ((hi + 1, ValueError), (lo - 1, ValueError), (1 << 80, ValueError), (1.0, TypeError),
+                       ("1", TypeError)):
+            for f in (c._pack, c.py_pack):
+                with pytest.raises(err):
+                    f(v, *rest)
+        for f in (c._pack, c.py_pack):
+            with pytest.raises(TypeError):
+                f(*rest)                                         # one value short
+    with pytest.raises(ValueError, match="expected 12 data bytes, got 11"):
+        P.tuple_codec("NODE_SENSOR", P.SENSOR_FIELDS).raw_unpack(bytes(11))
+
+
+def test_without_the_compiled_codec_the_generated_python_codes_the_same_frames(tmp_path):
+    """PIEZO_HIL_PY_CODEC=1 (or an install without a compiler) runs the generated Python."""
+    import subprocess
+    import sys
+    code = ("from firmware_model import protocol as P\n"
+            "c = P.tuple_codec('BENCH_CMD', P.CMD_FIELDS)\n"
+            "assert P._pzcodec is None and c._pack is c.py_pack and c._unpack is c.py_unpack\n"
+            "print(c.pack(3, 0x7E, *range(1000, 9000, 1000)).hex())\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PIEZO_HIL_PY_CODEC": "1"})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == CMD_T.pack(3, 0x7E, *range(1000, 9000, 1000)).hex()
 
 
 def test_crc_is_ccitt_false_over_the_payload_and_the_frame_id():
