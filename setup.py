@@ -1,7 +1,7 @@
 """Build of the node's C firmware (firmware_model/firmware/, see docs/firmware.md) and of the
-DBC codec's compiled path (firmware_model/codec/).
+compiled paths of the DBC codec (firmware_model/codec/) and of the bus log (hil/records/).
 
-Everything else is in pyproject.toml. Both extensions are optional: where no C compiler (or
+Everything else is in pyproject.toml. The extensions are optional: where no C compiler (or
 no Python headers) is found the install goes on with one line saying so, and the node runs
 its Python firmware (``hil run --firmware python``, the default when the C one is missing);
 the codec then runs its generated Python (the same frames, slower).
@@ -18,7 +18,8 @@ STRICT = ["-std=c99", "-Wall", "-Wextra", "-pedantic"]
 
 
 WITHOUT = {"firmware_model._pzfw": "the node runs its Python firmware (hil run --firmware python)",
-           "firmware_model._pzcodec": "the DBC codec runs its generated Python (the same frames, slower)"}
+           "firmware_model._pzcodec": "the DBC codec runs its generated Python (the same frames, slower)",
+           "hil.records._blfenc": "the bus log is written by its Python loop (the same file, slower)"}
 
 
 class OptionalBuildExt(build_ext):
@@ -47,6 +48,9 @@ setup(
                            extra_compile_args=STRICT, optional=True),
                  # the DBC codec's compiled path (firmware_model.protocol.FastCodec; Python without it)
                  Extension("firmware_model._pzcodec", sources=["firmware_model/codec/_pzcodec.c"],
+                           extra_compile_args=STRICT, optional=True),
+                 # the bus log's compiled path (hil.records.blf; Python without it)
+                 Extension("hil.records._blfenc", sources=["hil/records/_blfenc.c"],
                            extra_compile_args=STRICT, optional=True)],
     cmdclass={"build_ext": OptionalBuildExt},
 )

@@ -25,8 +25,8 @@ import can
 import cantools
 
 try:
-    if os.environ.get("PIEZO_HIL_PY_CODEC"):
-        raise ImportError("PIEZO_HIL_PY_CODEC is set")
+    if os.environ.get("PIEZO_HIL_PURE_PYTHON"):
+        raise ImportError("PIEZO_HIL_PURE_PYTHON is set")
     from firmware_model import _pzcodec
 except ImportError:
     _pzcodec = None
@@ -194,7 +194,7 @@ class FastCodec:
         """The C pack/unpack over the same plan (firmware_model/codec/_pzcodec.c): 0.2 µs
         where the generated Python takes about 1 µs to pack BENCH_CMD and 0.7 µs to unpack
         NODE_SENSOR. None without the extension (an install without a compiler) or with
-        ``PIEZO_HIL_PY_CODEC=1``; the generated functions stay ``py_pack``/``py_unpack``,
+        ``PIEZO_HIL_PURE_PYTHON=1``; the generated functions stay ``py_pack``/``py_unpack``,
         and the tests check both give the same frames and errors."""
         if _pzcodec is None or any(w > 63 for _s, w, *_r in self._fields):
             return None

@@ -4,8 +4,13 @@ import can
 import numpy as np
 import pytest
 
+import os
+from collections import Counter
+
 from firmware_model import protocol as P
+from hil.records import blf as B
 from hil.records.blf import FastBLFWriter
+from hil.records.buslog import BusLog
 
 
 def _frames(n, seed=0):
@@ -36,11 +41,15 @@ def _read(path):
     return list(can.LogReader(str(path)))
 
 
+@pytest.mark.parametrize("pure_python", [False, True], ids=["compiled", "python"])
 @pytest.mark.parametrize("n", [1, 3000])   # 3000 frames: several containers, objects split across them
-def test_fast_blf_reads_back_like_python_cans_writer(tmp_path, n):
+def test_fast_blf_reads_back_like_python_cans_writer(tmp_path, n, pure_python):
+    if not pure_python and B._blfenc is None and not os.environ.get("HIL_REQUIRE_C"):
+        pytest.skip("the bus log's C extension is not built")
     frames = _frames(n)
     ref = can.BLFWriter(str(tmp_path / "ref.blf"), compression_level=1)
     fast = FastBLFWriter(tmp_path / "fast.blf", compression_level=1)
+    fast.pure_python = pure_python
     for m in frames:
         ref.on_message_received(m)
         fast.on_message_received(m)
@@ -54,6 +63,51 @@ def test_fast_blf_reads_back_like_python_cans_writer(tmp_path, n):
     # and the files are the same bytes: header statistics, containers, objects
     assert (tmp_path / "fast.blf").read_bytes() == (tmp_path / "ref.blf").read_bytes()
     assert n == 1 or (tmp_path / "fast.blf").stat().st_size > 2 * 64   # not trivially empty
+
+
+def _odd_frames():
+    """Frames the run's log rarely sees: error frames (classic and FD), more data than a CAN
+    FD frame carries, a frame before the file's origin, a DLC without data."""
+    base = _frames(40, seed=3)
+    err = can.Message(timestamp=base[0].timestamp + 1e-3, arbitration_id=0x7FF, is_error_frame=True,
+                      data=bytes(range(8)), dlc=8)
+    err_fd = can.Message(timestamp=base[0].timestamp + 2e-3, arbitration_id=0x10, is_error_frame=True, is_fd=True,
+                         data=bytes(range(12)), dlc=12)
+    big = P.fd_frame(0x101, bytes(range(70)))
+    big.timestamp = base[0].timestamp + 3e-3
+    early = P.fd_frame(0x100, b"\x01\x02")
+    early.timestamp = base[0].timestamp - 5.0
+    rtr = can.Message(timestamp=base[0].timestamp, arbitration_id=0x1ABCDEF, is_extended_id=True,
+                      is_remote_frame=True, dlc=8)
+    return base[:20] + [err, err_fd, big, early, rtr] + base[20:]
+
+
+def test_the_compiled_bus_log_writes_the_python_loops_bytes_and_counts(tmp_path):
+    if B._blfenc is None and not os.environ.get("HIL_REQUIRE_C"):
+        pytest.skip("the bus log's C extension is not built")
+    assert B._blfenc is not None
+    frames = _odd_frames()
+    logs = {}
+    for pure in (False, True):
+        log = BusLog(tmp_path / f"{pure}.blf")
+        log.writer.pure_python = pure
+        for m in frames:
+            log(m)
+        log.flush()
+        log.close()
+        logs[pure] = log
+    assert (tmp_path / "False.blf").read_bytes() == (tmp_path / "True.blf").read_bytes()
+    a, b = logs[False], logs[True]
+    assert a.shapes == b.shapes and a.tx_frames == b.tx_frames and a.rx_frames == b.rx_frames
+    # the counts are protocol.frame_shape's by direction (data beyond 64 bytes not counted)
+    want = {rx: Counter((min(n, 64), fd, brs, ext) for (n, fd, brs, ext) in
+                        (P.frame_shape(m) for m in frames if bool(m.is_rx) == rx)) for rx in (False, True)}
+    assert a.shapes == want and a.tx_frames + a.rx_frames == len(frames)
+    back = _read(tmp_path / "False.blf")
+    assert len(back) == len(frames)
+    assert [m.is_error_frame for m in back] == [m.is_error_frame for m in frames]
+    big = back[frames.index(next(m for m in frames if len(m.data) == 70))]
+    assert bytes(big.data) == bytes(range(64))
 
 
 def test_fast_blf_without_stop_keeps_its_full_containers(tmp_path):

@@ -150,7 +150,7 @@ def test_the_compiled_codec_gives_the_generated_pythons_frames_values_and_errors
 
 
 def test_without_the_compiled_codec_the_generated_python_codes_the_same_frames(tmp_path):
-    """PIEZO_HIL_PY_CODEC=1 (or an install without a compiler) runs the generated Python."""
+    """PIEZO_HIL_PURE_PYTHON=1 (or an install without a compiler) runs the generated Python."""
     import subprocess
     import sys
     code = ("from firmware_model import protocol as P\n"
@@ -158,7 +158,7 @@ def test_without_the_compiled_codec_the_generated_python_codes_the_same_frames(t
             "assert P._pzcodec is None and c._pack is c.py_pack and c._unpack is c.py_unpack\n"
             "print(c.pack(3, 0x7E, *range(1000, 9000, 1000)).hex())\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "PIEZO_HIL_PY_CODEC": "1"})
+                       env={**os.environ, "PIEZO_HIL_PURE_PYTHON": "1"})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == CMD_T.pack(3, 0x7E, *range(1000, 9000, 1000)).hex()
 

@@ -30,11 +30,19 @@ error there (disk full) is raised by the next call or by ``stop()``.
 from __future__ import annotations
 
 import datetime
+import os
 import struct
 import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+try:
+    if os.environ.get("PIEZO_HIL_PURE_PYTHON"):
+        raise ImportError("PIEZO_HIL_PURE_PYTHON is set")
+    from hil.records import _blfenc
+except ImportError:     # an install without a compiler: the same bytes from the Python loop
+    _blfenc = None
 
 FILE_HEADER = struct.Struct("<4sLBBBBBBBBQQLL8H8H")
 FILE_HEADER_SIZE = 144
@@ -58,6 +66,18 @@ FLUSH_EVERY_S = 1.0     # wall seconds between containers, at the most
 # CAN FD data length -> DLC code
 _FD_DLC = [n if n <= 8 else next(i for i, L in enumerate((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
                                   if L >= n) for n in range(65)]
+
+
+SHAPES = 2 * 65 * 8     # frame counts by direction, data bytes (0-64), FD, BRS, extended id
+
+
+def shape_index(msg) -> int:
+    """The counter of ``msg``'s direction and protocol.frame_shape in the bus log's table
+    (the same formula as _blfenc.c). A frame's data beyond 64 bytes, more than any CAN FD
+    frame carries, is neither logged nor counted (decision: python-can lets a Message hold
+    more, no bus delivers it)."""
+    return ((((65 if msg.is_rx else 0) + min(len(msg.data), 64)) * 2 + bool(msg.is_fd)) * 4
+            + 2 * bool(msg.bitrate_switch) + bool(msg.is_extended_id))
 
 
 #: a time before this (1990-01-01) is not a Unix time but a run's clock from 0
@@ -100,31 +120,50 @@ class FastBLFWriter:
     def on_message_received(self, msg) -> None:
         self.write((msg,))
 
-    def write(self, msgs) -> None:
+    def write(self, msgs, counts=None) -> None:
         """Log frames in order (the bench hands over a recording chunk's worth at once:
         one tight loop over the batch costs about half of a call per frame made while
-        the control loop runs, whose own work keeps the caches busy in between)."""
+        the control loop runs, whose own work keeps the caches busy in between).
+        ``counts``: the bus log's table of frames by direction and shape (``shape_index``),
+        counted here in the same pass. The objects are built in C (_blfenc.c, 0.2 µs a
+        frame against 0.85 µs for this loop and 0.4 µs for the counting) where it is
+        built; the Python loop gives the same bytes (tested)."""
         if not msgs:
             return
         start = self.start
         if start is None:   # the file's time origin, kept to the ms (SYSTEMTIME's resolution)
             start = self.start = int(msgs[0].timestamp * 1000) / 1000
-        parts = self._parts
-        append = parts.append
+        if _blfenc is not None and not self.pure_python:
+            blob = _blfenc.encode(msgs, start, self.channel, counts)
+            self._parts.append(blob)
+            self._size += len(blob)
+        else:
+            self._size += self._python_objects(msgs, start, counts)
+        self.last = msgs[-1].timestamp
+        self.object_count += len(msgs)
+        if self._size >= MAX_CONTAINER:
+            self._flush()
+        else:
+            self.sync()
+
+    pure_python = False   # True: the Python loop even where _blfenc is built (the tests compare the two)
+
+    def _python_objects(self, msgs, start: float, counts) -> int:
+        """The BLF objects of ``msgs`` appended to the current container; their size."""
+        append = self._parts.append
         chan = self.channel
         fd_pack, can_pack, err_pack = FD_OBJ.pack, CAN_OBJ.pack, ERR_OBJ.pack
         fd_dlc = _FD_DLC
-        size = self._size
+        size = 0
         for msg in msgs:
-            ts = msg.timestamp
-            tns = int((ts - start) * 1e9)
+            tns = int((msg.timestamp - start) * 1e9)
             if tns < 0:
                 tns = 0
             arb = msg.arbitration_id | EXT_ID if msg.is_extended_id else msg.arbitration_id
             flags = REMOTE if msg.is_remote_frame else 0
             if not msg.is_rx:
                 flags |= DIR
-            data = bytes(msg.data)
+            data = bytes(msg.data[:64])
             if msg.is_error_frame:
                 obj = err_pack(b"LOBJ", HEAD, 1, ERR_OBJ.size, CAN_ERROR_EXT, TIME_ONE_NANS, 0, 0, tns,
                                chan, 0, 0, 0, 0, fd_dlc[min(msg.dlc, 64)], 0, arb, 0, data)
@@ -137,13 +176,9 @@ class FastBLFWriter:
                                chan, flags, msg.dlc, arb, data)
             append(obj)
             size += len(obj)
-        self.last = ts
-        self.object_count += len(msgs)
-        self._size = size
-        if size >= MAX_CONTAINER:
-            self._flush()
-        else:
-            self.sync()
+            if counts is not None:
+                counts[shape_index(msg)] += 1
+        return size
 
     def sync(self) -> None:
         """Write what has come in as a container if the last was written ``FLUSH_EVERY_S``

@@ -2,14 +2,13 @@
 the default, or ASC), with the frames counted by direction and shape for the bus load."""
 from __future__ import annotations
 
+from array import array
 from collections import Counter
 from pathlib import Path
 
 import can
 
-from firmware_model.protocol import frame_shape
-
-from hil.records.blf import UNIX_TIME_FROM, FastBLFWriter
+from hil.records.blf import SHAPES, UNIX_TIME_FROM, FastBLFWriter, shape_index
 
 BLF_COMPRESSION = 1  # zlib level of the BLF containers (level 6, the default, cost 1 µs more a frame)
 
@@ -46,18 +45,31 @@ class BusLog:
         self._batch: list = []
         self.append = self._batch.append
         self.frames = 0
-        self.shapes: dict[bool, Counter] = {False: Counter(), True: Counter()}   # is_rx -> frame_shape -> n
+        self._counts = array("q", bytes(8 * SHAPES))   # frames by blf.shape_index(direction, shape)
 
     def __call__(self, msg: can.Message) -> None:
         self._batch.append(msg)
 
     @property
+    def shapes(self) -> dict[bool, Counter]:
+        """is_rx -> protocol.frame_shape (n_bytes, is_fd, brs, extended) -> frames logged."""
+        out: dict[bool, Counter] = {False: Counter(), True: Counter()}
+        for i, n in enumerate(self._counts):
+            if n:
+                rest, ext = divmod(i, 2)
+                rest, brs = divmod(rest, 2)
+                rest, fd = divmod(rest, 2)
+                rx, nbytes = divmod(rest, 65)
+                out[bool(rx)][(nbytes, bool(fd), bool(brs), bool(ext))] = n
+        return out
+
+    @property
     def tx_frames(self) -> int:
-        return sum(self.shapes[False].values())
+        return sum(self._counts[:SHAPES // 2])
 
     @property
     def rx_frames(self) -> int:
-        return sum(self.shapes[True].values())
+        return sum(self._counts[SHAPES // 2:])
 
     def flush(self) -> None:
         """Write the collected frames and count them (the batch is emptied even if
@@ -65,21 +77,22 @@ class BusLog:
         batch = self._batch
         if batch:
             try:
-                tx, rx = self.shapes[False], self.shapes[True]
-                for m in batch:
-                    (rx if m.is_rx else tx)[frame_shape(m)] += 1
                 if isinstance(self.writer, FastBLFWriter):
-                    self.writer.write(batch)
-                elif isinstance(self.writer, can.BLFWriter):
-                    for m in batch:
-                        self.writer.on_message_received(m)
+                    self.writer.write(batch, counts=self._counts)   # it counts them as it writes them
                 else:
-                    # ASC numbers channels from the name's digits: a virtual bus called
-                    # 'piezo-hil-1a2b70041' is not channel 1a2b70041. The log holds one
-                    # bus, logged as the writer's default channel.
+                    counts = self._counts
                     for m in batch:
-                        m.channel = None
-                        self.writer.on_message_received(m)
+                        counts[shape_index(m)] += 1
+                    if isinstance(self.writer, can.BLFWriter):
+                        for m in batch:
+                            self.writer.on_message_received(m)
+                    else:
+                        # ASC numbers channels from the name's digits: a virtual bus called
+                        # 'piezo-hil-1a2b70041' is not channel 1a2b70041. The log holds one
+                        # bus, logged as the writer's default channel.
+                        for m in batch:
+                            m.channel = None
+                            self.writer.on_message_received(m)
                 self.frames += len(batch)
             finally:
                 batch.clear()
