@@ -207,16 +207,16 @@ def test_without_the_c_build_the_node_falls_back_to_python_with_one_line(monkeyp
 
 
 def test_the_package_imports_and_runs_with_the_extension_absent(tmp_path):
-    """The fallback for real: a process in which neither C extension (firmware_model._pzfw,
-    firmware_model._pzcodec) can be imported, as after an install without a compiler, runs
-    hil run on the Python firmware and the generated codec, says so in one line, and
-    records it."""
+    """The fallback for real: a process in which no C extension (firmware_model._pzfw,
+    firmware_model._pzcodec, hil.records._blfenc) can be imported, as after an install
+    without a compiler, runs hil run on the Python firmware, the generated codec and the
+    Python bus log, says so in one line, and records it."""
     import json
     import sys
     code = ("import sys\n"
             "class Absent:\n"
             "    def find_spec(self, name, path=None, target=None):\n"
-            "        if name in ('firmware_model._pzfw', 'firmware_model._pzcodec'):\n"
+            "        if name in ('firmware_model._pzfw', 'firmware_model._pzcodec', 'hil.records._blfenc'):\n"
             "            raise ModuleNotFoundError('not built here', name=name)\n"
             "sys.meta_path.insert(0, Absent())\n"
             "from hil.cli import main\n"
