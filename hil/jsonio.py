@@ -39,12 +39,16 @@ def write_json_atomic(path: Path, data: dict, fsync: bool = True) -> None:
     """Write ``data`` to ``path`` through a temporary file (fsync'ed unless told not to)
     renamed over it, so the file is the old or the new document, never half of one. A
     write that fails (a full disk) leaves no temporary file behind."""
+    write_text_atomic(path, json.dumps(data, indent=2, default=json_default) + "\n", fsync)
+
+
+def write_text_atomic(path: Path, text: str, fsync: bool = True) -> None:
+    """``write_json_atomic`` for a document already encoded."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
     try:
         with tmp.open("w") as fh:
-            json.dump(data, fh, indent=2, default=json_default)
-            fh.write("\n")
+            fh.write(text)
             fh.flush()
             if fsync:
                 os.fsync(fh.fileno())
@@ -52,3 +56,21 @@ def write_json_atomic(path: Path, data: dict, fsync: bool = True) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+class JsonTemplate:
+    """A document rewritten often with one key changing (metrics.json's ``progress``
+    while a run runs): the rest is encoded once. ``text(value)`` is exactly
+    ``json.dumps({**doc, key: value}, indent=2)`` + newline (tested; a ``key`` already in
+    ``doc`` goes last); encoding the whole document took about 1 ms of the lock-step loop at
+    each recording chunk."""
+
+    _MARK = "\x00piezo-hil-template\x00"
+
+    def __init__(self, doc: dict, key: str):
+        full = json.dumps({**{k: v for k, v in doc.items() if k != key}, key: self._MARK}, indent=2,
+                          default=json_default)
+        self._head, self._tail = full.split(json.dumps(self._MARK))
+
+    def text(self, value) -> str:
+        return self._head + json.dumps(value, indent=2, default=json_default).replace("\n", "\n  ") + self._tail + "\n"

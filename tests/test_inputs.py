@@ -105,6 +105,20 @@ def test_metrics_are_always_valid_json(tmp_path):
     json.loads((tmp_path / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
 
 
+def test_a_json_template_writes_what_encoding_the_whole_document_writes():
+    import numpy as np
+    from hil.jsonio import JsonTemplate, json_default
+    doc = {"status": "running", "run_id": "x", "nested": {"a": [1, 2, {"b": None}], "s": "q\"uote\\n"},
+           "n": np.int64(3), "empty": {}, "list": []}
+    t = JsonTemplate(doc, "progress")
+    for value in ({"samples": 2304, "run_time_s": 0.9216, "t": "2026-12-18T07:00:00.000+00:00"}, {}, [1, {"x": 2}],
+                  None, "a\nb", 1.5):
+        assert t.text(value) == json.dumps({**doc, "progress": value}, indent=2, default=json_default) + "\n"
+    # a key already in the document goes last, with its new value
+    t = JsonTemplate({"progress": 1, "a": 2}, "progress")
+    assert json.loads(t.text(5)) == {"a": 2, "progress": 5} and list(json.loads(t.text(5))) == ["a", "progress"]
+
+
 MODEL_BAD = [
     ("n_nominal = -3", "n_nominal"), ("n_nominal = 0", "n_nominal"), ("kd33_m = 1e300", "kd33_m"),
     ("pi_weights = [nan, 0, 0, 0, 0, 0, 0, 0, 0]", "pi_weights"), ("g_num = [nan, 1.0]", "g_num"),

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.jsonio import write_json_atomic
+from hil.jsonio import JsonTemplate, write_text_atomic
 
 from hil.records.buslog import BusLog
 from hil.records.recording import RerunRecorder
@@ -37,9 +37,10 @@ class RecordWriter:
                  thresholds=(-0.5, -0.6), blf: str = "fast", zoom: tuple | None = None,
                  started: float | None = None, running: dict | None = None, live: str | None = None):
         """``running``: the run's metrics.json while it runs (status running); with each
-        chunk, at most once a second, it is rewritten with ``progress`` (see ``samples``)."""
+        chunk it is rewritten with ``progress`` (see ``samples``)."""
         self.out = Path(out)
         self.running = running
+        self._metrics = None      # metrics.json with progress, its fixed part encoded once
         self.trace = trace
         self.closed, self.observer, self.clock = closed, observer, clock
         self.reference = reference
@@ -80,10 +81,11 @@ class RecordWriter:
         writes are the kernel's; a power loss keeps the one before)."""
         if self.running is None:
             return
-        write_json_atomic(self.out / "metrics.json", fsync=False, data={
-            **self.running, "progress": {
-                "samples": int(k), "run_time_s": float(k * self.trace.ts), "bus_log_frames": self.buslog.frames,
-                "updated_at": datetime.now(timezone.utc).isoformat(timespec="milliseconds")}})
+        if self._metrics is None:
+            self._metrics = JsonTemplate(self.running, "progress")
+        write_text_atomic(self.out / "metrics.json", fsync=False, text=self._metrics.text({
+            "samples": int(k), "run_time_s": float(k * self.trace.ts), "bus_log_frames": self.buslog.frames,
+            "updated_at": datetime.now(timezone.utc).isoformat(timespec="milliseconds")}))
 
     def frames(self, batch) -> None:
         for m in batch:
