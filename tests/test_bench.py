@@ -556,6 +556,51 @@ def test_recording_opens_on_labelled_axes_a_zoom_of_the_fast_part_and_a_readable
     assert [ln.split("|")[3].strip() for ln in lines] == [e[2].replace("|", "/") for e in events]
 
 
+def test_the_recordings_scalar_columns_are_what_rerun_s_own_scalars_columns_send(tmp_path):
+    """RerunRecorder builds each chunk's Scalars column from its parts (speed); rerun's own
+    ``rr.Scalars.columns`` of the same values gives the same chunks back (schema, metadata,
+    values, NaN included)."""
+    import warnings
+    import rerun as rr
+    from rerun.chunk import RrdReader
+    from hil.records.recording import RerunRecorder
+    t = np.arange(2304) / 2500.0
+    v = np.sin(t * 50.0)
+    v[[3, 700]] = np.nan
+    lean = RerunRecorder(tmp_path / "lean.rrd", run_id="same", closed_loop=True, observer=False)
+    for i in range(3):      # chunks of two lengths: the kept offsets follow
+        n = 2304 - i // 2
+        lean.rec.send_columns("tracking/sensor", indexes=[rr.TimeColumn("time", duration=t[:n] + i)],
+                              columns=lean._scalars(v[:n]))
+    lean.close()
+    ref = rr.RecordingStream("piezo-hil", recording_id="same")
+    ref.save(str(tmp_path / "ref.rrd"))
+    for i in range(3):
+        n = 2304 - i // 2
+        ref.send_columns("tracking/sensor", indexes=[rr.TimeColumn("time", duration=t[:n] + i)],
+                         columns=rr.Scalars.columns(scalars=v[:n]))
+    ref.disconnect()
+
+    def batches(name):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            chunks = RrdReader(str(tmp_path / name)).stream().to_chunks()
+        out = [c.to_record_batch() for c in chunks if str(c.entity_path) == "/tracking/sensor" and not c.is_static]
+        return [b.drop_columns([n for n in b.schema.names if "RowId" in n or "row_id" in n]) for b in out]
+    a, b = batches("lean.rrd"), batches("ref.rrd")
+    assert len(a) == len(b) == 3
+    def meta(m):
+        return {k: v for k, v in (m or {}).items() if k != b"rerun:id"}     # the chunk's own random id aside
+    for x, y in zip(a, b):
+        assert x.schema.equals(y.schema) and meta(x.schema.metadata) == meta(y.schema.metadata)
+        assert [meta(f.metadata) for f in x.schema] == [meta(f.metadata) for f in y.schema]
+        assert x.column("time").equals(y.column("time"))
+        sx, sy = x.column("Scalars:scalars"), y.column("Scalars:scalars")
+        assert sx.offsets.equals(sy.offsets) and sx.null_count == sy.null_count == 0
+        np.testing.assert_array_equal(sx.values.to_numpy(), sy.values.to_numpy())   # NaN where NaN
+        assert np.isnan(sx.values.to_numpy()).sum() == 2
+
+
 def test_reading_one_series_back_gives_what_reading_all_gives(paper_run):
     from hil.records.readback import rrd_series
     out, _ = paper_run
