@@ -568,11 +568,16 @@ class CNode(VirtualNode):
             measure=self._measure, temps=self._read_temps, heater=self._heater)
         fw = self._fw
         self._frame, self._tick = fw.frame, fw.tick
+        self._send_fd = getattr(self.bus, "send_fd", None)
 
     # -- the HAL's Python half ------------------------------------------------------------
     def _send_frame(self, frame_id: int, data: bytes) -> bool:
         try:
-            self.bus.send(P.fd_frame(frame_id, data))
+            send_fd = self._send_fd
+            if send_fd is not None:
+                send_fd(frame_id, data)     # hil-local: the receivers' frames built from the bytes
+            else:
+                self.bus.send(P.fd_frame(frame_id, data))
             return True
         except can.CanError:
             return False   # a full queue (or a bus-off) must not crash the node; the bench sees the gap

@@ -147,3 +147,32 @@ def test_the_leak_fixture_sees_an_open_bus(request):
         for b in leaks:
             b.shutdown()
     assert open_buses() == before
+
+
+def test_hil_local_send_fd_delivers_what_sending_the_fd_frame_delivers():
+    """LocalBus.send_fd (the in-process node's send) equals send(protocol.fd_frame(...)),
+    to every other bus on the channel and to its own when asked, and not after shutdown."""
+    from firmware_model import protocol as P
+    channel = f"b2b-{uuid.uuid4().hex[:8]}"
+    a = can.Bus(interface="hil-local", channel=channel, receive_own_messages=True)
+    b, c = (can.Bus(interface="hil-local", channel=channel) for _ in range(2))
+    try:
+        data = bytes(range(12))
+        a.send_fd(0x101, data)
+        a.send(P.fd_frame(0x101, data))
+        for bus in (a, b, c):
+            x, y = bus.recv(0.0), bus.recv(0.0)
+            for field in ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "is_fd",
+                          "bitrate_switch", "error_state_indicator", "is_rx", "channel"):
+                assert getattr(x, field) == getattr(y, field), (field, x, y)
+            assert bytes(x.data) == data and x.data is not y.data and x.is_rx == (bus is not a)
+            assert bus.recv(0.0) is None
+        c.shutdown()                       # a bus that leaves gets nothing more; the others still do
+        a.send_fd(0x100, b"\x01")
+        assert b.recv(0.0).data == bytearray(b"\x01") and a.recv(0.0) is not None and len(c._queue) == 0
+        b.shutdown()
+        with pytest.raises(can.CanOperationError):
+            b.send_fd(0x100, b"\x01")
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()

@@ -21,7 +21,7 @@ import can
 from can import BusABC, CanOperationError
 from can.typechecking import AutoDetectedConfig
 
-from firmware_model.protocol import Frame
+from firmware_model.protocol import Frame, _frame
 
 _channels: dict[str, list["LocalBus"]] = {}
 _channels_lock = threading.Lock()   # joining and leaving a channel only
@@ -45,6 +45,13 @@ def copy_frame(msg: can.Message, timestamp: float, channel, is_rx: bool) -> Fram
     return new
 
 
+def _retarget(peers: list) -> None:
+    """Each bus's targets on a channel whose members changed (under ``_channels_lock``): a
+    frame goes to every other bus, and to the sender too if it receives its own."""
+    for bus in peers:
+        bus._targets = tuple((p, p is not bus) for p in peers if p is not bus or bus.receive_own_messages)
+
+
 class LocalBus(BusABC):
     """See the module doc. ``rx_queue_size`` > 0 bounds the receive queue (the oldest
     frames are dropped when it is full, as ``virtual`` does)."""
@@ -60,21 +67,39 @@ class LocalBus(BusABC):
         self._cond = threading.Condition(threading.Lock())
         self._waiting = False
         self._open = True
+        self._targets: tuple = ()    # (peer, is_rx) of every bus a frame sent here goes to
         with _channels_lock:
             self._peers = _channels.setdefault(channel, [])
             self._peers.append(self)
+            _retarget(self._peers)
 
     def _check_if_open(self) -> None:
         if not self._open:
             raise CanOperationError("Cannot operate on a closed bus")
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._check_if_open()
+        if not self._open:
+            self._check_if_open()
         ts = msg.timestamp if self.preserve_timestamps else time.time()
-        for peer in tuple(self._peers):
-            if peer is self and not self.receive_own_messages:
-                continue
-            peer._queue.append(copy_frame(msg, ts, self.channel_id, peer is not self))
+        chan = self.channel_id
+        for peer, is_rx in self._targets:
+            peer._queue.append(copy_frame(msg, ts, chan, is_rx))
+            if peer._waiting:
+                with peer._cond:
+                    peer._cond.notify()
+
+    def send_fd(self, frame_id: int, data) -> None:
+        """``send(protocol.fd_frame(frame_id, data))`` (tested equal) without building the
+        sender's frame first: each receiver's is built from the bytes (the in-process node
+        sends its frames so; it keeps none of them)."""
+        if not self._open:
+            self._check_if_open()
+        ts = time.time()
+        chan = self.channel_id
+        n = len(data)
+        for peer, is_rx in self._targets:
+            peer._queue.append(_frame(ts, frame_id, False, False, False, chan, n, bytearray(data), True, is_rx, True,
+                                      False))
             if peer._waiting:
                 with peer._cond:
                     peer._cond.notify()
@@ -118,6 +143,8 @@ class LocalBus(BusABC):
             self._open = False
             with _channels_lock:
                 self._peers.remove(self)
+                _retarget(self._peers)
+                self._targets = ()
                 if not self._peers:
                     _channels.pop(self.channel_id, None)
             with self._cond:
