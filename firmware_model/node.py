@@ -567,7 +567,7 @@ class CNode(VirtualNode):
             volts=self.volts, send=None if self.bus is None else self._send_frame, step=self._step,
             measure=self._measure, temps=self._read_temps, heater=self._heater)
         fw = self._fw
-        self._frame, self._tick = fw.frame, fw.tick
+        self._frame, self._message, self._tick = fw.frame, fw.message, fw.tick
         self._send_fd = getattr(self.bus, "send_fd", None)
 
     # -- the HAL's Python half ------------------------------------------------------------
@@ -609,11 +609,10 @@ class CNode(VirtualNode):
 
     # -- the firmware's entry points ------------------------------------------------------
     def handle(self, msg: can.Message) -> None:
-        """Process one received frame (pz_on_frame). Never raises on frame contents."""
-        self._frame(msg.arbitration_id,
-                    (1 if msg.is_extended_id else 0) | (2 if msg.is_remote_frame else 0)
-                    | (4 if msg.is_fd else 0) | (8 if msg.is_error_frame else 0),
-                    msg.data, self._now_us())
+        """Process one received frame (pz_on_frame) at the wall clock's whole microsecond
+        (``_now_us``; the C takes the flags and the time from the message and the float).
+        Never raises on frame contents."""
+        self._message(msg, self.wall())
 
     def poll(self) -> None:
         self._fw.poll(self._now_us())

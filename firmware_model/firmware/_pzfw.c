@@ -290,6 +290,54 @@ static PyObject *Firmware_frame(Firmware *f, PyObject *const *args, Py_ssize_t n
     return done(f);
 }
 
+static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_is_fd, *s_is_error_frame, *s_data;
+
+/* attribute of msg -> truth value (-1 on error) */
+static int msg_flag(PyObject *msg, PyObject *name) {
+    int r;
+    PyObject *v = PyObject_GetAttr(msg, name);
+    if (v == NULL) {
+        return -1;
+    }
+    r = PyObject_IsTrue(v);
+    Py_DECREF(v);
+    return r;
+}
+
+/* message(msg, wall_s): frame(msg.arbitration_id, flags of msg, msg.data, now_us) with the
+ * flags and the time (whole microseconds of wall_s, 0 if negative) taken here: what
+ * CNode.handle computed in Python each frame. */
+static PyObject *Firmware_message(Firmware *f, PyObject *const *args, Py_ssize_t nargs) {
+    PyObject *msg, *a[4] = {NULL, NULL, NULL, NULL}, *r = NULL;
+    int ext, rtr, fd, err;
+    double wall;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "message(msg, wall_s)");
+        return NULL;
+    }
+    msg = args[0];
+    wall = PyFloat_AsDouble(args[1]);
+    if (wall == -1.0 && PyErr_Occurred()) {
+        return NULL;
+    }
+    if ((ext = msg_flag(msg, s_is_extended_id)) < 0 || (rtr = msg_flag(msg, s_is_remote_frame)) < 0 ||
+        (fd = msg_flag(msg, s_is_fd)) < 0 || (err = msg_flag(msg, s_is_error_frame)) < 0) {
+        return NULL;
+    }
+    a[0] = PyObject_GetAttr(msg, s_arbitration_id);
+    a[1] = PyLong_FromLong((ext ? 1 : 0) | (rtr ? 2 : 0) | (fd ? 4 : 0) | (err ? 8 : 0));
+    a[2] = PyObject_GetAttr(msg, s_data);
+    a[3] = PyLong_FromUnsignedLongLong(wall * 1e6 > 0.0 ? (unsigned long long)(wall * 1e6) : 0ull);
+    if (a[0] != NULL && a[1] != NULL && a[2] != NULL && a[3] != NULL) {
+        r = Firmware_frame(f, a, 4);
+    }
+    Py_XDECREF(a[0]);
+    Py_XDECREF(a[1]);
+    Py_XDECREF(a[2]);
+    Py_XDECREF(a[3]);
+    return r;
+}
+
 static PyObject *Firmware_poll(Firmware *f, PyObject *arg) {
     unsigned long long now = PyLong_AsUnsignedLongLong(arg);
     if (!ready(f)) {
@@ -406,6 +454,8 @@ static PyMethodDef Firmware_methods[] = {
     {"tick", (PyCFunction)Firmware_tick, METH_NOARGS, "pz_tick: one sample period"},
     {"frame", (PyCFunction)(void (*)(void))Firmware_frame, METH_FASTCALL,
      "pz_on_frame(frame_id, flags, data, now_us)"},
+    {"message", (PyCFunction)(void (*)(void))Firmware_message, METH_FASTCALL,
+     "frame() of a python-can message at wall time wall_s (seconds)"},
     {"poll", (PyCFunction)Firmware_poll, METH_O, "pz_poll(now_us)"},
     {NULL, NULL, 0, NULL}};
 
@@ -443,6 +493,14 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_pzfw", "The node's 
 
 PyMODINIT_FUNC PyInit__pzfw(void) {
     PyObject *m;
+    if ((s_arbitration_id = PyUnicode_InternFromString("arbitration_id")) == NULL ||
+        (s_is_extended_id = PyUnicode_InternFromString("is_extended_id")) == NULL ||
+        (s_is_remote_frame = PyUnicode_InternFromString("is_remote_frame")) == NULL ||
+        (s_is_fd = PyUnicode_InternFromString("is_fd")) == NULL ||
+        (s_is_error_frame = PyUnicode_InternFromString("is_error_frame")) == NULL ||
+        (s_data = PyUnicode_InternFromString("data")) == NULL) {
+        return NULL;
+    }
     if (PyType_Ready(&FirmwareType) < 0) {
         return NULL;
     }
