@@ -175,6 +175,8 @@ class VirtualNode:
         self._x_filt = 0.0  # 1 ms low-pass of the true displacement (fault peak detector)
         self._filt_a = 1.0 - float(np.exp(-el.ts / EXTREMUM_FILTER_S))
         self._dac_scale = el.dac_full_scale_v * el.amplifier_gain / el.dac_max_code
+        self._to_adc = el.adc_function()     # el.um_to_adc, bound once
+        self._chamber_dt = CHAMBER_EVERY * el.ts
         self._code_limit = code_limit(el)
         self._status_every = self.cfg.status_every
         self._init_firmware()
@@ -374,7 +376,7 @@ class VirtualNode:
         volts = self.channel_volts()
         sample = self.sample
         if sample % CHAMBER_EVERY == 0:
-            self.plant.temperature_c = self.chamber.step(CHAMBER_EVERY * self.el.ts)
+            self.plant.temperature_c = self.chamber.step(self._chamber_dt)
         if self.pending_faults:
             self._fault_triggers()
         x, reading = self.plant.step_measure(volts)   # volts: the node's own 8-float64 buffer
@@ -445,7 +447,7 @@ class VirtualNode:
             reading_um = self.plant.measure()
         # raw pack: every value is in its signal's range by construction (um_to_adc clamps)
         data = self._sensor_pack(self.cmd_counter, self.state, int(self.clamped), int(self.late),
-                                 self.el.um_to_adc(reading_um), self.sample & 0xFFFFFFFF)
+                                 self._to_adc(reading_um), self.sample & 0xFFFFFFFF)
         try:
             self.bus.send(P.fd_frame(P.ID_SENSOR, data))
             self.sent += 1
@@ -586,16 +588,16 @@ class CNode(VirtualNode):
         """One sample period of the hardware on the volts the DAC holds: chamber, fault
         triggers, plant; the ADC code of the reading at its end (the C's pz_hal_adc_read)."""
         if self._fw.sample % CHAMBER_EVERY == 0:
-            self.plant.temperature_c = self.chamber.step(CHAMBER_EVERY * self.el.ts)
+            self.plant.temperature_c = self.chamber.step(self._chamber_dt)
         if self.pending_faults:
             self._fault_triggers()
         x, reading = self.plant.step_measure(self.volts)
         self._x_filt += (x - self._x_filt) * self._filt_a
-        return self.el.um_to_adc(reading)
+        return self._to_adc(reading)
 
     def _measure(self) -> int:
         # as the Python node: without a bus no frame is sent, so the sensor is not read
-        return self.el.um_to_adc(self.plant.measure()) if self.bus is not None else 0
+        return self._to_adc(self.plant.measure()) if self.bus is not None else 0
 
     def _read_temps(self) -> tuple[int, int, int, int]:
         """The thermocouples as NODE_TEMPS raws, rounded as the Python node encodes them."""
@@ -613,6 +615,23 @@ class CNode(VirtualNode):
         (``_now_us``; the C takes the flags and the time from the message and the float).
         Never raises on frame contents."""
         self._message(msg, self.wall())
+
+    def service(self, timeout: float = 0.0, *, until_cmd: bool = False) -> int:
+        """VirtualNode.service with the firmware's calls bound (the lock-step pump runs it
+        every period)."""
+        fw = self._fw
+        if fw.state == P.STATE_BOOT:
+            fw.boot()
+        recv, message, wall = self.bus.recv, self._message, self.wall
+        n = 0
+        msg = recv(timeout)
+        while msg is not None:
+            message(msg, wall())
+            n += 1
+            if until_cmd and msg.arbitration_id == P.ID_CMD:
+                break
+            msg = recv(0.0)
+        return n
 
     def poll(self) -> None:
         self._fw.poll(self._now_us())

@@ -140,12 +140,23 @@ class ElectronicsParams:
         """The ADC code of a displacement, clamped to the converter's range; a reading
         that is not a number (never expected) reads as code 0, so no value can make the
         node's sensor frame fail."""
-        v = (um - self.sensor_zero_um) * self.sensor_v_per_um / self.adc_full_scale_v * self.adc_max_code
-        if not v > 0.0:
-            return 0
-        if v >= self.adc_max_code:
-            return self.adc_max_code
-        return int(round(v))
+        return self.adc_function()(um)
+
+    def adc_function(self):
+        """``um_to_adc`` as a function of its own with the parameters bound (the node
+        converts a reading every period; the attribute and property lookups were half of
+        it): the same operations in the same order, so the same codes."""
+        zero, v_per_um, full_scale, top = self.sensor_zero_um, self.sensor_v_per_um, self.adc_full_scale_v, \
+            self.adc_max_code
+
+        def to_adc(um: float) -> int:
+            v = (um - zero) * v_per_um / full_scale * top
+            if not v > 0.0:
+                return 0
+            if v >= top:
+                return top
+            return int(round(v))
+        return to_adc
 
     def adc_to_um(self, code: int) -> float:
         return code / self.adc_max_code * self.adc_full_scale_v / self.sensor_v_per_um + self.sensor_zero_um

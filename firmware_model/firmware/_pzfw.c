@@ -71,7 +71,14 @@ int pz_hal_can_send(void *hal, uint16_t id, const uint8_t *data, uint8_t len) {
     if (f->send == Py_None) {
         return 1;
     }
-    r = PyObject_CallFunction(f->send, "Hy#", (unsigned short)id, (const char *)data, (Py_ssize_t)len);
+    {
+        PyObject *args[2];
+        args[0] = PyLong_FromLong((long)id);
+        args[1] = PyBytes_FromStringAndSize((const char *)data, (Py_ssize_t)len);
+        r = (args[0] != NULL && args[1] != NULL) ? PyObject_Vectorcall(f->send, args, 2, NULL) : NULL;
+        Py_XDECREF(args[0]);
+        Py_XDECREF(args[1]);
+    }
     if (r == NULL) {
         keep_error(f);
         return 1;
