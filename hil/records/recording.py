@@ -124,13 +124,18 @@ def blueprint(closed_loop: bool = True, observer: bool = True, ranges: dict | No
     )
 
 
-class _Arrow:
-    """An arrow array as rerun's ComponentBatchLike (what ``ComponentColumn`` takes)."""
+class _Column:
+    """A Scalars column as ``rr.send_columns`` takes it (its descriptor and its arrow list
+    array), the list array built here once (what ``rr.ComponentColumn`` builds again on
+    every send)."""
 
-    __slots__ = ("array",)
+    __slots__ = ("descriptor", "array")
 
-    def __init__(self, array):
-        self.array = array
+    def __init__(self, descriptor, array):
+        self.descriptor, self.array = descriptor, array
+
+    def component_descriptor(self):
+        return self.descriptor
 
     def as_arrow_array(self):
         return self.array
@@ -148,7 +153,7 @@ class RerunRecorder:
         import rerun as rr
         self.rr, self._pa = rr, pa
         self._scalars_descriptor = rr.Scalars.descriptor_scalars()
-        self._offsets = None
+        self._offsets: dict = {}     # row offsets (arrow) by chunk length
         self.path = Path(path)
         self.rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
         if strict:
@@ -202,22 +207,26 @@ class RerunRecorder:
         for path, v in cols.items():
             rec.send_columns(path, indexes=idx, columns=self._scalars(v))
         if self.observer:
-            edges = [rr.TimeColumn("time", duration=[t[0], t[-1]])]
+            edges = [rr.TimeColumn("time", duration=np.array([t[0], t[-1]]))]
             for name, r in zip(("r1", "r2"), self.thresholds):
-                rec.send_columns(f"diagnosis/fault/{name}", indexes=edges, columns=rr.Scalars.columns(scalars=[r, r]))
+                rec.send_columns(f"diagnosis/fault/{name}", indexes=edges, columns=self._scalars(np.array([r, r])))
         self.flush(force=False)
 
     def _scalars(self, v) -> list:
         """``rr.Scalars.columns(scalars=v)`` (one scalar a row), built from its parts: the
-        archetype's constructor, checks and conversions took half of each of the 20
-        ``send_columns`` of a chunk (about 60 of 120 µs for 2304 samples; the recording
-        is the same, tested). Its row offsets are kept for the chunk's length."""
-        rr = self.rr
+        archetype's constructor and checks, and converting the row offsets to arrow on
+        every send, were most of the Python time of a chunk's 20 ``send_columns`` (the
+        chunks are the same: tests/test_bench.py). The offsets are kept, as arrow
+        arrays, by length."""
+        pa = self._pa
         n = len(v)
-        if self._offsets is None or len(self._offsets) != n + 1:
-            self._offsets = np.arange(n + 1, dtype=np.int32)
-        return [rr.ComponentColumn(self._scalars_descriptor, _Arrow(self._pa.array(np.asarray(v, dtype=np.float64))),
-                                   offsets=self._offsets)]
+        offsets = self._offsets.get(n)
+        if offsets is None:
+            if len(self._offsets) >= 8:      # chunks of many lengths (wall-time chunks): keep a few
+                self._offsets.clear()
+            offsets = self._offsets[n] = pa.array(np.arange(n + 1, dtype=np.int32))
+        values = pa.array(np.ascontiguousarray(v, dtype=np.float64))
+        return [_Column(self._scalars_descriptor, pa.ListArray.from_arrays(offsets, values))]
 
     def temperatures(self, t: float, tc1: float, tc2: float, internal: float) -> None:
         self._temps.append((t, tc1, tc2, internal))
@@ -259,7 +268,7 @@ class RerunRecorder:
             arr = np.asarray(self._temps)
             idx = [rr.TimeColumn("time", duration=arr[:, 0])]
             for j, name in enumerate(("chamber_tc1", "chamber_tc2", "internal_tc"), start=1):
-                rec.send_columns(f"temperature/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=arr[:, j]))
+                rec.send_columns(f"temperature/{name}", indexes=idx, columns=self._scalars(arr[:, j]))
             self._temps.clear()
         if self._events_new:
             self._events_table()
