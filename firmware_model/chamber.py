@@ -50,5 +50,5 @@ class Chamber:
         """(chamber TC1, chamber TC2, internal TC) in °C, as the board reads them."""
         n = self.p.tc_noise_c
         o1, o2 = self.p.chamber_tc_offsets_c
-        noise = self.rng.normal(0.0, n, 3) if n > 0 else np.zeros(3)
+        noise = self.rng.normal(0.0, n, 3).tolist() if n > 0 else [0.0, 0.0, 0.0]   # floats: the same sums
         return (self.air + o1 + noise[0], self.air + o2 + noise[1], self.internal + noise[2])

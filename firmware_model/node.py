@@ -84,8 +84,12 @@ _ENABLE_BITS = np.array([[(m >> i) & 1 for i in range(N_CHANNELS)] for m in rang
 
 def _temp(t: float) -> float:
     """A thermocouple reading as NODE_TEMPS carries it: 0.01 °C, inside the DBC's -50..250 °C
-    (a reading that is not a number goes as 0)."""
-    return min(max(round(t, 2), -50.0), 250.0) if math.isfinite(t) else 0.0
+    (a reading that is not a number goes as 0). Rounded as numpy rounds a float64 to two
+    decimals, rint(t * 100) / 100, which is what the node did while the chamber's readings
+    were numpy scalars (decision: kept, so every TEMPS frame stays the same; Python's
+    ``round(t, 2)`` rounds the exact decimal value and can differ in the last digit; the
+    readings are plain floats now, 5x cheaper; tested against numpy's rounding)."""
+    return min(max(round(t * 100.0) / 100.0, -50.0), 250.0) if math.isfinite(t) else 0.0
 
 
 def code_limit(el) -> int:

@@ -568,3 +568,25 @@ def test_every_single_bit_flip_of_every_message_is_refused_by_its_crc():
     for _ in range(26):                          # the tally's case: the watchdog's safe state
         node.handle(frame(P.ID_CMD, bytes(bad)))
     assert node.state == P.STATE_SAFE and node.watchdog_trips == 1 and not node.codes.any()
+
+
+def test_thermocouple_readings_round_as_numpy_rounds_a_float64_to_two_decimals():
+    """node._temp on plain floats gives what it gave on numpy scalars (rint(t * 100) / 100),
+    so NODE_TEMPS frames stay the same; half-way values, zeros, limits and non-numbers
+    included."""
+    import math
+    from firmware_model.node import _temp
+
+    def numpy_way(t):
+        t = np.float64(t)
+        return min(max(round(t, 2), -50.0), 250.0) if math.isfinite(t) else 0.0
+    rng = np.random.default_rng(3)
+    xs = np.concatenate([rng.normal(22, 30, 20000), rng.uniform(-60, 260, 20000),
+                         np.arange(-5000, 25001, 7) / 100 + 0.005, np.arange(-5000, 25001, 11) / 100 - 0.005,
+                         [-0.004, -0.005, -0.0, 0.0, 0.005, 2.675, 1.005, 1e300, -1e300, np.inf, -np.inf, np.nan]])
+    for x in xs:
+        a, b = numpy_way(x), _temp(float(x))
+        assert int(round(a / 0.01)) == int(round(b / 0.01)) and a == b, x
+    # and a node's readings are plain floats, so no numpy scalar reaches the frame
+    from firmware_model.node import VirtualNode
+    assert all(type(v) is float for v in VirtualNode(None).chamber.readings())
