@@ -43,14 +43,16 @@ class OptionalBuildExt(build_ext):
 setup(
     ext_modules=[Extension("firmware_model._pzfw",
                            sources=["firmware_model/firmware/pz_node.c", "firmware_model/firmware/_pzfw.c"],
-                           include_dirs=["firmware_model/firmware"],
-                           depends=["firmware_model/firmware/pz_node.h", "firmware_model/firmware/pz_hal.h"],
+                           include_dirs=["firmware_model/firmware", "firmware_model/codec"],
+                           depends=["firmware_model/firmware/pz_node.h", "firmware_model/firmware/pz_hal.h",
+                                    "firmware_model/codec/pz_message.h"],
                            extra_compile_args=STRICT, optional=True),
                  # the DBC codec's compiled path (firmware_model.protocol.FastCodec; Python without it)
                  Extension("firmware_model._pzcodec", sources=["firmware_model/codec/_pzcodec.c"],
                            extra_compile_args=STRICT, optional=True),
                  # the bus log's compiled path (hil.records.blf; Python without it)
                  Extension("hil.records._blfenc", sources=["hil/records/_blfenc.c"],
+                           include_dirs=["firmware_model/codec"], depends=["firmware_model/codec/pz_message.h"],
                            extra_compile_args=STRICT, optional=True)],
     cmdclass={"build_ext": OptionalBuildExt},
 )

@@ -144,15 +144,17 @@ def test_the_firmware_is_strict_freestanding_c99(tmp_path):
                          "pz_hal_heater_setpoint", "memset", "memcpy"}, undefined
     # and the simulator's glue, with this Python's headers, as strictly
     import sysconfig
+    codec_dir = FIRMWARE.parent / "codec"
     r = subprocess.run([GCC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fPIC", f"-I{FIRMWARE}",
-                        f"-I{sysconfig.get_paths()['include']}", "-c", str(FIRMWARE / "_pzfw.c"),
+                        f"-I{codec_dir}", f"-I{sysconfig.get_paths()['include']}", "-c", str(FIRMWARE / "_pzfw.c"),
                         "-o", str(tmp_path / "_pzfw.o")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    codec = FIRMWARE.parent / "codec" / "_pzcodec.c"    # the DBC codec's compiled path, as strictly
-    r = subprocess.run([GCC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fPIC",
-                        f"-I{sysconfig.get_paths()['include']}", "-c", str(codec), "-o", str(tmp_path / "_pzcodec.o")],
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    # the compiled paths of the DBC codec and of the bus log, as strictly
+    for src in (codec_dir / "_pzcodec.c", FIRMWARE.parents[1] / "hil" / "records" / "_blfenc.c"):
+        r = subprocess.run([GCC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fPIC", f"-I{codec_dir}",
+                            f"-I{sysconfig.get_paths()['include']}", "-c", str(src), "-o", str(tmp_path / "x.o")],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, (src, r.stderr)
 
 
 @needs_gcc

@@ -16,6 +16,7 @@
 #include <structmember.h>
 
 #include "pz_hal.h"
+#include "pz_message.h"
 #include "pz_node.h"
 
 typedef struct {
@@ -299,18 +300,6 @@ static PyObject *Firmware_frame(Firmware *f, PyObject *const *args, Py_ssize_t n
 
 static PyObject *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame, *s_is_fd, *s_is_error_frame, *s_data;
 
-/* attribute of msg -> truth value (-1 on error) */
-static int msg_flag(PyObject *msg, PyObject *name) {
-    int r;
-    PyObject *v = PyObject_GetAttr(msg, name);
-    if (v == NULL) {
-        return -1;
-    }
-    r = PyObject_IsTrue(v);
-    Py_DECREF(v);
-    return r;
-}
-
 /* message(msg, wall_s): frame(msg.arbitration_id, flags of msg, msg.data, now_us) with the
  * flags and the time (whole microseconds of wall_s, 0 if negative) taken here: what
  * CNode.handle computed in Python each frame. */
@@ -327,8 +316,8 @@ static PyObject *Firmware_message(Firmware *f, PyObject *const *args, Py_ssize_t
     if (wall == -1.0 && PyErr_Occurred()) {
         return NULL;
     }
-    if ((ext = msg_flag(msg, s_is_extended_id)) < 0 || (rtr = msg_flag(msg, s_is_remote_frame)) < 0 ||
-        (fd = msg_flag(msg, s_is_fd)) < 0 || (err = msg_flag(msg, s_is_error_frame)) < 0) {
+    if ((ext = pz_message_flag(msg, s_is_extended_id)) < 0 || (rtr = pz_message_flag(msg, s_is_remote_frame)) < 0 ||
+        (fd = pz_message_flag(msg, s_is_fd)) < 0 || (err = pz_message_flag(msg, s_is_error_frame)) < 0) {
         return NULL;
     }
     a[0] = PyObject_GetAttr(msg, s_arbitration_id);

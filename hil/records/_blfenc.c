@@ -17,6 +17,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "pz_message.h"
+
 #define CAN_MESSAGE 1
 #define CAN_ERROR_EXT 73
 #define CAN_FD_MESSAGE 100
@@ -76,18 +78,6 @@ static void header(uint8_t *p, unsigned size, unsigned type, uint64_t tns) {
     put16(p + 20, 0);
     put16(p + 22, 0);
     put64(p + 24, tns);
-}
-
-/* attribute -> truth value (-1 on error) */
-static int flag(PyObject *msg, PyObject *name) {
-    int r;
-    PyObject *v = PyObject_GetAttr(msg, name);
-    if (v == NULL) {
-        return -1;
-    }
-    r = PyObject_IsTrue(v);
-    Py_DECREF(v);
-    return r;
 }
 
 static int integer(PyObject *msg, PyObject *name, long long *out) {
@@ -162,10 +152,10 @@ static PyObject *encode(PyObject *self, PyObject *args) {
             PyErr_Format(PyExc_ValueError, "arbitration_id: expected 0..0x7FFFFFFF, got %lld", arb_ll);
             goto fail;
         }
-        if ((ext = flag(msg, s_is_extended_id)) < 0 || (rtr = flag(msg, s_is_remote_frame)) < 0 ||
-            (rx = flag(msg, s_is_rx)) < 0 || (err = flag(msg, s_is_error_frame)) < 0 ||
-            (fd = flag(msg, s_is_fd)) < 0 || (brs = flag(msg, s_bitrate_switch)) < 0 ||
-            (esi = flag(msg, s_error_state_indicator)) < 0) {
+        if ((ext = pz_message_flag(msg, s_is_extended_id)) < 0 || (rtr = pz_message_flag(msg, s_is_remote_frame)) < 0 ||
+            (rx = pz_message_flag(msg, s_is_rx)) < 0 || (err = pz_message_flag(msg, s_is_error_frame)) < 0 ||
+            (fd = pz_message_flag(msg, s_is_fd)) < 0 || (brs = pz_message_flag(msg, s_bitrate_switch)) < 0 ||
+            (esi = pz_message_flag(msg, s_error_state_indicator)) < 0) {
             goto fail;
         }
         arb = (uint32_t)arb_ll | (ext ? EXT_ID : 0u);
