@@ -77,6 +77,17 @@ def _host_children_eventually(n: int) -> list[int]:
     return kids
 
 
+def _ended(pid: int) -> bool:
+    """The process has finished exiting: a zombie (what ``Popen.poll`` then reaps) or gone.
+    Its cmdline empties earlier, while it is still exiting, when ``poll`` still sees it
+    running (a call handed to it then fails: the race this test once lost)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return True
+
+
 def _host_children() -> list[int]:
     found = []
     for pid in os.listdir("/proc"):
@@ -120,7 +131,7 @@ def test_an_idle_host_that_ended_is_replaced_without_failing_the_next_call():
     (idle,) = _host_children_eventually(1)
     os.kill(idle, signal.SIGKILL)
     deadline = time.monotonic() + 30
-    while idle in _host_children() and time.monotonic() < deadline:
+    while not _ended(idle) and time.monotonic() < deadline:
         time.sleep(0.05)           # its end, seen in /proc
     pid = H.hosted(10, os.getpid)
     assert pid != idle and pid in _host_children()
