@@ -491,14 +491,15 @@ class VirtualNode:
         the drain is saved on every period."""
         if self.state == P.STATE_BOOT:
             self.boot()
+        recv, handle = self.bus.recv, self.handle     # bound once: the lock-step pump runs this every period
         n = 0
-        msg = self.bus.recv(timeout)
+        msg = recv(timeout)
         while msg is not None:
-            self.handle(msg)
+            handle(msg)
             n += 1
             if until_cmd and msg.arbitration_id == P.ID_CMD:
                 break
-            msg = self.bus.recv(0.0)
+            msg = recv(0.0)
         return n
 
     def pump(self) -> int:
@@ -619,23 +620,6 @@ class CNode(VirtualNode):
         (``_now_us``; the C takes the flags and the time from the message and the float).
         Never raises on frame contents."""
         self._message(msg, self.wall())
-
-    def service(self, timeout: float = 0.0, *, until_cmd: bool = False) -> int:
-        """VirtualNode.service with the firmware's calls bound (the lock-step pump runs it
-        every period)."""
-        fw = self._fw
-        if fw.state == P.STATE_BOOT:
-            fw.boot()
-        recv, message, wall = self.bus.recv, self._message, self.wall
-        n = 0
-        msg = recv(timeout)
-        while msg is not None:
-            message(msg, wall())
-            n += 1
-            if until_cmd and msg.arbitration_id == P.ID_CMD:
-                break
-            msg = recv(0.0)
-        return n
 
     def poll(self) -> None:
         self._fw.poll(self._now_us())

@@ -8,8 +8,8 @@
  *
  * start: the file's time origin (seconds); each object's time is (timestamp - start) in
  * whole nanoseconds, 0 if negative. counts: a writable buffer of SHAPES int64 counters,
- * index shape_index(is_rx, n_bytes, is_fd, brs, extended) (buslog.py has the same
- * formula), or None. A frame's data beyond 64 bytes (more than any CAN FD frame carries)
+ * index shape_index(is_rx, n_bytes, is_fd, brs, extended) (hil/records/blf.py has the
+ * same formula), or None. A frame's data beyond 64 bytes (more than any CAN FD frame carries)
  * is neither logged nor counted.
  */
 #define PY_SSIZE_T_CLEAN
