@@ -3,10 +3,11 @@
 The rerun recording is written as the run goes: samples are sent in chunks
 (hil.records.writer.CHUNK: 1 s of run time, and at least one a second of wall time on
 the lock-step clock) with ``send_columns`` on the ``time`` duration timeline (no
-per-sample log calls); rerun writes them from its own thread, and the stream is flushed
-with every chunk, so a killed run still leaves a readable file up to about its last
-second (``hil salvage`` then gives it its footer: hil.records.salvage). These flushes
-start rerun's writer without waiting for it (only closing waits). The blueprint opens on the views an engineer
+per-sample log calls); rerun writes them from its own threads: its batcher hands what
+it holds to the file every ``BATCH_TICK_S`` or ``BATCH_BYTES`` (a chunk is about 1.6 MB),
+so a killed run still leaves a readable file up to about its last second (``hil
+salvage`` then gives it its footer: hil.records.salvage). Only closing waits for the
+file. The blueprint opens on the views an engineer
 reads: tracking, error, channel voltages, fault estimate with r1/r2, p-hat, backups,
 temperatures and the fault markers.
 """
@@ -18,6 +19,13 @@ from pathlib import Path
 import numpy as np
 
 
+#: rerun's batcher (its thread hands the stream to the file): at least every 50 ms or
+#: 512 KiB. A flush with every chunk did this before and cost the loop 2-3 ms a chunk (it
+#: waits on the batcher: 4 % of a 2 s MPC run's loop, benchmarks/bench_loop.py). With
+#: rerun's defaults (200 ms, 2 MiB) a killed lock-step run's recording trailed its progress
+#: by up to a chunk (0.92 s; benchmarks/kill_run.py, 6 kills); with these, by none in 16.
+BATCH_TICK_S = 0.05
+BATCH_BYTES = 512 * 1024
 EVENT_LINES = 40     # events the events table shows (the last ones; the text log keeps all)
 CHANNEL_WIDTHS = [5.0, 4.4, 3.8, 3.2, 2.6, 2.0, 1.4, 1.0]
 CHANNEL_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -155,14 +163,18 @@ class RerunRecorder:
         self._scalars_descriptor = rr.Scalars.descriptor_scalars()
         self._offsets: dict = {}     # row offsets (arrow) by chunk length
         self.path = Path(path)
-        self.rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
+        batcher = rr.ChunkBatcherConfig.DEFAULT()
+        batcher.flush_tick, batcher.flush_num_bytes = BATCH_TICK_S, BATCH_BYTES
+        self.rec = rr.RecordingStream("piezo-hil", recording_id=run_id, batcher_config=batcher)
+        self._live = None
         if strict:
             rr.set_strict_mode(True)
         bp = blueprint(closed_loop, observer, ranges, timing, zoom)
         self.rec.save(str(self.path), default_blueprint=bp)
         if live:
             from hil.records.live import LiveStream, Tee
-            self.rec = Tee(self.rec, LiveStream(live, run_id=run_id, blueprint=bp))
+            self._live = LiveStream(live, run_id=run_id, blueprint=bp)
+            self.rec = Tee(self.rec, self._live)
         if name:
             self.rec.send_recording_name(name)   # the viewer lists the run by it
         self.closed_loop, self.observer, self.thresholds = closed_loop, observer, thresholds
@@ -259,10 +271,10 @@ class RerunRecorder:
         self.rec.log(path, self.rr.Scalars(value))
 
     def flush(self, force: bool = True) -> None:
-        """Send buffered temperatures; write the stream to disk: with ``force``, now and
-        waiting until it is written (closing); else (with each chunk) started on rerun's
-        writer thread without waiting for it (waiting held the control loop for 10-20 ms a
-        flush)."""
+        """Send buffered temperatures and events; with ``force``, write the stream to disk
+        now and wait until it is written (set-up, closing); else (with each chunk) leave
+        that to rerun's batcher (module doc) and only tell the live view's thread to send
+        what it has."""
         rr, rec = self.rr, self.rec
         if self._temps:
             arr = np.asarray(self._temps)
@@ -272,7 +284,10 @@ class RerunRecorder:
             self._temps.clear()
         if self._events_new:
             self._events_table()
-        rec.flush(timeout_sec=10.0 if force else 0.0)   # 0: start the flush, do not wait for it
+        if force:
+            rec.flush(timeout_sec=10.0)
+        elif self._live is not None:
+            self._live.put(("flush", (), {}))
 
     def close(self) -> None:
         self.flush()

@@ -23,9 +23,10 @@ from hil.records.recording import RerunRecorder
 from hil.records.trace import Trace
 
 #: samples per recording chunk: 1 s of run time on both clocks (rerun keeps about 0.25 kB per
-#: chunk for the file's footer). With each chunk the recording's stream is flushed and
-#: metrics.json's progress written, so a killed run's recording, bus log and progress agree
-#: to about a second of run time (issue 25; the lock-step clock had 2 s chunks)
+#: chunk for the file's footer). With each chunk the bus log is flushed and metrics.json's
+#: progress written, and rerun's batcher puts the chunk in the file within 50 ms of wall time
+#: (hil.records.recording.BATCH_TICK_S), so a killed run's recording, bus log and progress
+#: agree to about a second of run time (issue 25; the lock-step clock had 2 s chunks)
 CHUNK = {"realtime": 2500, "lockstep": 2250}   # lock-step: taken every 256 periods, so every 2304 (0.92 s)
 
 
@@ -49,6 +50,15 @@ class RecordWriter:
                                  thresholds=thresholds, zoom=zoom, live=live)
         self.buslog = BusLog(self.out / f"bus.{log_format}", blf=blf, started=started)
         self.flushed = 0
+
+    def ready(self) -> None:
+        """Before the loop: what the first chunk would otherwise do in it, once (about 5 ms
+        of a lock-step loop's first chunk, measured: encoding metrics.json's fixed part,
+        rerun's first write to the file, which also puts the blueprint and the series'
+        styles on disk before the first sample)."""
+        if self.running is not None and self._metrics is None:
+            self._metrics = JsonTemplate(self.running, "progress")
+        self.rec.flush(force=True)
 
     def samples(self, k: int) -> None:
         """Send samples [flushed, k) to the recording and flush the bus log."""
@@ -131,7 +141,7 @@ class LocalRecords:
         self._chunk_at = time.monotonic()
 
     def start(self) -> None:
-        pass
+        self.writer.ready()
 
     def between(self, k: int) -> None:
         """A chunk every CHUNK samples or every second of wall time, whichever comes first
