@@ -136,3 +136,24 @@ def test_a_kill_between_two_series_chunks_scores_only_the_samples_both_hold():
     e = np.r_[np.full(2304, 0.1), np.full(2304, 5.0)]          # a chunk the sensor series lacks
     tr = _tracking({"/error/tracking": (np.arange(4608) / 2500, e)}, 2304)
     assert tr["samples"] == 2304 and abs(tr["rmse_um"] - 0.1) < 1e-12
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_runs_recording_has_its_styles_on_disk_before_its_first_sample(tmp_path, clock):
+    """RecordWriter.ready: before the loop, rerun's first write puts the blueprint and the
+    series' styles in the file, so a run killed before its first chunk leaves a recording
+    a viewer opens with its colours and names (and the first chunk has less to do)."""
+    import numpy as np
+    from hil.records.readback import _chunks
+    from hil.records.trace import Trace
+    from hil.records.writer import RecordWriter
+    w = RecordWriter(tmp_path, Trace(100, 1 / 2500), run_id="ready", name="ready", closed=True, observer=True,
+                     reference=np.zeros(100), ranges={}, log_format="blf", strict=False, clock=clock,
+                     running={"schema": 1, "status": "running"})
+    try:
+        w.ready()
+        static = {str(c.entity_path) for c in _chunks(tmp_path / "run.rrd") if c.is_static}
+        assert {"/tracking/reference", "/voltages/ch8", "/temperature/internal_tc"} <= static, static
+        assert w._metrics is not None       # the progress's template: built here, not in the loop
+    finally:
+        w.close()

@@ -316,6 +316,7 @@ def _writer_main(fd: int) -> None:
             for b in items.take():
                 writer.apply(pickle.loads(b))
         writer = RecordWriter(Path(out), trace, **kw)
+        writer.ready()
         from hil.records.salvage import RunLock
         RunLock(Path(out))     # the run's lock, shared with the bench, for as long as this process lives
         # Started on any CPU: the bench waits for "ready", so its CPU is free (pinned to the

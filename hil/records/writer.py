@@ -52,10 +52,10 @@ class RecordWriter:
         self.flushed = 0
 
     def ready(self) -> None:
-        """Before the loop: what the first chunk would otherwise do in it, once (about 5 ms
-        of a lock-step loop's first chunk, measured: encoding metrics.json's fixed part,
-        rerun's first write to the file, which also puts the blueprint and the series'
-        styles on disk before the first sample)."""
+        """Before the loop: what the first chunk would otherwise do in it, once: encoding
+        metrics.json's fixed part (the first progress write took 3.4-8.1 ms of a 2 s MPC
+        run's loop, 1.0-2.2 ms after this), and rerun's first write to the file, which also
+        puts the blueprint and the series' styles on disk before the first sample."""
         if self.running is not None and self._metrics is None:
             self._metrics = JsonTemplate(self.running, "progress")
         self.rec.flush(force=True)
