@@ -188,7 +188,12 @@ class FastCodec:
         # (start bit, width, signed bit, lo, hi) per field
         self._fields = tuple(self._field(f, by_name) for f in self.fields)
         self.py_pack, self.py_unpack = self._generated()
-        self._pack, self._unpack = self._compiled() or (self.py_pack, self.py_unpack)
+        compiled = self._compiled()
+        self._pack, self._unpack = compiled[:2] if compiled else (self.py_pack, self.py_unpack)
+        #: ``pack_scaled(*head, u, row, scale, limit, volts, k)``: the payload with the last
+        #: len(row) fields the DAC codes of row * u, those volts written to volts[k]
+        #: (firmware_model/codec/_pzcodec.c has the arithmetic); None without the extension
+        self.pack_scaled = compiled[2] if compiled else None
 
     def _compiled(self):
         """The C pack/unpack over the same plan (firmware_model/codec/_pzcodec.c): 0.2 µs
@@ -200,7 +205,7 @@ class FastCodec:
             return None
         c = _pzcodec.Codec(self.length, self._fields, -1 if self.crc_offset is None else self.crc_offset,
                            self.frame_id)
-        return c.pack, c.unpack
+        return c.pack, c.unpack, c.pack_scaled
 
     def _field(self, f: str, by_name: dict) -> tuple:
         if f.endswith("*"):

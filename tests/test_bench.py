@@ -506,6 +506,44 @@ def test_command_codes_record_row_times_u_and_convert_it():
     assert volts[2, 0] == 120.0   # the record keeps what was asked; the codes are clamped
 
 
+@pytest.mark.skipif(P.tuple_codec("BENCH_CMD", P.CMD_FIELDS).pack_scaled is None and not os.environ.get("HIL_REQUIRE_C"),
+                    reason="the codec's C extension is not built (the loop then uses command_codes and pack)")
+def test_the_codecs_one_call_command_equals_the_conversion_and_the_pack():
+    # Period._frame: the codec's pack_scaled (C) where it is built, numba's command_codes and
+    # the pack elsewhere; the same payload and the same volts record for any row and u
+    from controllers.ftc import _CHANNEL_ROWS
+    from hil.run.dac import LIMIT_V, command_codes
+    codec = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
+    per_v = 65535 / 100.0
+    rng = np.random.default_rng(11)
+    a, b = np.zeros((6, 8)), np.zeros((6, 8))
+    rows = list(_CHANNEL_ROWS) + [rng.uniform(-1.5, 1.5, 8) for _ in range(4)]
+    specials = [0.0, -0.0, 100.0, 100.0000001, 99.99999, 1e-12, -1e-12, 1e300, -1e300, np.inf, -np.inf, np.nan]
+    for i in range(3000):
+        row = rows[i % len(rows)]
+        u = float(rng.choice(specials)) if i % 5 == 0 else float(rng.uniform(-30, 140))
+        k = int(rng.integers(0, 6))
+        counter, enable = int(rng.integers(0, 256)), int(rng.integers(0, 256))
+        want = codec.raw_pack(counter, enable, *command_codes(a, k, row, u, per_v))
+        got = codec.pack_scaled(counter, enable, u, row, per_v, LIMIT_V, b, k)
+        assert got == want, (row, u)
+        assert np.array_equal(a[k], b[k], equal_nan=True)
+    for bad, match in ((np.zeros(7), "row of 8"), (np.zeros(8, dtype=np.float32), "float64"),
+                       (np.zeros(16)[::2], "contiguous")):
+        with pytest.raises((ValueError, TypeError, BufferError), match=match):
+            codec.pack_scaled(1, 0, 1.0, bad, per_v, LIMIT_V, b, 0)
+    with pytest.raises(ValueError, match="0 <= k < N"):
+        codec.pack_scaled(1, 0, 1.0, rows[0], per_v, LIMIT_V, b, 6)
+    with pytest.raises(ValueError, match="0 <= k < N"):
+        codec.pack_scaled(1, 0, 1.0, rows[0], per_v, LIMIT_V, np.zeros((6, 7)), 0)
+    with pytest.raises(ValueError, match="outside its signal range"):     # a code the field cannot hold
+        codec.pack_scaled(1, 0, 1.0, rows[1], 1e6, LIMIT_V, b, 0)
+    with pytest.raises(ValueError, match="outside its signal range"):
+        codec.pack_scaled(300, 0, 1.0, rows[1], per_v, LIMIT_V, b, 0)
+    with pytest.raises(TypeError, match="arguments"):
+        codec.pack_scaled(1.0, rows[1], per_v)
+
+
 @pytest.mark.parametrize("lo, hi", [(-0.76, 0.76), (-1.2e6, 1.2e6), (-3e6, 6e6), (20.0, 26.0), (0.0, 1.0),
                                     (-0.19, 0.44), (3.0, 3.0), (-1e-7, 4e-7), (97.0, 101.0)])
 def test_plot_ranges_hold_the_data_and_two_to_eight_labelled_ticks(lo, hi):

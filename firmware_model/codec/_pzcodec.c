@@ -115,6 +115,55 @@ static int Codec_init(Codec *self, PyObject *args, PyObject *kw) {
     return 0;
 }
 
+/* One field's raw value into the payload (range-checked by the caller). */
+static void put(const field *f, long long v, uint8_t *d) {
+    uint64_t x = (uint64_t)v & f->mask;
+    unsigned bit = f->start, left = f->width;
+    while (left) {
+        unsigned off = bit & 7u, n = 8u - off;
+        if (n > left) {
+            n = left;
+        }
+        d[bit >> 3] |= (uint8_t)((x & ((1u << n) - 1u)) << off);
+        x >>= n;
+        bit += n;
+        left -= n;
+    }
+}
+
+static int put_checked(const field *f, long long v, uint8_t *d) {
+    if (v < f->lo || v > f->hi) {
+        PyErr_SetString(PyExc_ValueError, "a raw value is outside its signal range");
+        return -1;
+    }
+    put(f, v, d);
+    return 0;
+}
+
+static int put_object(const field *f, PyObject *o, uint8_t *d) {
+    int overflow = 0;
+    long long v;
+    if (!PyLong_Check(o)) {
+        PyErr_Format(PyExc_TypeError, "a raw value must be an integer, got %.80s", Py_TYPE(o)->tp_name);
+        return -1;
+    }
+    v = PyLong_AsLongLongAndOverflow(o, &overflow);
+    if (overflow) {
+        PyErr_SetString(PyExc_ValueError, "a raw value is outside its signal range");
+        return -1;
+    }
+    return put_checked(f, v, d);
+}
+
+static PyObject *finish(Codec *self, uint8_t *d) {
+    if (self->crc_offset >= 0) {
+        uint16_t c = e2e(self, d);
+        d[self->crc_offset] = (uint8_t)(c & 0xFFu);
+        d[self->crc_offset + 1] = (uint8_t)(c >> 8);
+    }
+    return PyBytes_FromStringAndSize((const char *)d, self->length);
+}
+
 static PyObject *Codec_pack(Codec *self, PyObject *const *args, Py_ssize_t nargs) {
     uint8_t d[MAX_LEN];
     Py_ssize_t i;
@@ -124,40 +173,102 @@ static PyObject *Codec_pack(Codec *self, PyObject *const *args, Py_ssize_t nargs
     }
     memset(d, 0, sizeof d);
     for (i = 0; i < nargs; i++) {
-        const field *f = &self->f[i];
-        int overflow = 0;
-        long long v;
-        uint64_t x;
-        unsigned bit, left;
-        if (!PyLong_Check(args[i])) {
-            PyErr_Format(PyExc_TypeError, "a raw value must be an integer, got %.80s", Py_TYPE(args[i])->tp_name);
+        if (put_object(&self->f[i], args[i], d) < 0) {
             return NULL;
         }
-        v = PyLong_AsLongLongAndOverflow(args[i], &overflow);
-        if (overflow || v < f->lo || v > f->hi) {
-            PyErr_SetString(PyExc_ValueError, "a raw value is outside its signal range");
-            return NULL;
-        }
-        x = (uint64_t)v & f->mask;
-        bit = f->start;
-        left = f->width;
-        while (left) {
-            unsigned off = bit & 7u, n = 8u - off;
-            if (n > left) {
-                n = left;
-            }
-            d[bit >> 3] |= (uint8_t)((x & ((1u << n) - 1u)) << off);
-            x >>= n;
-            bit += n;
-            left -= n;
+    }
+    return finish(self, d);
+}
+
+static int float_arg(PyObject *o, const char *name, double *out) {
+    *out = PyFloat_AsDouble(o);
+    if (*out == -1.0 && PyErr_Occurred()) {
+        PyErr_Format(PyExc_TypeError, "pack_scaled: %s: expected a number, got %.80s", name, Py_TYPE(o)->tp_name);
+        return -1;
+    }
+    return 0;
+}
+
+static int float_buffer(PyObject *o, Py_buffer *b, int flags, const char *name) {
+    if (PyObject_GetBuffer(o, b, flags | PyBUF_FORMAT | PyBUF_C_CONTIGUOUS) < 0) {
+        return -1;
+    }
+    if (b->itemsize != 8 || b->format == NULL || strcmp(b->format, "d") != 0) {
+        PyBuffer_Release(b);
+        PyErr_Format(PyExc_TypeError, "pack_scaled: %s: expected C-contiguous float64 values", name);
+        return -1;
+    }
+    return 0;
+}
+
+/* pack_scaled(h_1, ..., h_m, u, row, scale, limit, volts, k): the payload of the first m
+ * fields h_i (raw integers, as pack takes them) and, in the last n = nfields - m, the DAC
+ * codes of the channel volts row[i] * u. Those volts are written to volts[k] (volts: a
+ * C-contiguous float64 array of shape (N, n); the run's record), then each is clamped to
+ * at most limit and converted as (long long)(v * scale + 0.5) if v > 0, else 0 (NaN: 0):
+ * hil.run.dac.command_codes' arithmetic, in the same order, so the same codes (tested
+ * equal over random volts, NaN and out-of-range ones). The bench's BENCH_CMD of a period
+ * in one call: the compiled conversion and this pack cost 0.7 µs as two calls. */
+static PyObject *Codec_pack_scaled(Codec *self, PyObject *const *args, Py_ssize_t nargs) {
+    uint8_t d[MAX_LEN];
+    Py_ssize_t m = nargs - 6, n, i, k;
+    double u, scale, limit;
+    double *row, *out;
+    Py_buffer rb, vb;
+    PyObject *res = NULL;
+    if (m < 0 || m > self->nfields) {
+        PyErr_Format(PyExc_TypeError, "pack_scaled: expected the head fields, then u, row, scale, limit, volts, k; "
+                     "got %zd arguments", nargs);
+        return NULL;
+    }
+    n = self->nfields - m;
+    if (float_arg(args[m], "u", &u) < 0 || float_arg(args[m + 2], "scale", &scale) < 0 ||
+        float_arg(args[m + 3], "limit", &limit) < 0) {
+        return NULL;
+    }
+    k = PyLong_AsSsize_t(args[m + 5]);
+    if (k == -1 && PyErr_Occurred()) {
+        return NULL;
+    }
+    if (float_buffer(args[m + 1], &rb, PyBUF_SIMPLE, "row") < 0) {
+        return NULL;
+    }
+    if (float_buffer(args[m + 4], &vb, PyBUF_WRITABLE | PyBUF_ND, "volts") < 0) {
+        PyBuffer_Release(&rb);
+        return NULL;
+    }
+    if (rb.len != n * 8 || vb.ndim != 2 || vb.shape[1] != n || k < 0 || k >= vb.shape[0]) {
+        PyErr_Format(PyExc_ValueError, "pack_scaled: expected a row of %zd channels and volts of shape (N, %zd) "
+                     "with 0 <= k < N", n, n);
+        goto done;
+    }
+    memset(d, 0, sizeof d);
+    for (i = 0; i < m; i++) {
+        if (put_object(&self->f[i], args[i], d) < 0) {
+            goto done;
         }
     }
-    if (self->crc_offset >= 0) {
-        uint16_t c = e2e(self, d);
-        d[self->crc_offset] = (uint8_t)(c & 0xFFu);
-        d[self->crc_offset + 1] = (uint8_t)(c >> 8);
+    row = (double *)rb.buf;
+    out = (double *)vb.buf + k * n;
+    for (i = 0; i < n; i++) {
+        double v = row[i] * u;
+        long long c = 0;
+        out[i] = v;
+        if (v > limit) {
+            v = limit;
+        }
+        if (v > 0.0) {
+            c = (long long)(v * scale + 0.5);
+        }
+        if (put_checked(&self->f[m + i], c, d) < 0) {
+            goto done;
+        }
     }
-    return PyBytes_FromStringAndSize((const char *)d, self->length);
+    res = finish(self, d);
+done:
+    PyBuffer_Release(&rb);
+    PyBuffer_Release(&vb);
+    return res;
 }
 
 static PyObject *Codec_unpack(Codec *self, PyObject *data) {
@@ -216,6 +327,8 @@ static PyObject *Codec_unpack(Codec *self, PyObject *data) {
 
 static PyMethodDef Codec_methods[] = {
     {"pack", (PyCFunction)(void (*)(void))Codec_pack, METH_FASTCALL, "raw field values -> payload bytes (Crc set)"},
+    {"pack_scaled", (PyCFunction)(void (*)(void))Codec_pack_scaled, METH_FASTCALL,
+     "head raw values, u, row, scale, limit, volts, k -> payload with the last fields the codes of row * u"},
     {"unpack", (PyCFunction)Codec_unpack, METH_O, "payload -> tuple of raw field values, or None (Crc mismatch)"},
     {NULL, NULL, 0, NULL}};
 

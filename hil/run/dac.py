@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from numba import njit
 
+LIMIT_V = 100.0   # a channel's command is clamped to 0-LIMIT_V volts before conversion
+
 
 @njit("UniTuple(int64, 8)(float64[::1], float64)", cache=True, nogil=True)
 def channel_codes(volts, code_per_v):  # pragma: no cover - compiled
@@ -12,8 +14,8 @@ def channel_codes(volts, code_per_v):  # pragma: no cover - compiled
     c = [0] * 8
     for i in range(8):
         v = volts[i]
-        if v > 100.0:
-            v = 100.0
+        if v > LIMIT_V:
+            v = LIMIT_V
         c[i] = int(v * code_per_v + 0.5) if v > 0.0 else 0
     return (c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7])
 

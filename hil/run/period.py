@@ -36,7 +36,7 @@ from firmware_model import protocol as P
 
 from hil.records.trace import Trace  # noqa: F401 (the period writes it)
 
-from hil.run.dac import command_codes
+from hil.run.dac import LIMIT_V, command_codes
 
 
 class LinkStats:
@@ -78,7 +78,8 @@ class Period:
         self.stats = LinkStats()
         self.um_per_code, self.um_zero = cal.um_per_code, cal.sensor_zero_um
         self.code_per_v = cal.volts_to_code(100.0) / 100.0   # the calibration's DAC code per channel volt
-        self._pack = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS).raw_pack
+        cmd = P.tuple_codec("BENCH_CMD", P.CMD_FIELDS)
+        self._pack, self._pack_scaled = cmd.raw_pack, cmd.pack_scaled
         self.open_mask = sum(1 << c for c in (1, 2, 3, 4, 5, 6))
         self.open_row = np.array([float((self.open_mask >> c) & 1) for c in range(8)])   # open loop: u on ch2-7
         self.sample0: int | None = None
@@ -191,7 +192,10 @@ class Period:
         self._answered_k = k
         tr = self.trace
         tr.u[k] = u
-        # channel volts row * u -> volts[k] and DAC codes, clamped to 0-100 V (compiled)
+        # channel volts row * u -> volts[k] and DAC codes, clamped to 0-100 V (compiled): in
+        # the codec's one call where it is built, else numba's conversion and the pack
+        if self._pack_scaled is not None:
+            return P.fd_frame(P.ID_CMD, self._pack_scaled(c, enable, u, row, self.code_per_v, LIMIT_V, tr.volts, k))
         return P.fd_frame(P.ID_CMD, self._pack(c, enable, *command_codes(tr.volts, k, row, u, self.code_per_v)))
 
     # -- what the node held, and lost readings -----------------------------------------
