@@ -40,6 +40,7 @@ BENCHMARKS = {
     "campaign": "bench_campaign.py",
     "realtime": "bench_realtime.py",
     "soak": ["bench_realtime.py", "--soak", "120"],     # issue 22: 2 min here (the benchmark's own default: 10)
+    "soak_host": "soak_host.py",    # one process running case after case, as a campaign's host does
     "kill_campaign": "kill_campaign.py",
 }
 

@@ -474,6 +474,27 @@ def test_heating_run_measures_the_papers_thermal_expansion(tmp_path):
         run(RunConfig(controller="open-loop", drive="step:0:0:0", warmup_s=10.0, clock="realtime", out=str(tmp_path)))
 
 
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts this process's threads in /proc")
+def test_runs_in_one_process_leave_no_threads_behind(tmp_path):
+    # hil.records.streams: rerun kept 4 threads a run (its streams' batchers and sinks, the
+    # default blueprint's stream), which a campaign's host or a Dask worker piled up (300
+    # cases: 1210 threads, 914 MB, 15 % of a CPU while idle). The count after one run
+    # (rerun's own pool included) must hold over the next ones, and each file keeps its
+    # blueprint
+    from rerun.chunk import RrdReader
+    counts = []
+    for i in range(4):
+        run(RunConfig(controller="pid", duration_s=0.05, out=str(tmp_path / f"r{i}"), progress=False))
+        counts.append(len(os.listdir("/proc/self/task")))
+    assert counts[-1] <= counts[0], counts
+    assert RrdReader(str(tmp_path / "r3" / "run.rrd")).blueprints()
+    from hil.records.compare import compare
+    for i in range(2):
+        compare([tmp_path / "r0", tmp_path / "r1"], out=tmp_path / f"c{i}.rrd")
+    assert len(os.listdir("/proc/self/task")) <= counts[0]
+    assert RrdReader(str(tmp_path / "c1.rrd")).blueprints()
+
+
 def test_compiled_channel_codes_equal_the_calibrations_per_value_conversion():
     # the loop converts the eight channel volts to DAC codes in one compiled call; each code
     # must be Calibration.volts_to_code of its value, clamps at 0 and 100 V included

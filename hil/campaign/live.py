@@ -185,6 +185,7 @@ class CampaignLive:
         rr = self.rr
         from rerun.chunk import RrdReader
 
+        from hil.records import streams
         from hil.records.live import disconnect
         while True:
             item = self.forward.get()
@@ -195,8 +196,9 @@ class CampaignLive:
                 continue
             rec = None
             try:
+                streams.streaming()
                 rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
-                rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=bp)
+                streams.set_sinks(rec, [rr.GrpcSink(self.url)], bp)
                 rec.send_chunks(RrdReader(str(path)).stream())
                 rec.flush(timeout_sec=10.0)
                 self.forwarded += 1

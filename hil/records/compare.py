@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.errors import ConfigError
+from hil.records import streams
 from hil.text import fmt
 
 #: (entity in each run's recording, view title): the overlaid quantities
@@ -127,7 +128,7 @@ def overlay(runs: list[Path], ms: list[dict], out: Path) -> Path:
     bp = rrb.Blueprint(rrb.Grid(*views), rrb.TimePanel(timeline="time", play_state="following", expanded=False),
                        collapse_panels=True)
     rec = rr.RecordingStream("piezo-hil", recording_id=f"compare-{'-'.join(str(p) for p in runs)}"[:120])
-    rec.save(str(out), default_blueprint=bp)
+    streams.save(rec, out, bp)
     rec.send_recording_name("hil compare: " + " | ".join(names))
     for i, (name, series) in enumerate(zip(names, data)):
         for ent, _title in OVERLAID:
@@ -142,6 +143,8 @@ def overlay(runs: list[Path], ms: list[dict], out: Path) -> Path:
                              columns=rr.Scalars.columns(scalars=np.asarray(v, dtype=float)))
     rec.flush()
     rec.disconnect()
+    del rec
+    streams.sweep()
     return out
 
 

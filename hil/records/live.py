@@ -23,6 +23,8 @@ import queue
 import sys
 import threading
 
+from hil.records import streams
+
 #: calls held for the viewer: about 25 s of run at one batch of columns a second (with
 #: temperatures, events and markers between)
 QUEUE = 1024
@@ -55,6 +57,7 @@ class LiveStream:
         self.sent = 0
         self.lost: str | None = None
         self._say = say or (lambda s: print(f"hil run: {s}", file=sys.stderr, flush=True))
+        streams.streaming()
         self._t = threading.Thread(target=self._main, args=(app_id, run_id, blueprint), name="hil-live", daemon=True)
         self._t.start()
 
@@ -71,7 +74,7 @@ class LiveStream:
         rec = None
         try:
             rec = rr.RecordingStream(app_id, recording_id=run_id)
-            rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=blueprint)
+            streams.set_sinks(rec, [rr.GrpcSink(self.url)], blueprint, app_id)
             while True:
                 call = self.q.get()
                 if call is None:

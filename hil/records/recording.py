@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.records import streams
 
 #: rerun's batcher (its thread hands the stream to the file): at least every 50 ms or
 #: 512 KiB. A flush with every chunk did this before and cost the loop 2-3 ms a chunk (it
@@ -170,7 +171,7 @@ class RerunRecorder:
         if strict:
             rr.set_strict_mode(True)
         bp = blueprint(closed_loop, observer, ranges, timing, zoom)
-        self.rec.save(str(self.path), default_blueprint=bp)
+        streams.save(self.rec, self.path, bp)
         if live:
             from hil.records.live import LiveStream, Tee
             self._live = LiveStream(live, run_id=run_id, blueprint=bp)
@@ -290,5 +291,11 @@ class RerunRecorder:
             self._live.put(("flush", (), {}))
 
     def close(self) -> None:
+        """Flushed, written, and the stream ended with its threads (hil.records.streams)."""
         self.flush()
-        self.rec.disconnect()
+        rec, self.rec = self.rec, None
+        try:
+            rec.disconnect()
+        finally:
+            del rec
+            streams.sweep()
