@@ -11,10 +11,12 @@ from hil.errors import ConfigError, HilError
 
 
 #: Cases a local worker process runs before it is replaced by a fresh one. rerun-sdk 0.41
-#: keeps about 1.6 MB of native memory per recording after the stream is closed (measured:
+#: kept about 1.6 MB of native memory per recording after the stream was closed (measured:
 #: 49.5 MB over 30 closed recordings, untouched by gc and malloc_trim), which over 3000
-#: Monte Carlo cases grew a worker to 2.5 GB. A fresh worker costs about 1 s, 1-2 % of 200
-#: cases. So a campaign with more cases than this also runs in a worker with --jobs 1.
+#: Monte Carlo cases grew a worker to 2.5 GB; hil.records.streams now ends those streams
+#: (600 cases in one process: 13 MB, benchmarks/soak_host.py), and the replacement stays
+#: as a safeguard. A fresh worker costs about 1 s, 1-2 % of 200 cases. So a campaign with
+#: more cases than this also runs in a worker with --jobs 1.
 #: The pool is replaced as a whole after every jobs x WORKER_CASES cases (Python 3.11's
 #: own max_tasks_per_child hung here once its first workers had exited: 400 of 3000 cases
 #: done, no worker left).

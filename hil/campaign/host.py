@@ -5,8 +5,9 @@ own (issue 26).
 Why a child rather than the worker's own task thread: a Dask worker process keeps its
 event loop (heartbeats, the statistical profiler's 10 ms ticks, the memory monitor) and
 further threads running beside the task, each taking the GIL from the case's lock-step
-loop whenever it wakes; and rerun keeps native memory per closed recording (see
-``executors.WORKER_CASES``), which a worker process would accumulate for its lifetime.
+loop whenever it wakes; and rerun kept native memory per closed recording (see
+``executors.WORKER_CASES``; hil.records.streams now ends those streams), which a worker
+process would accumulate for its lifetime.
 The host is replaced by a fresh one after ``limit`` cases, bounding that memory without
 restarting the Dask worker (the scheduler keeps the worker and its queue).
 
