@@ -2,14 +2,14 @@
 long as a campaign lasts: does it stay as it started?
 
 ``--cases`` short lock-step cases (``hil.campaign.cases.run_case``, 20 ms of PID each,
-records kept) run in this one process; before them and after them the same reference
-case (2 s of MPC) is timed, and the process's threads, resident memory and the CPU it
-uses while idle (3 s of sleep) are read. Targets: no thread more after the cases than
-after the first, resident memory at most 10 % more, idle CPU under 1 %, the reference
-case's loop in this process after the cases at most 1.2x as long as in a fresh process
-(alternated, best of 3 each, so that both see the same stretch of the shared machine).
-Before hil.records.streams, 300 cases left 1210 threads, 923 MB, a fifth of a CPU spent
-idle and the reference loop 1.2-1.3x as long.
+records kept) run in this one process; after the first of them and after the last, the
+process's threads and resident memory are read, and after the last the CPU it uses while
+idle (3 s of sleep). Then the same reference case (2 s of MPC) is timed here and in a
+fresh process, alternated, best of 3 each (so that both see the same stretch of the
+shared machine). Targets: no thread more after the cases than after the first, resident
+memory at most 10 % more, idle CPU under 1 %, the reference loop here at most 1.2x the
+fresh process's. Before hil.records.streams, 300 cases left 1210 threads, 914 MB, 15 % of
+a CPU spent idle and the reference loop at 1.15x.
 
     .venv/bin/python benchmarks/soak_host.py [--cases 600]
 """

@@ -47,7 +47,7 @@ def _blueprint_stream(blueprint, app_id: str):
         return None
 
 
-def _with_blueprint(rec, blueprint, app_id: str, attach, public) -> None:
+def _with_blueprint(blueprint, app_id: str, attach, public) -> None:
     stream = _blueprint_stream(blueprint, app_id) if blueprint is not None else None
     if stream is None:
         public()
@@ -63,7 +63,7 @@ def _with_blueprint(rec, blueprint, app_id: str, attach, public) -> None:
 def save(rec, path: str | Path, blueprint, app_id: str = APP_ID) -> None:
     """``rec.save(path, default_blueprint=blueprint)``, the blueprint's stream ended after."""
     import rerun_bindings as bindings
-    _with_blueprint(rec, blueprint, app_id,
+    _with_blueprint(blueprint, app_id,
                     lambda storage: bindings.save(path=str(path), default_blueprint=storage, recording=rec.to_native()),
                     lambda: rec.save(str(path), default_blueprint=blueprint))
 
@@ -71,7 +71,7 @@ def save(rec, path: str | Path, blueprint, app_id: str = APP_ID) -> None:
 def set_sinks(rec, sinks: list, blueprint, app_id: str = APP_ID) -> None:
     """``rec.set_sinks(*sinks, default_blueprint=blueprint)``, the blueprint's stream ended after."""
     import rerun_bindings as bindings
-    _with_blueprint(rec, blueprint, app_id,
+    _with_blueprint(blueprint, app_id,
                     lambda storage: bindings.set_sinks(list(sinks), default_blueprint=storage,
                                                        recording=rec.to_native()),
                     lambda: rec.set_sinks(*sinks, default_blueprint=blueprint))
