@@ -67,6 +67,37 @@ def test_the_viewer_gets_the_whole_recording(tmp_path, clock):
         np.testing.assert_array_equal(theirs[e][1], mine[e][1])
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_events_go_to_the_viewer_with_the_next_chunk_in_one_call(tmp_path):
+    """A run's events (one per deadline-miss event on a loaded real-time bench, 50-100 a
+    second) are held and sent with the next chunk in one ``send_columns``, not as a
+    ``set_time`` and a ``log`` each (issue 27: the live stream's work grew with the misses
+    it caused); the viewer and run.rrd get every one, with its time and level."""
+    from hil.records.readback import rrd_events
+    from hil.records.recording import RerunRecorder
+    port = free_ports(1)
+    proc, got = receiver(tmp_path, port)
+    try:
+        rec = RerunRecorder(tmp_path / "run.rrd", run_id="events", closed_loop=True, observer=False,
+                            live=f"rerun+http://127.0.0.1:{port}/proxy")
+        calls, put = [], rec._live.put
+        rec._live.put = lambda call: (calls.append(call[0]), put(call))
+        for k in range(200):
+            rec.event(k * 0.004, f"samples {k}-{k}: 1 command(s) not held in time", "WARN" if k % 2 else "INFO")
+        assert calls == []                                  # held for the chunk
+        t = np.arange(2304) / 2500
+        rec.columns(t, {"tracking/sensor": np.sin(t)})
+        chunk = list(calls)
+        rec.close()
+    finally:
+        stop(proc)
+    assert chunk.count("send_columns") == 2 and "set_time" not in chunk and len(chunk) <= 4, chunk
+    want = [(pytest.approx(k * 0.004, abs=1e-9), "WARN" if k % 2 else "INFO",
+             f"samples {k}-{k}: 1 command(s) not held in time") for k in range(200)]
+    assert rrd_events(tmp_path / "run.rrd") == want
+    assert rrd_events(got) == want
+
+
 def test_a_viewer_that_never_reads_does_not_hold_the_run(tmp_path, capsys):
     # a peer that accepts the connection and never reads nor answers (a stalled viewer):
     # the run completes, its records whole, and one line says the live view ended

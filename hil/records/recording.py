@@ -181,8 +181,9 @@ class RerunRecorder:
         self.closed_loop, self.observer, self.thresholds = closed_loop, observer, thresholds
         self._styles()
         self._temps: list[tuple[float, float, float, float]] = []
-        self._events: list[tuple[float, int, str, str]] = []     # (t, order, level, text), sorted
-        self._events_new = False
+        self._pending: list[tuple[float, str, str]] = []         # events for the next flush: (t, text, level)
+        self._events: list[tuple[float, int, str, str]] = []     # the table's: (t, order, level, text), sorted
+        self._n_events = 0
 
     def _styles(self) -> None:
         rr, rec = self.rr, self.rec
@@ -250,22 +251,36 @@ class RerunRecorder:
         in time order: the ground-truth breakdowns are logged after the run). The viewer
         sized the text log's columns on its first, still empty frame, which cut every time
         to "+1…" and every text to a few letters; the document has no columns to size. It
-        lists the last EVENT_LINES events; the log keeps all."""
-        rr, rec = self.rr, self.rec
-        rec.set_time("time", duration=t)
-        rec.log("events", rr.TextLog(text, level=level))
-        bisect.insort(self._events, (t, len(self._events), level, text.replace("|", "/")))
-        self._events_new = True
+        lists the last EVENT_LINES events; the log keeps all.
+
+        Events are held until the next ``flush`` (with every chunk of samples, and at the
+        end) and sent there in one ``send_columns``, as the temperatures are. Logged one by
+        one, a real-time run on a loaded machine sent 50-100 a second (one per deadline-miss
+        event), each a ``set_time`` and a ``log`` in the records writer, twice with a live
+        viewer (hil.records.live), where rerun's network batcher sent each as a message of
+        its own: the stream's work grew with the misses it caused (issue 27)."""
+        self._pending.append((float(t), text, level))
+        row = (t, self._n_events, level, text.replace("|", "/"))
+        self._n_events += 1
+        if len(self._events) < EVENT_LINES or row > self._events[0]:
+            bisect.insort(self._events, row)
+            del self._events[:-EVENT_LINES]       # the table shows the last EVENT_LINES by time
+
+    def _send_events(self) -> None:
+        rr, ev = self.rr, self._pending
+        self._pending = []
+        self.rec.send_columns("events", indexes=[rr.TimeColumn("time", duration=np.array([e[0] for e in ev]))],
+                              columns=rr.TextLog.columns(text=[e[1] for e in ev], level=[e[2] for e in ev]))
+        self._events_table()
 
     def _events_table(self) -> None:
-        rows = self._events[-EVENT_LINES:]
-        more = len(self._events) - len(rows)
+        rows = self._events
+        more = self._n_events - len(rows)
         self.rec.log("events_table", self.rr.TextDocument(
             "| time (s) | level | event |\n|---:|---|---|\n"
             + "\n".join(f"| {t:.4f} | {lv} | {tx} |" for t, _, lv, tx in rows)
             + (f"\n\n{more} earlier events: see the Event log tab" if more else ""), media_type="text/markdown"),
             static=True)
-        self._events_new = False
 
     def marker(self, path: str, t: float, value: float) -> None:
         self.rec.set_time("time", duration=t)
@@ -283,8 +298,8 @@ class RerunRecorder:
             for j, name in enumerate(("chamber_tc1", "chamber_tc2", "internal_tc"), start=1):
                 rec.send_columns(f"temperature/{name}", indexes=idx, columns=self._scalars(arr[:, j]))
             self._temps.clear()
-        if self._events_new:
-            self._events_table()
+        if self._pending:
+            self._send_events()
         if force:
             rec.flush(timeout_sec=10.0)
         elif self._live is not None:
