@@ -15,7 +15,9 @@ of its own, paced at 2.5 kHz, on hil-ipc), for ``--duration`` s each:
 
 Each with normal scheduling (SCHED_OTHER) and with SCHED_FIFO (where permitted: root or
 CAP_SYS_NICE), bench and node pinned to CPUs of their own when there are two. Rounds
-alternate bare, bench, bare, bench... so a noisy phase of the shared machine hits both.
+alternate bare, bench, bare, bench... so a noisy phase of the shared machine hits both;
+with the live side, bench and live take turns going first (bare, bench, live; bare, live,
+bench; ...), and each round's live/bench is printed beside the ratio of the medians.
 Figures: deadline misses per 10^4 samples (the node's own count of samples at which no new
 command had arrived), bench latency (reading received -> command sent) p50/p99/max, and
 the ratio of misses bench/bare. Targets (issue 12): misses at most 2x the bare loop's, p99
@@ -449,10 +451,15 @@ def main() -> None:
     with Viewer() if a.live else nullcontext() as viewer:
         for mode in a.modes.split(","):
             rs = {side: [] for side in sides}
-            for _ in range(a.rounds):
+            for i in range(a.rounds):
                 rs["bare"].append(bare(a.duration, mode))
-                rs["bench"].append(bench(a.duration, mode))
-                if a.live:
+                # bench and live take turns going first (bench, live; live, bench; ...): the
+                # second side of a round always ran in the first one's wake (its writer's
+                # close, its files' removal, the viewer's writing)
+                for side in (("bench", "live") if i % 2 == 0 else ("live", "bench")) if a.live else ("bench",):
+                    if side == "bench":
+                        rs["bench"].append(bench(a.duration, mode))
+                        continue
                     before = viewer.received_bytes()
                     rs["live"].append(bench(a.duration, mode, live=viewer.url))
                     time.sleep(1.0)        # rerun --save writes what it got within about a second
@@ -473,6 +480,9 @@ def main() -> None:
                          "sched": (r[0].get("hygiene") or {}).get("sched")}
         ratio = per["bench"]["misses_per_1e4"] / max(per["bare"]["misses_per_1e4"], 0.5)
         live_ratio = (per["live"]["misses_per_1e4"] / max(per["bench"]["misses_per_1e4"], 0.5)) if a.live else None
+        # each round's own live/bench (the two ran side by side): their spread says how far
+        # the medians' ratio can be trusted on this machine
+        pairs = ([lv / max(bn, 0.5) for lv, bn in zip(per["live"]["all"], per["bench"]["all"])] if a.live else [])
         for side in sides:
             p = per[side]
             vs = {"bench": f"{ratio:.2f} (bench/bare)", "live": f"{live_ratio:.2f} (live/bench)" if a.live else ""}
@@ -480,7 +490,9 @@ def main() -> None:
                          " ".join(f"{x:.0f}" for x in p["all"]),
                          f"{p['p50']:.0f}" if p["p50"] else "-", f"{p['p99']:.0f}" if p["p99"] else "-",
                          f"{p['max']:.0f}" if p["max"] else "-", vs.get(side, "")])
-        summary[mode] = {**per, "ratio": ratio, "live_ratio": live_ratio}
+        summary[mode] = {**per, "ratio": ratio, "live_ratio": live_ratio, "live_round_ratios": pairs}
+        if a.live:
+            rows.append([mode, "live/bench by round", "", "", " ".join(f"{x:.2f}" for x in pairs), "", "", "", ""])
         if a.live:
             got = [x.get("received_bytes", 0) for x in rs["live"]]
             summary[mode]["live_received_bytes"] = got
