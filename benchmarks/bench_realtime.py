@@ -10,8 +10,10 @@ of its own, paced at 2.5 kHz, on hil-ipc), for ``--duration`` s each:
   log written by its writer process), two breakdowns;
 * live: the same run streaming its recording to a viewer while it runs (``hil run
   --connect``; the viewer is rerun itself taking the stream and saving it, on loopback),
-  unless ``--no-live``. Target (issue 27): misses at most 1.2x the bench's without it,
-  p99 latency under 150 µs.
+  unless ``--no-live``; as a run streams by default on this clock (each series' lowest and
+  highest of every 10 samples, hil.records.live.envelope), or ``--live-decimate N`` (1:
+  every sample). Target (issue 27): misses at most 1.2x the bench's without it, p99
+  latency under 150 µs.
 
 Each with normal scheduling (SCHED_OTHER) and with SCHED_FIFO (where permitted: root or
 CAP_SYS_NICE), bench and node pinned to CPUs of their own when there are two. Rounds
@@ -188,12 +190,13 @@ def bare(duration_s: float, sched: str) -> dict:
             "miss_events": miss_events(np.array(missed)), "hygiene": hyg.report}
 
 
-def bench(duration_s: float, sched: str, live: str | None = None) -> dict:
+def bench(duration_s: float, sched: str, live: str | None = None, live_decimate: int | None = None) -> dict:
     """hil run --realtime: MPC + FDeSMO, records on; with ``live``, streamed to that viewer too."""
     with tempfile.TemporaryDirectory() as d:
         m = run(RunConfig(clock="realtime", controller="mpc", observer="fdesmo", reference="sine:2:0.7:6.3",
                           duration_s=duration_s, faults=[f"3@{0.3 * duration_s:g}", f"5@{0.7 * duration_s:g}"],
-                          out=d, progress=False, sched=sched, max_miss_rate=1.0, live=live))
+                          out=d, progress=False, sched=sched, max_miss_rate=1.0, live=live,
+                          live_decimate=live_decimate))
     lat = m["timing"]["latency_us"] or {}
     return {"samples": m["timing"]["steps"], "misses": m["node"]["late_commands"], "status": m["status"],
             "error": m["error"], "latency": lat, "bench_misses": m["timing"]["deadline_misses"],
@@ -425,6 +428,8 @@ def main() -> None:
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--no-live", dest="live", action="store_false",
                     help="without the live side (hil run --realtime streaming to a viewer, issue 27)")
+    ap.add_argument("--live-decimate", type=int, default=None, metavar="N",
+                    help="the live side's --live-decimate (default the run's: 10 on this clock; 1: every sample)")
     ap.add_argument("--soak", type=float, nargs="?", const=600.0, default=None, metavar="SECONDS",
                     help="soak: the bare loop and then the bench for SECONDS each (default 600; see the module doc)")
     ap.add_argument("--soak-bare", type=float, default=None, help=argparse.SUPPRESS)   # one soak side's process
@@ -461,7 +466,7 @@ def main() -> None:
                         rs["bench"].append(bench(a.duration, mode))
                         continue
                     before = viewer.received_bytes()
-                    rs["live"].append(bench(a.duration, mode, live=viewer.url))
+                    rs["live"].append(bench(a.duration, mode, live=viewer.url, live_decimate=a.live_decimate))
                     time.sleep(1.0)        # rerun --save writes what it got within about a second
                     rs["live"][-1]["received_bytes"] = viewer.received_bytes() - before
             results[mode] = rs
@@ -503,8 +508,8 @@ def main() -> None:
     print(f"\n{a.rounds} alternated rounds of {a.duration:g} s per side and mode; misses: the node's count of samples "
           "with no new command; latency: reading received -> command sent in the bench process; the ratio uses the "
           "medians (a median of 0 counts as 0.5). Targets: bench/bare <= 2, bench p99 < 150 µs"
-          + ("; live (the same run streaming its recording to a viewer, rerun --save on loopback): live/bench <= 1.2, "
-             "live p99 < 150 µs." if a.live else "."))
+          + ("; live (the same run streaming its recording to a viewer, rerun --save on loopback, --live-decimate "
+             f"{a.live_decimate or 'default'}): live/bench <= 1.2, live p99 < 150 µs." if a.live else "."))
     rows = []
     for mode, s in summary.items():
         sched = s["bench"]["sched"] or mode
@@ -520,7 +525,8 @@ def main() -> None:
     figures("realtime", rows)
     if a.json:
         Path(a.json).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "duration_s": a.duration,
-                                            "rounds": a.rounds, "results": results, "summary": summary}, indent=1))
+                                            "live_decimate": a.live_decimate, "rounds": a.rounds, "results": results,
+                                            "summary": summary}, indent=1))
 
 
 if __name__ == "__main__":

@@ -48,23 +48,39 @@ def stop(proc) -> None:
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")      # rerun --save's file has none
-@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
-def test_the_viewer_gets_the_whole_recording(tmp_path, clock):
+@pytest.mark.parametrize("clock, decimate", [("lockstep", None), ("realtime", 1), ("realtime", None)])
+def test_the_viewer_gets_the_whole_recording(tmp_path, clock, decimate):
+    """Every sample on lock-step (the default) and on real time with --live-decimate 1; on
+    real time by default each series' lowest and highest of every 10 samples: samples
+    run.rrd has, at their times, the series' extremes among them, and a miss within 10
+    samples of every missed sample."""
     port = free_ports(1)
     proc, got = receiver(tmp_path, port)
     try:
         kw = dict(clock="realtime", reference="sine:10:1:6", max_miss_rate=1.0) if clock == "realtime" else {}
-        m = run(RunConfig(duration_s=1.0, out=str(tmp_path / "run"), progress=False,
+        m = run(RunConfig(duration_s=1.0, out=str(tmp_path / "run"), progress=False, live_decimate=decimate,
                           live=f"rerun+http://127.0.0.1:{port}/proxy", **kw))
     finally:
         stop(proc)
     assert m["status"] == "completed"
-    names = ["/tracking/sensor", "/voltages/ch2"]
+    names = ["/tracking/sensor", "/voltages/ch2"] + (["/timing/missed", "/timing/latency_us"] if kw else [])
     mine, theirs = rrd_series(tmp_path / "run" / "run.rrd", names), rrd_series(got, names)
     for e in names:
         assert len(mine[e][0]) == 2500                       # 1 s at 2.5 kHz
-        np.testing.assert_array_equal(theirs[e][0], mine[e][0])
-        np.testing.assert_array_equal(theirs[e][1], mine[e][1])
+        if decimate == 1 or clock == "lockstep":
+            np.testing.assert_array_equal(theirs[e][0], mine[e][0])
+            np.testing.assert_array_equal(theirs[e][1], mine[e][1])
+            continue
+        t, v = theirs[e]
+        assert 250 <= len(t) <= 750, (e, len(t))             # 2500 samples in windows of 10: 1-3 points each
+        at = np.searchsorted(mine[e][0], t)
+        np.testing.assert_array_equal(mine[e][0][at], t)     # run.rrd's samples, at their own times
+        np.testing.assert_array_equal(mine[e][1][at], v)
+        assert np.nanmax(v) == np.nanmax(mine[e][1]) and np.nanmin(v) == np.nanmin(mine[e][1])
+        if e == "/timing/missed":                            # a miss shows within the window it fell in
+            shown = t[v == 1.0]
+            for tm in mine[e][0][mine[e][1] == 1.0]:
+                assert np.abs(shown - tm).min() < 10 / 2500, tm
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
@@ -80,8 +96,10 @@ def test_events_go_to_the_viewer_with_the_next_chunk_in_one_call(tmp_path):
     try:
         rec = RerunRecorder(tmp_path / "run.rrd", run_id="events", closed_loop=True, observer=False,
                             live=f"rerun+http://127.0.0.1:{port}/proxy")
-        calls, put = [], rec._live.put
-        rec._live.put = lambda call: (calls.append(call[0]), put(call))
+        live, tee = rec._live, rec.rec
+        calls, put, close = [], live.put, live.close
+        live.put = lambda call: (calls.append(call[0]), put(call))
+        live.close = lambda: close(wait_s=60.0)     # a loaded machine: the thread may still be connecting
         for k in range(200):
             rec.event(k * 0.004, f"samples {k}-{k}: 1 command(s) not held in time", "WARN" if k % 2 else "INFO")
         assert calls == []                                  # held for the chunk
@@ -91,6 +109,7 @@ def test_events_go_to_the_viewer_with_the_next_chunk_in_one_call(tmp_path):
         rec.close()
     finally:
         stop(proc)
+    assert tee.summary["lost"] is None and tee.summary["dropped"] == 0, tee.summary
     assert chunk.count("send_columns") == 2 and "set_time" not in chunk and len(chunk) <= 4, chunk
     want = [(pytest.approx(k * 0.004, abs=1e-9), "WARN" if k % 2 else "INFO",
              f"samples {k}-{k}: 1 command(s) not held in time") for k in range(200)]
@@ -298,3 +317,24 @@ def test_a_viewer_that_connects_late_gets_what_the_server_kept(tmp_path, memory,
     else:
         assert t[0] > at_connect * 0.0004 * 0.5 and len(t) < len(mine) / 2, (t[0], len(t), len(mine))
         np.testing.assert_array_equal(t, mine[-len(t):])   # the newest, as the run recorded them
+
+
+def test_the_live_envelope_keeps_each_window_s_extremes_and_gaps():
+    from hil.records.live import envelope
+    v = np.array([0, 5, 1, 2, 3, 3, 3, 3, np.nan, 1, 9, 2, np.nan, np.nan, np.nan, np.nan, 7, 0])
+    assert envelope(v, 4).tolist() == [0, 1, 4, 8, 9, 10, 12, 16, 17]
+    assert envelope(v, 1).tolist() == list(range(len(v)))
+    rng = np.random.default_rng(3)
+    w = rng.standard_normal(2500)
+    i = envelope(w, 10)
+    assert 250 <= len(i) <= 500 and np.all(np.diff(i) > 0)
+    assert w[i].max() == w.max() and w[i].min() == w.min()
+    for a in range(0, 2500, 10):         # each window's own lowest and highest are among them
+        assert {a + int(np.argmin(w[a:a + 10])), a + int(np.argmax(w[a:a + 10]))} <= set(i.tolist())
+
+
+def test_live_decimate_is_checked_by_its_option(tmp_path, capsys):
+    assert cli_main(["run", "--live-decimate", "0", "--out", str(tmp_path / "a")]) == 2
+    assert "--live-decimate" in capsys.readouterr().err
+    assert RunConfig(clock="realtime").live_every() == 10 and RunConfig().live_every() == 1
+    assert RunConfig(clock="realtime", live_decimate=1).live_every() == 1

@@ -81,6 +81,9 @@ def main(args) -> int:
         if served is None:
             return 2
         cfg = replace(cfg, live=served.local_stream_url)
+    if cfg.live is not None and cfg.live_every() > 1:
+        print(f"hil run: live view: of every {cfg.live_every()} samples of each series, the lowest and the highest "
+              "(--live-decimate 1: every sample); run.rrd has every sample", file=sys.stderr)
     from hil.errors import RecordsError
     from hil.run import run  # the controllers, node and rerun: not needed for --help
     try:

@@ -114,6 +114,37 @@ class LiveStream:
         return {"url": self.url, "sent": self.sent, "dropped": self.dropped, "lost": self.lost}
 
 
+def envelope(v, n: int):
+    """The samples of a series the live view gets when it is decimated by ``n``
+    (``RunConfig.live_decimate``): of each window of ``n`` samples, the lowest and the
+    highest, and the first NaN of a window that has one; their indices, in time order.
+
+    Decisions: a peak detect, as a scope's display has, not every n-th sample: a deadline
+    miss (``timing/missed`` 1 for one sample), a latency peak or a step shows in the live
+    view as it happened; every point shown is a sample the run recorded, at its own time
+    (never a mean the run did not have). A NaN is a reading that never came: kept, so a
+    gap stays a gap. Windows start at the chunk's first sample. At most 3 points of n."""
+    import numpy as np
+    v = np.asarray(v, dtype=np.float64)
+    m = len(v)
+    if n <= 1 or m == 0:
+        return np.arange(m)
+    k = -(-m // n)
+    w = np.full(k * n, np.nan)
+    w[:m] = v
+    w = w.reshape(k, n)
+    real = (np.arange(k * n) < m).reshape(k, n)
+    nan = np.isnan(w) & real
+    finite = real & ~nan
+    base = np.arange(k) * n
+    lo = np.where(finite, w, np.inf).argmin(1) + base
+    hi = np.where(finite, w, -np.inf).argmax(1) + base
+    has = finite.any(1)
+    gap = nan.any(1)
+    out = np.concatenate([lo[has], hi[has], (nan.argmax(1) + base)[gap]])
+    return np.unique(out)
+
+
 class Tee:
     """A rerun recording stream that also feeds a ``LiveStream``: every call of
     ``FORWARDED`` goes to both, ``flush`` to the file now and to the viewer's thread
@@ -132,6 +163,12 @@ class Tee:
             self.live.put((name, args, kw))
             return out
         return both
+
+    @property
+    def file(self):
+        """The recording stream that writes run.rrd, on its own (calls that the viewer
+        gets otherwise: hil.records.recording's decimated columns)."""
+        return self._rec
 
     def flush(self, *args, **kw):
         out = self._rec.flush(*args, **kw)

@@ -155,7 +155,8 @@ class RerunRecorder:
 
     def __init__(self, path: Path, *, run_id: str, closed_loop: bool, observer: bool,
                  thresholds=(-0.5, -0.6), strict: bool = False, ranges: dict | None = None, name: str | None = None,
-                 timing: bool = False, zoom: tuple | None = None, live: str | None = None):
+                 timing: bool = False, zoom: tuple | None = None, live: str | None = None,
+                 live_decimate: int = 1):
         """``live``: a rerun+http URL that also gets the recording as it is written
         (hil.records.live; run.rrd is the same either way)."""
         import pyarrow as pa
@@ -168,6 +169,7 @@ class RerunRecorder:
         batcher.flush_tick, batcher.flush_num_bytes = BATCH_TICK_S, BATCH_BYTES
         self.rec = rr.RecordingStream("piezo-hil", recording_id=run_id, batcher_config=batcher)
         self._live = None
+        self.live_decimate = int(live_decimate)
         if strict:
             rr.set_strict_mode(True)
         bp = blueprint(closed_loop, observer, ranges, timing, zoom)
@@ -218,27 +220,37 @@ class RerunRecorder:
         if len(t) == 0:
             return
         idx = [rr.TimeColumn("time", duration=t)]
-        for path, v in cols.items():
-            rec.send_columns(path, indexes=idx, columns=self._scalars(v))
+        if self._live is not None and self.live_decimate > 1:
+            from hil.records.live import envelope
+            for path, v in cols.items():      # the file every sample, the viewer each window's extremes
+                rec.file.send_columns(path, indexes=idx, columns=self._scalars(v))
+                i = envelope(v, self.live_decimate)
+                self._live.put(("send_columns", (path,), {"indexes": [rr.TimeColumn("time", duration=t[i])],
+                                                          "columns": self._scalars(v[i], keep=False)}))
+        else:
+            for path, v in cols.items():
+                rec.send_columns(path, indexes=idx, columns=self._scalars(v))
         if self.observer:
             edges = [rr.TimeColumn("time", duration=np.array([t[0], t[-1]]))]
             for name, r in zip(("r1", "r2"), self.thresholds):
                 rec.send_columns(f"diagnosis/fault/{name}", indexes=edges, columns=self._scalars(np.array([r, r])))
         self.flush(force=False)
 
-    def _scalars(self, v) -> list:
+    def _scalars(self, v, keep: bool = True) -> list:
         """``rr.Scalars.columns(scalars=v)`` (one scalar a row), built from its parts: the
         archetype's constructor and checks, and converting the row offsets to arrow on
         every send, were most of the Python time of a chunk's 20 ``send_columns`` (the
         chunks are the same: tests/test_bench.py). The offsets are kept, as arrow
-        arrays, by length."""
+        arrays, by length (``keep``: not for lengths that seldom come twice)."""
         pa = self._pa
         n = len(v)
         offsets = self._offsets.get(n)
         if offsets is None:
-            if len(self._offsets) >= 8:      # chunks of many lengths (wall-time chunks): keep a few
-                self._offsets.clear()
-            offsets = self._offsets[n] = pa.array(np.arange(n + 1, dtype=np.int32))
+            offsets = pa.array(np.arange(n + 1, dtype=np.int32))
+            if keep:       # (not the live view's envelopes: a length each)
+                if len(self._offsets) >= 8:      # chunks of many lengths (wall-time chunks): keep a few
+                    self._offsets.clear()
+                self._offsets[n] = offsets
         values = pa.array(np.ascontiguousarray(v, dtype=np.float64))
         return [_Column(self._scalars_descriptor, pa.ListArray.from_arrays(offsets, values))]
 

@@ -36,7 +36,8 @@ class RecordWriter:
     def __init__(self, out: Path, trace: Trace, *, run_id: str, name: str, closed: bool, observer: bool,
                  reference: np.ndarray | None, ranges: dict, log_format: str, strict: bool, clock: str,
                  thresholds=(-0.5, -0.6), blf: str = "fast", zoom: tuple | None = None,
-                 started: float | None = None, running: dict | None = None, live: str | None = None):
+                 started: float | None = None, running: dict | None = None, live: str | None = None,
+                 live_decimate: int = 1):
         """``running``: the run's metrics.json while it runs (status running); with each
         chunk it is rewritten with ``progress`` (see ``samples``)."""
         self.out = Path(out)
@@ -47,7 +48,8 @@ class RecordWriter:
         self.reference = reference
         self.rec = RerunRecorder(self.out / "run.rrd", run_id=run_id, name=name, closed_loop=closed,
                                  observer=observer, strict=strict, ranges=ranges, timing=clock == "realtime",
-                                 thresholds=thresholds, zoom=zoom, live=live)
+                                 thresholds=thresholds, zoom=zoom, live=live,
+                                 live_decimate=live_decimate)
         self.buslog = BusLog(self.out / f"bus.{log_format}", blf=blf, started=started)
         self.flushed = 0
 

@@ -90,6 +90,7 @@ class Run:
                   ranges=describe.view_ranges(self.profile.peak if self.closed else 8.0, cfg.temperature_c),
                   log_format=cfg.log_format, strict=cfg.strict_rerun, clock=cfg.clock, thresholds=thresholds,
                   started=self.started_at, running=json_safe(self._running), live=cfg.live,
+                  live_decimate=cfg.live_every(),
                   zoom=describe.zoom(self.profile.segments, self.n_steps * self.ts) if self.closed else None)
         return self.clock.records(self.out, self.n_steps, self.ts, kw, cfg)
 

@@ -15,6 +15,7 @@ from hil.run.faults import PAPER_FAULTS, FaultSpec, parse_faults
 from hil.scoring.verdict import LIMIT_HELP
 
 CONTROLLERS = ("pid", "mpc", "fffb", "open-loop")
+LIVE_DECIMATE_REALTIME = 10    # the live view's default on the real-time clock (RunConfig.live_decimate)
 OBSERVERS = ("fdesmo", "smo", "scheduled", "none")
 
 
@@ -190,6 +191,19 @@ class RunConfig:
     #: A rerun+http(s) URL that gets the recording while the run writes it (``hil run
     #: --connect``/``--serve`` set it; hil.records.live): a viewer, or rerun's proxy.
     live: str | None = _s(None)
+    #: The live view's share of each sample series (hil.records.live.envelope): of every N
+    #: samples, the lowest and the highest, at their own times; 1: every sample. None: 10 on
+    #: the real-time clock (the stream's work is done beside the loop), 1 on lock-step.
+    live_decimate: int | None = _s(None, flag="--live-decimate", lo=1, hi=1000, integer=True, metavar="N",
+                                   help="live view: of every N samples of each series, send the lowest and the "
+                                        "highest (1: every sample; default 10 on the real-time clock, 1 on "
+                                        "lock-step); run.rrd keeps every sample")
+
+    def live_every(self) -> int:
+        """``live_decimate`` with its default for the clock."""
+        if self.live_decimate is not None:
+            return int(self.live_decimate)
+        return LIVE_DECIMATE_REALTIME if self.clock == "realtime" else 1
 
     def validate(self) -> None:
         """Every field held to its ``Setting`` (type, finiteness, bounds, choices), then the
