@@ -25,7 +25,7 @@ command had arrived), bench latency (reading received -> command sent) p50/p99/m
 the ratio of misses bench/bare. Targets (issue 12): misses at most 2x the bare loop's, p99
 latency under 150 µs.
 
-    .venv/bin/python benchmarks/bench_realtime.py [--duration 10] [--rounds 2] [--json FILE]
+    .venv/bin/python benchmarks/bench_realtime.py [--duration 6] [--rounds 4] [--json FILE]
 
 Soak (issue 22: real time for as long as a run lasts, not only for 10 s):
 
@@ -422,8 +422,10 @@ def soak_report(seconds: float, sides: dict) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=quick(10.0, 0.5), help="seconds per side and round (default 10)")
-    ap.add_argument("--rounds", type=int, default=quick(2, 1), help="alternated rounds per mode (default 2)")
+    ap.add_argument("--duration", type=float, default=quick(6.0, 0.5), help="seconds per side and round (default 6)")
+    ap.add_argument("--rounds", type=int, default=quick(4, 1),
+                    help="alternated rounds per mode (default 4: this machine's misses move by 2x between rounds "
+                         "minutes apart, so more, shorter rounds)")
     ap.add_argument("--modes", default=quick("other,fifo", "other"), help="scheduling modes (default other,fifo)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--no-live", dest="live", action="store_false",
