@@ -11,7 +11,7 @@ names, so it holds on a noisy shared machine where absolute times move by ±30 %
 
 ``--quick`` runs every benchmark on tiny sizes: the test suite does that to check that
 each still runs and reports (its figures mean nothing), ``--jobs 2`` two at a time (for a
-quick pass only: a measuring pass runs alone). A full pass takes about 13 minutes
+quick pass only: a measuring pass runs alone). A full pass takes about 16 minutes
 on 2 cores; keep the machine otherwise idle for it.
 """
 from __future__ import annotations
@@ -39,6 +39,7 @@ BENCHMARKS = {
     "identify": "bench_identify.py",
     "campaign": "bench_campaign.py",
     "realtime": "bench_realtime.py",
+    "live": "bench_live.py",        # a live viewer that stalls, against none (issue 27)
     "soak": ["bench_realtime.py", "--soak", "120"],     # issue 22: 2 min here (the benchmark's own default: 10)
     "soak_host": "soak_host.py",    # one process running case after case, as a campaign's host does
     "kill_campaign": "kill_campaign.py",

@@ -1,0 +1,167 @@
+"""A live viewer that stalls, against no viewer: what it costs a run (issue 27: a stalled
+receiver does not slow a lock-step run by more than 10 %, nor change a real-time run's
+misses beyond noise).
+
+Sides, alternated round by round (each round takes them in a different order):
+
+* none: ``hil run`` (MPC + FDeSMO, records on) without a live view;
+* never-reads: ``--connect`` to a peer that accepts the connection and never reads nor
+  answers (a viewer hung before its first byte);
+* stops-reading: ``--connect`` to rerun itself taking the stream (``rerun --port P
+  --save``), stopped with SIGSTOP half a second into the run: a viewer that took the
+  stream and then hangs, so that the bench's socket to it fills.
+
+Lock-step: ``--duration`` s runs (default 20 s of run time, about 1.5 s of loop); the
+figures are the loop's time and the whole run's wall time (set-up and the records' close
+included: the live stream is given up to 3 s at the end to send what it holds), each
+side's median over its rounds against none's. Target: the loop at most 1.10x. Real time
+(``--realtime-duration``, default 6 s; SCHED_FIFO where permitted): misses per 10^4,
+against none's, with none's own spread between rounds beside it as the noise.
+
+    .venv/bin/python benchmarks/bench_live.py [--rounds 4] [--duration 20] [--realtime-duration 6]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _util import figures, quick, table  # noqa: E402
+
+from hil.records.web import idle_priority, rerun_executable  # noqa: E402
+from hil.run import RunConfig, run  # noqa: E402
+
+SIDES = ("none", "never-reads", "stops-reading")
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class NeverReads:
+    """A peer that accepts and never reads nor answers."""
+
+    def __enter__(self):
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen()
+        self.url = f"rerun+http://127.0.0.1:{self.sock.getsockname()[1]}/proxy"
+        return self
+
+    def __exit__(self, *exc):
+        self.sock.close()
+
+
+class StopsReading:
+    """rerun taking the stream, stopped (SIGSTOP) ``after_s`` into the run, continued and
+    ended after it."""
+
+    def __init__(self, after_s: float = 0.5):
+        self.after_s = after_s
+
+    def __enter__(self):
+        self.dir = tempfile.TemporaryDirectory()
+        port = _port()
+        self.proc = subprocess.Popen([rerun_executable(), "--port", str(port), "--save", f"{self.dir.name}/got.rrd"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     env=dict(os.environ, RERUN_ANALYTICS="0"), preexec_fn=idle_priority)
+        self.url = f"rerun+http://127.0.0.1:{port}/proxy"
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)          # rerun is opening its port: nothing else to wait on
+        else:
+            raise SystemExit("bench_live: rerun --save never listened")
+        self._timer = threading.Timer(self.after_s, lambda: self.proc.send_signal(signal.SIGSTOP))
+        self._timer.start()
+        return self
+
+    def __exit__(self, *exc):
+        from firmware_model.rt import stop_process
+        self._timer.cancel()
+        self.proc.send_signal(signal.SIGCONT)
+        stop_process(self.proc)
+        self.dir.cleanup()
+
+
+def one(side: str, clock: str, duration_s: float) -> dict:
+    from contextlib import nullcontext
+    viewer = {"none": nullcontext(), "never-reads": NeverReads(), "stops-reading": StopsReading()}[side]
+    kw = dict(clock="realtime", max_miss_rate=1.0) if clock == "realtime" else {}
+    with viewer as v, tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        m = run(RunConfig(duration_s=duration_s, reference="sine:2:0.7:6.3", faults=[f"3@{0.3 * duration_s:g}", f"5@{0.7 * duration_s:g}"],
+                          out=d, progress=False, live=getattr(v, "url", None), **kw))
+        wall = time.perf_counter() - t0
+    return {"status": m["status"], "loop_s": m["timing"]["loop_s"], "wall_s": wall,
+            "misses_per_1e4": 1e4 * m["node"]["late_commands"] / max(m["timing"]["steps"], 1) if kw else None}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=quick(4, 1))
+    ap.add_argument("--duration", type=float, default=quick(20.0, 1.0), help="lock-step run time, s (default 20)")
+    ap.add_argument("--realtime-duration", type=float, default=quick(6.0, 0.5), help="real-time run, s (default 6)")
+    a = ap.parse_args()
+    one("none", "lockstep", min(a.duration, 2.0))     # warm: the kernels, rerun
+    res = {clock: {s: [] for s in SIDES} for clock in ("lockstep", "realtime")}
+    for clock, dur in (("lockstep", a.duration), ("realtime", a.realtime_duration)):
+        for i in range(a.rounds):
+            for side in SIDES[i % 3:] + SIDES[:i % 3]:
+                r = one(side, clock, dur)
+                if r["status"] != "completed":
+                    raise SystemExit(f"bench_live: a {clock} run with {side} ended {r['status']}")
+                res[clock][side].append(r)
+    rows, figs = [], []
+    for clock, by in res.items():
+        base = {k: statistics.median(x[k] for x in by["none"]) for k in ("loop_s", "wall_s")}
+        if clock == "realtime":
+            base["misses_per_1e4"] = statistics.median(x["misses_per_1e4"] for x in by["none"])
+        for side in SIDES:
+            rs = by[side]
+            loop, wall = statistics.median(x["loop_s"] for x in rs), statistics.median(x["wall_s"] for x in rs)
+            row = [clock, side, f"{loop:.3f}", f"{loop / base['loop_s']:.2f}", f"{wall:.2f}",
+                   f"{wall / base['wall_s']:.2f}"]
+            if clock == "realtime":
+                ms = [x["misses_per_1e4"] for x in rs]
+                row += [f"{statistics.median(ms):.0f} ({' '.join(f'{x:.0f}' for x in ms)})",
+                        f"{statistics.median(ms) / max(base['misses_per_1e4'], 0.5):.2f}"]
+            else:
+                row += ["", ""]
+            rows.append(row)
+            if side == "none":
+                continue
+            if clock == "lockstep":
+                figs += [{"figure": f"lock-step loop, live viewer {side} / none", "value": loop / base["loop_s"],
+                          "unit": "x", "target": "<= 1.1"},
+                         {"figure": f"lock-step run's wall time, live viewer {side} / none",
+                          "value": wall / base["wall_s"], "unit": "x"}]
+            else:
+                figs.append({"figure": f"real-time misses, live viewer {side} / none",
+                             "value": statistics.median(x["misses_per_1e4"] for x in rs)
+                             / max(base["misses_per_1e4"], 0.5), "unit": "x"})
+    print(table(rows, ["clock", "live viewer", "loop s (median)", "/ none", "wall s (median)", "/ none",
+                       "misses/1e4 (rounds)", "/ none"]))
+    none_rt = [x["misses_per_1e4"] for x in res["realtime"]["none"]]
+    print(f"\n{a.rounds} rounds per side; lock-step {a.duration:g} s runs, real time {a.realtime_duration:g} s "
+          f"(SCHED_FIFO where permitted). The noise: none's own real-time rounds spread "
+          f"{min(none_rt):.0f}-{max(none_rt):.0f} misses per 10^4. Target: the lock-step loop with a stalled viewer "
+          "at most 1.10x none's.")
+    figures("live", figs)
+
+
+if __name__ == "__main__":
+    main()
