@@ -30,7 +30,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -85,13 +84,13 @@ class StopsReading:
             time.sleep(0.1)          # rerun is opening its port: nothing else to wait on
         else:
             raise SystemExit("bench_live: rerun --save never listened")
-        self._timer = threading.Timer(self.after_s, lambda: self.proc.send_signal(signal.SIGSTOP))
-        self._timer.start()
+        # stopped from a process of its own: no thread in the bench's process beside its loop
+        self._stopper = subprocess.Popen(["sh", "-c", f"sleep {self.after_s:g}; kill -STOP {self.proc.pid}"])
         return self
 
     def __exit__(self, *exc):
         from firmware_model.rt import stop_process
-        self._timer.cancel()
+        self._stopper.wait()
         self.proc.send_signal(signal.SIGCONT)
         stop_process(self.proc)
         self.dir.cleanup()
