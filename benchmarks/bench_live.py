@@ -23,7 +23,6 @@ against none's, with none's own spread between rounds beside it as the noise.
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import socket
 import statistics
@@ -35,17 +34,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _util import figures, quick, table  # noqa: E402
+from bench_realtime import Viewer  # noqa: E402
 
-from hil.records.web import idle_priority, rerun_executable  # noqa: E402
 from hil.run import RunConfig, run  # noqa: E402
 
 SIDES = ("none", "never-reads", "stops-reading")
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class NeverReads:
@@ -62,38 +55,23 @@ class NeverReads:
         self.sock.close()
 
 
-class StopsReading:
-    """rerun taking the stream, stopped (SIGSTOP) ``after_s`` into the run, continued and
-    ended after it."""
+class StopsReading(Viewer):
+    """bench_realtime's viewer (rerun --save at SCHED_IDLE), stopped (SIGSTOP) ``after_s``
+    into the run, continued and ended after it."""
 
     def __init__(self, after_s: float = 0.5):
         self.after_s = after_s
 
     def __enter__(self):
-        self.dir = tempfile.TemporaryDirectory()
-        port = _port()
-        self.proc = subprocess.Popen([rerun_executable(), "--port", str(port), "--save", f"{self.dir.name}/got.rrd"],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     env=dict(os.environ, RERUN_ANALYTICS="0"), preexec_fn=idle_priority)
-        self.url = f"rerun+http://127.0.0.1:{port}/proxy"
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)          # rerun is opening its port: nothing else to wait on
-        else:
-            raise SystemExit("bench_live: rerun --save never listened")
+        super().__enter__()
         # stopped from a process of its own: no thread in the bench's process beside its loop
         self._stopper = subprocess.Popen(["sh", "-c", f"sleep {self.after_s:g}; kill -STOP {self.proc.pid}"])
         return self
 
     def __exit__(self, *exc):
-        from firmware_model.rt import stop_process
         self._stopper.wait()
         self.proc.send_signal(signal.SIGCONT)
-        stop_process(self.proc)
-        self.dir.cleanup()
+        super().__exit__(*exc)
 
 
 def one(side: str, clock: str, duration_s: float) -> dict:
