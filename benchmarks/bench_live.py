@@ -8,8 +8,8 @@ Sides, alternated round by round (each round takes them in a different order):
 * never-reads: ``--connect`` to a peer that accepts the connection and never reads nor
   answers (a viewer hung before its first byte);
 * stops-reading: ``--connect`` to rerun itself taking the stream (``rerun --port P
-  --save``), stopped with SIGSTOP half a second into the run: a viewer that took the
-  stream and then hangs, so that the bench's socket to it fills.
+  --save``), stopped with SIGSTOP once it has received 100 kB of it: a viewer that took
+  the stream and then hangs.
 
 Lock-step: ``--duration`` s runs (default 20 s of run time, about 1.5 s of loop); the
 figures are the loop's time and the whole run's wall time (set-up and the records' close
@@ -56,19 +56,22 @@ class NeverReads:
 
 
 class StopsReading(Viewer):
-    """bench_realtime's viewer (rerun --save at SCHED_IDLE), stopped (SIGSTOP) ``after_s``
-    into the run, continued and ended after it."""
+    """bench_realtime's viewer (rerun --save at SCHED_IDLE), stopped (SIGSTOP) once its
+    file has ``after_bytes``, continued and ended after the run."""
 
-    def __init__(self, after_s: float = 0.5):
-        self.after_s = after_s
+    def __init__(self, after_bytes: int = 100_000):
+        self.after_bytes = after_bytes
 
     def __enter__(self):
         super().__enter__()
+        got = Path(self.dir.name) / "got.rrd"
         # stopped from a process of its own: no thread in the bench's process beside its loop
-        self._stopper = subprocess.Popen(["sh", "-c", f"sleep {self.after_s:g}; kill -STOP {self.proc.pid}"])
+        self._stopper = subprocess.Popen(["sh", "-c", f"while [ $(stat -c %s {got} 2>/dev/null || echo 0) -lt "
+                                          f"{self.after_bytes} ]; do sleep 0.05; done; kill -STOP {self.proc.pid}"])
         return self
 
     def __exit__(self, *exc):
+        self._stopper.kill()
         self._stopper.wait()
         self.proc.send_signal(signal.SIGCONT)
         super().__exit__(*exc)

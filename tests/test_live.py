@@ -134,6 +134,79 @@ def test_a_viewer_that_never_reads_does_not_hold_the_run(tmp_path, capsys):
     assert f"live view: the stream to rerun+http://127.0.0.1:{port}/proxy ended" in err, err
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_a_viewer_that_stops_mid_run_neither_holds_the_run_nor_its_process(tmp_path):
+    """A viewer that took the stream and then hangs (rerun --save stopped with SIGSTOP once
+    it has received data): the run completes with its records whole, the Python process
+    that ran it (a user's script, the pytest plugin, a Dask worker: not the ``hil``
+    command, which leaves without the interpreter's teardown) exits, since rerun's gRPC
+    client, which waits for such a viewer without a limit at the interpreter's exit,
+    lives in the relay process, and the run says in one line that the live view ended,
+    without rerun's own log lines."""
+    port = free_ports(1)
+    proc, got = receiver(tmp_path, port)
+    run_dir = tmp_path / "run"
+    script = ("from hil.run import RunConfig, run\n"
+              f"m = run(RunConfig(duration_s=200.0, out={str(run_dir)!r}, progress=False, "
+              f"live='rerun+http://127.0.0.1:{port}/proxy'))\n"
+              "print(m['status'])\n")
+    hil = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env=dict(os.environ, CI="1"))
+    try:
+        _poll(lambda: got.exists() and got.stat().st_size > 100_000 or hil.poll() is not None, 120,
+              "the viewer received nothing")
+        assert hil.poll() is None, "the run ended before the viewer was stopped"
+        proc.send_signal(signal.SIGSTOP)
+        out, err = hil.communicate(timeout=120)       # the old in-process client: the exit never came
+    finally:
+        if hil.poll() is None:
+            hil.kill()
+        proc.send_signal(signal.SIGCONT)
+        stop(proc)
+    assert hil.returncode == 0 and out.split() == ["completed"], err
+    assert len(rrd_series(run_dir / "run.rrd", ["/tracking/sensor"])["/tracking/sensor"][0]) == 500_000
+    ended = [ln for ln in err.splitlines() if f"live view: the stream to rerun+http://127.0.0.1:{port}/proxy ended" in ln]
+    assert len(ended) == 1, err
+    assert "took nothing for 10 s" in ended[0] or "still sending after 3 s at the end of the run" in ended[0], err
+    assert "re_grpc_client" not in err and "re_sdk" not in err, err
+
+
+def test_the_relay_finds_what_cannot_take_a_stream_before_sending_to_it(tmp_path):
+    """relay.probe: HTTP/2 answered (a rerun viewer), a peer that accepts and never answers,
+    a peer that answers something else, nothing listening: each named, in PROBE_S at most."""
+    from hil.records.relay import probe
+    port = free_ports(1)
+    proc, _ = receiver(tmp_path, port)
+    try:
+        assert probe(f"rerun+http://127.0.0.1:{port}/proxy") is None
+    finally:
+        stop(proc)
+    assert "nothing takes a connection at 127.0.0.1:%d" % port in probe(f"rerun+http://127.0.0.1:{port}/proxy")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        url = f"rerun+http://127.0.0.1:{s.getsockname()[1]}/proxy"
+        t0 = time.monotonic()
+        why = probe(url, timeout_s=0.5)
+        assert "accepted the connection and did not answer in 0.5 s" in why and time.monotonic() - t0 < 5, why
+        talker = socket.socket()
+        talker.bind(("127.0.0.1", 0))
+        talker.listen()
+        other = f"rerun+http://127.0.0.1:{talker.getsockname()[1]}/proxy"
+        import threading
+
+        def answer():
+            c, _ = talker.accept()
+            c.sendall(b"HTTP/1.1 400 Bad Request\r\n\r\n")
+            c.close()
+        th = threading.Thread(target=answer)
+        th.start()
+        assert "does not speak HTTP/2" in probe(other, timeout_s=5.0)
+        th.join()
+        talker.close()
+    assert probe("rerun+https://127.0.0.1:1/proxy") is None        # TLS: not probed
+
+
 def test_connect_and_serve_are_checked_before_the_run(tmp_path, capsys):
     assert cli_main(["run", "--connect", "http://x:1", "--out", str(tmp_path / "a")]) == 2
     assert "--connect: 'http://x:1': expected a viewer's URL, rerun+http://HOST:PORT/proxy" in capsys.readouterr().err

@@ -103,6 +103,7 @@ class CampaignLive:
         self.forward: queue.Queue = queue.Queue(64)
         self.forward_lost: str | None = None if cases else "not asked for"
         self.forwarded = self.forward_dropped = 0
+        self._forward_wait_s = 10.0
         self._t = threading.Thread(target=self._forward, name="hil-live-cases", daemon=True)
         self._t.start()
 
@@ -181,34 +182,35 @@ class CampaignLive:
                     self.forward_dropped += 1
 
     def _forward(self) -> None:
-        """Each finished case's recording, sent to the viewer as a recording of its own."""
-        rr = self.rr
-        from rerun.chunk import RrdReader
-
-        from hil.records import streams
-        from hil.records.live import disconnect
+        """Each finished case's recording, sent to the viewer as a recording of its own,
+        by a relay process (hil.records.relay: no gRPC client in the campaign's process)."""
+        from hil.records.live import Relay
+        relay = None
         while True:
             item = self.forward.get()
             if item is None:
-                return
+                break
             path, run_id, bp = item
             if self.forward_lost is not None:
                 continue
-            rec = None
             try:
-                streams.streaming()
-                rec = rr.RecordingStream("piezo-hil", recording_id=run_id)
-                streams.set_sinks(rec, [rr.GrpcSink(self.url)], bp)
-                rec.send_chunks(RrdReader(str(path)).stream())
-                rec.flush(timeout_sec=10.0)
+                if relay is None:
+                    relay = Relay(self.url, app_id="piezo-hil", recording_id=None, blueprint=None)   # runs' app
+                relay.send(("rrd", str(path), run_id, bp))
                 self.forwarded += 1
             except Exception as e:           # the viewer gone: the cases stay on disk, the campaign goes on
                 self.forward_lost = f"{type(e).__name__}: {e}"
-                self.say(f"live view: the case recordings no longer go to {self.url} ({self.forward_lost})")
-            finally:
-                disconnect(rec)
+        if relay is not None:
+            last = relay.end(self._forward_wait_s)
+            if last.startswith("done "):
+                self.forwarded = int(last.split()[2])
+            elif self.forward_lost is None:
+                self.forward_lost = last[5:] if last.startswith("lost ") else "the relay did not finish in time"
+        if self.forward_lost is not None and self.forward_lost != "not asked for":
+            self.say(f"live view: the case recordings no longer go to {self.url} ({self.forward_lost})")
 
     def close(self, wait_s: float = 10.0) -> dict:
+        self._forward_wait_s = wait_s
         try:
             self.forward.put(None, timeout=wait_s)
         except queue.Full:

@@ -1,43 +1,42 @@
 """A run's recording streamed to a viewer while it runs (``hil run --connect/--serve``).
 
 The recording's calls (log, send_columns, set_time, the recording's name) go to run.rrd
-as always and, through a bounded queue, to a second recording stream with the same
-recording id, on a thread of its own, whose sink is rerun's gRPC client to ``url``
-(a viewer, or the proxy ``hil run --serve`` starts). It runs wherever the records are
-written: between periods on the lock-step clock, in the records writer process on the
-real-time one, never in the control loop.
+as always and, through a bounded queue, to a thread of their own that passes them on to
+the relay (hil.records.relay): a process of its own, the only one that holds a gRPC
+connection to ``url`` (a viewer, or the proxy ``hil run --serve`` starts). The queue is
+fed wherever the records are written: between periods on the lock-step clock, in the
+records writer process on the real-time one, never in the control loop.
 
-Decisions (rerun 0.41's gRPC sink, measured: setting it blocks 5 s while it cannot
-connect, and a flush raises "gRPC has been unable to connect for 6s"):
+Decisions:
 - nothing the run does waits for the viewer: the queue is put to without blocking, and
-  a full queue (a viewer slower than the run, a receiver that stops reading) drops the
-  newest calls and counts them; the thread does the connecting and the sending;
-- a viewer that cannot be reached, or is lost, ends the live stream for the rest of the
-  run, with one line that says so; run.rrd and the run are not touched;
+  a full queue (a viewer slower than the run, a relay that waits for its viewer) drops
+  the newest calls and counts them;
+- the gRPC client lives in the relay, not here: rerun 0.41's client waits for a viewer
+  that stopped reading without a time limit when it is disconnected, replaced or at the
+  interpreter's exit, and no call bounds that wait (measured; relay module doc). The
+  run ends the relay, so the run's process ends whatever the viewer does;
+- a viewer that cannot be reached, that never answers, or that stops taking data for the
+  relay's ``STALL_S`` ends the live stream for the rest of the run, with one line that
+  says so; run.rrd and the run are not touched;
+- the relay runs at the niceness of the process that feeds it (the run's on the
+  lock-step clock, the writer's +10 on the real-time one), never at SCHED_IDLE
+  (relay._priority);
 - a viewer that connects late to ``--serve``'s proxy gets what the proxy buffered
   (``--serve-memory``), which is rerun's server's own behaviour.
 """
 from __future__ import annotations
 
+import os
 import queue
+import subprocess
 import sys
 import threading
-
-from hil.records import streams
+import time
 
 #: calls held for the viewer: about 25 s of run at one batch of columns a second (with
 #: temperatures, events and markers between)
 QUEUE = 1024
 FORWARDED = ("log", "send_columns", "set_time", "send_recording_name")
-
-
-def disconnect(rec) -> None:
-    """End a live recording stream whatever state its viewer left it in."""
-    if rec is not None:
-        try:
-            rec.disconnect()
-        except Exception:
-            pass
 
 
 def url_problem(url) -> str | None:
@@ -47,17 +46,66 @@ def url_problem(url) -> str | None:
     return f"--connect: {url!r}: expected a viewer's URL, rerun+http://HOST:PORT/proxy"
 
 
-class LiveStream:
-    """The thread that sends a copy of the recording to ``url`` (see module doc)."""
+class Relay:
+    """The relay process (hil.records.relay) for one recording stream to ``url``:
+    ``send(obj)`` passes one frame (blocking: call it from a thread that may wait),
+    ``end(wait_s)`` ends the input and returns the relay's last line."""
 
-    def __init__(self, url: str, *, run_id: str, blueprint, say=None, app_id: str = "piezo-hil"):
+    def __init__(self, url: str, *, app_id: str, recording_id: str, blueprint, wait_s: float = 3.0):
+        from hil.records import relay
+        relay.picklable_descriptors()
+        self._frame = relay.frame
+        here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        env = dict(os.environ, RUST_LOG="off", RERUN_ANALYTICS="0",
+                   PYTHONPATH=os.pathsep.join(x for x in (here, os.environ.get("PYTHONPATH")) if x))
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil.records.relay", "--wait", f"{wait_s:g}"],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        self.send((url, app_id, recording_id, blueprint))
+
+    def send(self, obj) -> None:
+        """Raises OSError (BrokenPipeError) once the relay has ended."""
+        self.proc.stdin.write(self._frame(obj))
+        self.proc.stdin.flush()
+
+    def end(self, wait_s: float) -> str:
+        """Tell the relay to send what it holds within ``wait_s``, wait that long (and a
+        second) for it to end (killed after), and return its last line ('' if it said
+        nothing)."""
+        try:
+            self.send(("end", wait_s))
+        except (OSError, ValueError):
+            pass
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout=wait_s + 1.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            self.proc.stdout.close()
+            return ""
+        out = self.proc.stdout.read()
+        self.proc.stdout.close()
+        lines = out.decode(errors="replace").strip().splitlines()
+        return lines[-1] if lines else ""
+
+
+class LiveStream:
+    """The thread that passes a copy of the recording to the relay for ``url`` (see
+    module doc)."""
+
+    def __init__(self, url: str, *, run_id: str, blueprint, say=None, app_id: str = "piezo-hil",
+                 wait_s: float = 3.0):
         self.url = url
         self.q: queue.Queue = queue.Queue(QUEUE)
         self.dropped = 0
         self.sent = 0
         self.lost: str | None = None
+        self._wait_s = wait_s
+        self._relay: Relay | None = None
         self._say = say or (lambda s: print(f"hil run: {s}", file=sys.stderr, flush=True))
-        streams.streaming()
         self._t = threading.Thread(target=self._main, args=(app_id, run_id, blueprint), name="hil-live", daemon=True)
         self._t.start()
 
@@ -69,45 +117,64 @@ class LiveStream:
         except queue.Full:
             self.dropped += 1
 
+    def _lose(self, why: str) -> None:
+        self.lost = why
+        self._say(f"live view: the stream to {self.url} ended ({why}); the run and its records go on")
+
     def _main(self, app_id: str, run_id: str, blueprint) -> None:
-        import rerun as rr
-        rec = None
+        relay = None
         try:
-            rec = rr.RecordingStream(app_id, recording_id=run_id)
-            streams.set_sinks(rec, [rr.GrpcSink(self.url)], blueprint, app_id)
+            relay = self._relay = Relay(self.url, app_id=app_id, recording_id=run_id, blueprint=blueprint,
+                                        wait_s=self._wait_s)
             while True:
                 call = self.q.get()
                 if call is None:
-                    rec.flush(timeout_sec=5.0)
                     break
-                name, args, kw = call
-                if name == "flush":
-                    rec.flush(timeout_sec=0.0)
-                else:
-                    getattr(rec, name)(*args, **kw)
-                    self.sent += 1
-        except Exception as e:       # the viewer unreachable or gone: the live stream ends, the run goes on
+                relay.send(call)
+                self.sent += call[0] != "flush"
+        except Exception as e:       # the relay gone (its viewer lost, or a call it could not take)
             self.lost = f"{type(e).__name__}: {e}"
-            self._say(f"live view: the stream to {self.url} ended ({self.lost}); the run and its records go on")
-            while True:              # let close() find the end marker
-                try:
-                    if self.q.get_nowait() is None:
-                        break
-                except queue.Empty:
-                    break
         finally:
-            disconnect(rec)
+            self._drain()
+            if relay is not None:
+                last = relay.end(self._wait_s if self.lost is None else 1.0)
+                if last.startswith("lost "):
+                    self.lost = last[5:]
+                elif last.startswith("done "):
+                    self.sent = int(last.split()[1])
+                elif self.lost is None:
+                    self.lost = f"still sending after {self._wait_s:.0f} s at the end of the run"
+            if self.lost is not None:
+                self._lose(self.lost)
 
-    def close(self, wait_s: float = 3.0) -> dict:
-        """End the stream (what is queued is sent first, for up to ``wait_s``); returns
-        what happened: sent, dropped, lost (None: the viewer got everything queued)."""
+    def _drain(self) -> None:
+        if self.lost is None:
+            return
+        while True:              # let close() find the end marker
+            try:
+                if self.q.get_nowait() is None:
+                    break
+            except queue.Empty:
+                break
+
+    def close(self, wait_s: float | None = None) -> dict:
+        """End the stream (what is queued is sent first, for up to ``wait_s``, default the
+        constructor's); returns what happened: sent, dropped, lost (None: the viewer got
+        everything queued)."""
+        wait_s = self._wait_s = self._wait_s if wait_s is None else wait_s
+        t0 = time.monotonic()
         try:
             self.q.put(None, timeout=wait_s)
         except queue.Full:
             pass
-        self._t.join(wait_s)
-        if self._t.is_alive() and self.lost is None:
-            self.lost = f"still sending after {wait_s:.0f} s at the end of the run"
+        self._t.join(max(wait_s - (time.monotonic() - t0), 0.0) + 2.0)
+        if self._t.is_alive():
+            if self.lost is None:
+                self.lost = f"still sending after {wait_s:.0f} s at the end of the run"
+            relay = self._relay
+            if relay is not None:          # the run ends with its relay, whatever it was doing
+                relay.proc.kill()
+                relay.proc.wait()
         if self.dropped:
             self._say(f"live view: {self.dropped} recording call(s) not sent to {self.url} (the viewer fell behind "
                       f"the run; run.rrd has them all)")

@@ -18,12 +18,12 @@ These use rerun's bindings beneath its public calls (pinned to rerun 0.41 in
 pyproject.toml); where they are missing (another rerun), the public calls are used as
 they are, threads and all.
 
-Decision: a process that has streamed to a viewer (``hil run --connect/--serve``, a
-campaign's live view) does not sweep any more. rerun's sweep flushes every dropped
-stream and waits for it without a timeout: a run's close waited forever once a live
-stream whose viewer had stopped reading was among them (tests/test_live.py's stalled
-viewer), and nothing the run does may wait for a viewer. Such a process keeps rerun's
-threads, as before.
+Decision: a process that streams to a viewer does not sweep. rerun's sweep flushes every
+dropped stream and waits for it without a timeout: a run's close waited forever once a
+live stream whose viewer had stopped reading was among them. Since the live stream went
+to a relay process (hil.records.relay), the only such process is the relay, which says
+``streaming()`` first; the runs' and the campaigns' processes hold no gRPC client and
+sweep as any other.
 """
 from __future__ import annotations
 
