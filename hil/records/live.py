@@ -36,6 +36,11 @@ import time
 #: calls held for the viewer: about 25 s of run at one batch of columns a second (with
 #: temperatures, events and markers between)
 QUEUE = 1024
+#: beyond the close's wait, for a relay still starting (a Python with rerun to import: 1 s
+#: here, several on a loaded machine, where a 1 s run's relay was killed before it had
+#: connected and its viewer got nothing). A stalled viewer does not use it: the relay's
+#: own last flush is bounded by the close's wait, and it ends after it.
+START_S = 10.0
 FORWARDED = ("log", "send_columns", "set_time", "send_recording_name")
 
 
@@ -68,9 +73,9 @@ class Relay:
         self.proc.stdin.flush()
 
     def end(self, wait_s: float) -> str:
-        """Tell the relay to send what it holds within ``wait_s``, wait that long (and a
-        second) for it to end (killed after), and return its last line ('' if it said
-        nothing)."""
+        """Tell the relay to send what it holds within ``wait_s``, wait that long and
+        ``START_S`` more for it to end (killed after), and return its last line ('' if it
+        said nothing)."""
         try:
             self.send(("end", wait_s))
         except (OSError, ValueError):
@@ -80,7 +85,7 @@ class Relay:
         except OSError:
             pass
         try:
-            self.proc.wait(timeout=wait_s + 1.0)
+            self.proc.wait(timeout=wait_s + START_S)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
@@ -105,6 +110,7 @@ class LiveStream:
         self.lost: str | None = None
         self._wait_s = wait_s
         self._relay: Relay | None = None
+        self._said = False
         self._say = say or (lambda s: print(f"hil run: {s}", file=sys.stderr, flush=True))
         self._t = threading.Thread(target=self._main, args=(app_id, run_id, blueprint), name="hil-live", daemon=True)
         self._t.start()
@@ -119,6 +125,9 @@ class LiveStream:
 
     def _lose(self, why: str) -> None:
         self.lost = why
+        if self._said:
+            return
+        self._said = True
         self._say(f"live view: the stream to {self.url} ended ({why}); the run and its records go on")
 
     def _main(self, app_id: str, run_id: str, blueprint) -> None:
@@ -167,10 +176,10 @@ class LiveStream:
             self.q.put(None, timeout=wait_s)
         except queue.Full:
             pass
-        self._t.join(max(wait_s - (time.monotonic() - t0), 0.0) + 2.0)
+        self._t.join(max(wait_s - (time.monotonic() - t0), 0.0) + START_S + 2.0)
         if self._t.is_alive():
             if self.lost is None:
-                self.lost = f"still sending after {wait_s:.0f} s at the end of the run"
+                self._lose(f"still sending after {wait_s:.0f} s at the end of the run")
             relay = self._relay
             if relay is not None:          # the run ends with its relay, whatever it was doing
                 relay.proc.kill()
