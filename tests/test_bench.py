@@ -110,9 +110,20 @@ def test_a_recording_cut_inside_a_message_still_reads_up_to_the_cut(paper_run, t
     from hil.records.readback import TruncatedRecordingWarning
     out, _m = paper_run
     full = rrd_series(out / "run.rrd")["/tracking/sensor"]
+    from rerun.chunk import RrdReader
     data = (out / "run.rrd").read_bytes()
     cut = tmp_path / "run.rrd"
-    cut.write_bytes(data[:int(len(data) * keep)])
+    # the cut near ``keep`` where rerun's own reader refuses the file (inside a message);
+    # the file's layout varies with rerun's time-based batching, and a cut at exactly
+    # ``keep`` once read whole (on a boundary): no salvage to test
+    for k in range(int(len(data) * keep), int(len(data) * keep) - 20_000, -997):
+        cut.write_bytes(data[:k])
+        try:
+            RrdReader(str(cut)).stream().to_chunks()
+        except RuntimeError:
+            break
+    else:
+        pytest.fail(f"no cut inside a message within 20 kB before {keep:.0%} of the file")
     with pytest.warns(TruncatedRecordingWarning, match="ends inside a message"):
         t, y = rrd_series(cut)["/tracking/sensor"]
     assert 0 < len(t) <= len(full[0])
