@@ -319,6 +319,7 @@ def test_on_the_real_time_clock_the_viewer_gets_the_run_while_it_runs(tmp_path):
                 if t.size and run_proc.poll() is None:
                     seen = max(seen, float(t[-1]))
                     if seen >= 2.0:
+                        policies = _relay_policies(run_proc.pid)
                         break
     finally:
         run_proc.send_signal(signal.SIGINT)      # seen (or given up): the run need not go on
@@ -330,6 +331,88 @@ def test_on_the_real_time_clock_the_viewer_gets_the_run_while_it_runs(tmp_path):
         stop(proc)
     assert run_proc.returncode in (0, 3, 130), err
     assert seen >= 2.0, f"the viewer had {seen:.1f} s of the run before it ended"
+    from hil.records.process import can_leave_idle
+    if can_leave_idle():       # the records writer's relay, every thread of it, idle while the run runs
+        assert policies and set(policies) == {os.SCHED_IDLE}, policies
+
+
+def _relay_policies(root: int) -> list[int]:
+    """The scheduling policy of every thread of every relay process under ``root``."""
+    kids: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        try:
+            ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
+            kids.setdefault(ppid, []).append(int(d))
+        except (OSError, ValueError, IndexError):
+            pass               # not a process, or one that has just ended
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        todo += kids.get(pid, [])
+        try:
+            if b"hil.records.relay" not in open(f"/proc/{pid}/cmdline", "rb").read():
+                continue
+            out += [os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")]
+        except OSError:
+            pass
+    return out
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+@pytest.mark.parametrize("idle", [True, False])
+def test_the_real_time_writer_s_relay_idles_until_the_recording_closes(tmp_path, idle):
+    """A relay started idle (the real-time records writer's) has every thread at
+    SCHED_IDLE while the recording is written and every thread at SCHED_OTHER, at its
+    niceness, before the recording's close hands it the rest; the viewer gets it all. Not
+    idle (the lock-step clock's): SCHED_OTHER throughout."""
+    from hil.records import live as L
+    from hil.records.process import can_leave_idle
+    from hil.records.recording import RerunRecorder
+    if idle and not can_leave_idle():
+        pytest.skip("this process may not take a child back from SCHED_IDLE (no root, no RLIMIT_NICE)")
+    port = free_ports(1)
+    proc, got = receiver(tmp_path, port)
+    seen = {}
+    lift = L.Relay.lift
+
+    def spy(relay):                   # the first lift (close's; the live thread's own comes after)
+        seen.setdefault("before", _threads(relay.proc.pid))
+        lift(relay)
+        seen.setdefault("after", _threads(relay.proc.pid))
+    L.Relay.lift = spy
+    try:
+        rec = RerunRecorder(tmp_path / "run.rrd", run_id="idle", closed_loop=True, observer=False,
+                            live=f"rerun+http://127.0.0.1:{port}/proxy", live_idle=idle)
+        live = rec._live
+        t = np.arange(2500) / 2500
+        rec.columns(t, {"tracking/sensor": np.sin(t)})
+        _poll(lambda: live._relay is not None and len(_threads(live._relay.proc.pid)) >= 3, 60,
+              "the relay never started rerun's threads")
+        during = _threads(live._relay.proc.pid)
+        rec.close()
+    finally:
+        L.Relay.lift = lift
+        stop(proc)
+    want = os.SCHED_IDLE if idle else os.SCHED_OTHER
+    assert set(during.values()) == {want}, during
+    if idle:
+        assert set(seen["before"].values()) == {os.SCHED_IDLE} and set(seen["after"].values()) == {os.SCHED_OTHER}, seen
+    assert rec._live.lost is None and rec._live.dropped == 0, (rec._live.lost, rec._live.dropped)
+    mine, theirs = (rrd_series(f, ["/tracking/sensor"])["/tracking/sensor"] for f in (tmp_path / "run.rrd", got))
+    assert len(mine[0]) == 2500
+    np.testing.assert_array_equal(theirs[0], mine[0])
+    np.testing.assert_array_equal(theirs[1], mine[1])
+
+
+def _threads(pid: int) -> dict[int, int]:
+    """Each thread of ``pid``: its scheduling policy."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(tid)] = os.sched_getscheduler(int(tid))
+        except OSError:
+            pass              # a thread that has just ended
+    return out
 
 
 def _progress(run_dir) -> int:

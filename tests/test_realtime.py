@@ -376,7 +376,7 @@ def test_the_writer_runs_idle_until_its_frame_ring_fills_and_then_catches_up(mon
     threads = []
     monkeypatch.setattr(os, "sched_setscheduler",
                         lambda pid, policy, param: calls.append(policy) if pid == 0 else threads.append((pid, policy)))
-    monkeypatch.setattr(W._Backlog, "_can_return", staticmethod(lambda: True))
+    monkeypatch.setattr(W, "can_leave_idle", lambda: True)
 
     class Ring:
         capacity = 1024
@@ -393,7 +393,7 @@ def test_the_writer_runs_idle_until_its_frame_ring_fills_and_then_catches_up(mon
     assert {pid for pid, _ in threads} == tids and [p for pid, p in threads if pid == min(tids)] == calls
     b.release()                                           # the run is over: back to normal to finish
     assert not b.idle and calls[-1] == os.SCHED_OTHER
-    monkeypatch.setattr(W._Backlog, "_can_return", staticmethod(lambda: False))
+    monkeypatch.setattr(W, "can_leave_idle", lambda: False)
     calls.clear()
     assert not W._Backlog(ring).ok and calls == []        # never idle if it could not come back
 

@@ -18,9 +18,16 @@ Decisions:
 - a viewer that cannot be reached, that never answers, or that stops taking data for the
   relay's ``STALL_S`` ends the live stream for the rest of the run, with one line that
   says so; run.rrd and the run are not touched;
-- the relay runs at the niceness of the process that feeds it (the run's on the
-  lock-step clock, the writer's +10 on the real-time one), never at SCHED_IDLE
-  (relay._priority);
+- the relay runs at SCHED_OTHER at the niceness of the process that feeds it (the run's
+  on the lock-step clock, where the run waits for nobody), except the real-time records
+  writer's relay: SCHED_IDLE while the run runs, so that it takes only CPU time the bench
+  and the node leave, and SCHED_OTHER (the writer's +10) from the recording's close on,
+  so that what it holds reaches the viewer within the close's wait. At SCHED_OTHER nice
+  +10 throughout, the relay cost a real-time run under normal scheduling 1.60x the
+  misses without a viewer (bench_realtime, 4 rounds); idle until the close, 1.03x and
+  1.02x (two runs; 0.88x and 0.65x under SCHED_FIFO). Where the
+  process may not take a child back from SCHED_IDLE (no root, no RLIMIT_NICE for it:
+  process.can_leave_idle) the relay stays at SCHED_OTHER;
 - a viewer that connects late to ``--serve``'s proxy gets what the proxy buffered
   (``--serve-memory``), which is rerun's server's own behaviour.
 """
@@ -56,16 +63,38 @@ class Relay:
     ``send(obj)`` passes one frame (blocking: call it from a thread that may wait),
     ``end(wait_s)`` ends the input and returns the relay's last line."""
 
-    def __init__(self, url: str, *, app_id: str, recording_id: str, blueprint, wait_s: float = 3.0):
+    def __init__(self, url: str, *, app_id: str, recording_id: str | None, blueprint, wait_s: float = 3.0,
+                 idle: bool = False):
+        """``recording_id`` None: only finished recordings (``("rrd", ...)`` frames) go
+        through; ``idle``: the relay starts at SCHED_IDLE (``lift`` ends it)."""
         from hil.records import relay
         relay.picklable_descriptors()
         self._frame = relay.frame
+        self.idle = idle
         here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env = dict(os.environ, RUST_LOG="off", RERUN_ANALYTICS="0",
                    PYTHONPATH=os.pathsep.join(x for x in (here, os.environ.get("PYTHONPATH")) if x))
-        self.proc = subprocess.Popen([sys.executable, "-m", "hil.records.relay", "--wait", f"{wait_s:g}"],
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil.records.relay", "--wait", f"{wait_s:g}"]
+                                     + (["--idle"] if idle else []),
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         self.send((url, app_id, recording_id, blueprint))
+
+    def lift(self) -> None:
+        """Every thread of an idle relay to SCHED_OTHER (its niceness unchanged). A policy
+        is a thread's own: rerun's threads in the relay are set one by one, and threads
+        they start later inherit theirs."""
+        if not self.idle:
+            return
+        self.idle = False
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{self.proc.pid}/task")]
+        except OSError:
+            tids = [self.proc.pid]
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass          # a thread that has just ended, or the relay itself
 
     def send(self, obj) -> None:
         """Raises OSError (BrokenPipeError) once the relay has ended."""
@@ -102,8 +131,13 @@ class LiveStream:
     module doc)."""
 
     def __init__(self, url: str, *, run_id: str, blueprint, say=None, app_id: str = "piezo-hil",
-                 wait_s: float = 3.0):
+                 wait_s: float = 3.0, idle: bool = False):
+        """``idle``: the relay at SCHED_IDLE until ``close`` (module doc), where the
+        process can take it back."""
+        from hil.records.process import can_leave_idle
         self.url = url
+        self._idle = idle and can_leave_idle()
+        self._closing = False
         self.q: queue.Queue = queue.Queue(QUEUE)
         self.dropped = 0
         self.sent = 0
@@ -134,7 +168,9 @@ class LiveStream:
         relay = None
         try:
             relay = self._relay = Relay(self.url, app_id=app_id, recording_id=run_id, blueprint=blueprint,
-                                        wait_s=self._wait_s)
+                                        wait_s=self._wait_s, idle=self._idle)
+            if self._closing:      # close() came while the relay started: it may not have seen it
+                relay.lift()
             while True:
                 call = self.q.get()
                 if call is None:
@@ -146,6 +182,7 @@ class LiveStream:
         finally:
             self._drain()
             if relay is not None:
+                relay.lift()
                 last = relay.end(self._wait_s if self.lost is None else 1.0)
                 if last.startswith("lost "):
                     self.lost = last[5:]
@@ -172,6 +209,9 @@ class LiveStream:
         everything queued)."""
         wait_s = self._wait_s = self._wait_s if wait_s is None else wait_s
         t0 = time.monotonic()
+        self._closing = True
+        if self._relay is not None:
+            self._relay.lift()     # the run is over: what the relay holds goes now
         try:
             self.q.put(None, timeout=wait_s)
         except queue.Full:

@@ -176,6 +176,22 @@ def writer_env(environ) -> dict:
     return env
 
 
+def can_leave_idle() -> bool:
+    """Whether this process may put itself (or a child) at SCHED_IDLE and take it back to
+    SCHED_OTHER at its nice value: that needs root or an RLIMIT_NICE that allows that nice
+    value; without it the writer never goes idle (it could not come back to catch up), nor
+    does the live view's relay (hil.records.live)."""
+    if not hasattr(os, "SCHED_IDLE"):
+        return False
+    if os.geteuid() == 0:
+        return True
+    try:
+        import resource
+        return resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20 - os.getpriority(os.PRIO_PROCESS, 0)
+    except (ImportError, OSError, AttributeError):
+        return False
+
+
 class _Backlog:
     """The writer's scheduling: SCHED_IDLE (Linux) while the frame ring is less than half
     full, so it runs only on CPU time the bench and the node leave; normal (nice +10) from
@@ -187,20 +203,7 @@ class _Backlog:
     def __init__(self, ring: FrameRing):
         self.ring = ring
         self.idle = False
-        self.ok = hasattr(os, "SCHED_IDLE") and self._can_return() and self._set(True)
-
-    @staticmethod
-    def _can_return() -> bool:
-        """Leaving SCHED_IDLE for SCHED_OTHER at its nice value needs root or an RLIMIT_NICE
-        that allows that nice value; without it the writer never goes idle (it could not
-        come back to catch up)."""
-        if os.geteuid() == 0:
-            return True
-        try:
-            import resource
-            return resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20 - os.getpriority(os.PRIO_PROCESS, 0)
-        except (ImportError, OSError, AttributeError):
-            return False
+        self.ok = can_leave_idle() and self._set(True)
 
     def _set(self, idle: bool) -> bool:
         """Every thread of the writer (rerun writes from threads of its own, started before
@@ -315,7 +318,7 @@ def _writer_main(fd: int) -> None:
         def take_items():
             for b in items.take():
                 writer.apply(pickle.loads(b))
-        writer = RecordWriter(Path(out), trace, **kw)
+        writer = RecordWriter(Path(out), trace, **kw, live_idle=True)   # the writer's relay idles (live.py)
         writer.ready()
         from hil.records.salvage import RunLock
         RunLock(Path(out))     # the run's lock, shared with the bench, for as long as this process lives

@@ -156,9 +156,10 @@ class RerunRecorder:
     def __init__(self, path: Path, *, run_id: str, closed_loop: bool, observer: bool,
                  thresholds=(-0.5, -0.6), strict: bool = False, ranges: dict | None = None, name: str | None = None,
                  timing: bool = False, zoom: tuple | None = None, live: str | None = None,
-                 live_decimate: int = 1):
+                 live_decimate: int = 1, live_idle: bool = False):
         """``live``: a rerun+http URL that also gets the recording as it is written
-        (hil.records.live; run.rrd is the same either way)."""
+        (hil.records.live; run.rrd is the same either way); ``live_idle``: its relay at
+        SCHED_IDLE until the recording closes (the real-time clock's records writer)."""
         import pyarrow as pa
         import rerun as rr
         self.rr, self._pa = rr, pa
@@ -176,7 +177,7 @@ class RerunRecorder:
         streams.save(self.rec, self.path, bp)
         if live:
             from hil.records.live import LiveStream, Tee
-            self._live = LiveStream(live, run_id=run_id, blueprint=bp)
+            self._live = LiveStream(live, run_id=run_id, blueprint=bp, idle=live_idle)
             self.rec = Tee(self.rec, self._live)
         if name:
             self.rec.send_recording_name(name)   # the viewer lists the run by it

@@ -129,18 +129,20 @@ def _watch(rec, done: threading.Event) -> None:
         done.wait(0.5)
 
 
-def _priority() -> None:
-    """SCHED_OTHER, at the niceness of the process that started the relay (the run's on the
-    lock-step clock, the records writer's +10 on the real-time one), for every thread to
-    come. Not SCHED_IDLE, which a child keeps from the writer's thread that started it
-    (the writer is at SCHED_IDLE while it has no backlog): on a loaded machine such a
-    relay fell behind, was killed at the run's end holding its last chunks, and the
-    viewer got nothing (seen under the test suite); nor a niceness of its own: at +10
-    beside a lock-step run on a loaded machine it fell so far behind that a viewer
-    connecting late to ``--serve`` got the run's first seconds, not its newest."""
+def _priority(idle: bool) -> None:
+    """``idle``: SCHED_IDLE, until the process that started the relay lifts it
+    (live.Relay.lift, at the recording's close); else SCHED_OTHER, at the niceness of the
+    process that started the relay (the run's on the lock-step clock), for every thread to
+    come. Not the policy a child keeps from the thread that started it (the real-time
+    writer's, SCHED_IDLE or not as its backlog goes): a relay that kept SCHED_IDLE to the
+    end fell behind on a loaded machine, was killed at the run's end holding its last
+    chunks, and the viewer got nothing (seen under the test suite); nor a niceness of its
+    own: at +10 beside a lock-step run on a loaded machine it fell so far behind that a
+    viewer connecting late to ``--serve`` got the run's first seconds, not its newest."""
     try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        policy = os.SCHED_IDLE if idle else os.SCHED_OTHER
+        if os.sched_getscheduler(0) != policy:
+            os.sched_setscheduler(0, policy, os.sched_param(0))
     except (AttributeError, OSError):
         pass
 
@@ -149,9 +151,10 @@ def main(argv=None) -> None:
     import argparse
     ap = argparse.ArgumentParser(prog="python -m hil.records.relay", description=__doc__.splitlines()[0])
     ap.add_argument("--wait", type=float, default=3.0, help="seconds to send what is held at the end")
+    ap.add_argument("--idle", action="store_true", help="start at SCHED_IDLE (the parent lifts it)")
     a = ap.parse_args(argv)
     os.environ.setdefault("RUST_LOG", "off")
-    _priority()
+    _priority(a.idle)
     inp = sys.stdin.buffer
     head = read_frame(inp)
     if head is None:
@@ -191,7 +194,12 @@ def main(argv=None) -> None:
                 one = rr.RecordingStream(app_id, recording_id=rid)
                 streams.set_sinks(one, [rr.GrpcSink(url)], bp, app_id)
                 one.send_chunks(RrdReader(str(path)).stream())
-                one.flush(timeout_sec=10.0)
+                try:
+                    one.flush(timeout_sec=STALL_S)
+                except Exception:
+                    _say(f"lost the viewer did not take {'/'.join(str(path).split(os.sep)[-2:])} (a finished recording) "
+                         f"within {STALL_S:g} s (hung, stopped, or a link too slow)")
+                    os._exit(0)
                 one.disconnect()         # all taken: ends at once
                 files += 1
             else:

@@ -37,7 +37,7 @@ class RecordWriter:
                  reference: np.ndarray | None, ranges: dict, log_format: str, strict: bool, clock: str,
                  thresholds=(-0.5, -0.6), blf: str = "fast", zoom: tuple | None = None,
                  started: float | None = None, running: dict | None = None, live: str | None = None,
-                 live_decimate: int = 1):
+                 live_decimate: int = 1, live_idle: bool = False):
         """``running``: the run's metrics.json while it runs (status running); with each
         chunk it is rewritten with ``progress`` (see ``samples``)."""
         self.out = Path(out)
@@ -49,7 +49,7 @@ class RecordWriter:
         self.rec = RerunRecorder(self.out / "run.rrd", run_id=run_id, name=name, closed_loop=closed,
                                  observer=observer, strict=strict, ranges=ranges, timing=clock == "realtime",
                                  thresholds=thresholds, zoom=zoom, live=live,
-                                 live_decimate=live_decimate)
+                                 live_decimate=live_decimate, live_idle=live_idle)
         self.buslog = BusLog(self.out / f"bus.{log_format}", blf=blf, started=started)
         self.flushed = 0
 
