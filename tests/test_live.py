@@ -301,8 +301,10 @@ def test_a_campaign_streams_its_progress_tables_and_each_case(tmp_path):
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_on_the_real_time_clock_the_viewer_gets_the_run_while_it_runs(tmp_path):
     # issue 27: data arrives during the run at the records' cadence, not only at its end:
-    # the receiver's file holds the run's first seconds while the run is still running
-    # (a 60 s run, stopped with Ctrl-C once they are there: a loaded machine has time)
+    # the receiver's file holds the run's first seconds while the run is still running,
+    # its records not yet at 50 s of its 60 (stopped with Ctrl-C once they are there: a
+    # loaded machine has time). Under the test suite this is a loaded machine: a relay
+    # left at SCHED_IDLE gave its viewer nothing until the run's close.
     port = free_ports(1)
     proc, got = receiver(tmp_path, port)
     run_proc = subprocess.Popen([sys.executable, "-m", "hil", "run", "--realtime", "--reference", "sine:10:1:6",
@@ -319,7 +321,7 @@ def test_on_the_real_time_clock_the_viewer_gets_the_run_while_it_runs(tmp_path):
                 if t.size and run_proc.poll() is None:
                     seen = max(seen, float(t[-1]))
                     if seen >= 2.0:
-                        policies = _relay_policies(run_proc.pid)
+                        recorded = _progress(tmp_path / "run")
                         break
     finally:
         run_proc.send_signal(signal.SIGINT)      # seen (or given up): the run need not go on
@@ -331,31 +333,7 @@ def test_on_the_real_time_clock_the_viewer_gets_the_run_while_it_runs(tmp_path):
         stop(proc)
     assert run_proc.returncode in (0, 3, 130), err
     assert seen >= 2.0, f"the viewer had {seen:.1f} s of the run before it ended"
-    from hil.records.process import can_leave_idle
-    if can_leave_idle():       # the records writer's relay, every thread of it, idle while the run runs
-        assert policies and set(policies) == {os.SCHED_IDLE}, policies
-
-
-def _relay_policies(root: int) -> list[int]:
-    """The scheduling policy of every thread of every relay process under ``root``."""
-    kids: dict[int, list[int]] = {}
-    for d in os.listdir("/proc"):
-        try:
-            ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
-            kids.setdefault(ppid, []).append(int(d))
-        except (OSError, ValueError, IndexError):
-            pass               # not a process, or one that has just ended
-    out, todo = [], [root]
-    while todo:
-        pid = todo.pop()
-        todo += kids.get(pid, [])
-        try:
-            if b"hil.records.relay" not in open(f"/proc/{pid}/cmdline", "rb").read():
-                continue
-            out += [os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")]
-        except OSError:
-            pass
-    return out
+    assert recorded < 50 * 2500, f"the viewer's first 2 s came once the run had recorded {recorded} samples"
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
@@ -375,9 +353,9 @@ def test_the_real_time_writer_s_relay_idles_until_the_recording_closes(tmp_path,
     seen = {}
     lift = L.Relay.lift
 
-    def spy(relay):                   # the first lift (close's; the live thread's own comes after)
+    def spy(relay, final=False):      # the first lift (close's, or an overdue call's before it)
         seen.setdefault("before", _threads(relay.proc.pid))
-        lift(relay)
+        lift(relay, final)
         seen.setdefault("after", _threads(relay.proc.pid))
     L.Relay.lift = spy
     try:
@@ -402,6 +380,63 @@ def test_the_real_time_writer_s_relay_idles_until_the_recording_closes(tmp_path,
     assert len(mine[0]) == 2500
     np.testing.assert_array_equal(theirs[0], mine[0])
     np.testing.assert_array_equal(theirs[1], mine[1])
+
+
+@pytest.mark.parametrize("idle", [True, False])
+def test_an_idle_relay_is_lifted_when_a_call_has_waited_and_rests_once_caught_up(monkeypatch, idle):
+    """The real-time writer's relay (idle) leaves SCHED_IDLE once a call has waited more
+    than OVERDUE_S for it, goes back once the queue is empty, and is lifted for good at the
+    close; a relay not started idle is never rested. On an injected clock, with a relay
+    whose ``send`` blocks until let go (a relay that gets no CPU time)."""
+    import threading
+
+    from hil.records import live as L
+    clock = [100.0]
+    monkeypatch.setattr(L, "_now", lambda: clock[0])
+    monkeypatch.setattr("hil.records.process.can_leave_idle", lambda: True)
+    events, sending, gate, rested = [], threading.Event(), threading.Event(), threading.Event()
+
+    class Starved:
+        def __init__(self, url, *, app_id, recording_id, blueprint, wait_s, idle):
+            self.idle, self.final, self.got = idle, False, []
+
+        def send(self, call):
+            sending.set()
+            assert gate.wait(30)
+            self.got.append(call)
+
+        def lift(self, final=False):
+            events.append(("lift", final))
+            self.idle, self.final = False, self.final or final
+
+        def rest(self):
+            assert not self.final, "rested after the close"
+            events.append(("rest",))
+            self.idle = True
+            rested.set()
+
+        def end(self, wait_s):
+            return f"done {len(self.got)} 0"
+    monkeypatch.setattr(L, "Relay", Starved)
+    live = L.LiveStream("rerun+http://127.0.0.1:1/proxy", run_id="r", blueprint=None, idle=idle)
+    calls = [("log", (x,), {}) for x in "abcd"]
+    live.put(calls[0])                  # t = 100 s: taken and sent; the relay gets no CPU
+    assert sending.wait(30)
+    clock[0] = 100.0 + L.OVERDUE_S - 0.1
+    live.put(calls[1])
+    assert events == []                 # waited less than OVERDUE_S: left idle
+    clock[0] = 100.0 + L.OVERDUE_S + 0.1
+    live.put(calls[2])
+    assert events == ([("lift", False)] if idle else [])
+    gate.set()                          # the relay catches up: the queue empties
+    if idle:
+        assert rested.wait(30)
+        assert events == [("lift", False), ("rest",)]
+    live.put(calls[3])
+    summary = live.close()
+    assert summary["lost"] is None and live._relay.got == calls, summary
+    assert events[-1] == ("lift", True) and ("rest",) not in events[events.index(("lift", True)):]
+    assert ("rest",) in events if idle else ("rest",) not in events
 
 
 def _threads(pid: int) -> dict[int, int]:

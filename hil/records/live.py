@@ -20,14 +20,19 @@ Decisions:
   says so; run.rrd and the run are not touched;
 - the relay runs at SCHED_OTHER at the niceness of the process that feeds it (the run's
   on the lock-step clock, where the run waits for nobody), except the real-time records
-  writer's relay: SCHED_IDLE while the run runs, so that it takes only CPU time the bench
-  and the node leave, and SCHED_OTHER (the writer's +10) from the recording's close on,
-  so that what it holds reaches the viewer within the close's wait. At SCHED_OTHER nice
-  +10 throughout, the relay cost a real-time run under normal scheduling 1.60x the
-  misses without a viewer (bench_realtime, 4 rounds); idle until the close, 1.03x and
-  1.02x (two runs; 0.88x and 0.65x under SCHED_FIFO). Where the
-  process may not take a child back from SCHED_IDLE (no root, no RLIMIT_NICE for it:
-  process.can_leave_idle) the relay stays at SCHED_OTHER;
+  writer's relay, which is scheduled as the writer itself is (process._Backlog): at
+  SCHED_IDLE, taking only CPU time the bench and the node leave, while it keeps up; at
+  SCHED_OTHER (the writer's +10) once a call has waited ``OVERDUE_S`` for it, until the
+  queue is empty again, so that on a machine with no idle time the viewer still gets the
+  run as it runs (at SCHED_IDLE to the end, a relay beside two busy loops had not even
+  imported rerun 20 s into a run, and its viewer got the run only at its end); and at
+  SCHED_OTHER from the recording's close on, so that what it holds reaches the viewer
+  within the close's wait. At SCHED_OTHER nice +10 throughout, the relay cost a
+  real-time run under normal scheduling 1.60x the misses without a viewer
+  (bench_realtime, 4 rounds); idle until the close, 1.03x and 1.02x (two runs; 0.88x
+  and 0.65x under SCHED_FIFO). Where the process may not take a child back from
+  SCHED_IDLE (no root, no RLIMIT_NICE for it: process.can_leave_idle) the relay stays at
+  SCHED_OTHER;
 - a viewer that connects late to ``--serve``'s proxy gets what the proxy buffered
   (``--serve-memory``), which is rerun's server's own behaviour.
 """
@@ -48,6 +53,10 @@ QUEUE = 1024
 #: connected and its viewer got nothing). A stalled viewer does not use it: the relay's
 #: own last flush is bounded by the close's wait, and it ends after it.
 START_S = 10.0
+#: a call waited this long (wall seconds) for an idle relay: the relay leaves SCHED_IDLE
+#: until it has caught up (the records writer's own OVERDUE_S)
+OVERDUE_S = 0.8
+_now = time.monotonic
 FORWARDED = ("log", "send_columns", "set_time", "send_recording_name")
 
 
@@ -71,6 +80,8 @@ class Relay:
         relay.picklable_descriptors()
         self._frame = relay.frame
         self.idle = idle
+        self.final = False
+        self._policy_lock = threading.Lock()
         here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env = dict(os.environ, RUST_LOG="off", RERUN_ANALYTICS="0",
                    PYTHONPATH=os.pathsep.join(x for x in (here, os.environ.get("PYTHONPATH")) if x))
@@ -79,20 +90,32 @@ class Relay:
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         self.send((url, app_id, recording_id, blueprint))
 
-    def lift(self) -> None:
-        """Every thread of an idle relay to SCHED_OTHER (its niceness unchanged). A policy
-        is a thread's own: rerun's threads in the relay are set one by one, and threads
-        they start later inherit theirs."""
-        if not self.idle:
-            return
-        self.idle = False
+    def lift(self, final: bool = False) -> None:
+        """Every thread of an idle relay to SCHED_OTHER (its niceness unchanged); ``final``:
+        for good (the recording's close), ``rest`` does nothing after it."""
+        with self._policy_lock:
+            self.final = self.final or final
+            if self.idle:
+                self._set(os.SCHED_OTHER)
+                self.idle = False
+
+    def rest(self) -> None:
+        """Every thread of the relay back to SCHED_IDLE (unless lifted for good)."""
+        with self._policy_lock:
+            if not self.idle and not self.final:
+                self._set(os.SCHED_IDLE)
+                self.idle = True
+
+    def _set(self, policy: int) -> None:
+        """A policy is a thread's own: rerun's threads in the relay are set one by one, and
+        threads they start later inherit theirs."""
         try:
             tids = [int(t) for t in os.listdir(f"/proc/{self.proc.pid}/task")]
         except OSError:
             tids = [self.proc.pid]
         for tid in tids:
             try:
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                os.sched_setscheduler(tid, policy, os.sched_param(0))
             except OSError:
                 pass          # a thread that has just ended, or the relay itself
 
@@ -138,6 +161,7 @@ class LiveStream:
         self.url = url
         self._idle = idle and can_leave_idle()
         self._closing = False
+        self._waiting_since: float | None = None    # the put time of the call being sent
         self.q: queue.Queue = queue.Queue(QUEUE)
         self.dropped = 0
         self.sent = 0
@@ -152,10 +176,14 @@ class LiveStream:
     def put(self, call: tuple) -> None:
         if self.lost is not None:
             return
+        now = _now()
         try:
-            self.q.put_nowait(call)
+            self.q.put_nowait((now, call))
         except queue.Full:
             self.dropped += 1
+        relay, since = self._relay, self._waiting_since
+        if self._idle and relay is not None and relay.idle and since is not None and now - since > OVERDUE_S:
+            relay.lift()                  # overdue: the relay's turn until it has caught up (module doc)
 
     def _lose(self, why: str) -> None:
         self.lost = why
@@ -170,19 +198,24 @@ class LiveStream:
             relay = self._relay = Relay(self.url, app_id=app_id, recording_id=run_id, blueprint=blueprint,
                                         wait_s=self._wait_s, idle=self._idle)
             if self._closing:      # close() came while the relay started: it may not have seen it
-                relay.lift()
+                relay.lift(final=True)
             while True:
-                call = self.q.get()
-                if call is None:
+                item = self.q.get()
+                if item is None:
                     break
+                self._waiting_since, call = item
                 relay.send(call)
                 self.sent += call[0] != "flush"
+                if self.q.empty():
+                    self._waiting_since = None
+                    if self._idle and not relay.idle:
+                        relay.rest()       # caught up: back to CPU time nobody else wants
         except Exception as e:       # the relay gone (its viewer lost, or a call it could not take)
             self.lost = f"{type(e).__name__}: {e}"
         finally:
             self._drain()
             if relay is not None:
-                relay.lift()
+                relay.lift(final=True)
                 last = relay.end(self._wait_s if self.lost is None else 1.0)
                 if last.startswith("lost "):
                     self.lost = last[5:]
@@ -211,7 +244,7 @@ class LiveStream:
         t0 = time.monotonic()
         self._closing = True
         if self._relay is not None:
-            self._relay.lift()     # the run is over: what the relay holds goes now
+            self._relay.lift(final=True)     # the run is over: what the relay holds goes now
         try:
             self.q.put(None, timeout=wait_s)
         except queue.Full:
