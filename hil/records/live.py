@@ -155,8 +155,8 @@ class LiveStream:
 
     def __init__(self, url: str, *, run_id: str, blueprint, say=None, app_id: str = "piezo-hil",
                  wait_s: float = 3.0, idle: bool = False):
-        """``idle``: the relay at SCHED_IDLE until ``close`` (module doc), where the
-        process can take it back."""
+        """``idle``: the relay at SCHED_IDLE while it keeps up, lifted when a call is
+        overdue and at ``close`` (module doc), where the process can take it back."""
         from hil.records.process import can_leave_idle
         self.url = url
         self._idle = idle and can_leave_idle()

@@ -159,7 +159,7 @@ class RerunRecorder:
                  live_decimate: int = 1, live_idle: bool = False):
         """``live``: a rerun+http URL that also gets the recording as it is written
         (hil.records.live; run.rrd is the same either way); ``live_idle``: its relay at
-        SCHED_IDLE until the recording closes (the real-time clock's records writer)."""
+        SCHED_IDLE while it keeps up (the real-time clock's records writer; live.py)."""
         import pyarrow as pa
         import rerun as rr
         self.rr, self._pa = rr, pa

@@ -131,7 +131,7 @@ def _watch(rec, done: threading.Event) -> None:
 
 def _priority(idle: bool) -> None:
     """``idle``: SCHED_IDLE, until the process that started the relay lifts it
-    (live.Relay.lift, at the recording's close); else SCHED_OTHER, at the niceness of the
+    (live.Relay.lift: a call overdue, or the recording's close); else SCHED_OTHER, at the niceness of the
     process that started the relay (the run's on the lock-step clock), for every thread to
     come. Not the policy a child keeps from the thread that started it (the real-time
     writer's, SCHED_IDLE or not as its backlog goes): a relay that kept SCHED_IDLE to the
