@@ -107,17 +107,8 @@ class Relay:
                 self.idle = True
 
     def _set(self, policy: int) -> None:
-        """A policy is a thread's own: rerun's threads in the relay are set one by one, and
-        threads they start later inherit theirs."""
-        try:
-            tids = [int(t) for t in os.listdir(f"/proc/{self.proc.pid}/task")]
-        except OSError:
-            tids = [self.proc.pid]
-        for tid in tids:
-            try:
-                os.sched_setscheduler(tid, policy, os.sched_param(0))
-            except OSError:
-                pass          # a thread that has just ended, or the relay itself
+        from hil.records.process import schedule_threads
+        schedule_threads(self.proc.pid, policy)    # rerun's threads in the relay, one by one
 
     def send(self, obj) -> None:
         """Raises OSError (BrokenPipeError) once the relay has ended."""

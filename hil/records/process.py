@@ -192,6 +192,21 @@ def can_leave_idle() -> bool:
         return False
 
 
+def schedule_threads(pid, policy: int) -> None:
+    """``policy`` for every thread of process ``pid`` ("self": this one). A policy is a
+    thread's own (one set with pid 0 is the calling thread's only); threads started later
+    inherit their creator's."""
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        tids = [0 if pid == "self" else pid]
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, policy, os.sched_param(0))
+        except OSError:
+            pass          # a thread that has just ended
+
+
 class _Backlog:
     """The writer's scheduling: SCHED_IDLE (Linux) while the frame ring is less than half
     full, so it runs only on CPU time the bench and the node leave; normal (nice +10) from
@@ -210,18 +225,10 @@ class _Backlog:
         this; a policy set with pid 0 is the calling thread's only)."""
         policy = os.SCHED_IDLE if idle else os.SCHED_OTHER
         try:
-            tids = [int(t) for t in os.listdir("/proc/self/task")]
-        except OSError:
-            tids = [0]
-        try:
             os.sched_setscheduler(0, policy, os.sched_param(0))
         except OSError:
             return False
-        for tid in tids:
-            try:
-                os.sched_setscheduler(tid, policy, os.sched_param(0))
-            except OSError:
-                pass          # a thread that has just ended
+        schedule_threads("self", policy)
         self.idle = idle
         return True
 
