@@ -38,7 +38,24 @@ def receiver(tmp_path, port: int):
     raise AssertionError("the receiver never listened")
 
 
-def stop(proc) -> None:
+def stop(proc, got=None, until=None) -> None:
+    """Ctrl-C to the receiver; with ``got`` and ``until`` (entity, time s), once the file
+    it writes holds that entity's sample at that time (for up to 20 s): the relay's last
+    flush returns once rerun's server has the data, and the receiver writes it after, so
+    a Ctrl-C right at the run's end cut the file's last chunk on a loaded machine (the
+    run had said nothing of a lost stream: the relay had sent everything)."""
+    if got is not None and until is not None:
+        entity, t_last = until
+        deadline = time.monotonic() + 20
+
+        def holds():
+            try:
+                t = rrd_series(got, [entity]).get(entity, (np.array([]), None))[0]
+            except Exception:        # the receiver is writing it: a message cut short
+                return False
+            return bool(t.size) and float(t[-1]) >= t_last
+        while got.exists() and not holds() and time.monotonic() < deadline:
+            time.sleep(0.2)          # the receiver's file, written by another process: no event
     proc.send_signal(signal.SIGINT)          # rerun --save finishes its file on Ctrl-C
     try:
         proc.wait(10)
@@ -49,20 +66,26 @@ def stop(proc) -> None:
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")      # rerun --save's file has none
 @pytest.mark.parametrize("clock, decimate", [("lockstep", None), ("realtime", 1), ("realtime", None)])
-def test_the_viewer_gets_the_whole_recording(tmp_path, clock, decimate):
+def test_the_viewer_gets_the_whole_recording(tmp_path, capfd, clock, decimate):
     """Every sample on lock-step (the default) and on real time with --live-decimate 1; on
     real time by default each series' lowest and highest of every 10 samples: samples
     run.rrd has, at their times, the series' extremes among them, and a miss within 10
-    samples of every missed sample."""
+    samples of every missed sample. The run says nothing of its live view (nothing lost,
+    nothing dropped)."""
     port = free_ports(1)
     proc, got = receiver(tmp_path, port)
+    last = None
     try:
         kw = dict(clock="realtime", reference="sine:10:1:6", max_miss_rate=1.0) if clock == "realtime" else {}
         m = run(RunConfig(duration_s=1.0, out=str(tmp_path / "run"), progress=False, live_decimate=decimate,
                           live=f"rerun+http://127.0.0.1:{port}/proxy", **kw))
+        err = capfd.readouterr().err
+        t = rrd_series(tmp_path / "run" / "run.rrd", ["/tracking/sensor"])["/tracking/sensor"][0]
+        last = ("/tracking/sensor", float(t[-1]) if decimate == 1 or clock == "lockstep" else float(t[-10]))
     finally:
-        stop(proc)
+        stop(proc, got, last)
     assert m["status"] == "completed"
+    assert "live view" not in err, err
     names = ["/tracking/sensor", "/voltages/ch2"] + (["/timing/missed", "/timing/latency_us"] if kw else [])
     mine, theirs = rrd_series(tmp_path / "run" / "run.rrd", names), rrd_series(got, names)
     for e in names:
@@ -108,7 +131,7 @@ def test_events_go_to_the_viewer_with_the_next_chunk_in_one_call(tmp_path):
         chunk = list(calls)
         rec.close()
     finally:
-        stop(proc)
+        stop(proc, got, ("/tracking/sensor", 2303 / 2500))
     assert tee.summary["lost"] is None and tee.summary["dropped"] == 0, tee.summary
     assert chunk.count("send_columns") == 2 and "set_time" not in chunk and len(chunk) <= 4, chunk
     want = [(pytest.approx(k * 0.004, abs=1e-9), "WARN" if k % 2 else "INFO",
@@ -370,7 +393,7 @@ def test_the_real_time_writer_s_relay_idles_until_the_recording_closes(tmp_path,
         rec.close()
     finally:
         L.Relay.lift = lift
-        stop(proc)
+        stop(proc, got, ("/tracking/sensor", 2499 / 2500))
     want = os.SCHED_IDLE if idle else os.SCHED_OTHER
     assert set(during.values()) == {want}, during
     if idle:
