@@ -556,3 +556,64 @@ def test_live_decimate_is_checked_by_its_option(tmp_path, capsys):
     assert "--live-decimate" in capsys.readouterr().err
     assert RunConfig(clock="realtime").live_every() == 10 and RunConfig().live_every() == 1
     assert RunConfig(clock="realtime", live_decimate=1).live_every() == 1
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+@pytest.mark.parametrize("idle", [False, True])
+def test_the_run_s_set_up_waits_for_its_relay_to_be_ready(tmp_path, monkeypatch, idle):
+    """The relay's start (rerun's import, the stream opened) is the set-up's, not the
+    loop's: the recorder's ``live_ready`` returns once the relay has rerun's threads
+    running; an idle relay (the real-time writer's) is back at SCHED_IDLE after it. And a
+    run waits for it before its first chunk of samples."""
+    from hil.records import live as L
+    from hil.records.process import can_leave_idle
+    from hil.records.recording import RerunRecorder
+    if idle and not can_leave_idle():
+        pytest.skip("this process may not take a child back from SCHED_IDLE (no root, no RLIMIT_NICE)")
+    port = free_ports(1)
+    proc, got = receiver(tmp_path, port)
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    try:
+        rec = RerunRecorder(tmp_path / "rec.rrd", run_id="ready", closed_loop=True, observer=False, live=url,
+                            live_idle=idle)
+        assert rec.live_ready() is True
+        relay = rec._live._relay
+        threads = _threads(relay.proc.pid)
+        assert len(threads) >= 3, threads                      # rerun's own threads: imported, stream open
+        if idle:
+            assert relay.idle and set(threads.values()) == {os.SCHED_IDLE}, threads
+        rec.close()
+        assert rec._live.lost is None
+        if not idle:                                           # a run: the wait comes before any sample
+            order = []
+            wait, put = L.LiveStream.wait_ready, L.LiveStream.put
+            monkeypatch.setattr(L.LiveStream, "wait_ready", lambda self, *a: (order.append("ready"), wait(self, *a))[1])
+            monkeypatch.setattr(L.LiveStream, "put", lambda self, call: (
+                order.append(call[1][0]) if call[0] == "send_columns" else None, put(self, call))[1])
+            m = run(RunConfig(duration_s=0.2, out=str(tmp_path / "run"), progress=False, live=url))
+            assert m["status"] == "completed"
+            assert "ready" in order and "tracking/sensor" in order, order
+            assert order.index("ready") < order.index("tracking/sensor"), order
+    finally:
+        stop(proc)
+
+
+def test_a_relay_whose_viewer_never_answers_is_not_waited_for_beyond_its_probe(tmp_path):
+    # a peer that accepts and never answers: the set-up's wait ends with the relay's probe
+    # (PROBE_S), not START_S, and the stream's end names the reason
+    from hil.records.recording import RerunRecorder
+    from hil.records.relay import PROBE_S
+    said = []
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        rec = RerunRecorder(tmp_path / "rec.rrd", run_id="never", closed_loop=True, observer=False,
+                            live=f"rerun+http://127.0.0.1:{s.getsockname()[1]}/proxy")
+        rec._live._say = said.append
+        t0 = time.monotonic()
+        assert rec.live_ready() is False
+        waited = time.monotonic() - t0
+        rec.close()
+    assert waited < PROBE_S + 6.0, waited                    # not START_S (10 s): a loaded machine has 6 s
+    assert "did not answer in 2 s" in (rec._live.lost or ""), rec._live.lost
+    assert len(said) == 1 and "did not answer" in said[0], said

@@ -33,6 +33,13 @@ Decisions:
   and 0.65x under SCHED_FIFO). Where the process may not take a child back from
   SCHED_IDLE (no root, no RLIMIT_NICE for it: process.can_leave_idle) the relay stays at
   SCHED_OTHER;
+- the run's set-up waits (up to ``START_S``) for the relay to be ready, rerun imported
+  and its stream open, before the loop starts (LiveStream.wait_ready, from the records
+  writer's ``ready``): the relay's start, 0.5 s of CPU here, most of it rerun's import,
+  ran beside the loop's first half second. Measured (bench_live, 16 rounds, 20 s
+  lock-step runs, 2026-12-24): with a viewer that stops reading, the loop 1.10x none's
+  without the wait, 1.04x with it; the set-up 0.3 s longer (2 s longer where nothing
+  answers: the relay's probe, after which the run says the stream ended, before its loop);
 - a viewer that connects late to ``--serve``'s proxy gets what the proxy buffered
   (``--serve-memory``), which is rerun's server's own behaviour.
 """
@@ -88,7 +95,25 @@ class Relay:
         self.proc = subprocess.Popen([sys.executable, "-m", "hil.records.relay", "--wait", f"{wait_s:g}"]
                                      + (["--idle"] if idle else []),
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        self._early = b""         # what wait_ready read of stdout (end reads the rest)
         self.send((url, app_id, recording_id, blueprint))
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the relay's ``ready`` (rerun imported, the stream
+        open); False: it said something else first (``lost ...``: it has ended), ended,
+        or is still starting."""
+        import select
+        fd = self.proc.stdout.fileno()
+        deadline = _now() + timeout_s
+        while b"\n" not in self._early:
+            left = deadline - _now()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                return False
+            part = os.read(fd, 4096)
+            if not part:
+                return False
+            self._early += part
+        return self._early.split(b"\n", 1)[0] == b"ready"
 
     def lift(self, final: bool = False) -> None:
         """Every thread of an idle relay to SCHED_OTHER (its niceness unchanged); ``final``:
@@ -134,7 +159,7 @@ class Relay:
             self.proc.wait()
             self.proc.stdout.close()
             return ""
-        out = self.proc.stdout.read()
+        out = self._early + self.proc.stdout.read()
         self.proc.stdout.close()
         lines = out.decode(errors="replace").strip().splitlines()
         return lines[-1] if lines else ""
@@ -160,6 +185,7 @@ class LiveStream:
         self._wait_s = wait_s
         self._relay: Relay | None = None
         self._said = False
+        self._started = threading.Event()    # the relay process exists (or could not be started)
         self._say = say or (lambda s: print(f"hil run: {s}", file=sys.stderr, flush=True))
         self._t = threading.Thread(target=self._main, args=(app_id, run_id, blueprint), name="hil-live", daemon=True)
         self._t.start()
@@ -176,6 +202,26 @@ class LiveStream:
         if self._idle and relay is not None and relay.idle and since is not None and now - since > OVERDUE_S:
             relay.lift()                  # overdue: the relay's turn until it has caught up (module doc)
 
+    def wait_ready(self, timeout_s: float = START_S) -> bool:
+        """Before the run's loop: wait up to ``timeout_s`` for the relay to have imported
+        rerun and opened its stream (True), so that its start (0.5 s of CPU here, most of
+        it rerun's import) is the set-up's and not the loop's: beside a 1.3 s lock-step
+        loop on two cores it cost the loop ~1.1x (benchmarks/bench_live.py). An idle
+        relay (the real-time writer's) is lifted for the wait, the loop not running yet,
+        and rests after it. False: not ready in time, or its viewer cannot be reached (the
+        stream's end is said as always); the run goes on either way."""
+        deadline = _now() + timeout_s
+        if not self._started.wait(timeout_s) or self._relay is None:
+            return False
+        relay = self._relay
+        if self._idle:
+            relay.lift()
+        try:
+            return relay.wait_ready(max(deadline - _now(), 0.0))
+        finally:
+            if self._idle and self.q.empty():
+                relay.rest()
+
     def _lose(self, why: str) -> None:
         self.lost = why
         if self._said:
@@ -186,8 +232,11 @@ class LiveStream:
     def _main(self, app_id: str, run_id: str, blueprint) -> None:
         relay = None
         try:
-            relay = self._relay = Relay(self.url, app_id=app_id, recording_id=run_id, blueprint=blueprint,
-                                        wait_s=self._wait_s, idle=self._idle)
+            try:
+                relay = self._relay = Relay(self.url, app_id=app_id, recording_id=run_id, blueprint=blueprint,
+                                            wait_s=self._wait_s, idle=self._idle)
+            finally:
+                self._started.set()
             if self._closing:      # close() came while the relay started: it may not have seen it
                 relay.lift(final=True)
             while True:

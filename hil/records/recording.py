@@ -318,6 +318,11 @@ class RerunRecorder:
         elif self._live is not None:
             self._live.put(("flush", (), {}))
 
+    def live_ready(self) -> bool | None:
+        """Wait (bounded) for the live view's relay to be ready before the loop
+        (live.LiveStream.wait_ready); None: no live view."""
+        return None if self._live is None else self._live.wait_ready()
+
     def close(self) -> None:
         """Flushed, written, and the stream ended with its threads (hil.records.streams)."""
         self.flush()

@@ -16,7 +16,9 @@ Protocol: stdin carries frames of a 4-byte big-endian length and a pickle. The f
 recording of its own (a campaign's cases; a head whose recording_id is None opens no
 stream of its own). ``("end", wait_s)`` or the end of input (``--wait`` s): what is held
 is sent for up to that long, then the process ends. Stdout says what happened, one line each:
-``lost <reason>`` (the relay ends right after it), ``done <calls sent> <rrd files sent>``.
+``ready`` (rerun imported and the stream open: what the run's set-up waits for,
+live.LiveStream.wait_ready), ``lost <reason>`` (the relay ends right after it), ``done
+<calls sent> <rrd files sent>``.
 
 Decisions:
 - before its first byte to the viewer, the relay checks that something answers HTTP/2
@@ -178,6 +180,7 @@ def main(argv=None) -> None:
             rec = rr.RecordingStream(app_id, recording_id=recording_id)
             streams.set_sinks(rec, [rr.GrpcSink(url)], blueprint, app_id)
             threading.Thread(target=_watch, args=(rec, done), daemon=True).start()
+        _say("ready")
         while True:
             call = read_frame(inp)
             if call is None:

@@ -57,10 +57,12 @@ class RecordWriter:
         """Before the loop: what the first chunk would otherwise do in it, once: encoding
         metrics.json's fixed part (the first progress write took 3.4-8.1 ms of a 2 s MPC
         run's loop, 1.0-2.2 ms after this), and rerun's first write to the file, which also
-        puts the blueprint and the series' styles on disk before the first sample."""
+        puts the blueprint and the series' styles on disk before the first sample. And the
+        live view's relay started (its import of rerun), if there is one (live.py)."""
         if self.running is not None and self._metrics is None:
             self._metrics = JsonTemplate(self.running, "progress")
         self.rec.flush(force=True)
+        self.rec.live_ready()
 
     def samples(self, k: int) -> None:
         """Send samples [flushed, k) to the recording and flush the bus log."""
