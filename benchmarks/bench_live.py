@@ -14,11 +14,18 @@ Sides, alternated round by round (each round takes them in a different order):
 Lock-step: ``--duration`` s runs (default 20 s of run time, about 1.5 s of loop); the
 figures are the loop's time and the whole run's wall time (set-up and the records' close
 included: the live stream is given up to 3 s at the end to send what it holds), each
-side's median over its rounds against none's. Target: the loop at most 1.10x. Real time
+side's median over its rounds against none's. Target: the loop at most 1.10x; the figure
+is the median over rounds of each round's side/none (runs seconds apart: this machine's
+speed drifts by a third from minute to minute, none's own loop 0.90-1.50 s in one
+morning), with the ratio of the medians beside it. Real time
 (``--realtime-duration``, default 6 s; SCHED_FIFO where permitted): misses per 10^4,
 against none's, with none's own spread between rounds beside it as the noise.
 
-    .venv/bin/python benchmarks/bench_live.py [--rounds 4] [--duration 20] [--realtime-duration 6]
+    .venv/bin/python benchmarks/bench_live.py [--rounds 4] [--lockstep-rounds 12] [--duration 20]
+        [--realtime-duration 6] [--clock both|lockstep|realtime]
+
+Lock-step rounds are cheap (a 20 s run is ~1 s of loop) and noisy (one run's loop reads
+0.6x-1.7x the next one's), so they get three times the real-time rounds by default.
 """
 from __future__ import annotations
 
@@ -92,14 +99,20 @@ def one(side: str, clock: str, duration_s: float) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rounds", type=int, default=quick(4, 1))
+    ap.add_argument("--rounds", type=int, default=quick(4, 1), help="real-time rounds per side (default 4)")
+    ap.add_argument("--lockstep-rounds", type=int, default=quick(None, 1),
+                    help="lock-step rounds per side (default 3x --rounds)")
     ap.add_argument("--duration", type=float, default=quick(20.0, 1.0), help="lock-step run time, s (default 20)")
     ap.add_argument("--realtime-duration", type=float, default=quick(6.0, 0.5), help="real-time run, s (default 6)")
+    ap.add_argument("--clock", choices=("both", "lockstep", "realtime"), default="both", help="the sides' clocks")
     a = ap.parse_args()
     one("none", "lockstep", min(a.duration, 2.0))     # warm: the kernels, rerun
     res = {clock: {s: [] for s in SIDES} for clock in ("lockstep", "realtime")}
     for clock, dur in (("lockstep", a.duration), ("realtime", a.realtime_duration)):
-        for i in range(a.rounds):
+        if a.clock not in ("both", clock):
+            del res[clock]
+            continue
+        for i in range(a.rounds if clock == "realtime" else a.lockstep_rounds or 3 * a.rounds):
             for side in SIDES[i % 3:] + SIDES[:i % 3]:
                 r = one(side, clock, dur)
                 if r["status"] != "completed":
@@ -113,7 +126,9 @@ def main() -> None:
         for side in SIDES:
             rs = by[side]
             loop, wall = statistics.median(x["loop_s"] for x in rs), statistics.median(x["wall_s"] for x in rs)
-            row = [clock, side, f"{loop:.3f}", f"{loop / base['loop_s']:.2f}", f"{wall:.2f}",
+            paired = [x["loop_s"] / n["loop_s"] for x, n in zip(rs, by["none"])]
+            row = [clock, side, f"{loop:.3f}", f"{loop / base['loop_s']:.2f}",
+                   f"{statistics.median(paired):.2f} ({' '.join(f'{x:.2f}' for x in paired)})", f"{wall:.2f}",
                    f"{wall / base['wall_s']:.2f}"]
             if clock == "realtime":
                 ms = [x["misses_per_1e4"] for x in rs]
@@ -125,18 +140,22 @@ def main() -> None:
             if side == "none":
                 continue
             if clock == "lockstep":
-                figs += [{"figure": f"lock-step loop, live viewer {side} / none", "value": loop / base["loop_s"],
-                          "unit": "x", "target": "<= 1.1"},
+                figs += [{"figure": f"lock-step loop, live viewer {side} / none (median of rounds)",
+                          "value": statistics.median(paired), "unit": "x", "target": "<= 1.1"},
+                         {"figure": f"lock-step loop, live viewer {side} / none (ratio of medians)",
+                          "value": loop / base["loop_s"], "unit": "x"},
                          {"figure": f"lock-step run's wall time, live viewer {side} / none",
                           "value": wall / base["wall_s"], "unit": "x"}]
             else:
                 figs.append({"figure": f"real-time misses, live viewer {side} / none",
                              "value": statistics.median(x["misses_per_1e4"] for x in rs)
                              / max(base["misses_per_1e4"], 0.5), "unit": "x"})
-    print(table(rows, ["clock", "live viewer", "loop s (median)", "/ none", "wall s (median)", "/ none",
+    print(table(rows, ["clock", "live viewer", "loop s (median)", "/ none", "/ none by round", "wall s (median)",
+                       "/ none",
                        "misses/1e4 (rounds)", "/ none"]))
-    none_rt = [x["misses_per_1e4"] for x in res["realtime"]["none"]]
-    print(f"\n{a.rounds} rounds per side; lock-step {a.duration:g} s runs, real time {a.realtime_duration:g} s "
+    none_rt = [x["misses_per_1e4"] for x in res["realtime"]["none"]] if "realtime" in res else [0.0]
+    print(f"\n{a.lockstep_rounds or 3 * a.rounds} lock-step and {a.rounds} real-time rounds per side; lock-step "
+          f"{a.duration:g} s runs, real time {a.realtime_duration:g} s "
           f"(SCHED_FIFO where permitted). The noise: none's own real-time rounds spread "
           f"{min(none_rt):.0f}-{max(none_rt):.0f} misses per 10^4. Target: the lock-step loop with a stalled viewer "
           "at most 1.10x none's.")
