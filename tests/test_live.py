@@ -426,7 +426,7 @@ def test_an_idle_relay_is_lifted_when_a_call_has_waited_and_rests_once_caught_up
         def send(self, call):
             sending.set()
             assert gate.wait(30)
-            self.got += call[1] if call[0] == "batch" else [call]     # calls queued together: one frame
+            self.got.append(call)
 
         def lift(self, final=False):
             events.append(("lift", final))
@@ -617,55 +617,3 @@ def test_a_relay_whose_viewer_never_answers_is_not_waited_for_beyond_its_probe(t
     assert waited < PROBE_S + 6.0, waited                    # not START_S (10 s): a loaded machine has 6 s
     assert "did not answer in 2 s" in (rec._live.lost or ""), rec._live.lost
     assert len(said) == 1 and "did not answer" in said[0], said
-
-
-def test_calls_queued_together_go_to_the_relay_in_one_frame_with_their_shared_time_once(monkeypatch):
-    """The live thread sends what has queued while it was sending as one frame (live.BATCH
-    at most): a chunk's series share one time column, which one pickle holds once (a 20 s
-    lock-step run: 10 MB through the pipe instead of 15, 80 frames instead of 513)."""
-    import threading
-
-    import rerun as rr
-
-    from hil.records import live as L
-    from hil.records.recording import RerunRecorder
-    from hil.records.relay import frame, picklable_descriptors
-    frames, gate, sending = [], threading.Event(), threading.Event()
-
-    class Held:
-        def __init__(self, url, *, app_id, recording_id, blueprint, wait_s, idle):
-            self.idle, self.final = idle, False
-
-        def send(self, call):
-            sending.set()
-            assert gate.wait(30)
-            frames.append(call)
-
-        def lift(self, final=False):
-            pass
-
-        def rest(self):
-            pass
-
-        def end(self, wait_s):
-            return f"done {sum(len(f[1]) if f[0] == 'batch' else f[0] != 'flush' for f in frames)} 0"
-    monkeypatch.setattr(L, "Relay", Held)
-    picklable_descriptors()
-    t = np.arange(2304) / 2500
-    idx = [rr.TimeColumn("time", duration=t)]
-    scalars = RerunRecorder._scalars.__get__(type("R", (), {"_pa": __import__("pyarrow"), "_offsets": {},
-                                                              "_scalars_descriptor": rr.Scalars.descriptor_scalars()})())
-    calls = [("send_columns", (f"voltages/ch{i}",), {"indexes": idx, "columns": scalars(np.sin(t + i))})
-             for i in range(20)]
-    live = L.LiveStream("rerun+http://127.0.0.1:1/proxy", run_id="r", blueprint=None)
-    live.put(("flush", (), {}))
-    assert sending.wait(30)                       # the thread holds the first call: the chunk queues up
-    for c in calls:
-        live.put(c)
-    gate.set()
-    summary = live.close()
-    assert summary["sent"] == 20 and summary["lost"] is None, summary
-    assert frames[0][0] == "flush" and frames[1] == ("batch", calls) and len(frames) == 2, [f[0] for f in frames]
-    one = len(frame(frames[1]))
-    apart = sum(len(frame(c)) for c in calls)
-    assert one < 0.8 * apart, (one, apart)        # the time column (two fifths of each call's bytes) once

@@ -63,9 +63,6 @@ START_S = 10.0
 #: a call waited this long (wall seconds) for an idle relay: the relay leaves SCHED_IDLE
 #: until it has caught up (the records writer's own OVERDUE_S)
 OVERDUE_S = 0.8
-#: calls sent to the relay in one frame at most: one pickle, so what the calls of a chunk
-#: share (its time column, the row offsets) is pickled once, not once per series
-BATCH = 64
 _now = time.monotonic
 FORWARDED = ("log", "send_columns", "set_time", "send_recording_name")
 
@@ -242,27 +239,16 @@ class LiveStream:
                 self._started.set()
             if self._closing:      # close() came while the relay started: it may not have seen it
                 relay.lift(final=True)
-            ended = False
-            while not ended:
+            while True:
                 item = self.q.get()
                 if item is None:
                     break
                 self._waiting_since, call = item
-                batch = [call]
-                while len(batch) < BATCH:          # what else is queued goes in the same frame
-                    try:
-                        item = self.q.get_nowait()
-                    except queue.Empty:
-                        break
-                    if item is None:
-                        ended = True
-                        break
-                    batch.append(item[1])
-                relay.send(("batch", batch) if len(batch) > 1 else call)
-                self.sent += sum(c[0] != "flush" for c in batch)
+                relay.send(call)
+                self.sent += call[0] != "flush"
                 if self.q.empty():
                     self._waiting_since = None
-                    if self._idle and not relay.idle and not relay.final:
+                    if self._idle and not relay.idle:
                         relay.rest()       # caught up: back to CPU time nobody else wants
         except Exception as e:       # the relay gone (its viewer lost, or a call it could not take)
             self.lost = f"{type(e).__name__}: {e}"

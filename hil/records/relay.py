@@ -12,7 +12,6 @@ ends (``os._exit``, or a kill after ``close``'s wait) whatever the viewer does.
 Protocol: stdin carries frames of a 4-byte big-endian length and a pickle. The first is
 ``(url, app_id, recording_id, blueprint)``; then ``(name, args, kw)`` recording calls
 (``log``, ``send_columns``, ``set_time``, ``send_recording_name``, and ``flush``), or
-``("batch", [calls])``: several of those in one frame, in order; or
 ``("rrd", path, recording_id, blueprint)``: a finished recording's file sent as a
 recording of its own (a campaign's cases; a head whose recording_id is None opens no
 stream of its own). ``("end", wait_s)`` or the end of input (``--wait`` s): what is held
@@ -182,15 +181,11 @@ def main(argv=None) -> None:
             streams.set_sinks(rec, [rr.GrpcSink(url)], blueprint, app_id)
             threading.Thread(target=_watch, args=(rec, done), daemon=True).start()
         _say("ready")
-        pending: list = []
         while True:
-            call = pending.pop(0) if pending else read_frame(inp)
+            call = read_frame(inp)
             if call is None:
                 break
             name = call[0]
-            if name == "batch":          # calls queued together, in one frame (live.BATCH)
-                pending = list(call[1])
-                continue
             if name == "end":
                 wait = call[1]
                 break
