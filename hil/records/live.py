@@ -248,7 +248,7 @@ class LiveStream:
                 self.sent += call[0] != "flush"
                 if self.q.empty():
                     self._waiting_since = None
-                    if self._idle and not relay.idle:
+                    if self._idle and not relay.idle and not relay.final:
                         relay.rest()       # caught up: back to CPU time nobody else wants
         except Exception as e:       # the relay gone (its viewer lost, or a call it could not take)
             self.lost = f"{type(e).__name__}: {e}"
