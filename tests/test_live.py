@@ -84,7 +84,7 @@ def test_the_viewer_gets_the_whole_recording(tmp_path, capfd, clock, decimate):
         last = ("/tracking/sensor", float(t[-1]) if decimate == 1 or clock == "lockstep" else float(t[-10]))
     finally:
         stop(proc, got, last)
-    assert m["status"] == "completed"
+    assert m["status"] == "completed", (m.get("error"), err)
     assert "live view" not in err, err
     names = ["/tracking/sensor", "/voltages/ch2"] + (["/timing/missed", "/timing/latency_us"] if kw else [])
     mine, theirs = rrd_series(tmp_path / "run" / "run.rrd", names), rrd_series(got, names)
@@ -563,8 +563,9 @@ def test_live_decimate_is_checked_by_its_option(tmp_path, capsys):
 def test_the_run_s_set_up_waits_for_its_relay_to_be_ready(tmp_path, monkeypatch, idle):
     """The relay's start (rerun's import, the stream opened) is the set-up's, not the
     loop's: the recorder's ``live_ready`` returns once the relay has rerun's threads
-    running; an idle relay (the real-time writer's) is back at SCHED_IDLE after it. And a
-    run waits for it before its first chunk of samples."""
+    running, and a run waits for it before its first chunk of samples. Not for an idle
+    relay (the real-time writer's: its start takes only idle CPU time): None at once, the
+    relay left at SCHED_IDLE."""
     from hil.records import live as L
     from hil.records.process import can_leave_idle
     from hil.records.recording import RerunRecorder
@@ -576,12 +577,19 @@ def test_the_run_s_set_up_waits_for_its_relay_to_be_ready(tmp_path, monkeypatch,
     try:
         rec = RerunRecorder(tmp_path / "rec.rrd", run_id="ready", closed_loop=True, observer=False, live=url,
                             live_idle=idle)
-        assert rec.live_ready() is True
-        relay = rec._live._relay
-        threads = _threads(relay.proc.pid)
-        assert len(threads) >= 3, threads                      # rerun's own threads: imported, stream open
+        t0 = time.monotonic()
+        ready = rec.live_ready()
         if idle:
-            assert relay.idle and set(threads.values()) == {os.SCHED_IDLE}, threads
+            assert ready is None and time.monotonic() - t0 < 0.1
+            _poll(lambda: rec._live._relay is not None, 60, "the relay never started")
+            relay = rec._live._relay
+            _poll(lambda: set(_threads(relay.proc.pid).values()) == {os.SCHED_IDLE}, 60,
+                  "the idle relay's threads never were all at SCHED_IDLE")    # (set by the relay as it starts)
+            assert relay.idle
+        else:
+            assert ready is True
+            threads = _threads(rec._live._relay.proc.pid)
+            assert len(threads) >= 3, threads                  # rerun's own threads: imported, stream open
         rec.close()
         assert rec._live.lost is None
         if not idle:                                           # a run: the wait comes before any sample

@@ -33,9 +33,10 @@ Decisions:
   and 0.65x under SCHED_FIFO). Where the process may not take a child back from
   SCHED_IDLE (no root, no RLIMIT_NICE for it: process.can_leave_idle) the relay stays at
   SCHED_OTHER;
-- the run's set-up waits (up to ``START_S``) for the relay to be ready, rerun imported
-  and its stream open, before the loop starts (LiveStream.wait_ready, from the records
-  writer's ``ready``): the relay's start, 0.5 s of CPU here, most of it rerun's import,
+- the lock-step run's set-up waits (up to ``START_S``) for the relay to be ready, rerun
+  imported and its stream open, before the loop starts (LiveStream.wait_ready, from the
+  records writer's ``ready``; not for the real-time writer's idle relay, whose start takes
+  only idle CPU time): the relay's start, 0.5 s of CPU here, most of it rerun's import,
   ran beside the loop's first half second. Measured (bench_live, 16 rounds, 20 s
   lock-step runs, 2026-12-24): with a viewer that stops reading, the loop 1.10x none's
   without the wait, 1.04x with it; the set-up 0.3 s longer (2 s longer where nothing
@@ -202,25 +203,25 @@ class LiveStream:
         if self._idle and relay is not None and relay.idle and since is not None and now - since > OVERDUE_S:
             relay.lift()                  # overdue: the relay's turn until it has caught up (module doc)
 
-    def wait_ready(self, timeout_s: float = START_S) -> bool:
+    def wait_ready(self, timeout_s: float = START_S) -> bool | None:
         """Before the run's loop: wait up to ``timeout_s`` for the relay to have imported
         rerun and opened its stream (True), so that its start (0.5 s of CPU here, most of
         it rerun's import) is the set-up's and not the loop's: beside a 1.3 s lock-step
-        loop on two cores it cost the loop ~1.1x (benchmarks/bench_live.py). An idle
-        relay (the real-time writer's) is lifted for the wait, the loop not running yet,
-        and rests after it. False: not ready in time, or its viewer cannot be reached (the
-        stream's end is said as always); the run goes on either way."""
+        loop on two cores it cost the loop ~1.1x (benchmarks/bench_live.py). False: not
+        ready in time, or its viewer cannot be reached (the stream's end is said as
+        always); the run goes on either way.
+
+        None, at once, for an idle relay (the real-time writer's): its start takes only
+        CPU time the loop leaves, so there is nothing to move out of the loop. (Tried:
+        the idle relay lifted for the wait and rested after it; under ``tests/test_live.py``
+        at ``-n 2`` the node's 100 ms watchdog tripped in 3 real-time runs of 5 such
+        passes, against none in 4 passes without the wait; why was not found.)"""
+        if self._idle:
+            return None
         deadline = _now() + timeout_s
         if not self._started.wait(timeout_s) or self._relay is None:
             return False
-        relay = self._relay
-        if self._idle:
-            relay.lift()
-        try:
-            return relay.wait_ready(max(deadline - _now(), 0.0))
-        finally:
-            if self._idle and self.q.empty():
-                relay.rest()
+        return self._relay.wait_ready(max(deadline - _now(), 0.0))
 
     def _lose(self, why: str) -> None:
         self.lost = why
