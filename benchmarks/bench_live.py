@@ -106,13 +106,14 @@ def main() -> None:
     ap.add_argument("--realtime-duration", type=float, default=quick(6.0, 0.5), help="real-time run, s (default 6)")
     ap.add_argument("--clock", choices=("both", "lockstep", "realtime"), default="both", help="the sides' clocks")
     a = ap.parse_args()
+    lockstep_rounds = a.lockstep_rounds or 3 * a.rounds
     one("none", "lockstep", min(a.duration, 2.0))     # warm: the kernels, rerun
     res = {clock: {s: [] for s in SIDES} for clock in ("lockstep", "realtime")}
     for clock, dur in (("lockstep", a.duration), ("realtime", a.realtime_duration)):
         if a.clock not in ("both", clock):
             del res[clock]
             continue
-        for i in range(a.rounds if clock == "realtime" else a.lockstep_rounds or 3 * a.rounds):
+        for i in range(a.rounds if clock == "realtime" else lockstep_rounds):
             for side in SIDES[i % 3:] + SIDES[:i % 3]:
                 r = one(side, clock, dur)
                 if r["status"] != "completed":
@@ -128,6 +129,7 @@ def main() -> None:
             loop, wall = statistics.median(x["loop_s"] for x in rs), statistics.median(x["wall_s"] for x in rs)
             paired = [x["loop_s"] / n["loop_s"] for x, n in zip(rs, by["none"])]
             row = [clock, side, f"{loop:.3f}", f"{loop / base['loop_s']:.2f}",
+                   "" if clock == "realtime" else              # (a real-time run's loop is its duration)
                    f"{statistics.median(paired):.2f} ({' '.join(f'{x:.2f}' for x in paired)})", f"{wall:.2f}",
                    f"{wall / base['wall_s']:.2f}"]
             if clock == "realtime":
@@ -154,7 +156,7 @@ def main() -> None:
                        "/ none",
                        "misses/1e4 (rounds)", "/ none"]))
     none_rt = [x["misses_per_1e4"] for x in res["realtime"]["none"]] if "realtime" in res else [0.0]
-    print(f"\n{a.lockstep_rounds or 3 * a.rounds} lock-step and {a.rounds} real-time rounds per side; lock-step "
+    print(f"\n{lockstep_rounds} lock-step and {a.rounds} real-time rounds per side; lock-step "
           f"{a.duration:g} s runs, real time {a.realtime_duration:g} s "
           f"(SCHED_FIFO where permitted). The noise: none's own real-time rounds spread "
           f"{min(none_rt):.0f}-{max(none_rt):.0f} misses per 10^4. Target: the lock-step loop with a stalled viewer "
