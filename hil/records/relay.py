@@ -215,6 +215,14 @@ def main(argv=None) -> None:
             except Exception:
                 _say(f"lost still sending after {wait:g} s at the end of the run")
                 os._exit(0)
+            # and the stream ended, as rerun ends it, before os._exit: a viewer of a
+            # real-time run under the test suite lacked the run's last chunks, the relay
+            # having said "done" (the flush's return is not the socket's last byte: a
+            # guess, not shown). Bounded here (rerun's disconnect waits for a hung viewer
+            # without a limit), and by the run's kill after its wait.
+            ender = threading.Thread(target=rec.disconnect, daemon=True)
+            ender.start()
+            ender.join(wait)
     except Exception as e:
         _lost(e)
     _say(f"done {calls} {files}")
