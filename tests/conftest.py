@@ -27,7 +27,16 @@ def vcan_available(channel: str = "vcan0") -> bool:
         s.close()
 
 
+#: the files that take longest, run first (a stable sort: each file's own order and the
+#: others' stay as collected). Under ``-n 2 --dist loadfile`` files go to the workers in
+#: collection order, and test_web.py (~155 s, alphabetically last) ran on one worker for
+#: its last ~2.5 min while the other had nothing left (suite 5:31, 2026-12-25)
+SLOW_FIRST = ("test_benchmarks.py", "test_web.py", "test_live.py", "test_campaign.py")
+
+
 def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))
     if vcan_available():
         return
     skip = pytest.mark.skip(reason="no SocketCAN vcan0 here (this kernel has no AF_CAN/vcan); "

@@ -282,3 +282,16 @@ def test_an_options_help_states_the_default_the_setting_has():
         assert float(said.group(1)) == default, (name, st.help, default)
         checked += 1
     assert checked >= 4, checked
+
+
+def test_the_vcan_tests_are_all_in_the_file_ci_runs_in_the_guest():
+    # .ci/run hands the qemu guest tests/test_vcan.py alone: collecting all of tests/ there
+    # took ~100 s of its ~175 s (Python runs ~15x slower in the guest), so a vcan test put in
+    # another file would silently not run anywhere
+    import re
+    marked = re.compile(r"^\s*(@pytest\.mark\.vcan|pytestmark\b.*\bmark\.vcan)", re.M)
+    elsewhere = [p.name for p in sorted((ROOT / "tests").glob("test_*.py"))
+                 if p.name != "test_vcan.py" and marked.search(p.read_text())]
+    assert not elsewhere, f"tests marked vcan outside tests/test_vcan.py: {elsewhere}"
+    assert "pytestmark = pytest.mark.vcan" in (ROOT / "tests" / "test_vcan.py").read_text()
+    assert "-m vcan -p no:cacheprovider tests/test_vcan.py" in (ROOT / ".ci" / "run").read_text()
