@@ -563,9 +563,9 @@ def test_live_decimate_is_checked_by_its_option(tmp_path, capsys):
 def test_the_run_s_set_up_waits_for_its_relay_to_be_ready(tmp_path, monkeypatch, idle):
     """The relay's start (rerun's import, the stream opened) is the set-up's, not the
     loop's: the recorder's ``live_ready`` returns once the relay has rerun's threads
-    running, and a run waits for it before its first chunk of samples. Not for an idle
-    relay (the real-time writer's: its start takes only idle CPU time): None at once, the
-    relay left at SCHED_IDLE."""
+    running, and a run waits for it before its first chunk of samples. An idle relay (the
+    real-time writer's) is waited for at most ``IDLE_START_S`` and left at SCHED_IDLE
+    throughout: ready in that time, or not ready and the wait at its bound."""
     from hil.records import live as L
     from hil.records.process import can_leave_idle
     from hil.records.recording import RerunRecorder
@@ -580,14 +580,18 @@ def test_the_run_s_set_up_waits_for_its_relay_to_be_ready(tmp_path, monkeypatch,
         t0 = time.monotonic()
         ready = rec.live_ready()
         if idle:
-            assert ready is None and time.monotonic() - t0 < 0.1
+            waited = time.monotonic() - t0
+            assert waited < L.IDLE_START_S + 1.0, waited
+            assert ready is True or (ready is False and waited >= L.IDLE_START_S - 0.05), (ready, waited)
             _poll(lambda: rec._live._relay is not None, 60, "the relay never started")
             relay = rec._live._relay
             _poll(lambda: set(_threads(relay.proc.pid).values()) == {os.SCHED_IDLE}, 60,
                   "the idle relay's threads never were all at SCHED_IDLE")    # (set by the relay as it starts)
             assert relay.idle
-        else:
-            assert ready is True
+            if ready:
+                assert len(_threads(relay.proc.pid)) >= 3               # rerun's own threads, at SCHED_IDLE
+        else:        # (what the relay said first, when not ready: its "lost ..." line)
+            assert ready is True, (rec._live._relay and rec._live._relay._early, time.monotonic() - t0)
             threads = _threads(rec._live._relay.proc.pid)
             assert len(threads) >= 3, threads                  # rerun's own threads: imported, stream open
         rec.close()

@@ -33,14 +33,16 @@ Decisions:
   and 0.65x under SCHED_FIFO). Where the process may not take a child back from
   SCHED_IDLE (no root, no RLIMIT_NICE for it: process.can_leave_idle) the relay stays at
   SCHED_OTHER;
-- the lock-step run's set-up waits (up to ``START_S``) for the relay to be ready, rerun
-  imported and its stream open, before the loop starts (LiveStream.wait_ready, from the
-  records writer's ``ready``; not for the real-time writer's idle relay, whose start takes
-  only idle CPU time): the relay's start, 0.5 s of CPU here, most of it rerun's import,
-  ran beside the loop's first half second. Measured (bench_live, 16 rounds, 20 s
-  lock-step runs, 2026-12-24): with a viewer that stops reading, the loop 1.10x none's
-  without the wait, 1.04x with it; the set-up 0.3 s longer (2 s longer where nothing
-  answers: the relay's probe, after which the run says the stream ended, before its loop);
+- the run's set-up waits for the relay to be ready, rerun imported and its stream open,
+  before the loop starts (LiveStream.wait_ready, from the records writer's ``ready``; up
+  to ``START_S`` on the lock-step clock, ``IDLE_START_S`` for the real-time writer's
+  idle relay, left at SCHED_IDLE): the relay's start, 0.5 s of CPU here, most of it
+  rerun's import, ran beside the loop's first half second (beside a real-time loop it
+  took 1.2-1.4 s of CPU, at SCHED_IDLE and then lifted as overdue). Measured on the
+  lock-step clock (bench_live, 16 rounds, 20 s runs, 2026-12-24): with a viewer that
+  stops reading, the loop 1.10x none's without the wait, 1.04x with it; the set-up 0.3 s
+  longer (2 s longer where nothing answers: the relay's probe, after which the run says
+  the stream ended, before its loop); on the real-time clock, LiveStream.wait_ready;
 - a viewer that connects late to ``--serve``'s proxy gets what the proxy buffered
   (``--serve-memory``), which is rerun's server's own behaviour.
 """
@@ -61,6 +63,8 @@ QUEUE = 1024
 #: connected and its viewer got nothing). A stalled viewer does not use it: the relay's
 #: own last flush is bounded by the close's wait, and it ends after it.
 START_S = 10.0
+#: the real-time writer's idle relay: how long the run's set-up waits for it to be ready
+IDLE_START_S = 3.0
 #: a call waited this long (wall seconds) for an idle relay: the relay leaves SCHED_IDLE
 #: until it has caught up (the records writer's own OVERDUE_S)
 OVERDUE_S = 0.8
@@ -211,13 +215,18 @@ class LiveStream:
         ready in time, or its viewer cannot be reached (the stream's end is said as
         always); the run goes on either way.
 
-        None, at once, for an idle relay (the real-time writer's): its start takes only
-        CPU time the loop leaves, so there is nothing to move out of the loop. (Tried:
-        the idle relay lifted for the wait and rested after it; under ``tests/test_live.py``
-        at ``-n 2`` the node's 100 ms watchdog tripped in 3 real-time runs of 5 such
-        passes, against none in 4 passes without the wait; why was not found.)"""
+        An idle relay (the real-time writer's) is waited for up to ``IDLE_START_S``
+        only, and left at SCHED_IDLE: while the bench waits for its writer, the CPU the
+        set-up leaves is the relay's. Not waited for, it started beside the loop, took
+        1.2-1.4 s of CPU to be ready there (0.4 s when it starts in the set-up: it ran
+        beside two busy cores) and was lifted as overdue once in most runs; each round's
+        live/bench misses in alternated ``bench_realtime.py`` runs (2 x 3 rounds of 6 s,
+        both modes, 2026-12-25) had a median of 1.64 without the wait, 1.32 with it.
+        (Tried before: the relay lifted to SCHED_OTHER for the wait and rested after it;
+        under ``tests/test_live.py`` at ``-n 2`` the node's 100 ms watchdog tripped in 3
+        real-time runs of 5 passes; this wait changes no policy.)"""
         if self._idle:
-            return None
+            timeout_s = min(timeout_s, IDLE_START_S)
         deadline = _now() + timeout_s
         if not self._started.wait(timeout_s) or self._relay is None:
             return False
