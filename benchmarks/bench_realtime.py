@@ -97,6 +97,26 @@ def miss_events(samples: np.ndarray) -> dict:
             "heartbeat_share": float(counts[list(HEARTBEAT_PHASES)].sum() / starts.size), "samples": samples.tolist()}
 
 
+def rate_ratio_interval(x: int, nx: int, y: int, ny: int, conf: float = 0.95) -> tuple[float, float, float]:
+    """The ratio of two miss rates, x misses in nx samples against y in ny, and its
+    exact interval if the misses were independent (Poisson): given x + y, x is binomial
+    with p = r nx / (r nx + ny), whose Clopper-Pearson interval gives r's. It counts the
+    misses' own scatter only, not the machine's drift from round to round (the rounds'
+    own ratios show that): a wide interval says these counts cannot tell the ratio, a
+    narrow one says they can if the machine held still."""
+    from scipy.stats import beta
+    n, a = x + y, (1.0 - conf) / 2.0
+    if n == 0:
+        return float("nan"), 0.0, float("inf")
+    lo = beta.ppf(a, x, y + 1) if x > 0 else 0.0
+    hi = beta.ppf(1.0 - a, x + 1, y) if y > 0 else 1.0
+    odds = ny / nx
+
+    def r(p):
+        return float("inf") if p >= 1.0 else p / (1.0 - p) * odds
+    return (x / nx) / (y / ny) if y else float("inf"), r(float(lo)), r(float(hi))
+
+
 def log_misses(path) -> np.ndarray:
     """The Sample of every strict miss in a bench's bus log: a reading whose echoed counter is
     not that of the bench's answer to the reading before (the first BENCH_CMD logged after
@@ -500,6 +520,13 @@ def main() -> None:
         summary[mode] = {**per, "ratio": ratio, "live_ratio": live_ratio, "live_round_ratios": pairs}
         if a.live:
             rows.append([mode, "live/bench by round", "", "", " ".join(f"{x:.2f}" for x in pairs), "", "", "", ""])
+            # all rounds' misses pooled, and how far their counts alone could move the ratio
+            counts = {side: (sum(x["misses"] for x in rs[side]), sum(x["samples"] for x in rs[side]))
+                      for side in ("live", "bench")}
+            pooled, lo, hi = rate_ratio_interval(*counts["live"], *counts["bench"])
+            summary[mode]["live_pooled"] = {"counts": counts, "ratio": pooled, "interval_95": [lo, hi]}
+            rows.append([mode, "live/bench pooled", "", f"{counts['live'][0]} vs {counts['bench'][0]} misses", "",
+                         "", "", "", f"{pooled:.2f} (95 % if Poisson: {lo:.2f}-{hi:.2f})"])
         if a.live:
             got = [x.get("received_bytes", 0) for x in rs["live"]]
             summary[mode]["live_received_bytes"] = got
@@ -524,6 +551,18 @@ def main() -> None:
                       "target": "<= 1.2"},
                      {"figure": f"{sched}: live latency p99", "value": s["live"]["p99"], "unit": "µs",
                       "target": "<= 150"}]
+            lp = s["live_pooled"]
+            if np.isfinite(lp["ratio"]) and np.isfinite(lp["interval_95"][1]):
+                rows += [{"figure": f"{sched}: misses streaming live / without, rounds pooled",
+                          "value": lp["ratio"], "unit": "x"},
+                         {"figure": f"{sched}: misses, rounds pooled, live side", "value": lp["counts"]["live"][0],
+                          "unit": "samples"},
+                         {"figure": f"{sched}: misses, rounds pooled, bench side", "value": lp["counts"]["bench"][0],
+                          "unit": "samples"},
+                         {"figure": f"{sched}: the pooled ratio's 95 % interval if misses were Poisson, low",
+                          "value": lp["interval_95"][0], "unit": "x"},
+                         {"figure": f"{sched}: the pooled ratio's 95 % interval if misses were Poisson, high",
+                          "value": lp["interval_95"][1], "unit": "x"}]
     figures("realtime", rows)
     if a.json:
         Path(a.json).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "duration_s": a.duration,

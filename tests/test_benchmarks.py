@@ -79,3 +79,20 @@ def test_the_profile_of_each_target_runs_and_its_parts_add_up():
         # part timed inside another and added again would leave it below zero)
         assert all(value(p[1]) >= -0.05 * value(total[1]) for p in parts), s
         assert value(total[1]) > 0
+
+
+def test_the_real_time_live_ratio_interval_covers_the_true_ratio_and_says_when_counts_cannot_tell():
+    from bench_realtime import rate_ratio_interval
+    import numpy as np
+    r, lo, hi = rate_ratio_interval(100, 15000, 100, 15000)
+    assert r == 1.0 and 0.70 < lo < 0.80 and 1.25 < hi < 1.40, (lo, hi)
+    assert rate_ratio_interval(6, 15000, 2, 15000)[1] < 1.0     # 3x on 6 vs 2 misses: could be no effect at all
+    assert rate_ratio_interval(1200, 60000, 1000, 60000)[1] > 1.0   # 1.2x on thousands: an effect
+    rng = np.random.default_rng(7)            # the interval holds the true ratio about 95 % of the time
+    true, n = 1.5, 15000
+    hits = 0
+    for _ in range(400):
+        x, y = rng.poisson(true * 20e-4 * n), rng.poisson(20e-4 * n)
+        _, lo, hi = rate_ratio_interval(int(x), n, int(y), n)
+        hits += lo <= true <= hi
+    assert 0.92 <= hits / 400 <= 0.995, hits

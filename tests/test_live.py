@@ -612,7 +612,9 @@ def test_the_run_s_set_up_waits_for_its_relay_to_be_ready(tmp_path, monkeypatch,
 
 def test_a_relay_whose_viewer_never_answers_is_not_waited_for_beyond_its_probe(tmp_path):
     # a peer that accepts and never answers: the set-up's wait ends with the relay's probe
-    # (PROBE_S), not START_S, and the stream's end names the reason
+    # (PROBE_S), not START_S, and the stream's end names the reason. That the wait ended on
+    # the relay's own "lost" line (not at its deadline) is what shows it: how long the
+    # relay took to start is the machine's (8.2 s once under -n 2: Python and the probe)
     from hil.records.recording import RerunRecorder
     from hil.records.relay import PROBE_S
     said = []
@@ -625,7 +627,8 @@ def test_a_relay_whose_viewer_never_answers_is_not_waited_for_beyond_its_probe(t
         t0 = time.monotonic()
         assert rec.live_ready() is False
         waited = time.monotonic() - t0
+        first = rec._live._relay._early.split(b"\n", 1)[0].decode()     # what the relay said, before close
         rec.close()
-    assert waited < PROBE_S + 6.0, waited                    # not START_S (10 s): a loaded machine has 6 s
+    assert first.startswith("lost ") and f"did not answer in {PROBE_S:g} s" in first, (first, waited)
     assert "did not answer in 2 s" in (rec._live.lost or ""), rec._live.lost
     assert len(said) == 1 and "did not answer" in said[0], said
