@@ -29,8 +29,9 @@ def vcan_available(channel: str = "vcan0") -> bool:
 
 #: the files that take longest, run first (a stable sort: each file's own order and the
 #: others' stay as collected). Under ``-n 2 --dist loadfile`` files go to the workers in
-#: collection order, and test_web.py (~155 s, alphabetically last) ran on one worker for
-#: its last ~2.5 min while the other had nothing left (suite 5:31, 2026-12-25)
+#: collection order, so test_web.py (~90 s of tests, alphabetically last) came last and
+#: the suite ended on one worker; first, the suite took 5:01 instead of 5:31 (one run each,
+#: 2026-12-25; the files' times: 130, 89, 94, 73 s, the next 31 s)
 SLOW_FIRST = ("test_benchmarks.py", "test_web.py", "test_live.py", "test_campaign.py")
 
 

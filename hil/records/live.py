@@ -207,7 +207,7 @@ class LiveStream:
         if self._idle and relay is not None and relay.idle and since is not None and now - since > OVERDUE_S:
             relay.lift()                  # overdue: the relay's turn until it has caught up (module doc)
 
-    def wait_ready(self, timeout_s: float = START_S) -> bool | None:
+    def wait_ready(self, timeout_s: float = START_S) -> bool:
         """Before the run's loop: wait up to ``timeout_s`` for the relay to have imported
         rerun and opened its stream (True), so that its start (0.5 s of CPU here, most of
         it rerun's import) is the set-up's and not the loop's: beside a 1.3 s lock-step
