@@ -285,9 +285,9 @@ def test_an_options_help_states_the_default_the_setting_has():
 
 
 def test_the_vcan_tests_are_all_in_the_file_ci_runs_in_the_guest():
-    # .ci/run hands the qemu guest tests/test_vcan.py alone: collecting all of tests/ there
-    # took ~100 s of its ~175 s (Python runs ~15x slower in the guest), so a vcan test put in
-    # another file would silently not run anywhere
+    # .ci/run hands the qemu guest tests/test_vcan.py alone (its pytest took 175 s with all of
+    # tests/ to collect, 81-109 s with this file: Python runs ~15x slower in the guest), so a
+    # vcan test put in another file would silently not run anywhere
     import re
     marked = re.compile(r"^\s*(@pytest\.mark\.vcan|pytestmark\b.*\bmark\.vcan)", re.M)
     elsewhere = [p.name for p in sorted((ROOT / "tests").glob("test_*.py"))
