@@ -423,10 +423,10 @@ def test_an_idle_relay_is_lifted_when_a_call_has_waited_and_rests_once_caught_up
         def __init__(self, url, *, app_id, recording_id, blueprint, wait_s, idle):
             self.idle, self.final, self.got = idle, False, []
 
-        def send(self, call):
+        def send_many(self, calls):
             sending.set()
             assert gate.wait(30)
-            self.got.append(call)
+            self.got += [c for c in calls if c[0] != "flush"]
 
         def lift(self, final=False):
             events.append(("lift", final))
@@ -442,24 +442,82 @@ def test_an_idle_relay_is_lifted_when_a_call_has_waited_and_rests_once_caught_up
             return f"done {len(self.got)} 0"
     monkeypatch.setattr(L, "Relay", Starved)
     live = L.LiveStream("rerun+http://127.0.0.1:1/proxy", run_id="r", blueprint=None, idle=idle)
-    calls = [("log", (x,), {}) for x in "abcd"]
-    live.put(calls[0])                  # t = 100 s: taken and sent; the relay gets no CPU
+    calls = [("log", (x,), {}) for x in "abcde"]
+    flush = ("flush", (), {})
+    live.put(calls[0])
+    assert live._batch == [calls[0]] and live.q.empty()    # held until the recording's flush
+    live.put(flush)                     # t = 100 s: taken and sent; the relay gets no CPU
     assert sending.wait(30)
     clock[0] = 100.0 + L.OVERDUE_S - 0.1
     live.put(calls[1])
+    live.put(flush)
     assert events == []                 # waited less than OVERDUE_S: left idle
     clock[0] = 100.0 + L.OVERDUE_S + 0.1
     live.put(calls[2])
+    assert events == []                 # not yet shipped: nothing waits for the relay
+    live.put(flush)
     assert events == ([("lift", False)] if idle else [])
     gate.set()                          # the relay catches up: the queue empties
     if idle:
         assert rested.wait(30)
         assert events == [("lift", False), ("rest",)]
     live.put(calls[3])
+    live.put(flush)
+    live.put(calls[4])                  # after the last flush: sent by the close
     summary = live.close()
     assert summary["lost"] is None and live._relay.got == calls, summary
     assert events[-1] == ("lift", True) and ("rest",) not in events[events.index(("lift", True)):]
     assert ("rest",) in events if idle else ("rest",) not in events
+
+
+def test_calls_go_in_batches_and_a_full_queue_drops_whole_batches_counted(monkeypatch):
+    """The live stream sends what the recording put at each flush as one batch (one write
+    to the relay); a relay that takes nothing leaves at most QUEUE calls held: each batch
+    beyond is dropped whole, its calls counted (flushes not), and what was held goes at the
+    close, in order. A batch also goes, without a flush, once BATCH calls are held."""
+    import threading
+
+    from hil.records import live as L
+    gate, entered, writes = threading.Event(), threading.Event(), []
+
+    class Stuck:
+        def __init__(self, url, *, app_id, recording_id, blueprint, wait_s, idle):
+            self.idle, self.final = idle, False
+
+        def send_many(self, calls):
+            entered.set()
+            assert gate.wait(30)
+            writes.append(list(calls))
+
+        def lift(self, final=False):
+            pass
+
+        def end(self, wait_s):
+            return f"done {sum(c[0] != 'flush' for w in writes for c in w)} 0"
+    monkeypatch.setattr(L, "Relay", Stuck)
+    live = L.LiveStream("rerun+http://127.0.0.1:1/proxy", run_id="r", blueprint=None)
+    flush = ("flush", (), {})
+    per = 100                                 # calls a chunk
+    chunks = L.QUEUE // per + 3
+    for k in range(chunks):
+        for j in range(per):
+            live.put(("log", (k, j), {}))
+        live.put(flush)
+        assert k or entered.wait(30)          # the first batch taken before the next is put
+    kept = L.QUEUE // per                     # with the one the relay is sending (it blocks in it)
+    assert live.dropped == (chunks - kept) * per, (live.dropped, chunks, kept)
+    gate.set()
+    summary = live.close()
+    assert summary["lost"] is None and summary["dropped"] == live.dropped
+    assert writes == [[("log", (k, j), {}) for j in range(per)] + [flush] for k in range(kept)], \
+        [len(w) for w in writes]
+    writes.clear()
+    live = L.LiveStream("rerun+http://127.0.0.1:1/proxy", run_id="r", blueprint=None)
+    for j in range(L.BATCH + 1):              # no flush: a batch goes once BATCH calls are held
+        live.put(("log", ("nf", j), {}))
+    assert len(live._batch) == 1
+    assert live.close()["dropped"] == 0
+    assert writes == [[("log", ("nf", j), {}) for j in range(L.BATCH)], [("log", ("nf", L.BATCH), {})]]
 
 
 def _threads(pid: int) -> dict[int, int]:
@@ -636,3 +694,38 @@ def test_a_relay_whose_viewer_never_answers_is_not_waited_for_beyond_its_probe(t
     assert first.startswith("lost ") and f"did not answer in {PROBE_S:g} s" in first, (first, waited)
     assert "did not answer in 2 s" in (rec._live.lost or ""), rec._live.lost
     assert len(said) == 1 and "did not answer" in said[0], said
+
+
+def test_the_relay_s_watchdog_waits_at_each_flush_frame_or_after_watch_s(monkeypatch):
+    """The relay's watchdog waits for the viewer at each flush frame (the recording's, each
+    chunk), not on a timer of its own beside them; with no flush frame for WATCH_S (a
+    campaign between its cases) it waits anyway, so a viewer that stops is still found;
+    a wait that times out ends the relay with the reason."""
+    import threading
+
+    from hil.records import relay as R
+    monkeypatch.setattr(R, "WATCH_S", 0.3)
+    flushed, lost = [], []
+    ok = threading.Event()
+
+    class Rec:
+        def flush(self, timeout_sec):
+            flushed.append((timeout_sec, time.monotonic()))
+            R.WATCH_S = 600.0         # from now on only a flush frame brings the next wait
+            ok.set()
+            if len(flushed) == 3:
+                raise TimeoutError("timed out")
+
+    monkeypatch.setattr(R, "_lost", lambda e: lost.append(str(e)))     # the real one: os._exit
+    done, kick = threading.Event(), threading.Event()
+    t = threading.Thread(target=R._watch, args=(Rec(), done, kick), daemon=True)
+    t0 = time.monotonic()
+    t.start()
+    assert ok.wait(30) and flushed[0][0] == R.STALL_S and flushed[0][1] - t0 >= 0.3   # no frame: after WATCH_S
+    ok.clear()
+    kick.set()                        # a flush frame: the next wait, long before WATCH_S
+    assert ok.wait(30) and len(flushed) == 2
+    ok.clear()
+    kick.set()
+    t.join(30)
+    assert not t.is_alive() and len(flushed) == 3 and lost == ["timed out"], (flushed, lost)

@@ -106,6 +106,7 @@ class CampaignLive:
         self._forward_wait_s = 10.0
         self._t = threading.Thread(target=self._forward, name="hil-live-cases", daemon=True)
         self._t.start()
+        self._put("flush")           # the name and styles now: the live stream sends at each flush
 
     def _put(self, name, *args, **kw):
         self.stream.put((name, args, kw))

@@ -1,7 +1,7 @@
 """A run's recording streamed to a viewer while it runs (``hil run --connect/--serve``).
 
 The recording's calls (log, send_columns, set_time, the recording's name) go to run.rrd
-as always and, through a bounded queue, to a thread of their own that passes them on to
+as always and, in batches through a bounded queue, to a thread of their own that passes them on to
 the relay (hil.records.relay): a process of its own, the only one that holds a gRPC
 connection to ``url`` (a viewer, or the proxy ``hil run --serve`` starts). The queue is
 fed wherever the records are written: between periods on the lock-step clock, in the
@@ -43,6 +43,17 @@ Decisions:
   stops reading, the loop 1.10x none's without the wait, 1.04x with it; the set-up 0.3 s
   longer (2 s longer where nothing answers: the relay's probe, after which the run says
   the stream ended, before its loop); on the real-time clock, LiveStream.wait_ready;
+- the calls go to the relay in batches: held until the recording's next ``flush`` (each
+  chunk of samples, the set-up's end, the close), then put in the queue and written to
+  the relay's pipe at once (or once ``BATCH`` calls are held), instead of one put, one
+  wake of the live thread and one pipe write per call (about 25 a chunk). QUEUE bounds
+  the calls held, not the batches: a batch that does not fit is dropped whole and its
+  calls counted. With the relay's watchdog waiting at each flush frame (relay module
+  doc), bench_realtime's live side under normal scheduling, 24 rounds a side alternated
+  with the version before (2026-12-25, 11:38-11:58): each round's live / bench a median
+  of 1.11 against 1.22 (one-sided Mann-Whitney p = 0.10: a lead, not a finding); the
+  rounds' misses pooled 1.16x against 1.07x, the version before's total carried by one
+  round whose bench side missed 1373 (0.2-0.35 thousand in the others);
 - a viewer that connects late to ``--serve``'s proxy gets what the proxy buffered
   (``--serve-memory``), which is rerun's server's own behaviour.
 """
@@ -58,6 +69,8 @@ import time
 #: calls held for the viewer: about 25 s of run at one batch of columns a second (with
 #: temperatures, events and markers between)
 QUEUE = 1024
+#: calls held before a flush at most: a batch goes to the relay without waiting for one
+BATCH = 256
 #: beyond the close's wait, for a relay still starting (a Python with rerun to import: 1 s
 #: here, several on a loaded machine, where a 1 s run's relay was killed before it had
 #: connected and its viewer got nothing). A stalled viewer does not use it: the relay's
@@ -142,7 +155,11 @@ class Relay:
 
     def send(self, obj) -> None:
         """Raises OSError (BrokenPipeError) once the relay has ended."""
-        self.proc.stdin.write(self._frame(obj))
+        self.send_many([obj])
+
+    def send_many(self, objs) -> None:
+        """Several frames in one write (LiveStream's batches: module doc)."""
+        self.proc.stdin.write(b"".join(self._frame(o) for o in objs))
         self.proc.stdin.flush()
 
     def end(self, wait_s: float) -> str:
@@ -183,7 +200,10 @@ class LiveStream:
         self._idle = idle and can_leave_idle()
         self._closing = False
         self._waiting_since: float | None = None    # the put time of the call being sent
-        self.q: queue.Queue = queue.Queue(QUEUE)
+        self.q: queue.Queue = queue.Queue()       # (put time, calls, their count less flushes); None: the end
+        self._batch: list = []                     # calls held until the next flush (put)
+        self._held = 0                             # calls in the queue, at most QUEUE
+        self._count = threading.Lock()
         self.dropped = 0
         self.sent = 0
         self.lost: str | None = None
@@ -196,13 +216,32 @@ class LiveStream:
         self._t.start()
 
     def put(self, call: tuple) -> None:
+        """One recording call for the viewer. Held until the next ``flush`` call (the
+        recording's: with each chunk of samples, and at the set-up's and the close's end),
+        which sends what is held to the relay as one batch (module doc); a batch also goes
+        when ``BATCH`` calls are held."""
         if self.lost is not None:
             return
+        if call[0] == "flush":
+            self._batch.append(call)
+            self._ship()
+            return
+        self._batch.append(call)
+        if len(self._batch) >= BATCH:
+            self._ship()
+
+    def _ship(self) -> None:
+        batch, self._batch = self._batch, []
+        n = sum(c[0] != "flush" for c in batch)
         now = _now()
-        try:
-            self.q.put_nowait((now, call))
-        except queue.Full:
-            self.dropped += 1
+        with self._count:
+            full = self._held + n > QUEUE
+            if not full:
+                self._held += n
+        if full:
+            self.dropped += n
+        else:
+            self.q.put((now, batch, n))
         relay, since = self._relay, self._waiting_since
         if self._idle and relay is not None and relay.idle and since is not None and now - since > OVERDUE_S:
             relay.lift()                  # overdue: the relay's turn until it has caught up (module doc)
@@ -253,9 +292,11 @@ class LiveStream:
                 item = self.q.get()
                 if item is None:
                     break
-                self._waiting_since, call = item
-                relay.send(call)
-                self.sent += call[0] != "flush"
+                self._waiting_since, calls, n = item
+                relay.send_many(calls)
+                with self._count:
+                    self._held -= n
+                self.sent += n
                 if self.q.empty():
                     self._waiting_since = None
                     if self._idle and not relay.idle and not relay.final:
@@ -295,10 +336,9 @@ class LiveStream:
         self._closing = True
         if self._relay is not None:
             self._relay.lift(final=True)     # the run is over: what the relay holds goes now
-        try:
-            self.q.put(None, timeout=wait_s)
-        except queue.Full:
-            pass
+        if self._batch and self.lost is None:
+            self._ship()                  # what came after the last flush
+        self.q.put(None)
         self._t.join(max(wait_s - (time.monotonic() - t0), 0.0) + START_S + 2.0)
         if self._t.is_alive():
             if self.lost is None:

@@ -25,10 +25,14 @@ Decisions:
   at the viewer's address (client preface and an empty SETTINGS frame; a gRPC server
   answers with its SETTINGS at once): a peer that accepts and never answers is found in
   ``PROBE_S`` instead of at the end of the run, and nothing is encoded for it;
-- the calls go on without waiting (a ``flush`` frame starts a flush and does not wait
-  for it), and a watchdog thread waits for the viewer to take everything sent so far,
-  again and again, for at most ``STALL_S`` each time: a viewer that takes nothing for
-  that long (hung, stopped, a dead link) ends the live stream. Not a blocking flush per
+- the calls go on without waiting, and a watchdog thread waits for the viewer to take
+  everything sent so far, for at most ``STALL_S`` each time: at each ``flush`` frame (the
+  recording's, with each chunk: the wait starts the flush), and ``WATCH_S`` after its
+  last wait where no flush frame came (a campaign between its cases). A viewer that
+  takes nothing for that long (hung, stopped, a dead link) ends the live stream. The
+  watchdog used to wait again every 0.5 s besides the relay's own flush at each frame:
+  each time it woke the relay's and rerun's idle-class threads at moments of their own
+  (docs/performance.md, "Fewer wake-ups at each chunk"). Not a blocking flush per
   chunk: that would hold every chunk for the viewer's round trip (a laptop over an SSH
   tunnel) and a slow proxy's answer (``--serve``'s runs at SCHED_IDLE). Ten seconds, so
   that a loaded machine's slow answers do not end a live view; meanwhile the relay
@@ -49,6 +53,8 @@ import urllib.parse
 
 PROBE_S = 2.0
 STALL_S = 10.0
+#: the watchdog's wait at the latest this long after its last, without a flush frame
+WATCH_S = 5.0
 PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
 
 
@@ -119,16 +125,21 @@ def _lost(e: Exception) -> None:
     os._exit(0)
 
 
-def _watch(rec, done: threading.Event) -> None:
-    """Ends the relay once its viewer takes nothing for STALL_S (module doc)."""
-    while not done.is_set():
+def _watch(rec, done: threading.Event, kick: threading.Event) -> None:
+    """Ends the relay once its viewer takes nothing for STALL_S (module doc): waits for all
+    sent so far at each ``flush`` frame (``kick``: the recording's, with each chunk) or,
+    without one, ``WATCH_S`` after the last wait."""
+    while True:
+        kick.wait(WATCH_S)
+        kick.clear()
+        if done.is_set():
+            return
         try:
             rec.flush(timeout_sec=STALL_S)
         except Exception as e:
             if not done.is_set():
                 _lost(e)
             return
-        done.wait(0.5)
 
 
 def _priority(idle: bool) -> None:
@@ -173,13 +184,14 @@ def main(argv=None) -> None:
     streams.streaming()          # no sweeps here: rerun's waits for a viewer without a limit
     rec = None
     done = threading.Event()
+    kick = threading.Event()
     calls = files = 0
     wait = a.wait
     try:
         if recording_id is not None:      # None: only finished recordings ("rrd") go through
             rec = rr.RecordingStream(app_id, recording_id=recording_id)
             streams.set_sinks(rec, [rr.GrpcSink(url)], blueprint, app_id)
-            threading.Thread(target=_watch, args=(rec, done), daemon=True).start()
+            threading.Thread(target=_watch, args=(rec, done, kick), daemon=True).start()
         _say("ready")
         while True:
             call = read_frame(inp)
@@ -190,8 +202,7 @@ def main(argv=None) -> None:
                 wait = call[1]
                 break
             if name == "flush":
-                if rec is not None:
-                    rec.flush(timeout_sec=0.0)
+                kick.set()               # the watchdog's flush: it starts now (module doc)
             elif name == "rrd":
                 _, path, rid, bp = call
                 one = rr.RecordingStream(app_id, recording_id=rid)
@@ -210,6 +221,7 @@ def main(argv=None) -> None:
                 calls += 1
         if rec is not None:
             done.set()
+            kick.set()
             try:
                 rec.flush(timeout_sec=wait)
             except Exception:
