@@ -97,6 +97,15 @@ def miss_events(samples: np.ndarray) -> dict:
             "heartbeat_share": float(counts[list(HEARTBEAT_PHASES)].sum() / starts.size), "samples": samples.tolist()}
 
 
+def built() -> str:
+    """Which node firmware and frame codec these runs used: a checkout whose extensions
+    were not built (a clone without ``pip install -e .``) runs the Python ones, which miss
+    otherwise; two trees compared side by side must say the same here."""
+    from firmware_model.node import C_MISSING, default_firmware
+    return (f"node firmware: {default_firmware()}" + (f" ({C_MISSING})" if C_MISSING else "")
+            + f"; frame codec: {'c' if P._pzcodec is not None else 'python'}")
+
+
 def rate_ratio_interval(x: int, nx: int, y: int, ny: int, conf: float = 0.95) -> tuple[float, float, float]:
     """The ratio of two miss rates, x misses in nx samples against y in ny, and its
     exact interval if the misses were independent (Poisson): given x + y, x is binomial
@@ -539,6 +548,7 @@ def main() -> None:
           "medians (a median of 0 counts as 0.5). Targets: bench/bare <= 2, bench p99 < 150 µs"
           + ("; live (the same run streaming its recording to a viewer, rerun --save on loopback, --live-decimate "
              f"{a.live_decimate or 'default'}): live/bench <= 1.2, live p99 < 150 µs." if a.live else "."))
+    print(built())
     rows = []
     for mode, s in summary.items():
         sched = s["bench"]["sched"] or mode
@@ -566,7 +576,7 @@ def main() -> None:
     figures("realtime", rows)
     if a.json:
         Path(a.json).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "duration_s": a.duration,
-                                            "live_decimate": a.live_decimate, "rounds": a.rounds, "results": results,
+                                            "built": built(), "live_decimate": a.live_decimate, "rounds": a.rounds, "results": results,
                                             "summary": summary}, indent=1))
 
 
