@@ -142,6 +142,7 @@ def main() -> None:
               "every viewer point is run.rrd's own sample": own,
               f"no gap over {2 * DECIMATE} samples": gap <= 2 * DECIMATE,
               "the viewer has the run's last window": bool(len(t_got)) and t_got[-1] >= t_run[-DECIMATE]}
+    checks = {k: bool(v) for k, v in checks.items()}
     lags = [r["lag_s"] for r in rows if r["lag_s"] is not None]
     mbs = [r["relay_mb"] for r in rows if r["relay_mb"]]
     print(f"\nrun: {m['status']}, {len(t_run)} samples; viewer: {len(t_got)} points, longest gap {gap} samples; "
