@@ -10,7 +10,7 @@ records writer process on the real-time one, never in the control loop.
 Decisions:
 - nothing the run does waits for the viewer: the queue is put to without blocking, and
   a full queue (a viewer slower than the run, a relay that waits for its viewer) drops
-  the newest calls and counts them;
+  the newest batch of calls and counts its calls;
 - the gRPC client lives in the relay, not here: rerun 0.41's client waits for a viewer
   that stopped reading without a time limit when it is disconnected, replaced or at the
   interpreter's exit, and no call bounds that wait (measured; relay module doc). The

@@ -29,7 +29,9 @@ Decisions:
   everything sent so far, for at most ``STALL_S`` each time: at each ``flush`` frame (the
   recording's, with each chunk: the wait starts the flush), and ``WATCH_S`` after its
   last wait where no flush frame came (a campaign between its cases). A viewer that
-  takes nothing for that long (hung, stopped, a dead link) ends the live stream. The
+  takes nothing for that long (hung, stopped, a dead link) ends the live stream, found
+  ``STALL_S`` to ``WATCH_S + STALL_S`` after it stopped (a relay blocked on a stopped
+  viewer reads no more flush frames). The
   watchdog used to wait again every 0.5 s besides the relay's own flush at each frame:
   each time it woke the relay's and rerun's idle-class threads at moments of their own
   (docs/performance.md, "Fewer wake-ups at each chunk"). Not a blocking flush per
