@@ -93,7 +93,7 @@ def one(side: str, clock: str, duration_s: float) -> dict:
         m = run(RunConfig(duration_s=duration_s, reference="sine:2:0.7:6.3", faults=[f"3@{0.3 * duration_s:g}", f"5@{0.7 * duration_s:g}"],
                           out=d, progress=False, live=getattr(v, "url", None), **kw))
         wall = time.perf_counter() - t0
-    return {"status": m["status"], "loop_s": m["timing"]["loop_s"], "wall_s": wall,
+    return {"status": m["status"], "error": m.get("error"), "loop_s": m["timing"]["loop_s"], "wall_s": wall,
             "misses_per_1e4": 1e4 * m["node"]["late_commands"] / max(m["timing"]["steps"], 1) if kw else None}
 
 
@@ -117,7 +117,7 @@ def main() -> None:
             for side in SIDES[i % 3:] + SIDES[:i % 3]:
                 r = one(side, clock, dur)
                 if r["status"] != "completed":
-                    raise SystemExit(f"bench_live: a {clock} run with {side} ended {r['status']}")
+                    raise SystemExit(f"bench_live: a {clock} run with {side} ended {r['status']}: {r['error']}")
                 res[clock][side].append(r)
     rows, figs = [], []
     for clock, by in res.items():
