@@ -3,8 +3,8 @@ one (issue 27), with what the viewer had as it went and what it had at the end.
 
     .venv/bin/python benchmarks/soak_live.py [--seconds 300] [--every 30] [--json FILE]
 
-The viewer is rerun itself taking the stream on a loopback port and writing what it
-receives (``rerun --port P --save got.rrd``, at SCHED_IDLE as in bench_realtime). Every
+The viewer is bench_realtime's: rerun itself taking the stream on a loopback port and
+writing what it receives (``rerun --port P --save got.rrd``, at SCHED_IDLE). Every
 ``--every`` seconds it prints how far the viewer's copy of ``/tracking/sensor`` has come
 against the samples the run says it has recorded (its metrics.json's progress: the
 viewer's lag behind the records, in seconds of run), and the relay's resident memory and
@@ -18,8 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -27,12 +25,12 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
 
 import numpy as np  # noqa: E402
 
 from hil.records.readback import rrd_series  # noqa: E402
-from hil.records.web import idle_priority, rerun_executable  # noqa: E402
+from bench_realtime import Viewer  # noqa: E402
 
 SERIES = "/tracking/sensor"
 DECIMATE = 10          # the real-time clock's default --live-decimate
@@ -83,26 +81,13 @@ def main() -> None:
     ap.add_argument("--every", type=float, default=30.0, help="seconds between looks (default 30)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     a = ap.parse_args()
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory() as d, Viewer() as viewer:
         d = Path(d)
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        got = d / "got.rrd"
-        rx = subprocess.Popen([rerun_executable(), "--port", str(port), "--save", str(got)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              env=dict(os.environ, RERUN_ANALYTICS="0"), preexec_fn=idle_priority)
-        for _ in range(200):
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)          # rerun is opening its port: nothing else to wait on
-        else:
-            raise SystemExit("soak_live: the viewer (rerun --save) never listened")
+        got = Path(viewer.dir.name) / "got.rrd"
         t0 = time.monotonic()
         run = subprocess.Popen([sys.executable, "-m", "hil", "run", "--realtime", "--fault", "none",
                                 "--duration", f"{a.seconds:g}", "--max-duration", f"{max(a.seconds, 600):g}",
-                                "--max-miss-rate", "1", "--quiet", "--connect", f"rerun+http://127.0.0.1:{port}/proxy",
+                                "--max-miss-rate", "1", "--quiet", "--connect", viewer.url,
                                 "--out", str(d / "run")],
                                cwd=ROOT, env=dict(os.environ, CI="1"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         rows = []
@@ -125,12 +110,6 @@ def main() -> None:
         deadline = time.monotonic() + 30
         while (_viewer_last(got) or 0.0) < a.seconds - 2 * DECIMATE / 2500 and time.monotonic() < deadline:
             time.sleep(0.5)          # the receiver's file, written by another process: no event
-        rx.send_signal(signal.SIGINT)
-        try:
-            rx.wait(30)
-        except subprocess.TimeoutExpired:
-            rx.kill()                # it had written what it got (its file is read below)
-            rx.wait()
         t_run, v_run = (np.asarray(x) for x in rrd_series(d / "run" / "run.rrd", [SERIES])[SERIES])
         t_got, v_got = (np.asarray(x) for x in rrd_series(got, [SERIES])[SERIES])
         m = json.loads((d / "run" / "metrics.json").read_text())

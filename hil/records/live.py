@@ -222,12 +222,8 @@ class LiveStream:
         when ``BATCH`` calls are held."""
         if self.lost is not None:
             return
-        if call[0] == "flush":
-            self._batch.append(call)
-            self._ship()
-            return
         self._batch.append(call)
-        if len(self._batch) >= BATCH:
+        if call[0] == "flush" or len(self._batch) >= BATCH:
             self._ship()
 
     def _ship(self) -> None:
