@@ -70,6 +70,7 @@ from hil.run.clocks import SPIN_S, Realtime  # noqa: E402
 from hil.run.link import Link  # noqa: E402
 from hil.run.period import LinkStats  # noqa: E402
 from hil.run import RunConfig, run  # noqa: E402
+from hil.run.machine import MachineClaim  # noqa: E402
 from hil.run.nodes import NodeProcess  # noqa: E402
 
 TS = 1 / 2500
@@ -150,7 +151,18 @@ def log_misses(path) -> np.ndarray:
 
 
 def bare(duration_s: float, sched: str) -> dict:
-    """The pacing loop doing no work, against the real-time node process."""
+    """The pacing loop doing no work, against the real-time node process; it claims the
+    machine as a real-time run does (hil.run.machine), so that it never runs beside one."""
+    claim = MachineClaim({"out": "benchmarks/bench_realtime.py bare loop"},
+                         say=lambda text: print(f"bench_realtime: {text}", file=sys.stderr, flush=True))
+    claim.acquire()
+    try:
+        return _bare(duration_s, sched)
+    finally:
+        claim.release()
+
+
+def _bare(duration_s: float, sched: str) -> dict:
     spec = parse_bus("hil-ipc")
     cpus = machine_cpus()
     node = NodeProcess(spec, clock="realtime", temperature_c=23.0, rt_priority=60 if sched == "fifo" else None,

@@ -1,6 +1,7 @@
 """The real-time clock: the node in a process of its own on hil-ipc, the records written by a
 writer process. No assertion here depends on how fast the machine is: only on what the
 records and counts must say whatever the timing was (issue 12)."""
+import json
 import os
 import signal
 import threading
@@ -301,6 +302,66 @@ def test_a_run_the_node_stops_accounts_for_every_sample_on_both_clocks():
             st = p.stats
             assert p.k == k_stop and st.readings + st.lost == p.k, (clock.__name__, st.as_dict())
             assert st.answered + st.skipped == st.readings == link.sent + st.skipped, (clock.__name__, st.as_dict())
+
+
+class TimedLink(FakeLink):
+    """FakeLink on a simulated clock: readings arrive at given times; ``take`` waits as
+    the real one does (blocked until ``spin`` before its timeout, then polling) and adds up
+    the time it would have polled."""
+
+    def __init__(self, arrivals, clock):
+        super().__init__([])
+        self.arrivals, self.clock, self.polled, self.polled_at = list(arrivals), clock, 0.0, []
+        self.stamps = []
+
+    def take(self, timeout, sample0=None, spin=0.0, max_frames=1 << 30):
+        now = self.clock[0]
+        end = now + timeout
+        if self.arrivals and self.arrivals[0][0] <= end:
+            t, sample = self.arrivals.pop(0)
+            t = max(t, now)
+            self.polled += max(0.0, t - max(end - spin, now))
+            self.polled_at.append((now, max(0.0, t - max(end - spin, now))))
+            self.clock[0] = t
+            self.batches = [[sample]]
+            return super().take()
+        self.polled += min(spin, timeout)
+        self.polled_at.append((now, min(spin, timeout)))
+        self.clock[0] = end
+        return []
+
+    def silent_error(self, node_timeout_s, what=""):
+        from hil.errors import BusTimeoutError
+        return BusTimeoutError(f"silent for {node_timeout_s} s")
+
+
+def test_a_bench_whose_node_went_silent_blocks_between_fallbacks_instead_of_polling(monkeypatch):
+    # 2026-12-25: a real-time bench polled at SCHED_FIFO from the moment a reading was due
+    # until readings came back -- for a silent node, its CPU for node_timeout_s. Beside a
+    # second real-time run its polling starved that run's bench (10 of 264 readings
+    # answered in 5.7 s, its node's watchdog tripped). On a simulated clock: ten readings
+    # on time, then the node silent; the bench polls only around the readings that were
+    # due (at most SPIN_S + half a period each), sends a fallback once a period, and
+    # ends at node_timeout_s.
+    from hil.calibration import Calibration
+    from hil.errors import BusTimeoutError
+    from hil.run import clocks
+    from hil.run.period import Period, Trace
+    clock = [0.0]
+    monkeypatch.setattr(clocks.time, "perf_counter", lambda: clock[0])
+    ts = 4e-4
+    link = TimedLink([(k * ts + 5e-5, k) for k in range(10)], clock)
+    p = Period(trace=Trace(5000, ts), ctrl=None, reference=None, drive=np.full(5002, 10.0), cal=Calibration(),
+               preview=0)
+    with pytest.raises(BusTimeoutError, match="silent"):
+        clocks.realtime(p, link, n=5000, node_timeout_s=0.2, periodic=lambda k: False, latency=np.zeros(5000),
+                        restart=lambda: None)
+    last = 9 * ts + 5e-5
+    silent = [x for at, x in link.polled_at if at > last]
+    assert clock[0] == pytest.approx(last + 0.2, abs=2 * ts)
+    assert sum(silent) <= clocks.SPIN_S + 0.5 * ts + 1e-9, (sum(silent), link.polled)   # the one reading due
+    assert link.polled <= 11 * (clocks.SPIN_S + 0.5 * ts)
+    assert link.sent - 10 == pytest.approx(0.2 / ts, abs=3)          # answers, then a fallback a period
 
 
 def test_a_realtime_sweep_with_skipped_samples_identifies_from_its_recording_and_its_log(tmp_path, monkeypatch):
@@ -614,3 +675,73 @@ def test_the_writer_process_gives_freed_memory_back_at_once_unless_the_user_says
         rp.close(0)
     assert env["MIMALLOC_PURGE_DELAY"] == ("0" if user is None else user)
     assert env["HIL_PARENT_PID"] == str(os.getpid())            # and the bench's pid, as before
+
+
+def test_a_real_time_run_waits_for_the_machine_while_another_holds_it(tmp_path, monkeypatch, capfd):
+    # hil.run.machine: two real-time runs on one machine spoil each other's deadlines (a
+    # 0.5 s run beside another answered 10 of 264 readings and tripped its node's
+    # watchdog), so the second waits, says who holds the machine, and records its wait.
+    from hil.run.machine import MachineClaim
+    monkeypatch.setenv("HIL_REALTIME_LOCK", str(tmp_path / "rt.lock"))
+    holder = MachineClaim({"out": "/elsewhere/run"})
+    assert holder.acquire()["waited_s"] < 1.0
+    said, waiting = [], threading.Event()
+    holder_of = MachineClaim._holder
+
+    def look_up(self):          # the waiter looks up who holds the machine just before it says so
+        said.append(holder_of(self))
+        waiting.set()
+        return said[-1]
+    monkeypatch.setattr(MachineClaim, "_holder", look_up)
+    releaser = threading.Thread(target=lambda: waiting.wait(60) and holder.release(), daemon=True)
+    releaser.start()
+    try:
+        r, m = rt(tmp_path / "run", duration_s=0.2, progress=True)
+    finally:
+        releaser.join()
+    err = capfd.readouterr().err
+    assert m["status"] == "completed", m.get("error")
+    assert len(said) == 1 and said[0].startswith(f"the real-time run of pid {os.getpid()} (/elsewhere/run, since")
+    assert f"hil run: waiting for {said[0]} to end: two real-time runs on one machine share its CPUs" in err, err
+    machine = m["timing"]["hygiene"]["machine"]
+    assert machine["claim"] == str(tmp_path / "rt.lock") and machine["waited_s"] > 0
+    assert m["timing"]["hygiene"]["bench"]["sched"]          # the bench's own hygiene still there
+    again = MachineClaim({"out": "x"})                       # the run gave the machine back
+    assert again.acquire()["waited_s"] < 1.0
+    again.release()
+
+
+def test_ctrl_c_while_waiting_for_the_machine_stops_the_run_before_its_node(tmp_path, monkeypatch):
+    from hil.run import engine
+    from hil.run.machine import MachineClaim
+    monkeypatch.setenv("HIL_REALTIME_LOCK", str(tmp_path / "rt.lock"))
+    holder = MachineClaim({"out": "/elsewhere/run"})
+    holder.acquire()
+    holder_of = MachineClaim._holder
+
+    def look_up(self):          # the user presses Ctrl-C once the run says it is waiting
+        os.kill(os.getpid(), signal.SIGINT)
+        return holder_of(self)
+    monkeypatch.setattr(MachineClaim, "_holder", look_up)
+    placed = []
+    monkeypatch.setattr(engine.Run, "_place_node", lambda self: placed.append(1))
+    try:
+        r, m = rt(tmp_path / "run", duration_s=0.2)
+        assert m["status"] == "interrupted" and not placed, m.get("error")
+        assert "machine" not in (m["timing"].get("hygiene") or {})     # never claimed
+        assert json.loads((tmp_path / "rt.lock").read_text())["out"] == "/elsewhere/run"   # still the holder's
+    finally:
+        holder.release()
+
+
+def test_a_lock_step_run_claims_no_machine(tmp_path, monkeypatch):
+    from hil.run.machine import MachineClaim
+    monkeypatch.setenv("HIL_REALTIME_LOCK", str(tmp_path / "rt.lock"))
+    holder = MachineClaim({"out": "/elsewhere/run"})
+    holder.acquire()
+    try:
+        m = Run(RunConfig(controller="pid", reference="sine:5:2:6", duration_s=0.2, faults=[], out=str(tmp_path / "run"),
+                          progress=False)).execute()
+        assert m["status"] == "completed" and "machine" not in (m["timing"].get("hygiene") or {})
+    finally:
+        holder.release()

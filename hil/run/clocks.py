@@ -8,6 +8,8 @@ the node              in this process, pumped after  ``hil node --clock realtime
                       each command (``hil-local``)   a child process (``hil-ipc``)
 records writer        between periods, here          a process of its own, fed from
                       (hil.records.writer)           shared memory (records.process)
+machine               shared                         claimed, one real-time run at a
+                                                     time (hil.run.machine)
 hygiene               none                           SCHED_FIFO, CPUs, timer slack, gc
 node watchdog         25 periods (10 ms)             250 periods (100 ms)
 time base             sample time                    bus time from the first reading
@@ -35,7 +37,12 @@ newest (older ones are skipped: their answer would come too late), taking at mos
 ``MAX_BATCH`` frames before it answers, so that a bench that cannot keep up still feeds the
 node's watchdog. Without a reading for 1.5 periods it sends the fallback command for the
 sample the node is at by now, once a period, until readings come back or
-``node_timeout_s`` passes. The run ends with the reading of its last sample (or a later
+``node_timeout_s`` passes; meanwhile it blocks between the fallbacks instead of polling: a
+node that has gone silent has no reading due, and a bench polling at SCHED_FIFO held its
+CPU for as long as the node was silent (82 % of a CPU in user time with its node stopped,
+2026-12-25), which starved anything else pinned there -- beside a second real-time run,
+that run's bench answered 10 of 264 readings in 5.7 s and its node's watchdog tripped
+(also hil.run.machine). The run ends with the reading of its last sample (or a later
 one).
 
 Both: the periodic work (stop request, records, progress) runs every ``PERIODIC`` periods
@@ -165,7 +172,8 @@ def realtime(period, link, *, n: int, node_timeout_s: float, periodic, latency, 
         else:
             due = next_kick if next_kick is not None else last_rx + 1.5 * ts
             timeout = max(due - now, 0.0)
-            spin = timeout - max(last_rx + ts - SPIN_S - now, 0.0)   # poll from SPIN_S before the reading is due
+            # poll from SPIN_S before the reading is due; overdue (kicking): block (module doc)
+            spin = 0.0 if next_kick is not None else timeout - max(last_rx + ts - SPIN_S - now, 0.0)
         vs = take(timeout, period.sample0, spin, MAX_BATCH)
         t_rx = perf()
         if period.sample0 is None:
@@ -246,6 +254,10 @@ class Lockstep:
     def hygiene(self, cfg):
         return None
 
+    def claim_machine(self, who: dict, say, stopped):
+        """A lock-step run claims nothing (no deadlines; hil.run.machine)."""
+        return None
+
     def loop(self, period, link, *, cfg, n: int, trace, periodic, restart) -> None:
         lockstep(period, link, n=n, node_timeout_s=cfg.node_timeout_s, answer_timeout_s=cfg.answer_timeout_s,
                  periodic=periodic, restart=restart)
@@ -299,6 +311,14 @@ class Realtime:
             raise
         node.sim.reset(seed=cfg.seed, clock="realtime", temperature_c=cfg.temperature_c)
         return node
+
+    def claim_machine(self, who: dict, say, stopped):
+        """The machine's real-time claim, waited for (hil.run.machine): held until the run's
+        node has stopped."""
+        from hil.run.machine import MachineClaim
+        claim = MachineClaim(who, say=say, stopped=stopped)
+        claim.acquire()
+        return claim
 
     def hygiene(self, cfg):
         from firmware_model.rt import Hygiene, machine_cpus

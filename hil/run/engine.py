@@ -1,7 +1,8 @@
 """One bench run: closed loop (or open-loop drive) against the node, over CAN only.
 
     Run(cfg)        every check (hil.run.prepare), the controller built
-    Run.execute()   claim the folder -> records -> node -> bus -> START -> the clock's loop
+    Run.execute()   claim the folder -> records -> (real time: the machine) -> node -> bus
+                    -> START -> the clock's loop
                     -> STOP (on every exit) -> ground truth -> records closed -> metrics.json
 
 The run asks its clock (hil.run.clocks: lock-step or real time) for everything that
@@ -151,10 +152,12 @@ class Run:
         try:
             return self._execute()
         finally:
+            if self._machine is not None:     # after _finish: the node has stopped
+                self._machine.release()
             if self._lock is not None:
                 self._lock.release()
 
-    _lock = None
+    _lock = _machine = None
 
     def _execute(self) -> dict:
         cfg = self.cfg
@@ -170,6 +173,11 @@ class Run:
         wall0 = time.perf_counter()
         with _StopOnCtrlC(self):
             try:
+                self._machine = self.clock.claim_machine(
+                    {"out": str(self.out)}, lambda text: cfg.progress and print(f"hil run: {text}", file=sys.stderr),
+                    lambda: self._stop_requested)
+                if self._machine is not None:
+                    self.hygiene["machine"] = self._machine.report
                 self.node = self._place_node()
                 self.records.start()
                 self.bus = self._open_bus()
@@ -223,7 +231,7 @@ class Run:
 
         hyg = self.clock.hygiene(cfg)
         if hyg is not None:      # before START: the collector's last sweep must not delay a sample
-            self.hygiene = {"bench": hyg.apply()}
+            self.hygiene["bench"] = hyg.apply()
         restart()
         t_loop = time.perf_counter()
         try:
