@@ -681,10 +681,11 @@ def test_a_real_time_run_waits_for_the_machine_while_another_holds_it(tmp_path, 
     # hil.run.machine: two real-time runs on one machine spoil each other's deadlines (a
     # 0.5 s run beside another answered 10 of 264 readings and tripped its node's
     # watchdog), so the second waits, says who holds the machine, and records its wait.
-    from hil.run.machine import MachineClaim
-    monkeypatch.setenv("HIL_REALTIME_LOCK", str(tmp_path / "rt.lock"))
+    # the machine's own lock, not one of the test's: this run must not run beside another
+    # worker's real-time run either (the holder waits for that one like any run)
+    from hil.run.machine import MachineClaim, lock_path
     holder = MachineClaim({"out": "/elsewhere/run"})
-    assert holder.acquire()["waited_s"] < 1.0
+    holder.acquire()
     said, waiting = [], threading.Event()
     holder_of = MachineClaim._holder
 
@@ -701,14 +702,13 @@ def test_a_real_time_run_waits_for_the_machine_while_another_holds_it(tmp_path, 
         releaser.join()
     err = capfd.readouterr().err
     assert m["status"] == "completed", m.get("error")
-    assert len(said) == 1 and said[0].startswith(f"the real-time run of pid {os.getpid()} (/elsewhere/run, since")
+    # (a second line only if another worker's run took the machine between the two)
+    assert said[0].startswith(f"the real-time run of pid {os.getpid()} (/elsewhere/run, since"), said
     assert f"hil run: waiting for {said[0]} to end: two real-time runs on one machine share its CPUs" in err, err
     machine = m["timing"]["hygiene"]["machine"]
-    assert machine["claim"] == str(tmp_path / "rt.lock") and machine["waited_s"] > 0
+    assert machine["claim"] == str(lock_path()) and machine["waited_s"] > 0
     assert m["timing"]["hygiene"]["bench"]["sched"]          # the bench's own hygiene still there
-    again = MachineClaim({"out": "x"})                       # the run gave the machine back
-    assert again.acquire()["waited_s"] < 1.0
-    again.release()
+    assert r._machine.fd is None                             # the run gave the machine back
 
 
 def test_ctrl_c_while_waiting_for_the_machine_stops_the_run_before_its_node(tmp_path, monkeypatch):
