@@ -42,8 +42,8 @@ node that has gone silent has no reading due, and a bench polling at SCHED_FIFO 
 CPU for as long as the node was silent (all of a CPU, user + system, with its node
 stopped for 2 s; 17 % blocking, 2026-12-25), which starved anything else pinned there --
 beside a second real-time run, that run's bench answered 10 of 264 readings in 5.7 s and
-its node's watchdog tripped (also hil.run.machine). The run ends with the reading of its last sample (or a later
-one).
+its node's watchdog tripped (also hil.run.machine). The run ends with the reading of its
+last sample (or a later one).
 
 Both: the periodic work (stop request, records, progress) runs every ``PERIODIC`` periods
 behind one comparison; on the real-time clock the records only publish how far the trace
