@@ -45,18 +45,14 @@ SLOW_FIRST = ("test_benchmarks.py", "test_web.py", "test_live.py", "test_campaig
 WATCHDOG_TRIP = "node went to SAFE state at t ="
 
 
-def _tripped(reports) -> bool:
-    return any(r.failed and WATCHDOG_TRIP in str(r.longrepr) for r in reports)
-
-
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_protocol(item, nextitem):
     from _pytest.runner import runtestprotocol
     item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
     reports = runtestprotocol(item, nextitem=nextitem, log=False)
-    if _tripped(reports):
-        why = next(str(r.longrepr) for r in reports if r.failed and WATCHDOG_TRIP in str(r.longrepr))
-        line = next((ln for ln in why.splitlines() if WATCHDOG_TRIP in ln), "").strip()[:200]
+    tripped = next((str(r.longrepr) for r in reports if r.failed and WATCHDOG_TRIP in str(r.longrepr)), None)
+    if tripped is not None:
+        line = next(ln for ln in tripped.splitlines() if WATCHDOG_TRIP in ln).strip()[:200]
         item.session._setupstate.teardown_exact(None)     # every fixture: the rerun's are fresh
         reports = runtestprotocol(item, nextitem=nextitem, log=False)
         for r in reports:

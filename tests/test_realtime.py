@@ -311,8 +311,7 @@ class TimedLink(FakeLink):
 
     def __init__(self, arrivals, clock):
         super().__init__([])
-        self.arrivals, self.clock, self.polled, self.polled_at = list(arrivals), clock, 0.0, []
-        self.stamps = []
+        self.arrivals, self.clock, self.polled_at = list(arrivals), clock, []   # (take's start, s polled)
 
     def take(self, timeout, sample0=None, spin=0.0, max_frames=1 << 30):
         now = self.clock[0]
@@ -320,12 +319,10 @@ class TimedLink(FakeLink):
         if self.arrivals and self.arrivals[0][0] <= end:
             t, sample = self.arrivals.pop(0)
             t = max(t, now)
-            self.polled += max(0.0, t - max(end - spin, now))
             self.polled_at.append((now, max(0.0, t - max(end - spin, now))))
             self.clock[0] = t
             self.batches = [[sample]]
             return super().take()
-        self.polled += min(spin, timeout)
         self.polled_at.append((now, min(spin, timeout)))
         self.clock[0] = end
         return []
@@ -358,9 +355,10 @@ def test_a_bench_whose_node_went_silent_blocks_between_fallbacks_instead_of_poll
                         restart=lambda: None)
     last = 9 * ts + 5e-5
     silent = [x for at, x in link.polled_at if at > last]
+    polled = sum(x for _, x in link.polled_at)
     assert clock[0] == pytest.approx(last + 0.2, abs=2 * ts)
-    assert sum(silent) <= clocks.SPIN_S + 0.5 * ts + 1e-9, (sum(silent), link.polled)   # the one reading due
-    assert link.polled <= 11 * (clocks.SPIN_S + 0.5 * ts)
+    assert sum(silent) <= clocks.SPIN_S + 0.5 * ts + 1e-9, (sum(silent), polled)   # the one reading due
+    assert polled <= 11 * (clocks.SPIN_S + 0.5 * ts)
     assert link.sent - 10 == pytest.approx(0.2 / ts, abs=3)          # answers, then a fallback a period
 
 
